@@ -99,7 +99,7 @@ def _clip_jpegs(width: int, height: int, n: int, seed: int) -> list[bytes]:
     """``n`` JPEG frames (quality 85) of a windy synthetic clip, played back and forth."""
     import cv2
 
-    from service.engine.synthetic import SceneConfig, SyntheticClip
+    from service.sim.synthetic import SceneConfig, SyntheticClip
 
     clip = SyntheticClip(
         SceneConfig.windy(width=width, height=height, n_frames=n, fps=25.0, seed=seed)

@@ -45,7 +45,7 @@ from numpy.typing import NDArray
 from service.engine import PipelinedStabilizer, Stabilizer
 from service.engine.config import EngineConfig, Method
 from service.engine.metrics import MetricWarper, QualityMeter, registration_error
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 REAL_CLIP = "media/topdown_parkinglot_intel_768x432.mp4"
 # (file in <shared>/aerial, approximate ground sampling distance in m/px, from SOURCES.md)

@@ -1,7 +1,7 @@
 """Publish a video to zenoh at its frame rate: ``python -m clients.publisher SOURCE``.
 
 SOURCE is a video file, an RTSP/HTTP URL, a camera index (``0``), or ``synthetic`` /
-``synthetic:<preset>`` (a hovering-drone clip of ``service.engine.synthetic``; presets
+``synthetic:<preset>`` (a hovering-drone clip of ``service.sim.synthetic``; presets
 calm, heavy_traffic, windy). Frames go to ``--key`` (default ``stillpoint/demo/raw``) as
 JPEG (default) or raw gray8/bgr8/i420 with the attachment of docs/WIRE.md. Files and
 synthetic clips are paced at their frame rate (or ``--fps``); cameras and streams at
@@ -83,7 +83,7 @@ class SyntheticSource:
     def __init__(
         self, preset: str, width: int, height: int, n_frames: int, fps: float, seed: int
     ) -> None:
-        from service.engine.synthetic import SceneConfig, SyntheticClip
+        from service.sim.synthetic import SceneConfig, SyntheticClip
 
         if preset not in SYNTHETIC_PRESETS:
             raise ValueError(f"unknown synthetic preset {preset!r}; one of {SYNTHETIC_PRESETS}")

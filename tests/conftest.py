@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.engine.synthetic import SceneConfig, SyntheticClip
 from service.evaluation.geometry import Mat3
 from service.evaluation.video_io import probe, read_frames
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 Profile = Literal["calm", "heavy_traffic", "windy"]
 REPO_ROOT = Path(__file__).resolve().parents[2]

@@ -15,9 +15,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api import create_app
-from service.engine.synthetic import SyntheticClip
 from service.feeds import FeedManager, MemoryStore
 from service.settings import Settings
+from service.sim.synthetic import SyntheticClip
 from service.transport import Channel, Message, Transport, encode_frame
 from service.transport.config import loopback_options
 

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from clients.sdk import StillpointClient
-from service.engine.synthetic import SceneConfig, SyntheticClip
 from service.feeds.models import FeedPatch, FeedSpec
+from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import FrameMeta, Message, Transport, ZenohOptions
 from service.transport.wire import parse_header
 from tests.api.conftest import wait_until

@@ -14,7 +14,7 @@ import pytest
 
 from service.engine import BorderMode, EngineConfig, LockState, Method, Stabilizer
 from service.engine.metrics import registration_error
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H = 640, 360
 DIAG = math.hypot(W, H)

@@ -20,7 +20,7 @@ from service.engine.metrics import (
     registration_error,
     registration_error_vectors,
 )
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 
 def _texture(h: int = 240, w: int = 320, seed: int = 0) -> NDArray[np.uint8]:

@@ -14,7 +14,7 @@ import pytest
 
 from service.cli import main
 from service.engine.metrics import registration_error
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, N = 320, 180, 60
 

@@ -31,7 +31,7 @@ from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import FilterConfig
 from service.engine.filters import steady_state_prior
 from service.engine.metrics import RegistrationSummary, grid_points, registration_error
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, FPS = 640, 360, 25.0
 PER_MEAN, PER_P95 = 0.1, 0.2

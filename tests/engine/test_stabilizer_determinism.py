@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.engine import BorderMode, EngineConfig, Method, PipelinedStabilizer, Stabilizer
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 
 @pytest.fixture(scope="module")

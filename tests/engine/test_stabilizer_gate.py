@@ -14,8 +14,8 @@ from service.engine import EngineConfig, LossConfig, Method, Stabilizer
 from service.engine.estimators import Estimate, ShortTermEstimator
 from service.engine.metrics import registration_error
 from service.engine.modes import Gate, Verdict
-from service.engine.synthetic import SceneConfig, SyntheticClip
 from service.engine.warps import CornerHomography
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H = 640, 360
 

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.engine.synthetic import SceneConfig, SyntheticClip
 from service.evaluation.ecc import EccResidualEstimator
 from service.evaluation.geometry import grid_displacement, grid_distance
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 #: mean grid distance between the estimated and the true residual, px (full resolution)
 TOLERANCE_PX = 0.3

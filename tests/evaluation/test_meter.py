@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from service.engine.metrics import registration_error
-from service.engine.synthetic import SceneConfig, SyntheticClip
 from service.evaluation.clips import Source
 from service.evaluation.ecc import EccResidualEstimator
 from service.evaluation.meter import MethodMeter
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, N = 384, 216, 30
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.engine.synthetic import SceneConfig, SyntheticClip
 from service.evaluation.peers import Deshake, Peer, PyVidStab, VidStabTwoPass
 from service.evaluation.video_io import LosslessWriter, probe, read_frames
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 N = 24
 

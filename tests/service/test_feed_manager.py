@@ -14,7 +14,6 @@ from numpy.typing import NDArray
 
 from service.engine import Stabilizer
 from service.engine.config import EngineConfig, Method
-from service.engine.synthetic import SyntheticClip
 from service.feeds import FeedManager, JsonFileStore
 from service.feeds.models import (
     FeedExistsError,
@@ -25,6 +24,7 @@ from service.feeds.models import (
     OutputConfig,
 )
 from service.feeds.worker import Engine
+from service.sim.synthetic import SyntheticClip
 from service.transport import Transport
 from tests.service.conftest import wait_until
 from tests.service.harness import FeedClient

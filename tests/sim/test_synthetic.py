@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.engine.synthetic import SceneConfig, SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 
 
 def _corners(w: int, h: int) -> np.ndarray:
