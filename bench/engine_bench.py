@@ -15,7 +15,7 @@ Run ``make bench-engine`` (= ``python -m bench.engine_bench``); ``--quick`` for 
 
 Every setting sees the same frames: the loop runs over frames and, inside, over settings.
 fd / mpvd / fgr are computed on the warped *input* at processing resolution (576 px wide,
-:class:`service.engine.metrics.MetricWarper`), fd reported in full-res px. Throughput is the
+:class:`service.quality.MetricWarper`), fd reported in full-res px. Throughput is the
 wall time of ``Stabilizer.process(frame, render=True)`` (estimation plus the full-resolution
 warp) summed over the clip; the baseline is a bare ``cv2.warpPerspective`` of the same frame
 with the same warp, timed in the same loop. A dedicated timing pass then runs one setting
@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from service.engine import PipelinedStabilizer, Stabilizer
 from service.engine.config import EngineConfig, Method
-from service.engine.metrics import MetricWarper, QualityMeter, registration_error
+from service.quality import MetricWarper, QualityMeter, registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 REAL_CLIP = "media/topdown_parkinglot_intel_768x432.mp4"

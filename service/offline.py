@@ -10,7 +10,7 @@ per-frame report: CSV or JSON by the file's extension. Columns / keys per frame:
 - ``c0x, c0y`` .. ``c3x, c3y``: displacement of the corners TL, TR, BR, BL under it (px);
 - ``prepare_ms`` .. ``render_ms``, ``total_ms``: stage timings;
 - ``fd`` (full-res px), ``mpvd`` (gray levels), and ``fgr`` with ``--fgr``: the paper's
-  quality measures of the output (``service.engine.metrics``), unless ``--no-metrics``.
+  quality measures of the output (``service.quality``), unless ``--no-metrics``.
 
 JSON adds a header (input, method, size, fps, counters, means). Exit codes: 0 done,
 2 bad arguments / unreadable input / unwritable output.
@@ -41,7 +41,7 @@ from service.engine import (
     PipelinedStabilizer,
     Stabilizer,
 )
-from service.engine.metrics import QualityMeter
+from service.quality import QualityMeter
 
 _FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "XVID"}
 

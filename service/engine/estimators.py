@@ -18,9 +18,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import Points
 from service.engine.config import TrackerConfig
 from service.engine.fitting import ModelFitter
-from service.engine.tracking import FeatureTracker, Gray, Points, detect_corners
+from service.engine.image import Gray
+from service.engine.tracking import FeatureTracker, detect_corners
 from service.engine.warps import apply_matrix
 
 # Pyramid levels above the base for LK on a pre-warped frame: the residual motion is the

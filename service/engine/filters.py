@@ -16,8 +16,9 @@ from typing import Protocol
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from service.arrays import F64
 from service.engine.config import FilterConfig
-from service.engine.warps import RigidWarp, Vector, Warp
+from service.engine.warps import RigidWarp, Warp
 
 
 class MotionFilter(Protocol):
@@ -94,5 +95,5 @@ class KalmanWarpFilter:
 
     @property
     def state(self) -> Warp:
-        v: Vector = np.asarray(self._kf.x, dtype=np.float64).reshape(-1)
+        v: F64 = np.asarray(self._kf.x, dtype=np.float64).reshape(-1)
         return self._template.with_vector(v)

@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import Points
 from service.engine.config import Space
-from service.engine.tracking import Points
 from service.engine.warps import apply_matrix
 
 MIN_POINTS = 4

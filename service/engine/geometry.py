@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import Matrix
 from service.engine.config import Space
 from service.engine.warps import (
     CornerHomography,
-    Matrix,
     RigidWarp,
     Warp,
     apply_matrix,

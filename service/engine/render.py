@@ -18,9 +18,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import U8 as Image
 from service.engine.config import BorderMode
-
-Image = NDArray[np.uint8]
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import U8, Matrix
 from service.engine.config import EngineConfig
 from service.engine.estimators import Estimate, RegistrationEstimator, ShortTermEstimator
 from service.engine.fitting import fitters_for
@@ -32,13 +33,15 @@ from service.engine.geometry import (
     identity_warp,
     max_corner_distance,
 )
+from service.engine.image import Gray, prepare, proc_size
 from service.engine.modes import Combiner, make_combiner
 from service.engine.render import Warper, make_warper
 from service.engine.result import Counters, FrameResult, LockState, StageTimings
-from service.engine.tracking import Gray, LKTracker, prepare, proc_size
-from service.engine.warps import Matrix, Warp, image_corners, quad_is_degenerate
+from service.engine.tracking import LKTracker
+from service.engine.warps import Warp, image_corners, quad_is_degenerate
 
-Frame = NDArray[np.uint8]  # (H, W, 3) uint8 BGR, (H, W, 4) BGRA or (H, W) uint8 gray
+Frame = U8
+"""(H, W, 3) uint8 BGR, (H, W, 4) BGRA or (H, W) uint8 gray."""
 
 # Below this processing size the estimators cannot work (LK window, pyramid): coast.
 _MIN_PROC_SIDE = 32

@@ -1,8 +1,8 @@
-"""Frame preparation, corner detection and pyramidal Lucas-Kanade tracking.
+"""Corner detection and pyramidal Lucas-Kanade tracking.
 
 Everything here works at the processing resolution (docs/CONVENTIONS.md): a grayscale
-image of width ``TrackerConfig.proc_width``. Points are (N, 2) float32 arrays in
-processing-resolution pixels, the layout OpenCV's KLT functions use.
+image of width ``TrackerConfig.proc_width`` (``service.engine.image.prepare``). Points are
+(N, 2) float32 arrays in processing-resolution pixels, the layout OpenCV's KLT functions use.
 """
 
 from __future__ import annotations
@@ -14,50 +14,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import Points
 from service.engine.config import TrackerConfig
-
-Gray = NDArray[np.uint8]  # (h, w) uint8 grayscale at processing resolution
-Points = NDArray[np.float32]  # (N, 2) float32, processing-resolution px
+from service.engine.image import Gray
 
 _LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
-
-
-def proc_size(width: int, height: int, proc_width: int) -> tuple[int, int]:
-    """(w, h) of the processing image for a (width, height) input; never upsamples."""
-    pw = min(proc_width, width)
-    ph = max(1, round(height * pw / width))
-    return pw, ph
-
-
-def to_gray(frame: NDArray[np.uint8]) -> Gray:
-    """(H, W) uint8 gray from (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA uint8."""
-    if frame.ndim == 2:
-        return frame
-    channels = frame.shape[2]
-    if channels == 1:
-        return frame[:, :, 0]
-    code = cv2.COLOR_BGR2GRAY if channels == 3 else cv2.COLOR_BGRA2GRAY
-    return np.asarray(cv2.cvtColor(frame, code), dtype=np.uint8)
-
-
-def prepare(frame: NDArray[np.uint8], size: tuple[int, int]) -> Gray:
-    """Full-res frame -> (h, w) processing image: grayscale, then INTER_AREA downscaling.
-
-    Converting first moves 1/3 of the bytes through the filters. While the image is at
-    least twice the target size it is halved exactly (OpenCV's fast 2x2 box path), then
-    one INTER_AREA resize finishes: ~35% cheaper than one non-integer INTER_AREA at 1080p.
-    Each step maps pixel centres ``x -> (x + 0.5) * ratio - 0.5``, so the chain keeps the
-    single-resize geometry that ``geometry.Scaling`` assumes.
-    """
-    gray = to_gray(frame)
-    while gray.shape[1] >= 2 * size[0] and gray.shape[0] >= 2 * size[1]:
-        if gray.shape[1] % 2 or gray.shape[0] % 2:
-            break  # odd sizes would shift the centres; the final resize handles it
-        half = (gray.shape[1] // 2, gray.shape[0] // 2)
-        gray = np.asarray(cv2.resize(gray, half, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    if (gray.shape[1], gray.shape[0]) == size:
-        return np.ascontiguousarray(gray)
-    return np.asarray(cv2.resize(gray, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
 
 
 def detect_corners(img: Gray, cfg: TrackerConfig, max_corners: int | None = None) -> Points:

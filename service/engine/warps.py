@@ -25,8 +25,7 @@ from typing import Any, Protocol, Self
 import numpy as np
 from numpy.typing import NDArray
 
-Matrix = NDArray[np.float64]  # (3, 3) float64
-Vector = NDArray[np.float64]  # (n,) float64
+from service.arrays import F64, Matrix
 
 # A quad counts as degenerate below this share of the reference image's area, or when
 # three of its corners are closer to collinear than this (|sin| of the corner angle).
@@ -49,11 +48,11 @@ class Warp(Protocol):
 
     def to_matrix(self) -> Matrix: ...
 
-    def to_vector(self) -> Vector:
+    def to_vector(self) -> F64:
         """Filter state vector (linear coordinates of the space); identity is all zeros."""
         ...
 
-    def with_vector(self, v: Vector) -> Self:
+    def with_vector(self, v: F64) -> Self:
         """An element of the same space (same frame size) from a filter state vector."""
         ...
 
@@ -139,14 +138,14 @@ class RigidWarp:
         b = 0.5 * (m[1, 0] - m[0, 1])
         return cls(tx=float(m[0, 2]), ty=float(m[1, 2]), alpha=math.atan2(b, a), s=math.hypot(a, b))
 
-    def to_vector(self) -> Vector:
+    def to_vector(self) -> F64:
         return np.array([self.tx, self.ty, self.alpha, math.log(abs(self.s))])
 
     @classmethod
-    def from_vector(cls, v: Vector) -> RigidWarp:
+    def from_vector(cls, v: F64) -> RigidWarp:
         return cls(float(v[0]), float(v[1]), _wrap_angle(float(v[2])), math.exp(float(v[3])))
 
-    def with_vector(self, v: Vector) -> RigidWarp:
+    def with_vector(self, v: F64) -> RigidWarp:
         return RigidWarp.from_vector(v)
 
     def with_matrix(self, m: Matrix) -> RigidWarp:
@@ -186,12 +185,20 @@ def image_corners(w: int, h: int) -> NDArray[np.float64]:
 
 
 def apply_matrix(m: NDArray[Any], pts: NDArray[Any]) -> NDArray[np.float64]:
-    """(N, 2) points mapped through (3, 3) ``m``; raises ValueError for points at infinity."""
-    hom = pts @ m[:, :2].T + m[:, 2]
-    wz = hom[:, 2]
+    """Points mapped through homographies: the one owner of ``p' ~ M @ [x, y, 1]^T``.
+
+    m: (3, 3), or (n, 3, 3) for n transforms at once; pts: (N, 2). Returns (N, 2), or
+    (n, N, 2) for stacked transforms, float64. Raises ValueError for points at infinity.
+    """
+    m = np.asarray(m)
+    if m.ndim == 3:
+        hom = np.einsum("nij,gj->ngi", m[:, :, :2], pts) + m[:, None, :, 2]
+    else:
+        hom = pts @ m[:, :2].T + m[:, 2]
+    wz = hom[..., 2:3]
     if np.any(np.abs(wz) < 1e-12):
         raise ValueError("point mapped to infinity")
-    return np.asarray(hom[:, :2] / wz[:, None], dtype=np.float64)
+    return np.asarray(hom[..., :2] / wz, dtype=np.float64)
 
 
 def quad_is_degenerate(quad: NDArray[np.float64], ref_area: float) -> bool:
@@ -292,10 +299,10 @@ class CornerHomography:
             raise ValueError("CornerHomography: corner mapped behind the horizon")
         return cls(w, h, hom[:, :2] / hom[:, 2:3] - corners)
 
-    def to_vector(self) -> Vector:
+    def to_vector(self) -> F64:
         return np.asarray(self.disp.reshape(8).copy(), dtype=np.float64)
 
-    def with_vector(self, v: Vector) -> CornerHomography:
+    def with_vector(self, v: F64) -> CornerHomography:
         return CornerHomography(self.w, self.h, np.asarray(v, dtype=np.float64).reshape(4, 2))
 
     def with_matrix(self, m: Matrix) -> CornerHomography:
@@ -340,9 +347,7 @@ def _perspective_from_corners(src: NDArray[np.float64], dst: NDArray[np.float64]
 
 __all__ = [
     "CornerHomography",
-    "Matrix",
     "RigidWarp",
-    "Vector",
     "Warp",
     "apply_matrix",
     "image_corners",

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.evaluation.geometry import Mat3
+from service.arrays import Matrix
 from service.evaluation.video_io import probe, read_frames
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
@@ -36,7 +36,7 @@ def find_shared_dir(explicit: Path | None = None) -> Path | None:
 
 @dataclass(frozen=True, slots=True)
 class SyntheticSpec:
-    """A synthetic clip: SYNTH's preset ``profile`` over the orthophoto ``texture``."""
+    """A synthetic clip: the simulator's preset ``profile`` over the orthophoto ``texture``."""
 
     name: str
     profile: Profile
@@ -142,7 +142,7 @@ class Source:
     def has_ground_truth(self) -> bool:
         return self._clip is not None
 
-    def ground_truth(self, i: int) -> Mat3 | None:
+    def ground_truth(self, i: int) -> Matrix | None:
         """(3, 3) float64 frame-i px -> reference px, or None for a real clip."""
         return None if self._clip is None else self._clip.homography(i)
 

@@ -19,7 +19,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.evaluation.geometry import Mat3, scale_conjugate, to_gray, valid_mask
+from service.arrays import Matrix
+from service.engine.geometry import Scaling
+from service.engine.image import to_gray
+from service.evaluation.geometry import valid_mask
 
 
 @dataclass(frozen=True, slots=True)
@@ -30,7 +33,7 @@ class EccEstimate:
     enhanced correlation coefficient (1.0 = identical images up to gain and offset).
     """
 
-    residual: Mat3
+    residual: Matrix
     ok: bool
     cc: float
 
@@ -74,8 +77,9 @@ class EccResidualEstimator:
         f = self.scale / (2 ** (self.levels - 1 - level))
         return max(16, round(self.width * f)), max(16, round(self.height * f))
 
-    def _level_scale(self, level: int) -> float:
-        return float(self._size(level)[0] / self.width)
+    def _scaling(self, level: int) -> Scaling:
+        """Full resolution <-> pyramid level (cv2.resize INTER_AREA, pixel-centre exact)."""
+        return Scaling((self.width, self.height), self._size(level))
 
     def _pyramid(self, gray: NDArray[np.uint8]) -> list[NDArray[np.float32]]:
         out = []
@@ -84,7 +88,7 @@ class EccResidualEstimator:
             out.append(small.astype(np.float32))
         return out
 
-    def estimate(self, frame: NDArray[np.uint8], init: Mat3 | None = None) -> EccEstimate:
+    def estimate(self, frame: NDArray[np.uint8], init: Matrix | None = None) -> EccEstimate:
         """Residual of one output frame (same size as the reference).
 
         init: a residual guess (e.g. the previous frame's), output -> reference, full res.
@@ -127,9 +131,9 @@ class EccResidualEstimator:
         is solved again from that estimate.
         """
         lv = self.levels - 1
-        s = self._level_scale(lv)
+        scaling = self._scaling(lv)
         size = self._size(lv)
-        w = scale_conjugate_to_small(np.asarray(np.linalg.inv(est.residual), np.float64), s)
+        w = scaling.to_proc(np.asarray(np.linalg.inv(est.residual), np.float64))
         ref_in_out = cv2.warpPerspective(self._ref[lv], w, size, flags=cv2.INTER_LINEAR)
         ones = np.full(out.shape, 255, np.uint8)
         covered = cv2.warpPerspective(ones, w, size, flags=cv2.INTER_NEAREST) > 0
@@ -152,33 +156,32 @@ class EccResidualEstimator:
             )
         except cv2.error:
             return est
-        res = np.linalg.inv(scale_conjugate(np.asarray(w_out, dtype=np.float64), s))
+        res = np.linalg.inv(scaling.to_full(np.asarray(w_out, dtype=np.float64)))
         return EccEstimate(residual=res / res[2, 2], ok=bool(cc >= self.min_cc), cc=float(cc))
 
     def _run(
-        self, pyr: list[NDArray[np.float32]], masks: list[NDArray[np.uint8]], residual: Mat3
+        self, pyr: list[NDArray[np.float32]], masks: list[NDArray[np.uint8]], residual: Matrix
     ) -> EccEstimate:
         # ECC's warp maps template (reference) coordinates to input (output) coordinates.
-        warp_full: Mat3 = np.asarray(np.linalg.inv(residual), dtype=np.float64)
+        warp_full: Matrix = np.asarray(np.linalg.inv(residual), dtype=np.float64)
         cc = -1.0
         try:
             for lv in range(self.levels):
-                s = self._level_scale(lv)
-                w = scale_conjugate_to_small(warp_full, s).astype(np.float32)
+                scaling = self._scaling(lv)
+                w = scaling.to_proc(warp_full).astype(np.float32)
                 iters = self.iterations if lv == self.levels - 1 else max(10, self.iterations // 2)
                 crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, self.eps)
                 cc, w_out = cv2.findTransformECC(
                     self._ref[lv], pyr[lv], w, cv2.MOTION_HOMOGRAPHY, crit, masks[lv], 3
                 )
-                warp_full = scale_conjugate(np.asarray(w_out, dtype=np.float64), s)
+                warp_full = scaling.to_full(np.asarray(w_out, dtype=np.float64))
         except cv2.error:
             return EccEstimate(residual=residual, ok=False, cc=-1.0)
         res = np.linalg.inv(warp_full)
         res = res / res[2, 2]
         return EccEstimate(residual=res, ok=bool(cc >= self.min_cc), cc=float(cc))
 
-    def _feature_init(self, gray: NDArray[np.uint8], mask: NDArray[np.bool_]) -> Mat3 | None:
-        s = self.scale
+    def _feature_init(self, gray: NDArray[np.uint8], mask: NDArray[np.bool_]) -> Matrix | None:
         size = self._size(self.levels - 1)
         ref = self._ref[-1].astype(np.uint8)
         out = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
@@ -196,11 +199,4 @@ class EccResidualEstimator:
         h, inl = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
         if h is None or inl is None or int(inl.sum()) < 12:
             return None
-        return scale_conjugate(h.astype(np.float64), s)
-
-
-def scale_conjugate_to_small(h_full: Mat3, s: float) -> Mat3:
-    """Full-resolution transform -> the same transform on an image scaled by ``s``."""
-    sm = np.diag([s, s, 1.0])
-    out = sm @ h_full @ np.linalg.inv(sm)
-    return np.asarray(out / out[2, 2], dtype=np.float64)
+        return self._scaling(self.levels - 1).to_full(h.astype(np.float64))

@@ -1,7 +1,8 @@
-"""Small geometry helpers for the evaluation: grids, warp decomposition, motion fits.
+"""Small geometry helpers for the evaluation: grid distances, warp decomposition, motion fits.
 
 Conventions follow ``docs/CONVENTIONS.md``: pixel coordinates (x, y), homogeneous column
-vectors, ``H @ [x, y, 1]^T``. Every matrix here is (3, 3) float64.
+vectors, ``H @ [x, y, 1]^T``. Every matrix here is (3, 3) float64. Points are mapped by
+``service.engine.warps.apply_matrix`` on the grid of ``service.quality.grid_points``.
 """
 
 from __future__ import annotations
@@ -12,49 +13,25 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-Mat3 = NDArray[np.float64]
-Gray = NDArray[np.uint8]
+from service.arrays import Matrix
+from service.engine.image import Gray, to_gray
+from service.engine.warps import apply_matrix
+from service.quality.registration import grid_points
 
 
-def grid_points(width: int, height: int, nx: int = 16, ny: int = 9) -> NDArray[np.float64]:
-    """Regular grid over a (width, height) frame, corners included.
-
-    Returns (nx * ny, 2) float64 pixel coordinates.
-    """
-    xs = np.linspace(0.0, width - 1.0, nx)
-    ys = np.linspace(0.0, height - 1.0, ny)
-    gx, gy = np.meshgrid(xs, ys)
-    return np.stack([gx.ravel(), gy.ravel()], axis=1)
-
-
-def apply_h(h: Mat3, pts: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Apply the homography ``h`` (3, 3) to points (N, 2); returns (N, 2) float64."""
-    homo = np.hstack([pts, np.ones((pts.shape[0], 1))]) @ h.T
-    w = homo[:, 2:3]
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    return np.asarray(homo[:, :2] / w, dtype=np.float64)
-
-
-def grid_displacement(h: Mat3, width: int, height: int, nx: int = 16, ny: int = 9) -> float:
+def grid_displacement(h: Matrix, width: int, height: int, nx: int = 16, ny: int = 9) -> float:
     """Mean displacement in px of a (nx x ny) frame grid under ``h`` against the identity."""
     pts = grid_points(width, height, nx, ny)
-    return float(np.mean(np.linalg.norm(apply_h(h, pts) - pts, axis=1)))
+    return float(np.mean(np.linalg.norm(apply_matrix(h, pts) - pts, axis=1)))
 
 
-def grid_distance(a: Mat3, b: Mat3, width: int, height: int, nx: int = 16, ny: int = 9) -> float:
+def grid_distance(
+    a: Matrix, b: Matrix, width: int, height: int, nx: int = 16, ny: int = 9
+) -> float:
     """Mean distance in px between the images of a frame grid under ``a`` and under ``b``."""
     pts = grid_points(width, height, nx, ny)
-    return float(np.mean(np.linalg.norm(apply_h(a, pts) - apply_h(b, pts), axis=1)))
-
-
-def scale_conjugate(h_small: Mat3, s: float) -> Mat3:
-    """Move a transform estimated on an image scaled by ``s`` (full -> small) to full res.
-
-    ``H_full = S^-1 @ H_small @ S`` with ``S = diag(s, s, 1)``.
-    """
-    sm = np.diag([s, s, 1.0])
-    out = np.linalg.inv(sm) @ h_small @ sm
-    return np.asarray(out / out[2, 2], dtype=np.float64)
+    d = apply_matrix(a, pts) - apply_matrix(b, pts)
+    return float(np.mean(np.linalg.norm(d, axis=1)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,7 +49,7 @@ class Similarity:
     scale: float
 
 
-def decompose(h: Mat3) -> Similarity:
+def decompose(h: Matrix) -> Similarity:
     """Similarity part of a (3, 3) homography normalised to ``h[2, 2] == 1``."""
     hn = h / h[2, 2]
     return Similarity(
@@ -83,7 +60,7 @@ def decompose(h: Mat3) -> Similarity:
     )
 
 
-def affine_singular_values(h: Mat3) -> tuple[float, float]:
+def affine_singular_values(h: Matrix) -> tuple[float, float]:
     """Singular values (largest, smallest) of the 2x2 linear part of ``h`` (normalised).
 
     Singular values, not eigenvalues: eigenvalues of a rotated linear part are complex and
@@ -92,13 +69,6 @@ def affine_singular_values(h: Mat3) -> tuple[float, float]:
     hn = h / h[2, 2]
     sv = np.linalg.svd(hn[:2, :2], compute_uv=False)
     return float(sv[0]), float(sv[1])
-
-
-def to_gray(frame: NDArray[np.uint8]) -> Gray:
-    """(H, W, 3) BGR or (H, W) gray uint8 -> (H, W) uint8 gray."""
-    if frame.ndim == 2:
-        return frame
-    return np.asarray(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
 
 
 def valid_mask(frame: NDArray[np.uint8], erode_px: int = 2) -> NDArray[np.bool_]:
@@ -121,7 +91,7 @@ def estimate_motion(
     dst: Gray,
     src_mask: NDArray[np.bool_] | None = None,
     max_corners: int = 300,
-) -> Mat3 | None:
+) -> Matrix | None:
     """Homography mapping ``src`` pixels to ``dst`` pixels from KLT tracks and RANSAC.
 
     src, dst: (H, W) uint8 gray of the same size. Returns (3, 3) float64, or None when

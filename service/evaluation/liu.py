@@ -11,7 +11,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from service.evaluation.geometry import Mat3, affine_singular_values, decompose
+from service.arrays import Matrix
+from service.evaluation.geometry import affine_singular_values, decompose
 
 #: components 2..6 of the spectrum, counting DC as the 1st (indices 1..5)
 LOW_BAND = slice(1, 6)
@@ -35,7 +36,7 @@ def low_frequency_share(signal: NDArray[np.float64]) -> float:
     return float(energy[LOW_BAND].sum() / total)
 
 
-def stability_components(interframe: Sequence[Mat3]) -> tuple[float, float]:
+def stability_components(interframe: Sequence[Matrix]) -> tuple[float, float]:
     """(translation, rotation) stability of an output video's inter-frame motion.
 
     interframe: the N-1 homographies mapping output frame i-1 to output frame i.
@@ -60,13 +61,13 @@ def stability_components(interframe: Sequence[Mat3]) -> tuple[float, float]:
     return trans, rot
 
 
-def stability_score(interframe: Sequence[Mat3]) -> float:
+def stability_score(interframe: Sequence[Matrix]) -> float:
     """Liu et al.'s stability: the smaller of the translation and rotation shares."""
     t, r = stability_components(interframe)
     return float(min(t, r))
 
 
-def cropping_ratio(input_to_output: Sequence[Mat3]) -> float:
+def cropping_ratio(input_to_output: Sequence[Matrix]) -> float:
     """Mean over frames of 1 / scale of the input -> output homography (linear).
 
     1.0: the output shows the input at its own scale (no zoom-in crop); 0.9: a 10 % zoom.
@@ -77,7 +78,7 @@ def cropping_ratio(input_to_output: Sequence[Mat3]) -> float:
     return float(np.mean([1.0 / decompose(h).scale for h in input_to_output]))
 
 
-def distortion(input_to_output: Sequence[Mat3]) -> float:
+def distortion(input_to_output: Sequence[Matrix]) -> float:
     """Worst (lowest) over frames of sigma_min / sigma_max of the affine part. 1.0 = none."""
     if not input_to_output:
         return float("nan")

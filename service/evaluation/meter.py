@@ -1,10 +1,10 @@
 """Every measure of one method on one clip, fed one output frame at a time.
 
 All methods go through the same path: the rendered output frame (black borders) is reduced
-to the 576-px processing resolution of ``service.engine.metrics`` with its valid mask
-(pixels fully inside the non-black area), then fed to SYNTH's fd/mpvd/fgr meter, to ITF and
+to the 576-px processing resolution of ``service.quality`` with its valid mask
+(pixels fully inside the non-black area), then fed to the fd/mpvd/fgr meter of ``service.quality``, to ITF and
 to the inter-frame motion fit of Liu et al.'s stability. Registration error (synthetic
-clips) uses ``service.engine.metrics.registration_error`` on the exact applied warps when
+clips) uses ``service.quality.registration_error`` on the exact applied warps when
 they are known (Stillpoint, raw) and on the warps implied by the ECC residual otherwise;
 for known warps the ECC estimate is computed too and its disagreement reported.
 """
@@ -19,19 +19,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.engine.metrics import QualityMeter, WarpedFrame, processing_size, registration_error
+from service.arrays import Matrix
+from service.engine.geometry import Scaling
+from service.engine.image import proc_size, to_gray
 from service.evaluation.clips import Source
 from service.evaluation.ecc import EccResidualEstimator
-from service.evaluation.geometry import (
-    Mat3,
-    estimate_motion,
-    grid_distance,
-    scale_conjugate,
-    to_gray,
-    valid_mask,
-)
+from service.evaluation.geometry import estimate_motion, grid_distance, valid_mask
 from service.evaluation.itf import ItfAccumulator
 from service.evaluation.liu import cropping_ratio, distortion, stability_components
+from service.quality import QualityMeter, WarpedFrame, registration_error
 
 PROC_WIDTH = 576
 
@@ -89,23 +85,23 @@ class MethodMeter:
 
     def __post_init__(self) -> None:
         self._size = (self.source.width, self.source.height)
-        self._proc = processing_size(*self._size, PROC_WIDTH)
-        self._s = self._proc[0] / self._size[0]
+        self._proc = proc_size(*self._size, PROC_WIDTH)
+        self._scaling = Scaling(self._size, self._proc)
         self.quality = QualityMeter(self._size, PROC_WIDTH)
         self.itf = ItfAccumulator()
         self._prev: WarpedFrame | None = None
-        self._interframe: list[Mat3] = []
-        self._in_out: list[Mat3] = []
+        self._interframe: list[Matrix] = []
+        self._in_out: list[Matrix] = []
         self._motion_failures = 0
         self._valid_share: list[float] = []
-        self._warps: list[Mat3] = []  # exact applied warps (known) for every frame
-        self._truths: list[Mat3] = []
+        self._warps: list[Matrix] = []  # exact applied warps (known) for every frame
+        self._truths: list[Matrix] = []
         self._ecc_idx: list[int] = []
-        self._ecc_warps: list[Mat3] = []  # warps implied by the ECC residual
-        self._ecc_truths: list[Mat3] = []
+        self._ecc_warps: list[Matrix] = []  # warps implied by the ECC residual
+        self._ecc_truths: list[Matrix] = []
         self._ecc_cc: list[float] = []
         self._ecc_failed = 0
-        self._ecc_prev: Mat3 | None = None
+        self._ecc_prev: Matrix | None = None
         self._disagree: list[float] = []
         self.frames = 0
 
@@ -121,7 +117,7 @@ class MethodMeter:
         i: int,
         input_frame: NDArray[np.uint8],
         output_frame: NDArray[np.uint8],
-        warp: Mat3 | None = None,
+        warp: Matrix | None = None,
     ) -> None:
         """Add frame i: its input, the method's output (same size) and, when known, the
         applied warp (3, 3) input px -> output px."""
@@ -134,7 +130,7 @@ class MethodMeter:
             if m is None:
                 self._motion_failures += 1
             else:
-                self._interframe.append(scale_conjugate(m, self._s))
+                self._interframe.append(self._scaling.to_full(m))
         self._prev = view
         if self.known_warps and warp is not None:
             self._in_out.append(np.asarray(warp, dtype=np.float64))
@@ -142,14 +138,14 @@ class MethodMeter:
             small_in = cv2.resize(to_gray(input_frame), self._proc, interpolation=cv2.INTER_AREA)
             m = estimate_motion(np.asarray(small_in, np.uint8), view.gray)
             if m is not None:
-                self._in_out.append(scale_conjugate(m, self._s))
+                self._in_out.append(self._scaling.to_full(m))
         truth = self.source.ground_truth(i)
         if truth is not None:
             self._add_registration(i, output_frame, warp, truth)
         self.frames += 1
 
     def _add_registration(
-        self, i: int, output_frame: NDArray[np.uint8], warp: Mat3 | None, truth: Mat3
+        self, i: int, output_frame: NDArray[np.uint8], warp: Matrix | None, truth: Matrix
     ) -> None:
         if self.known_warps and warp is not None:
             self._warps.append(np.asarray(warp, dtype=np.float64))

@@ -35,8 +35,8 @@ from numpy.typing import NDArray
 from service.engine.config import BorderMode, EngineConfig
 from service.engine.result import Counters, FrameResult, LockState
 from service.feeds.models import FeedSpec, FeedStats, FrameEncoding
-from service.feeds.quality import QualityMeter
 from service.feeds.stats import FrameRecord, RateLimitedLog, StatsCollector
+from service.quality import FeedQualityMeter
 from service.transport.meta import META_ENCODING, FrameMeta
 from service.transport.session import Channel, LatestSubscription, Message, Publisher, Transport
 from service.transport.wire import DecodedFrame, WireError, decode_frame, encode_frame
@@ -138,7 +138,7 @@ class FeedWorker:
         self._engine = engine_factory(spec.engine)
         self._staged = self._engine if isinstance(self._engine, StagedEngine) else None
         self._stats = stats or StatsCollector()
-        self._quality = QualityMeter()
+        self._quality = FeedQualityMeter()
         self._stop = threading.Event()
         self._ctl = threading.Lock()  # spec, pending control, subscription/publisher swaps
         self._pending_config: EngineConfig | None = None

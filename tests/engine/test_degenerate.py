@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.engine import BorderMode, EngineConfig, LockState, Method, Stabilizer
-from service.engine.metrics import registration_error
+from service.quality import registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H = 640, 360

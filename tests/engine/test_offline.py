@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from service.engine.metrics import registration_error
+from service.quality import registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, N = 320, 180, 60

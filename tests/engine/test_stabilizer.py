@@ -30,7 +30,7 @@ import pytest
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import FilterConfig
 from service.engine.filters import steady_state_prior
-from service.engine.metrics import RegistrationSummary, grid_points, registration_error
+from service.quality import RegistrationSummary, grid_points, registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, FPS = 640, 360, 25.0

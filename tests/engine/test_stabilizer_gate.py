@@ -12,9 +12,9 @@ import numpy as np
 
 from service.engine import EngineConfig, LossConfig, Method, Stabilizer
 from service.engine.estimators import Estimate, ShortTermEstimator
-from service.engine.metrics import registration_error
 from service.engine.modes import Gate, Verdict
 from service.engine.warps import CornerHomography
+from service.quality import registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H = 640, 360

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from service.engine.metrics import registration_error
 from service.evaluation.clips import Source
 from service.evaluation.ecc import EccResidualEstimator
 from service.evaluation.meter import MethodMeter
+from service.quality import registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, N = 384, 216, 30

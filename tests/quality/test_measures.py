@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.engine.metrics import (
+from service.engine.image import proc_size
+from service.engine.warps import apply_matrix
+from service.quality import (
     MetricWarper,
     QualityMeter,
     StreamingMpvd,
     frame_displacement,
     grid_points,
     mpvd,
-    processing_size,
     registration_error,
     registration_error_vectors,
 )
@@ -89,12 +90,40 @@ def test_mpvd_constant_offset_and_streaming_mean() -> None:
 def test_metric_warper_translation_and_valid_mask() -> None:
     full = _texture(360, 640)
     warper = MetricWarper((640, 360), proc_width=320)
-    assert warper.proc_size == (320, 180) == processing_size(640, 360, 320)
+    assert warper.proc_size == (320, 180) == proc_size(640, 360, 320)
     view = warper(full, np.array([[1.0, 0.0, 40.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     # 40 full-res px -> 20 processing px of black border on the left
     assert not view.valid[:, :20].any() and view.valid[:, 21:].all()
     ref = warper(full, None).gray
     assert np.abs(view.gray[:, 30:].astype(int) - ref[:, 10:-20]).mean() < 2.0
+
+
+def test_metric_warper_follows_the_pixel_centre_convention() -> None:
+    """The proc-res view of (frame, W) must be the full-res output downsized: a zoom about
+    the origin exposes the half-pixel offset of cv2.resize (docs/CONVENTIONS.md), which a
+    plain ``diag(s, s, 1)`` conjugation gets wrong by (1 - s) / 2 * (k - 1) proc px."""
+    full = np.asarray(cv2.GaussianBlur(_texture(360, 640), (0, 0), 6.0), np.uint8)  # smooth
+    warper = MetricWarper((640, 360), proc_width=160)  # s = 1/4
+    zoom = np.diag([2.0, 2.0, 1.0])  # input px -> output px: 2x about the top-left pixel
+    # geometry: A (W p) == A W A^-1 (A p) for full-res points p, A the resize map
+    a = warper.scaling.a
+    p = np.array([[10.0, 20.0], [300.0, 100.0], [600.0, 340.0]])
+    lhs = apply_matrix(a @ zoom, p)
+    rhs = apply_matrix(warper.to_proc(zoom) @ a, p)
+    assert np.abs(lhs - rhs).max() < 1e-9
+    naive = np.diag([0.25, 0.25, 1.0]) @ zoom @ np.diag([4.0, 4.0, 1.0])
+    assert np.abs(apply_matrix(naive @ a, p) - lhs).max() > 0.3  # what the test catches
+    # pixels: the view equals the downsized full-resolution render (interpolation only)
+    out = cv2.warpPerspective(full, zoom, (640, 360), flags=cv2.INTER_LINEAR)
+    expected = cv2.resize(out, (160, 90), interpolation=cv2.INTER_AREA).astype(float)
+    view = warper(full, zoom)
+    inner = view.valid & (np.arange(160)[None, :] < 70) & (np.arange(90)[:, None] < 40)
+    shifted = cv2.warpPerspective(
+        warper.downsize(full), naive, (160, 90), flags=cv2.INTER_LINEAR
+    ).astype(float)
+    good = np.abs(view.gray.astype(float) - expected)[inner].mean()
+    bad = np.abs(shifted - expected)[inner].mean()
+    assert good < 0.6 * bad
 
 
 def test_quality_meter_perfect_registration_beats_raw() -> None:

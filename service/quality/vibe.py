@@ -18,10 +18,9 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
 
-U8 = NDArray[np.uint8]
-BoolMask = NDArray[np.bool_]
+from service.arrays import U8, BoolMask
+from service.engine.image import to_gray
 
 _NEIGHBOURS = np.array(
     [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.intp
@@ -70,7 +69,9 @@ class ViBe:
 
     def apply(self, frame: U8, valid: BoolMask | None = None) -> BoolMask:
         """Classify ``frame`` ((H, W) gray or (H, W, 3) BGR uint8) and update the model."""
-        gray = _gray(frame)
+        if frame.ndim == 3 and frame.shape[2] != 3:
+            raise ValueError("colour frames must have 3 channels (BGR)")
+        gray = np.ascontiguousarray(to_gray(frame))
         h, w = gray.shape
         if valid is not None and valid.shape != (h, w):
             raise ValueError(f"valid mask shape {valid.shape} != frame shape {(h, w)}")
@@ -116,13 +117,3 @@ class ViBe:
         tx = np.clip(src % w + off[:, 1], 0, w - 1)
         k = self._rng.integers(0, self.n_samples, size=src.size)
         flat_samples[k, ty * w + tx] = flat_gray[src]
-
-
-def _gray(frame: U8) -> U8:
-    if frame.dtype != np.uint8 or frame.ndim not in (2, 3):
-        raise ValueError("frame must be (H, W) or (H, W, 3) uint8")
-    if frame.ndim == 3:
-        if frame.shape[2] != 3:
-            raise ValueError("colour frames must have 3 channels (BGR)")
-        return np.asarray(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
-    return np.ascontiguousarray(frame)

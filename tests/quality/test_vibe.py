@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.engine.vibe import ViBe
+from service.quality import ViBe
 
 
 def _smooth_scene(h: int = 120, w: int = 160, seed: int = 0) -> NDArray[np.uint8]:

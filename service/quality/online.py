@@ -17,17 +17,16 @@ from __future__ import annotations
 
 import math
 
-import cv2
-import numpy as np
-from numpy.typing import NDArray
+from service.arrays import F64, U8
+from service.engine.image import downsize, proc_size
+from service.quality.measures import FrameDisplacement, StreamingMpvd
+from service.quality.view import MetricWarper
 
-from service.engine.metrics import FrameDisplacement, MetricWarper, StreamingMpvd
 
-
-class QualityMeter:
-    """Per-feed mpvd / fd state, built on the engine's metrics (``service.engine.metrics``:
-    the same warping, mpvd and fd code as the benchmarks, on a smaller image).
-    Not thread-safe: one feed thread owns it."""
+class FeedQualityMeter:
+    """Per-feed mpvd / fd state, built on :mod:`service.quality` (the same warping, mpvd
+    and fd code as the benchmarks, on a smaller image). Not thread-safe: one feed thread
+    owns it."""
 
     def __init__(self, width: int = 320, fd_every: int = 10) -> None:
         self.width = width
@@ -43,17 +42,13 @@ class QualityMeter:
         self._fd = None
         self._count = 0
 
-    def small_gray(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        """``image`` ((H, W, 3) BGR or (H, W) gray uint8, any size) as grey, ``width`` wide."""
+    def small_gray(self, image: U8) -> U8:
+        """``image`` (any size, grey or colour uint8) as grey, ``width`` wide (never upsampled)."""
         h, w = image.shape[:2]
-        size = (self.width, max(1, round(h * self.width / w))) if w > self.width else (w, h)
-        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        if (gray.shape[1], gray.shape[0]) != size:
-            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-        return np.asarray(gray, dtype=np.uint8)
+        return downsize(image, proc_size(w, h, self.width))
 
     def update(
-        self, small_input: NDArray[np.uint8], warp: NDArray[np.float64], input_size: tuple[int, int]
+        self, small_input: U8, warp: F64, input_size: tuple[int, int]
     ) -> tuple[float | None, float | None]:
         """Feed one frame; returns (mpvd, fd), each None when not measurable.
 
@@ -64,12 +59,8 @@ class QualityMeter:
         h, w = small_input.shape[:2]
         warper = self._warper
         if warper is None or warper.full_size != input_size or warper.proc_size != (w, h):
-            warper = self._warper = MetricWarper(input_size, proc_width=w)
+            warper = self._warper = MetricWarper(input_size, proc=(w, h))
             self.reset()
-        if warper.proc_size != (w, h):  # a height that rounds differently: match it
-            small_input = np.asarray(
-                cv2.resize(small_input, warper.proc_size, interpolation=cv2.INTER_AREA), np.uint8
-            )
         view = warper.warp_small(small_input, warp)
 
         value = self._mpvd.update(view.gray, view.valid)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.feeds.quality import QualityMeter
+from service.quality import FeedQualityMeter
 
 
 def _texture() -> NDArray[np.uint8]:
@@ -31,7 +31,7 @@ def _translation(dx: float, dy: float) -> NDArray[np.float64]:
 def test_compensated_motion_is_steady_and_registered() -> None:
     """Input frames drift by (3i, 2i) full-res px; the warp undoes it exactly."""
     tex = _texture()
-    meter = QualityMeter(width=200, fd_every=1)
+    meter = FeedQualityMeter(width=200, fd_every=1)
     full = (800, 600)  # the "full-resolution" input size the small images stand for
     mpvds, fds = [], []
     for i in range(6):
@@ -46,7 +46,7 @@ def test_compensated_motion_is_steady_and_registered() -> None:
 
 def test_uncompensated_motion_shows_in_both_measures() -> None:
     tex = _texture()
-    meter = QualityMeter(width=200, fd_every=1)
+    meter = FeedQualityMeter(width=200, fd_every=1)
     full = (800, 600)
     results = []
     for i in range(4):
@@ -58,7 +58,7 @@ def test_uncompensated_motion_shows_in_both_measures() -> None:
 
 
 def test_reset_and_size_change_start_over() -> None:
-    meter = QualityMeter(width=100)
+    meter = FeedQualityMeter(width=100)
     tex = _texture()
     assert meter.update(meter.small_gray(tex), np.eye(3), (400, 300)) == (None, 0.0)
     small = meter.small_gray(_resize(tex, (200, 100)))

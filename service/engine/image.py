@@ -1,0 +1,71 @@
+"""Frame preparation: grayscale and the processing resolution (docs/CONVENTIONS.md).
+
+The one owner of grey conversion and of the processing size, for the engine and for
+everything that measures its output (``service.quality``, the evaluation).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from service.arrays import U8
+
+Gray = U8
+"""(h, w) uint8 grayscale."""
+
+
+def proc_size(width: int, height: int, proc_width: int) -> tuple[int, int]:
+    """(w, h) of the processing image for a (width, height) input; never upsamples.
+
+    ``w = min(proc_width, width)``, ``h = round(height * w / width)`` (at least 1).
+    """
+    pw = min(proc_width, width)
+    ph = max(1, round(height * pw / width))
+    return pw, ph
+
+
+def to_gray(frame: U8) -> Gray:
+    """(H, W) uint8 gray from (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA uint8.
+
+    Raises ValueError for anything else (another dtype, rank or channel count).
+    """
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
+        raise ValueError("frame must be a uint8 numpy array")
+    if frame.ndim == 2:
+        return frame
+    if frame.ndim != 3 or frame.shape[2] not in (1, 3, 4):
+        raise ValueError("frame must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) uint8")
+    channels = frame.shape[2]
+    if channels == 1:
+        return frame[:, :, 0]
+    code = cv2.COLOR_BGR2GRAY if channels == 3 else cv2.COLOR_BGRA2GRAY
+    return np.asarray(cv2.cvtColor(frame, code), dtype=np.uint8)
+
+
+def prepare(frame: U8, size: tuple[int, int]) -> Gray:
+    """Full-res frame -> (h, w) processing image: grayscale, then INTER_AREA downscaling.
+
+    Converting first moves 1/3 of the bytes through the filters. While the image is at
+    least twice the target size it is halved exactly (OpenCV's fast 2x2 box path), then
+    one INTER_AREA resize finishes: ~35% cheaper than one non-integer INTER_AREA at 1080p.
+    Each step maps pixel centres ``x -> (x + 0.5) * ratio - 0.5``, so the chain keeps the
+    single-resize geometry that ``geometry.Scaling`` assumes.
+    """
+    gray = to_gray(frame)
+    while gray.shape[1] >= 2 * size[0] and gray.shape[0] >= 2 * size[1]:
+        if gray.shape[1] % 2 or gray.shape[0] % 2:
+            break  # odd sizes would shift the centres; the final resize handles it
+        half = (gray.shape[1] // 2, gray.shape[0] // 2)
+        gray = np.asarray(cv2.resize(gray, half, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    if (gray.shape[1], gray.shape[0]) == size:
+        return np.ascontiguousarray(gray)
+    return np.asarray(cv2.resize(gray, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+
+
+def downsize(frame: U8, size: tuple[int, int]) -> Gray:
+    """``frame`` as grey, resized to ``size`` (w, h) with one INTER_AREA step (no-op at size)."""
+    gray = to_gray(frame)
+    if (gray.shape[1], gray.shape[0]) == size:
+        return gray
+    return np.asarray(cv2.resize(gray, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
