@@ -1,9 +1,9 @@
 """Every measure of one method on one clip, fed one output frame at a time.
 
 All methods go through the same path: the rendered output frame (black borders) is reduced
-to the 576-px processing resolution of ``service.quality`` with its valid mask
-(pixels fully inside the non-black area), then fed to the fd/mpvd/fgr meter of ``service.quality``, to ITF and
-to the inter-frame motion fit of Liu et al.'s stability. Registration error (synthetic
+to the 576-px processing resolution with its valid mask (pixels fully inside the non-black
+area), then fed to the fd/mpvd/fgr meter of ``service.quality``, to ITF and to the
+inter-frame motion fit of Liu et al.'s stability. Registration error (synthetic
 clips) uses ``service.quality.registration_error`` on the exact applied warps when
 they are known (Stillpoint, raw) and on the warps implied by the ECC residual otherwise;
 for known warps the ECC estimate is computed too and its disagreement reported.

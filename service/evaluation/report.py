@@ -131,8 +131,8 @@ def render_markdown(payload: dict[str, Any], plots: list[str]) -> str:
         f"{run['cpus']} CPU(s). Tools: {', '.join(f'{k} {v}' for k, v in run['versions'].items())}."
     )
     out.append(
-        "Synthetic clips are the simulator's (service.sim) over real orthophotos (exact ground truth); real "
-        "clips have no ground truth (image-based measures only). Definitions: "
+        "Synthetic clips are the simulator's (service.sim) over real orthophotos (exact ground "
+        "truth); real clips have no ground truth (image-based measures only). Definitions: "
         "`service/evaluation/METRICS.md`. Throughputs are from this run on a shared machine."
     )
     out += [
