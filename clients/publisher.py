@@ -24,7 +24,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from clients.common import add_zenoh_arguments, stop_on_signals, zenoh_options
-from service.feeds.models import FrameEncoding
 from service.transport import (
     Channel,
     Transport,
@@ -32,6 +31,7 @@ from service.transport import (
     ZenohOptions,
     encode_frame,
 )
+from service.transport.wire import FrameEncoding
 
 log = logging.getLogger(__name__)
 

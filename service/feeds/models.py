@@ -6,13 +6,13 @@ and an output prefix under which stabilized frames and per-frame meta are publis
 
 from __future__ import annotations
 
-from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from service.engine.config import EngineConfig
 from service.engine.result import LockState
+from service.transport.wire import FrameEncoding
 
 FEED_ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,62}$"
 # zenoh key expressions: '/'-separated chunks, no empty chunk; we refuse the
@@ -26,15 +26,6 @@ class FeedExistsError(Exception):
 
 class FeedNotFoundError(Exception):
     """No feed with this id."""
-
-
-class FrameEncoding(StrEnum):
-    """Payload encoding of a published frame (see docs/WIRE.md)."""
-
-    JPEG = "jpeg"
-    GRAY8 = "gray8"
-    BGR8 = "bgr8"
-    I420 = "i420"
 
 
 class OutputConfig(BaseModel):
@@ -152,7 +143,6 @@ __all__ = [
     "FeedPatch",
     "FeedSpec",
     "FeedStats",
-    "FrameEncoding",
     "OutputConfig",
     "ValidationError",
     "apply_patch",

@@ -34,12 +34,18 @@ from numpy.typing import NDArray
 
 from service.engine.config import BorderMode, EngineConfig
 from service.engine.result import Counters, FrameResult, LockState
-from service.feeds.models import FeedSpec, FeedStats, FrameEncoding
+from service.feeds.models import FeedSpec, FeedStats
 from service.feeds.stats import FrameRecord, RateLimitedLog, StatsCollector
 from service.quality import FeedQualityMeter
 from service.transport.meta import META_ENCODING, FrameMeta
 from service.transport.session import Channel, LatestSubscription, Message, Publisher, Transport
-from service.transport.wire import DecodedFrame, WireError, decode_frame, encode_frame
+from service.transport.wire import (
+    DecodedFrame,
+    FrameEncoding,
+    WireError,
+    decode_frame,
+    encode_frame,
+)
 
 log = logging.getLogger(__name__)
 

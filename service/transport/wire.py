@@ -19,7 +19,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.feeds.models import FrameEncoding
+
+class FrameEncoding(StrEnum):
+    """Payload encoding of a published frame (see docs/WIRE.md)."""
+
+    JPEG = "jpeg"
+    GRAY8 = "gray8"
+    BGR8 = "bgr8"
+    I420 = "i420"
+
 
 MAX_DIMENSION = 8192
 """Largest accepted width or height, px (both sides; 8K UHD fits)."""

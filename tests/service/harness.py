@@ -8,7 +8,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from service.feeds.models import FeedSpec, FrameEncoding
+from service.feeds.models import FeedSpec
 from service.transport import (
     Channel,
     DecodedFrame,
@@ -18,6 +18,7 @@ from service.transport import (
     decode_frame,
     encode_frame,
 )
+from service.transport.wire import FrameEncoding
 
 
 class FeedClient:

@@ -7,8 +7,8 @@ import threading
 import numpy as np
 import zenoh
 
-from service.feeds.models import FrameEncoding
 from service.transport import Channel, Message, Transport, decode_frame, encode_frame
+from service.transport.wire import FrameEncoding
 from tests.service.conftest import wait_until, warm_up
 
 

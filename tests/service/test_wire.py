@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.feeds.models import FrameEncoding
 from service.transport import wire
 from service.transport.wire import (
     MAX_DIMENSION,
+    FrameEncoding,
     RejectReason,
     WireError,
     decode_frame,
