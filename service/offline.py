@@ -19,18 +19,15 @@ JSON adds a header (input, method, size, fps, counters, means). Exit codes: 0 do
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
 from tqdm import tqdm
 
 from service.engine import (
@@ -41,9 +38,9 @@ from service.engine import (
     PipelinedStabilizer,
     Stabilizer,
 )
+from service.media.tables import warp_columns, write_table
+from service.media.video import VideoFileError, VideoSink, probe, read_frames
 from service.quality import QualityMeter
-
-_FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "XVID"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,62 +81,19 @@ def _engine_config(args: argparse.Namespace) -> EngineConfig:
     return EngineConfig.model_validate(base)
 
 
-def _frames(cap: Any, limit: int | None) -> Iterator[NDArray[np.uint8]]:
-    n = 0
-    while limit is None or n < limit:
-        ok, frame = cap.read()
-        if not ok or frame is None:
-            return
-        n += 1
-        yield np.asarray(frame, dtype=np.uint8)
-
-
 def _row(res: FrameResult, metrics: dict[str, float]) -> dict[str, Any]:
-    row: dict[str, Any] = {
-        "index": res.index,
-        "lock": res.lock.value,
-        "registration_ok": res.registration_ok,
-        "reference_reset": res.reference_reset,
-        "short_tracked": res.short_tracked,
-        "short_inliers": res.short_inliers,
-        "reg_tracked": res.reg_tracked,
-        "reg_inliers": res.reg_inliers,
-    }
-    for r in range(3):
-        for c in range(3):
-            row[f"h{r}{c}"] = float(res.warp[r, c])
-    for k in range(4):
-        row[f"c{k}x"] = float(res.corners[k, 0])
-        row[f"c{k}y"] = float(res.corners[k, 1])
     t = res.timings
-    row.update(
-        prepare_ms=t.prepare_ms,
-        track_ms=t.track_ms,
-        register_ms=t.register_ms,
-        filter_ms=t.filter_ms,
-        render_ms=t.render_ms,
-        total_ms=t.total_ms,
-    )
-    row.update(metrics)
-    return row
-
-
-def _clean(v: Any) -> Any:
-    return None if isinstance(v, float) and not math.isfinite(v) else v
-
-
-def write_report(path: Path, rows: list[dict[str, Any]], header: dict[str, Any]) -> None:
-    """Write ``rows`` as CSV (header row of keys) or JSON (``header`` + ``frames``)."""
-    if path.suffix.lower() == ".json":
-        doc = {**header, "frames": [{k: _clean(v) for k, v in r.items()} for r in rows]}
-        path.write_text(json.dumps(doc, indent=1, allow_nan=False))
-        return
-    with path.open("w", newline="") as fh:
-        if not rows:
-            return
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    return {
+        **res.scalars(),
+        **warp_columns(res.warp, res.corners),
+        "prepare_ms": t.prepare_ms,
+        "track_ms": t.track_ms,
+        "register_ms": t.register_ms,
+        "filter_ms": t.filter_ms,
+        "render_ms": t.render_ms,
+        "total_ms": t.total_ms,
+        **metrics,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -151,46 +105,31 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"bad engine config: {exc}")
     if args.threads is not None:
         cv2.setNumThreads(max(0, args.threads))
-    cap = cv2.VideoCapture(str(args.input))
-    if not cap.isOpened():
-        return _fail(f"cannot read video: {args.input}")
     try:
-        return _process(cap, args, cfg)
-    finally:
-        cap.release()
+        _, _, fps, count = probe(args.input)
+    except VideoFileError:
+        return _fail(f"cannot read video: {args.input}")
+    total = min(count, args.max_frames or count) or None
+    try:
+        return _process(args, cfg, fps, total)
+    except VideoFileError as exc:
+        return _fail(str(exc))
 
 
-def _process(cap: Any, args: argparse.Namespace, cfg: EngineConfig) -> int:
-    fps = float(cap.get(cv2.CAP_PROP_FPS)) or 25.0
-    if not math.isfinite(fps) or fps <= 0:
-        fps = 25.0
-    total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
-    if total is not None and args.max_frames is not None:
-        total = min(total, args.max_frames)
-    fourcc = cv2.VideoWriter.fourcc(*_FOURCC.get(args.output.suffix.lower(), "mp4v"))
-    writer: Any = None
-    first_size: tuple[int, int] | None = None
+def _process(args: argparse.Namespace, cfg: EngineConfig, fps: float, total: int | None) -> int:
     meter: QualityMeter | None = None
     rows: list[dict[str, Any]] = []
     stab = Stabilizer(cfg)
     t0 = time.perf_counter()
     bar = tqdm(total=total, unit="frame", disable=args.no_progress, desc="stabilize")
     try:
-        with PipelinedStabilizer(stab, render=True) as pipe:
-            for frame, res in pipe.run(_frames(cap, args.max_frames)):
+        with (
+            VideoSink(args.output, fps) as sink,
+            PipelinedStabilizer(stab, render=True) as pipe,
+        ):
+            for frame, res in pipe.run(read_frames(args.input, args.max_frames)):
                 assert res.output is not None
-                out: Any = res.output
-                if out.ndim == 2:
-                    out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
-                size = (out.shape[1], out.shape[0])
-                if writer is None:
-                    writer = cv2.VideoWriter(str(args.output), fourcc, fps, size)
-                    if not writer.isOpened():
-                        return _fail(f"cannot write video: {args.output}")
-                    first_size = size
-                if size != first_size:  # a container holds one frame size
-                    out = cv2.resize(out, first_size, interpolation=cv2.INTER_AREA)
-                writer.write(out)
+                sink.write(res.output)
                 metrics: dict[str, float] = {}
                 if not args.no_metrics:
                     if meter is None or meter.warper.full_size != (frame.shape[1], frame.shape[0]):
@@ -206,15 +145,13 @@ def _process(cap: Any, args: argparse.Namespace, cfg: EngineConfig) -> int:
                 bar.update(1)
     finally:
         bar.close()
-        if writer is not None:
-            writer.release()
     if not rows:
         return _fail(f"no frames decoded from {args.input}")
     elapsed = time.perf_counter() - t0
     if args.report is not None:
         header = _header(args, cfg, stab, rows, fps, elapsed)
         try:
-            write_report(args.report, rows, header)
+            write_table(args.report, rows, header)
         except OSError as exc:
             return _fail(f"cannot write report: {exc}")
     c = stab.counters

@@ -9,21 +9,14 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
+from service.media.shared import find_shared_dir
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-
-
-def find_shared_dir() -> Path | None:
-    """The shared materials directory, or None when it does not exist."""
-    env = os.environ.get("STILLPOINT_SHARED")
-    path = Path(env) if env else REPO_ROOT.parent / "shared"
-    return path if path.is_dir() else None
+pytest_plugins = ["tests.fixtures"]
 
 
 @pytest.fixture(scope="session")

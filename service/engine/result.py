@@ -59,6 +59,20 @@ class FrameResult:
     timings: StageTimings = field(default_factory=StageTimings)
     output: NDArray[np.uint8] | None = None
 
+    def scalars(self) -> dict[str, int | bool | str]:
+        """The per-frame scalar fields, as reports and the wire meta carry them:
+        index, lock (its value), registration_ok, reference_reset and the four counts."""
+        return {
+            "index": self.index,
+            "lock": self.lock.value,
+            "registration_ok": self.registration_ok,
+            "reference_reset": self.reference_reset,
+            "short_tracked": self.short_tracked,
+            "short_inliers": self.short_inliers,
+            "reg_tracked": self.reg_tracked,
+            "reg_inliers": self.reg_inliers,
+        }
+
 
 @dataclass(slots=True)
 class Counters:

@@ -32,7 +32,6 @@ from tqdm import tqdm
 from service.evaluation.clips import (
     ClipSpec,
     SyntheticSpec,
-    find_shared_dir,
     full_suite,
     open_source,
     quick_suite,
@@ -46,6 +45,7 @@ from service.evaluation.report import (
     write_json,
 )
 from service.evaluation.runner import DEFAULT_METHODS, RAW, STILLPOINT, RunOptions, evaluate_clip
+from service.media.shared import find_shared_dir
 
 log = logging.getLogger("stillpoint.evaluate")
 

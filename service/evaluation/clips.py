@@ -7,7 +7,6 @@ rendered from the texture without cars, noise or flicker) for the image-based re
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,20 +17,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.arrays import Matrix
-from service.evaluation.video_io import probe, read_frames
+from service.media.shared import load_texture
+from service.media.video import probe, read_frames
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 Profile = Literal["calm", "heavy_traffic", "windy"]
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def find_shared_dir(explicit: Path | None = None) -> Path | None:
-    """``explicit``, else env ``STILLPOINT_SHARED``, else ``<repo root>/../shared``."""
-    if explicit is not None:
-        return explicit if explicit.is_dir() else None
-    env = os.environ.get("STILLPOINT_SHARED")
-    path = Path(env) if env else REPO_ROOT.parent / "shared"
-    return path if path.is_dir() else None
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,14 +94,6 @@ def full_suite() -> list[ClipSpec]:
         SyntheticSpec("syn-long-720p", "windy", 1280, 720, 15000, _TEX_MAIN, seed=5),
         *_REAL_ALL,
     ]
-
-
-def load_texture(path: Path) -> NDArray[np.uint8]:
-    """An orthophoto as (h, w, 3) uint8 BGR, EXIF orientation ignored (pinned convention)."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if img is None:
-        raise FileNotFoundError(f"cannot read texture {path}")
-    return np.asarray(img, dtype=np.uint8)
 
 
 class Source:

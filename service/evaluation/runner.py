@@ -24,7 +24,7 @@ from service.evaluation.clips import Source
 from service.evaluation.ecc import EccResidualEstimator
 from service.evaluation.meter import MethodMeter, Timing
 from service.evaluation.peers import Cost, FfmpegPeer, Peer, PeerError, PeerRun, VidStabTwoPass
-from service.evaluation.video_io import LosslessWriter, read_frames
+from service.media.video import LosslessWriter, read_frames
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,5 @@
-"""The demo's camera: ``clients.publisher`` running in a thread with its own zenoh session.
+"""The demo's camera: the publishing loop (``service.media.publish``) in a thread with its
+own zenoh session.
 
 It connects to the demo service's loopback endpoint as a separate peer, so frames take
 the same path as from a real camera (encode, zenoh, decode), paced at the clip's rate.
@@ -12,8 +13,7 @@ import threading
 from pathlib import Path
 from types import TracebackType
 
-from clients.publisher import PublisherConfig, PublishReport
-from clients.publisher import run as run_publisher
+from service.media.publish import PublisherConfig, PublishReport, publish
 from service.transport import ZenohOptions
 
 log = logging.getLogger(__name__)
@@ -69,7 +69,7 @@ class DemoPublisher:
 
     def _run(self) -> None:
         try:
-            self.report = run_publisher(self.config, stop=self._stop)
+            self.report = publish(self.config, stop=self._stop)
         except Exception as exc:  # reported to the demo loop, which stops cleanly
             log.debug("publisher failed", exc_info=True)
             self.failed = f"publisher: {exc}"

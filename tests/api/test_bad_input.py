@@ -9,24 +9,24 @@ from typing import Any
 
 import pytest
 
-from tests.api.conftest import API_KEY, AUTH, Service
+from tests.fixtures import API_KEY, AUTH, AppService
 
 FEED = "steady"
 
 
 @pytest.fixture
-def steady(service: Service) -> Iterator[dict[str, Any]]:
+def steady(app_service: AppService) -> Iterator[dict[str, Any]]:
     """A feed whose definition must survive every bad request unchanged."""
-    r = service.client.post(
+    r = app_service.client.post(
         "/feeds", json={"id": FEED, "engine": {"method": "regkal-per"}}, headers=AUTH
     )
     assert r.status_code == 201, r.text
-    before = service.client.get(f"/feeds/{FEED}").json()
+    before = app_service.client.get(f"/feeds/{FEED}").json()
     yield before
-    after = service.client.get(f"/feeds/{FEED}").json()
+    after = app_service.client.get(f"/feeds/{FEED}").json()
     assert after == before, "a bad request changed the feed"
-    assert [s.id for s in service.manager.list()].count(FEED) == 1
-    service.client.delete(f"/feeds/{FEED}", headers=AUTH)
+    assert [s.id for s in app_service.manager.list()].count(FEED) == 1
+    app_service.client.delete(f"/feeds/{FEED}", headers=AUTH)
 
 
 def _assert_error(r: Any, status: int, *needles: str) -> str:
@@ -51,25 +51,27 @@ def _assert_error(r: Any, status: int, *needles: str) -> str:
     ],
 )
 def test_unknown_feed_is_404(
-    service: Service, steady: dict[str, Any], method: str, path: str
+    app_service: AppService, steady: dict[str, Any], method: str, path: str
 ) -> None:
     kwargs: dict[str, Any] = {"headers": AUTH}
     if method == "PATCH":
         kwargs["json"] = {"engine": {"method": "raw"}}
-    _assert_error(service.client.request(method, path, **kwargs), 404, "nosuch")
+    _assert_error(app_service.client.request(method, path, **kwargs), 404, "nosuch")
 
 
-def test_duplicate_id_is_409(service: Service, steady: dict[str, Any]) -> None:
-    r = service.client.post("/feeds", json={"id": FEED, "engine": {"method": "raw"}}, headers=AUTH)
+def test_duplicate_id_is_409(app_service: AppService, steady: dict[str, Any]) -> None:
+    r = app_service.client.post(
+        "/feeds", json={"id": FEED, "engine": {"method": "raw"}}, headers=AUTH
+    )
     _assert_error(r, 409, FEED, "exists")
 
 
-def test_duplicate_output_prefix_is_409(service: Service, steady: dict[str, Any]) -> None:
-    r = service.client.post(
+def test_duplicate_output_prefix_is_409(app_service: AppService, steady: dict[str, Any]) -> None:
+    r = app_service.client.post(
         "/feeds", json={"id": "other", "output_prefix": f"stillpoint/{FEED}"}, headers=AUTH
     )
     _assert_error(r, 409, "output prefix")
-    assert service.client.get("/feeds/other").status_code == 404
+    assert app_service.client.get("/feeds/other").status_code == 404
 
 
 @pytest.mark.parametrize(
@@ -92,14 +94,14 @@ def test_duplicate_output_prefix_is_409(service: Service, steady: dict[str, Any]
     ],
 )
 def test_invalid_create_is_422(
-    service: Service, steady: dict[str, Any], body: dict[str, Any], field: str
+    app_service: AppService, steady: dict[str, Any], body: dict[str, Any], field: str
 ) -> None:
-    before = {f["id"] for f in service.client.get("/feeds").json()}
-    r = service.client.post("/feeds", json=body, headers=AUTH)
+    before = {f["id"] for f in app_service.client.get("/feeds").json()}
+    r = app_service.client.post("/feeds", json=body, headers=AUTH)
     detail = _assert_error(r, 422, field)
     assert detail.startswith("invalid request:")
     assert r.json()["errors"], "field errors are listed"
-    assert {f["id"] for f in service.client.get("/feeds").json()} == before
+    assert {f["id"] for f in app_service.client.get("/feeds").json()} == before
 
 
 @pytest.mark.parametrize(
@@ -115,11 +117,11 @@ def test_invalid_create_is_422(
     ],
 )
 def test_invalid_patch_is_422_and_changes_nothing(
-    service: Service, steady: dict[str, Any], patch: dict[str, Any], field: str
+    app_service: AppService, steady: dict[str, Any], patch: dict[str, Any], field: str
 ) -> None:
-    r = service.client.patch(f"/feeds/{FEED}", json=patch, headers=AUTH)
+    r = app_service.client.patch(f"/feeds/{FEED}", json=patch, headers=AUTH)
     _assert_error(r, 422, field)
-    assert service.manager.get(FEED).engine.method.value == "regkal-per"
+    assert app_service.manager.get(FEED).engine.method.value == "regkal-per"
 
 
 @pytest.mark.parametrize(
@@ -142,7 +144,7 @@ def test_invalid_patch_is_422_and_changes_nothing(
     ],
 )
 def test_mutations_need_the_api_key(
-    service: Service,
+    app_service: AppService,
     steady: dict[str, Any],
     method: str,
     path: str,
@@ -150,34 +152,34 @@ def test_mutations_need_the_api_key(
     headers: dict[str, str],
     needle: str,
 ) -> None:
-    r = service.client.request(method, path, json=body, headers=headers)
+    r = app_service.client.request(method, path, json=body, headers=headers)
     _assert_error(r, 401, needle)
     assert r.headers["www-authenticate"] == "X-API-Key"
-    assert service.client.get("/feeds/sneaky").status_code == 404
+    assert app_service.client.get("/feeds/sneaky").status_code == 404
 
 
-def test_reads_need_no_key(service: Service, steady: dict[str, Any]) -> None:
+def test_reads_need_no_key(app_service: AppService, steady: dict[str, Any]) -> None:
     for path in ("/health", "/feeds", f"/feeds/{FEED}", f"/feeds/{FEED}/stats", "/metrics"):
-        assert service.client.get(path).status_code == 200, path
+        assert app_service.client.get(path).status_code == 200, path
 
 
-def test_oversized_body_is_413(service: Service, steady: dict[str, Any]) -> None:
+def test_oversized_body_is_413(app_service: AppService, steady: dict[str, Any]) -> None:
     big = b'{"id": "big", "pad": "' + b"x" * 200_000 + b'"}'
-    r = service.client.post(
+    r = app_service.client.post(
         "/feeds", content=big, headers={**AUTH, "content-type": "application/json"}
     )
     _assert_error(r, 413, "too large")
-    assert service.client.get("/feeds/big").status_code == 404
+    assert app_service.client.get("/feeds/big").status_code == 404
 
 
-def test_oversized_chunked_body_is_413(service: Service, steady: dict[str, Any]) -> None:
+def test_oversized_chunked_body_is_413(app_service: AppService, steady: dict[str, Any]) -> None:
     def chunks() -> Any:
         yield b'{"engine": {"method": "raw", "pad": "'
         for _ in range(40):
             yield b"y" * 4096
         yield b'"}}'
 
-    r = service.client.patch(
+    r = app_service.client.patch(
         f"/feeds/{FEED}", content=chunks(), headers={**AUTH, "content-type": "application/json"}
     )
     _assert_error(r, 413, "too large")
@@ -196,21 +198,21 @@ def test_oversized_chunked_body_is_413(service: Service, steady: dict[str, Any])
     ],
 )
 def test_garbage_body_is_422(
-    service: Service, steady: dict[str, Any], content: bytes, content_type: str, needle: str
+    app_service: AppService, steady: dict[str, Any], content: bytes, content_type: str, needle: str
 ) -> None:
     headers = {**AUTH, "content-type": content_type} if content_type else dict(AUTH)
-    r = service.client.post("/feeds", content=content, headers=headers)
+    r = app_service.client.post("/feeds", content=content, headers=headers)
     _assert_error(r, 422, needle)
-    r = service.client.patch(f"/feeds/{FEED}", content=content, headers=headers)
+    r = app_service.client.patch(f"/feeds/{FEED}", content=content, headers=headers)
     assert r.status_code == 422, r.text
 
 
 @pytest.mark.parametrize("which", ["both", "RAW", ""])
 def test_invalid_snapshot_choice_is_422(
-    service: Service, steady: dict[str, Any], which: str
+    app_service: AppService, steady: dict[str, Any], which: str
 ) -> None:
-    _assert_error(service.client.get(f"/feeds/{FEED}/snapshot.jpg?which={which}"), 422, "which")
+    _assert_error(app_service.client.get(f"/feeds/{FEED}/snapshot.jpg?which={which}"), 422, "which")
 
 
-def test_too_long_feed_id_in_path_is_422(service: Service, steady: dict[str, Any]) -> None:
-    _assert_error(service.client.get("/feeds/" + "a" * 100), 422, "feed_id")
+def test_too_long_feed_id_in_path_is_422(app_service: AppService, steady: dict[str, Any]) -> None:
+    _assert_error(app_service.client.get("/feeds/" + "a" * 100), 422, "feed_id")

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from tests.api.conftest import AUTH, Service
+from tests.fixtures import AUTH, AppService
 
 
-def test_create_list_get_update_delete(service: Service) -> None:
-    c = service.client
+def test_create_list_get_update_delete(app_service: AppService) -> None:
+    c = app_service.client
     r = c.post("/feeds", json={"id": "crud", "engine": {"method": "stabkal-rig"}}, headers=AUTH)
     assert r.status_code == 201, r.text
     assert r.headers["location"] == "/feeds/crud"
@@ -31,15 +31,15 @@ def test_create_list_get_update_delete(service: Service) -> None:
     assert r.json()["engine"]["tracker"]["max_corners"] == 300
     # deep merge: the rest of the tracker config is kept
     assert r.json()["engine"]["tracker"]["lk_window"] == body["engine"]["tracker"]["lk_window"]
-    assert service.manager.get("crud").engine.tracker.max_corners == 300
+    assert app_service.manager.get("crud").engine.tracker.max_corners == 300
 
     assert c.delete("/feeds/crud", headers=AUTH).status_code == 204
     assert c.get("/feeds/crud").status_code == 404
     assert "crud" not in [f["id"] for f in c.get("/feeds").json()]
 
 
-def test_custom_keys(service: Service) -> None:
-    c = service.client
+def test_custom_keys(app_service: AppService) -> None:
+    c = app_service.client
     spec = {"id": "keyed", "input_key": "cams/front/jpeg", "output_prefix": "out/front"}
     r = c.post("/feeds", json=spec, headers=AUTH)
     assert r.status_code == 201, r.text
@@ -53,8 +53,8 @@ def test_custom_keys(service: Service) -> None:
     assert c.delete("/feeds/keyed", headers=AUTH).status_code == 204
 
 
-def test_reset_reference_and_stats(service: Service) -> None:
-    c = service.client
+def test_reset_reference_and_stats(app_service: AppService) -> None:
+    c = app_service.client
     assert c.post("/feeds", json={"id": "ref"}, headers=AUTH).status_code == 201
     r = c.post("/feeds/ref/reference", headers=AUTH)
     assert r.status_code == 202
@@ -66,21 +66,21 @@ def test_reset_reference_and_stats(service: Service) -> None:
     c.delete("/feeds/ref", headers=AUTH)
 
 
-def test_health_reports_zenoh_and_feeds(service: Service) -> None:
-    c = service.client
+def test_health_reports_zenoh_and_feeds(app_service: AppService) -> None:
+    c = app_service.client
     c.post("/feeds", json={"id": "healthy"}, headers=AUTH)
     r = c.get("/health")
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["status"] == "ok"
     assert body["zenoh"]["open"] is True
-    assert body["zenoh"]["zid"] == str(service.transport.session.zid())
+    assert body["zenoh"]["zid"] == str(app_service.transport.session.zid())
     assert "healthy" in [f["id"] for f in body["feeds"]]
     c.delete("/feeds/healthy", headers=AUTH)
 
 
-def test_openapi_docs(service: Service) -> None:
-    c = service.client
+def test_openapi_docs(app_service: AppService) -> None:
+    c = app_service.client
     docs = c.get("/docs")
     assert docs.status_code == 200
     assert "swagger" in docs.text.lower()

@@ -10,24 +10,24 @@ import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.transport import FrameMeta
-from tests.api.conftest import AUTH, FramePump, MetaLog, Service, identity_like, wait_until
+from tests.fixtures import AUTH, AppService, FramePump, MetaLog, identity_like, wait_until
 
 
-def _processed(service: Service, feed_id: str) -> int:
-    return int(service.client.get(f"/feeds/{feed_id}/stats").json()["frames_processed"])
+def _processed(app_service: AppService, feed_id: str) -> int:
+    return int(app_service.client.get(f"/feeds/{feed_id}/stats").json()["frames_processed"])
 
 
 def test_snapshot_before_and_after_frames(
-    service: Service, pump: Callable[[str], FramePump]
+    app_service: AppService, pump: Callable[[str], FramePump]
 ) -> None:
-    c = service.client
+    c = app_service.client
     assert c.post("/feeds", json={"id": "snap"}, headers=AUTH).status_code == 201
     r = c.get("/feeds/snap/snapshot.jpg")
     assert r.status_code == 503
     assert "no stabilized frame yet" in r.json()["detail"]
     assert r.headers["retry-after"] == "1"
     with pump("snap"):
-        assert wait_until(lambda: _processed(service, "snap") >= 3)
+        assert wait_until(lambda: _processed(app_service, "snap") >= 3)
     for which in ("stabilized", "raw"):
         r = c.get(f"/feeds/snap/snapshot.jpg?which={which}")
         assert r.status_code == 200, r.text
@@ -39,13 +39,13 @@ def test_snapshot_before_and_after_frames(
 
 
 def test_patch_applies_at_runtime(
-    service: Service,
+    app_service: AppService,
     pump: Callable[[str], FramePump],
     subscribe_meta: Callable[[str], MetaLog],
 ) -> None:
     """Switching a running feed to method=raw makes the next frames' warp the identity,
     without recreating the feed (frame counters keep growing)."""
-    c = service.client
+    c = app_service.client
     assert c.post("/feeds", json={"id": "live"}, headers=AUTH).status_code == 201
     metas = subscribe_meta("live")
     with pump("live"):
@@ -57,7 +57,7 @@ def test_patch_applies_at_runtime(
         r = c.patch("/feeds/live", json={"engine": {"method": "raw"}}, headers=AUTH)
         assert r.status_code == 200, r.text
         mark = len(metas.snapshot())
-        processed_at_patch = _processed(service, "live")
+        processed_at_patch = _processed(app_service, "live")
 
         def raw_frames() -> list[FrameMeta]:
             recent = [FrameMeta.from_json_bytes(m.payload) for m in metas.snapshot()[mark:]]
@@ -66,16 +66,16 @@ def test_patch_applies_at_runtime(
         assert wait_until(lambda: len(raw_frames()) >= 3)
         # the feed was not recreated: its frame index keeps counting up
         assert raw_frames()[0].index > first[-1].index
-        assert _processed(service, "live") > processed_at_patch
+        assert _processed(app_service, "live") > processed_at_patch
     c.delete("/feeds/live", headers=AUTH)
 
 
 def test_reference_reset_reaches_the_engine(
-    service: Service,
+    app_service: AppService,
     pump: Callable[[str], FramePump],
     subscribe_meta: Callable[[str], MetaLog],
 ) -> None:
-    c = service.client
+    c = app_service.client
     assert c.post("/feeds", json={"id": "reset"}, headers=AUTH).status_code == 201
     metas = subscribe_meta("reset")
     with pump("reset"):
@@ -95,11 +95,11 @@ def test_reference_reset_reaches_the_engine(
     c.delete("/feeds/reset", headers=AUTH)
 
 
-def test_metrics_exposition(service: Service, pump: Callable[[str], FramePump]) -> None:
-    c = service.client
+def test_metrics_exposition(app_service: AppService, pump: Callable[[str], FramePump]) -> None:
+    c = app_service.client
     assert c.post("/feeds", json={"id": "metered"}, headers=AUTH).status_code == 201
     with pump("metered"):
-        assert wait_until(lambda: _processed(service, "metered") >= 5)
+        assert wait_until(lambda: _processed(app_service, "metered") >= 5)
     stats = c.get("/feeds/metered/stats").json()
     r = c.get("/metrics")
     assert r.status_code == 200
@@ -139,13 +139,13 @@ def test_metrics_exposition(service: Service, pump: Callable[[str], FramePump]) 
 
 
 def test_bad_requests_do_not_disturb_a_running_feed(
-    service: Service, pump: Callable[[str], FramePump]
+    app_service: AppService, pump: Callable[[str], FramePump]
 ) -> None:
-    c = service.client
+    c = app_service.client
     assert c.post("/feeds", json={"id": "busy"}, headers=AUTH).status_code == 201
     spec = c.get("/feeds/busy").json()
     with pump("busy"):
-        assert wait_until(lambda: _processed(service, "busy") >= 3)
+        assert wait_until(lambda: _processed(app_service, "busy") >= 3)
         bad = [
             c.patch("/feeds/busy", json={"engine": {"method": "nope"}}, headers=AUTH),
             c.patch(
@@ -157,8 +157,8 @@ def test_bad_requests_do_not_disturb_a_running_feed(
             c.post("/feeds/busy/reference", headers={}),
         ]
         assert [r.status_code for r in bad] == [422, 422, 401, 401, 409, 401]
-        after_bad = _processed(service, "busy")
-        assert wait_until(lambda: _processed(service, "busy") >= after_bad + 3)
+        after_bad = _processed(app_service, "busy")
+        assert wait_until(lambda: _processed(app_service, "busy") >= after_bad + 3)
     assert c.get("/feeds/busy").json() == spec
     assert c.get("/feeds/busy/stats").json()["last_error"] is None
     c.delete("/feeds/busy", headers=AUTH)

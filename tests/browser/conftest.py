@@ -17,11 +17,9 @@ import os
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +27,9 @@ from typing import Any
 import httpx
 import pytest
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+from tests.fixtures import ROOT as REPO_ROOT
+from tests.fixtures import free_port, wait_until
+
 ARTIFACTS = REPO_ROOT / "artifacts"
 FEED_ID = "cam1"
 FRAME_SIZE = (1280, 720)  # the dashboard's target: >= 10 fps at 720p in the browser
@@ -53,22 +53,6 @@ def find_chromium() -> str | None:
         if path and Path(path).is_file() and os.access(path, os.X_OK):
             return path
     return shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 20.0, step_s: float = 0.1) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout_s`` passes; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step_s)
-    return predicate()
 
 
 @dataclass

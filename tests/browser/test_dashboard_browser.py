@@ -16,7 +16,8 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.browser.conftest import ARTIFACTS, FEED_ID, FRAME_SIZE, Camera, Service, wait_until
+from tests.browser.conftest import ARTIFACTS, FEED_ID, FRAME_SIZE, Camera, Service
+from tests.fixtures import wait_until
 
 pytestmark = pytest.mark.browser
 

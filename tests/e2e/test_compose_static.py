@@ -18,8 +18,8 @@ from packaging.utils import canonicalize_name
 from clients import publisher
 from service.feeds.store import load_feeds_file
 from service.settings import Settings
+from tests.fixtures import ROOT
 
-ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
 DEPLOY_DOC = ROOT / "docs" / "DEPLOY.md"

@@ -17,8 +17,7 @@ from clients.sdk import ApiError, StillpointClient
 from service.feeds.models import FeedPatch
 from service.transport import FrameMeta, Message, Transport
 from service.transport.config import loopback_options
-from tests.api.conftest import wait_until
-from tests.e2e.procs import Proc, free_port, processes
+from tests.fixtures import Proc, free_port, processes, wait_until
 
 pytestmark = pytest.mark.e2e
 SMALL = ("--width=320", "--height=180")

@@ -11,7 +11,7 @@ import pytest
 
 from clients.sdk import StillpointClient
 from service.feeds.models import FeedSpec
-from tests.e2e.procs import Proc, free_port, processes
+from tests.fixtures import Proc, free_port, processes
 
 pytestmark = pytest.mark.e2e
 

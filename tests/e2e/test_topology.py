@@ -22,8 +22,7 @@ from service.feeds.models import FeedPatch, FeedSpec
 from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import FrameMeta, Message, Transport, ZenohOptions
 from service.transport.wire import parse_header
-from tests.api.conftest import wait_until
-from tests.e2e.procs import ROOT, Proc, free_port, processes
+from tests.fixtures import ROOT, Proc, free_port, processes, wait_until
 
 pytestmark = pytest.mark.e2e
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from service.evaluation.peers import Deshake, Peer, PyVidStab, VidStabTwoPass
-from service.evaluation.video_io import LosslessWriter, probe, read_frames
+from service.media.video import LosslessWriter, probe, read_frames
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 N = 24

@@ -1,12 +1,8 @@
-"""The publisher and recorder clients against a real FeedManager over loopback zenoh."""
+"""The publishing and recording loops against a real FeedManager over loopback zenoh."""
 
 from __future__ import annotations
 
 import csv
-import os
-import signal
-import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,14 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from clients import publisher, recorder
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedManager
 from service.feeds.models import FeedSpec
+from service.media.publish import PublisherConfig, publish
+from service.media.record import CSV_COLUMNS, RecorderConfig, RecordReport, record
 from service.transport import Transport
-from tests.service.conftest import wait_until
-
-REPO = Path(__file__).resolve().parents[2]
+from tests.fixtures import wait_until
 
 
 @pytest.fixture()
@@ -32,7 +27,7 @@ def manager(service_transport: Transport) -> Iterator[FeedManager]:
         yield mgr
 
 
-def _synthetic(**overrides: object) -> publisher.PublisherConfig:
+def _synthetic(**overrides: object) -> PublisherConfig:
     base: dict[str, object] = {
         "source": "synthetic:windy",
         "size": (160, 96),
@@ -40,7 +35,7 @@ def _synthetic(**overrides: object) -> publisher.PublisherConfig:
         "fps": 50.0,
         "loop": True,
     }
-    return publisher.PublisherConfig(**{**base, **overrides})  # type: ignore[arg-type]
+    return PublisherConfig(**{**base, **overrides})  # type: ignore[arg-type]
 
 
 def test_publisher_to_recorder_in_process(
@@ -48,11 +43,11 @@ def test_publisher_to_recorder_in_process(
 ) -> None:
     out = tmp_path / "rec" / "demo.mp4"
     ready, stop_pub = threading.Event(), threading.Event()
-    reports: list[recorder.RecordReport] = []
+    reports: list[RecordReport] = []
     rec = threading.Thread(
         target=lambda: reports.append(
-            recorder.run(
-                recorder.RecorderConfig(feed="demo", output=out, max_frames=12, duration_s=60),
+            record(
+                RecorderConfig(feed="demo", output=out, max_frames=12, duration_s=60),
                 transport=client_transport,
                 ready=ready,
             )
@@ -61,7 +56,7 @@ def test_publisher_to_recorder_in_process(
     rec.start()
     assert ready.wait(10)
     pub = threading.Thread(
-        target=publisher.run,
+        target=publish,
         args=(_synthetic(),),
         kwargs={"stop": stop_pub, "transport": client_transport},
     )
@@ -83,7 +78,7 @@ def test_publisher_to_recorder_in_process(
     with out.with_suffix(".csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == report.metas >= 12
-    assert tuple(rows[0].keys()) == recorder.CSV_COLUMNS
+    assert tuple(rows[0].keys()) == CSV_COLUMNS
     warp = np.array([[float(rows[-1][f"h{r}{c}"]) for c in range(3)] for r in range(3)])
     assert warp[2, 2] == pytest.approx(1.0) and np.all(np.isfinite(warp))
     assert {row["lock"] for row in rows} <= {"locked", "coasting", "lost"}
@@ -102,48 +97,16 @@ def test_publisher_reads_a_video_file(
     writer.release()
 
     stop = threading.Event()
-    config = publisher.PublisherConfig(source=str(path), key="stillpoint/demo/raw", loop=True)
+    config = PublisherConfig(source=str(path), key="stillpoint/demo/raw", loop=True)
     thread = threading.Thread(
-        target=publisher.run, args=(config,), kwargs={"stop": stop, "transport": client_transport}
+        target=publish, args=(config,), kwargs={"stop": stop, "transport": client_transport}
     )
     thread.start()
     try:
-        assert wait_until(lambda: manager.stats("demo").frames_processed >= 20, timeout=30)
+        assert wait_until(lambda: manager.stats("demo").frames_processed >= 20, timeout_s=30)
     finally:
         stop.set()
         thread.join(10)
     stats = manager.stats("demo")
     assert (stats.width, stats.height) == (128, 96)
     assert stats.frames_rejected == 0
-
-
-def test_publisher_cli_reports_a_missing_source(capsys: pytest.CaptureFixture[str]) -> None:
-    assert publisher.main(["/nonexistent/video.mp4", "--connect", "tcp/127.0.0.1:1"]) == 1
-    assert "cannot open" in capsys.readouterr().err
-
-
-def test_clients_as_processes(manager: FeedManager, port: int, tmp_path: Path) -> None:
-    """``python -m clients.publisher`` and ``python -m clients.recorder`` as real processes."""
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    connect = ["--connect", f"tcp/127.0.0.1:{port}"]
-    out = tmp_path / "proc.mp4"
-    rec = subprocess.Popen(
-        [sys.executable, "-m", "clients.recorder", "demo", str(out), "--max-frames", "5",
-         "--duration", "60", *connect],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    pub = subprocess.Popen(
-        [sys.executable, "-m", "clients.publisher", "synthetic", "--size", "160x96",
-         "--clip-frames", "20", "--fps", "30", "--loop", "--encoding", "i420", *connect],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        rec_out, rec_err = rec.communicate(timeout=90)
-    finally:
-        pub.send_signal(signal.SIGINT)
-        pub_out, pub_err = pub.communicate(timeout=30)
-    assert rec.returncode == 0, rec_err
-    assert "recorded 5 frames" in rec_out
-    assert pub.returncode == 0, pub_err
-    assert pub_out.startswith("published ")
-    assert out.stat().st_size > 0 and out.with_suffix(".csv").stat().st_size > 0

@@ -1,13 +1,18 @@
-"""Lossless intermediate video files for the peers, and frame reading.
+"""Video files: reading frames, probing, and writing outputs (edge I/O, OpenCV and FFmpeg).
 
-Inputs handed to the peer stabilizers are lossless Matroska files readable by FFmpeg and
-OpenCV: H.264 RGB at qp 0 (``libx264rgb``, bit-exact BGR, fast to decode, so the peers'
-timings are not dominated by decoding) through the system FFmpeg when it is installed,
-else FFV1 through OpenCV's bundled encoder (needs no system FFmpeg).
+- :func:`read_frames` / :func:`probe`: any file OpenCV opens, as (H, W, 3) uint8 BGR frames;
+- :class:`VideoSink`: the output of ``stillpoint stabilize`` and of the recorder: a
+  container chosen by the file's suffix, opened on the first frame, later frames of
+  another size resized to it (a container holds one frame size);
+- :class:`LosslessWriter`: lossless Matroska for the evaluation's peers: H.264 RGB at qp 0
+  (``libx264rgb``, bit-exact BGR, fast to decode, so the peers' timings are not dominated by
+  decoding) through the system FFmpeg when it is installed, else FFV1 through OpenCV's
+  bundled encoder (needs no system FFmpeg).
 """
 
 from __future__ import annotations
 
+import math
 import shutil
 import subprocess
 from collections.abc import Iterator
@@ -20,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-class VideoFileError(RuntimeError):
+class VideoFileError(OSError):
     """A video file could not be opened, written or decoded."""
 
 
@@ -102,8 +107,62 @@ class LosslessWriter:
         self.close()
 
 
+#: container suffix -> OpenCV fourcc of :class:`VideoSink`
+FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "XVID"}
+
+
+class VideoSink:
+    """Writes frames to ``path`` (fourcc by suffix, :data:`FOURCC`; mp4v otherwise).
+
+    Opened on the first frame (its size is the video's); gray frames are stored as BGR and
+    frames of another size are resized to the first one. Raises VideoFileError when the
+    file cannot be opened for writing.
+    """
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path, self.fps = path, fps
+        self.count = 0
+        self._writer: cv2.VideoWriter | None = None
+        self._size: tuple[int, int] | None = None
+
+    def write(self, image: NDArray[np.uint8]) -> None:
+        """image: (H, W, 3) uint8 BGR or (H, W) uint8 gray."""
+        bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+        size = (int(bgr.shape[1]), int(bgr.shape[0]))
+        if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fourcc = cv2.VideoWriter.fourcc(*FOURCC.get(self.path.suffix.lower(), "mp4v"))
+            writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, size)
+            if not writer.isOpened():
+                raise VideoFileError(f"cannot write video: {self.path}")
+            self._writer, self._size = writer, size
+        if size != self._size:
+            assert self._size is not None
+            bgr = cv2.resize(bgr, self._size, interpolation=cv2.INTER_AREA)
+        self._writer.write(bgr)
+        self.count += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+
+    def __enter__(self) -> VideoSink:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
 def read_frames(path: Path, max_frames: int | None = None) -> Iterator[NDArray[np.uint8]]:
-    """Yield the frames of a video file as (H, W, 3) uint8 BGR, at most ``max_frames``."""
+    """Yield the frames of a video file as (H, W, 3) uint8 BGR, at most ``max_frames``.
+
+    Raises VideoFileError when the file cannot be opened."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise VideoFileError(f"cannot open {path}")
@@ -120,15 +179,20 @@ def read_frames(path: Path, max_frames: int | None = None) -> Iterator[NDArray[n
 
 
 def probe(path: Path) -> tuple[int, int, float, int]:
-    """(width, height, fps, frame count as reported by the container) of a video file."""
+    """(width, height, fps, frame count as reported by the container) of a video file.
+
+    A missing, zero or non-finite frame rate reads as 25 fps; the count may be 0 (unknown)
+    or wrong (containers misreport it)."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise VideoFileError(f"cannot open {path}")
     try:
         w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        fps = float(cap.get(cv2.CAP_PROP_FPS)) or 25.0
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+        n = max(0, int(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
     finally:
         cap.release()
+    if not math.isfinite(fps) or fps <= 0.0:
+        fps = 25.0
     return w, h, fps, n

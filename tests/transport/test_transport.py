@@ -9,7 +9,7 @@ import zenoh
 
 from service.transport import Channel, Message, Transport, decode_frame, encode_frame
 from service.transport.wire import FrameEncoding
-from tests.service.conftest import wait_until, warm_up
+from tests.fixtures import wait_until, warm_up
 
 
 def test_frame_round_trip_over_zenoh(

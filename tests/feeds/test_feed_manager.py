@@ -26,8 +26,7 @@ from service.feeds.models import (
 from service.feeds.worker import Engine
 from service.sim.synthetic import SyntheticClip
 from service.transport import Transport
-from tests.service.conftest import wait_until
-from tests.service.harness import FeedClient
+from tests.fixtures import FeedClient, wait_until
 
 RAW = EngineConfig(method=Method.RAW)
 

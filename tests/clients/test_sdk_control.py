@@ -14,12 +14,12 @@ from clients import control
 from clients.sdk import ApiError, ApiUnavailableError, StillpointClient
 from service.feeds.models import FeedPatch, FeedSpec
 from service.runtime.server import ApiServer
-from tests.api.conftest import API_KEY, FramePump, Service, free_port, wait_until
+from tests.fixtures import API_KEY, AppService, FramePump, free_port, wait_until
 
 
 @pytest.fixture(scope="module")
-def api_url(service: Service) -> Iterator[str]:
-    server = ApiServer(service.client.app, "127.0.0.1", free_port(), log_level="warning")  # type: ignore[arg-type]
+def api_url(app_service: AppService) -> Iterator[str]:
+    server = ApiServer(app_service.client.app, "127.0.0.1", free_port(), log_level="warning")  # type: ignore[arg-type]
     server.start()
     yield server.url
     server.stop()

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from tests.fixtures import ROOT as REPO
 
 
 def _run_bench(tmp_path: Path, *extra: str) -> dict[str, Any]:

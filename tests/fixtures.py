@@ -1,0 +1,383 @@
+"""Helpers and fixtures shared by the test packages (registered by ``tests/conftest.py``).
+
+Helpers: ``free_port``, ``wait_until`` (bounded polling: the bound only keeps a broken test
+from hanging, it is not a timing assertion), ``warm_up`` (zenoh delivery), ``FeedClient``
+(camera + viewer of one feed over real zenoh), ``FramePump`` / ``MetaLog``, ``Proc`` /
+``processes`` (real child processes, always stopped).
+
+Fixtures: ``port``, ``service_transport`` / ``client_transport`` (real zenoh peers on
+loopback: explicit tcp/127.0.0.1 endpoints, scouting off); ``app_service`` (the real app
+through its factory on a real FeedManager and zenoh session), ``camera``, ``jpeg_frames``,
+``pump``, ``subscribe_meta``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from numpy.typing import NDArray
+
+from service.api import create_app
+from service.feeds import FeedManager, MemoryStore
+from service.feeds.models import FeedSpec
+from service.settings import Settings
+from service.sim.synthetic import SyntheticClip
+from service.transport import (
+    Channel,
+    DecodedFrame,
+    FrameMeta,
+    Message,
+    Transport,
+    decode_frame,
+    encode_frame,
+)
+from service.transport.config import loopback_options
+from service.transport.wire import FrameEncoding
+
+ROOT = Path(__file__).resolve().parents[1]
+API_KEY = "test-key-0123456789abcdef"
+AUTH = {"X-API-Key": API_KEY}
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_until(
+    predicate: Callable[[], bool], timeout_s: float = 20.0, step_s: float = 0.02
+) -> bool:
+    """Poll ``predicate`` every ``step_s`` until it is true or ``timeout_s`` passes; returns its
+    last value. The bound only keeps a broken test from hanging (not a timing assertion)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step_s)
+    return predicate()
+
+
+@pytest.fixture()
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture()
+def service_transport(port: int) -> Iterator[Transport]:
+    """The service side: a peer listening on tcp/127.0.0.1:<port>."""
+    with Transport(loopback_options(port, listen=True)) as t:
+        yield t
+
+
+@pytest.fixture()
+def client_transport(port: int, service_transport: Transport) -> Iterator[Transport]:
+    """A camera / viewer peer connected to the service."""
+    with Transport(loopback_options(port, listen=False)) as t:
+        yield t
+
+
+def warm_up(
+    put_probe: Callable[[], None], arrived: Callable[[], bool], timeout: float = 10.0
+) -> None:
+    """Send probes every 50 ms until one arrives: zenoh reports a subscriber as matching
+    slightly before the route delivers, so tests wait for a real delivery first."""
+    deadline = time.monotonic() + timeout
+    while not arrived():
+        if time.monotonic() > deadline:
+            raise AssertionError("no zenoh delivery within the warm-up bound")
+        put_probe()
+        time.sleep(0.05)
+
+
+class FeedClient:
+    """Publishes frames on a feed's input key and collects its stabilized frames and meta."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        spec: FeedSpec,
+        input_key: str | None = None,
+        *,
+        watch_frames: bool = True,
+    ) -> None:
+        self.spec = spec
+        self.metas: list[FrameMeta] = []
+        self.frames: dict[int, DecodedFrame] = {}
+        self._cond = threading.Condition()
+        self.pub = transport.publisher(input_key or spec.resolved_input_key, Channel.FRAMES)
+        transport.subscribe(spec.meta_key, self._on_meta)
+        if watch_frames:
+            transport.subscribe(spec.stabilized_key, self._on_frame)
+
+    def _on_meta(self, msg: Message) -> None:
+        meta = FrameMeta.from_json_bytes(msg.payload)
+        with self._cond:
+            self.metas.append(meta)
+            self._cond.notify_all()
+
+    def _on_frame(self, msg: Message) -> None:
+        frame = decode_frame(msg.payload, msg.encoding, msg.attachment)
+        assert frame.header.index is not None
+        with self._cond:
+            self.frames[frame.header.index] = frame
+            self._cond.notify_all()
+
+    def send(
+        self,
+        image: NDArray[np.uint8],
+        index: int,
+        encoding: FrameEncoding = FrameEncoding.BGR8,
+    ) -> None:
+        enc = encode_frame(image, encoding, jpeg_quality=95, index=index, ts=time.time())
+        self.pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+
+    def put_raw(self, payload: bytes, encoding: str, attachment: bytes | None = None) -> None:
+        self.pub.put(payload, encoding=encoding, attachment=attachment)
+
+    def wait_metas(self, count: int, timeout: float = 20.0) -> bool:
+        """Wait until ``count`` metas arrived (the bound only stops a broken test)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while len(self.metas) < count:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+            return True
+
+    def connect(
+        self, image: NDArray[np.uint8], index: int = 0, timeout: float = 20.0, frames: bool = True
+    ) -> None:
+        """Send ``image`` every 0.3 s until its meta (and, with ``frames``, a stabilized
+        frame: the service publishes frames once it sees our subscriber) comes back."""
+        deadline = time.monotonic() + timeout
+        while not self.metas or (frames and not self.frames):
+            if time.monotonic() > deadline:
+                raise AssertionError("the feed produced no output within the warm-up bound")
+            self.send(image, index)
+            self.wait_metas(len(self.metas) + 1, 0.3)
+        # a probe still in flight would race the next frame: let it settle
+        time.sleep(0.3)
+
+    def step(self, image: NDArray[np.uint8], index: int, timeout: float = 20.0) -> FrameMeta:
+        """Send one frame and wait for its meta (lock-step: the feed never drops)."""
+        before = len(self.metas)
+        self.send(image, index)
+        if not self.wait_metas(before + 1, timeout):
+            raise AssertionError(f"no meta for frame {index}")
+        return self.metas[before]
+
+
+@dataclass
+class AppService:
+    client: TestClient
+    manager: FeedManager
+    transport: Transport
+    port: int
+
+
+@pytest.fixture(scope="module")
+def app_service() -> Iterator[AppService]:
+    port = free_port()
+    settings = Settings(
+        api_key=API_KEY,
+        dev_mode=False,
+        state_file=None,
+        feeds_file=None,
+        zenoh_listen=(f"tcp/127.0.0.1:{port}",),
+        zenoh_connect=(),
+    )
+    transport = Transport(loopback_options(port, listen=True))
+    with FeedManager(transport, MemoryStore()) as manager:
+        app = create_app(settings, manager, transport=transport)
+        with TestClient(app) as client:
+            yield AppService(client, manager, transport, port)
+    transport.close()
+
+
+@pytest.fixture(scope="module")
+def camera(app_service: AppService) -> Iterator[Transport]:
+    """A second zenoh session connected to the service's endpoint."""
+    with Transport(loopback_options(app_service.port, listen=False)) as t:
+        yield t
+
+
+@pytest.fixture(scope="module")
+def jpeg_frames(small_clip: SyntheticClip) -> list[bytes]:
+    """40 JPEG frames (320x180) of the session's small synthetic clip."""
+    return [encode_frame(small_clip.frame(i), index=i).payload for i in range(40)]
+
+
+@dataclass
+class FramePump:
+    """Publishes JPEG frames on ``key`` at ~``fps`` in a thread until stopped."""
+
+    camera: Transport
+    key: str
+    frames: list[bytes]
+    fps: float = 30.0
+    sent: int = 0
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
+
+    def _run(self) -> None:
+        pub = self.camera.publisher(self.key, Channel.FRAMES)
+        try:
+            i = 0
+            while not self._stop.wait(1.0 / self.fps):
+                pub.put(self.frames[i % len(self.frames)], encoding="image/jpeg")
+                self.sent += 1
+                i += 1
+        finally:
+            pub.close()
+
+    def __enter__(self) -> FramePump:
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        assert self._thread is not None
+        self._thread.join(5.0)
+
+
+@pytest.fixture
+def pump(camera: Transport, jpeg_frames: list[bytes]) -> Callable[[str], FramePump]:
+    def make(feed_id: str) -> FramePump:
+        return FramePump(camera, f"stillpoint/{feed_id}/raw", jpeg_frames)
+
+    return make
+
+
+@dataclass
+class MetaLog:
+    messages: list[Message] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, msg: Message) -> None:
+        with self.lock:
+            self.messages.append(msg)
+
+    def snapshot(self) -> list[Message]:
+        with self.lock:
+            return list(self.messages)
+
+
+@pytest.fixture
+def subscribe_meta(camera: Transport) -> Iterator[Callable[[str], MetaLog]]:
+    subs = []
+
+    def make(feed_id: str) -> MetaLog:
+        log = MetaLog()
+        subs.append(camera.subscribe(f"stillpoint/{feed_id}/meta", log.add))
+        return log
+
+    yield make
+    for sub in subs:
+        sub.close()
+
+
+def identity_like(warp: list[list[float]], tol: float = 1e-9) -> bool:
+    return bool(np.allclose(np.asarray(warp), np.eye(3), atol=tol))
+
+
+class Proc:
+    """A child process running ``python -m <module> <args>`` with merged stdout/stderr."""
+
+    def __init__(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> None:
+        self.name = name
+        full_env = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
+        full_env.update(env or {})
+        full_env["PYTHONUNBUFFERED"] = "1"
+        self.popen = subprocess.Popen(
+            [sys.executable, *argv],
+            cwd=ROOT,
+            env=full_env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+        )
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        self._reader = threading.Thread(target=self._read, name=f"{name}-out", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.popen.stdout is not None
+        for line in self.popen.stdout:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+
+    @property
+    def output(self) -> str:
+        with self._cond:
+            return "\n".join(self.lines)
+
+    def wait_for(self, needle: str, timeout_s: float = 30.0) -> str:
+        """The first output line containing ``needle``; AssertionError after timeout or exit."""
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._cond:
+            while True:
+                for line in self.lines[seen:]:
+                    if needle in line:
+                        return line
+                seen = len(self.lines)
+                if self.popen.poll() is not None and not self._reader.is_alive():
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._cond.wait(min(remaining, 0.2))
+        raise AssertionError(f"{self.name}: no line with {needle!r}; output:\n{self.output}")
+
+    def signal(self, sig: int) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(sig)
+
+    def wait(self, timeout_s: float = 20.0) -> int:
+        code = self.popen.wait(timeout_s)
+        self._reader.join(5.0)
+        return code
+
+    def stop(self, timeout_s: float = 15.0) -> int:
+        """SIGTERM, wait, then SIGKILL: the process is gone when this returns."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5.0)
+        self._reader.join(5.0)
+        return int(self.popen.returncode)
+
+
+@contextmanager
+def processes() -> Iterator[list[Proc]]:
+    """Collects started processes and stops every one of them, in reverse order."""
+    procs: list[Proc] = []
+    try:
+        yield procs
+    finally:
+        for proc in reversed(procs):
+            proc.stop()
