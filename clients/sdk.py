@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import time
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any
 
 import httpx
 
 from service.api.models import FeedOut, Health
-from service.feeds.models import FeedPatch, FeedSpec, FeedStats
+from service.feeds.models import FeedPatch, FeedSpec, FeedStats, Which
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 API_KEY_HEADER = "X-API-Key"
@@ -138,7 +138,7 @@ class StillpointClient:
     def stats(self, feed_id: str) -> FeedStats:
         return FeedStats.model_validate(self._request("GET", f"/feeds/{feed_id}/stats").json())
 
-    def snapshot(self, feed_id: str, which: Literal["stabilized", "raw"] = "stabilized") -> bytes:
+    def snapshot(self, feed_id: str, which: Which = "stabilized") -> bytes:
         """The latest frame as JPEG bytes; ApiError(503) when none has arrived yet."""
         response = self._request("GET", f"/feeds/{feed_id}/snapshot.jpg", params={"which": which})
         return response.content

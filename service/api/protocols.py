@@ -3,11 +3,9 @@ real :class:`service.feeds.FeedManager` plug in the same way."""
 
 from __future__ import annotations
 
-from typing import Literal, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
-from service.feeds.models import FeedPatch, FeedSpec, FeedStats
-
-Which = Literal["stabilized", "raw"]
+from service.feeds.models import FeedPatch, FeedSpec, FeedStats, Which
 
 
 class FeedService(Protocol):

@@ -22,11 +22,12 @@ from service.feeds.models import (
     FeedPatch,
     FeedSpec,
     FeedStats,
+    Which,
     apply_patch,
 )
 from service.feeds.stats import HISTORY_S, STATS_WINDOW_S, StatsCollector
 from service.feeds.store import FeedStore, MemoryStore
-from service.feeds.worker import EngineFactory, FeedWorker, Which, default_engine_factory
+from service.feeds.worker import EngineFactory, FeedWorker, default_engine_factory
 from service.transport.session import Transport
 
 log = logging.getLogger(__name__)

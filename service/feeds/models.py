@@ -6,7 +6,7 @@ and an output prefix under which stabilized frames and per-frame meta are publis
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -18,6 +18,10 @@ FEED_ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,62}$"
 # zenoh key expressions: '/'-separated chunks, no empty chunk; we refuse the
 # characters zenoh reserves ('#', '?', '$' outside wildcards) and whitespace.
 KEY_PATTERN = r"^[A-Za-z0-9_\-.*@]+(/[A-Za-z0-9_\-.*@]+)*$"
+
+
+Which = Literal["stabilized", "raw"]
+"""Which of a feed's frames: its stabilized output or its raw input."""
 
 
 class FeedExistsError(Exception):
@@ -145,6 +149,7 @@ __all__ = [
     "FeedStats",
     "OutputConfig",
     "ValidationError",
+    "Which",
     "apply_patch",
     "deep_merge",
 ]

@@ -27,14 +27,14 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from service.engine.config import BorderMode, EngineConfig
 from service.engine.result import Counters, FrameResult, LockState
-from service.feeds.models import FeedSpec, FeedStats
+from service.feeds.models import FeedSpec, FeedStats, Which
 from service.feeds.stats import FrameRecord, RateLimitedLog, StatsCollector
 from service.quality import FeedQualityMeter
 from service.transport.meta import META_ENCODING, FrameMeta
@@ -54,8 +54,6 @@ POLL_S = 0.2
 SNAPSHOT_JPEG_QUALITY = 85
 MPVD_EMA = 0.05
 """Weight of the newest frame in the running mpvd of the meta (about 20 frames)."""
-
-Which = Literal["stabilized", "raw"]
 
 
 class Engine(Protocol):

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Protocol
 
-Which = Literal["stabilized", "raw"]
+from service.feeds.models import Which
 
 
-class FrameSource(Protocol):
-    """The part of the feed manager the streams read (see TEAM.md, Feeds interface)."""
+class StreamSource(Protocol):
+    """The part of the feed manager the streams read (``service.feeds.FeedManager``)."""
 
     def frame_version(self, feed_id: str) -> int: ...
 
@@ -38,7 +38,7 @@ class FrameCache:
     fetch in flight instead of encoding the same frame again.
     """
 
-    def __init__(self, source: FrameSource) -> None:
+    def __init__(self, source: StreamSource) -> None:
         self._source = source
         self._guard = threading.Lock()
         self._locks: dict[tuple[str, Which], threading.Lock] = {}
@@ -46,7 +46,7 @@ class FrameCache:
         self.fetches = 0  # snapshot_jpeg calls made, for tests and diagnostics
 
     @property
-    def source(self) -> FrameSource:
+    def source(self) -> StreamSource:
         return self._source
 
     def _lock_for(self, key: tuple[str, Which]) -> threading.Lock:

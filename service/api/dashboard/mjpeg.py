@@ -25,8 +25,8 @@ from collections.abc import AsyncIterator
 import anyio
 import anyio.to_thread
 
-from service.api.dashboard.frames import FrameCache, Which
-from service.feeds.models import FeedNotFoundError
+from service.api.dashboard.frames import FrameCache
+from service.feeds.models import FeedNotFoundError, Which
 
 BOUNDARY = "stillpoint-frame"
 MEDIA_TYPE = f"multipart/x-mixed-replace; boundary={BOUNDARY}"

@@ -13,7 +13,7 @@ API key; the routes here only read.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, Protocol, cast
+from typing import Annotated, Any, Protocol, cast
 
 import anyio.to_thread
 from fastapi import APIRouter, HTTPException, Path, Query, Request, status
@@ -27,6 +27,7 @@ from service.api.dashboard.static_files import static_response
 from service.api.deps import API_KEY_HEADER, ContextDep, RequireApiKey
 from service.api.protocols import FeedService
 from service.engine.config import BorderMode, FilterConfig, Method
+from service.feeds.models import Which
 
 FeedId = Annotated[str, Path(min_length=1, max_length=63, description="feed id")]
 STATE_KEY = "dashboard_frames"
@@ -114,7 +115,7 @@ def create_router() -> APIRouter:
         feed_id: FeedId,
         request: Request,
         ctx: ContextDep,
-        which: Annotated[Literal["stabilized", "raw"], Query()] = "stabilized",
+        which: Annotated[Which, Query()] = "stabilized",
         fps: Annotated[float, Query(gt=0.0, le=60.0, description="max frames/s sent")] = 15.0,
     ) -> StreamingResponse:
         feeds = _feeds(ctx)

@@ -6,13 +6,13 @@ that waits on a feed's lock or on the state file never blocks the event loop.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.api.deps import ManagerDep, RequireApiKey
 from service.api.models import ErrorOut, FeedOut, ReferenceReset
-from service.feeds.models import FeedPatch, FeedSpec, FeedStats
+from service.feeds.models import FeedPatch, FeedSpec, FeedStats, Which
 
 router = APIRouter(prefix="/feeds", tags=["feeds"])
 
@@ -104,9 +104,7 @@ def feed_stats(feed_id: FeedId, manager: ManagerDep) -> FeedStats:
 def snapshot(
     feed_id: FeedId,
     manager: ManagerDep,
-    which: Annotated[
-        Literal["stabilized", "raw"], Query(description="stabilized output or raw input")
-    ] = "stabilized",
+    which: Annotated[Which, Query(description="stabilized output or raw input")] = "stabilized",
 ) -> Response:
     jpeg = manager.snapshot_jpeg(feed_id, which)
     if jpeg is None:
