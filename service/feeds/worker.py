@@ -16,7 +16,9 @@ them (:class:`StagedEngine`), else ``process`` runs whole in the engine thread.
 
 A slow stage makes the stages before it wait, so latency never accumulates. Bad
 payloads are rejected in ingest (counted by reason, logged rate-limited); engine or
-publish failures are counted too; nothing stops the feed except ``stop()``.
+publish failures are counted too (:mod:`service.feeds.faults`); nothing stops the feed
+except ``stop()``. The newest frames for snapshots live in :mod:`service.feeds.snapshot`,
+the meta is :func:`service.feeds.meta.build_meta`.
 """
 
 from __future__ import annotations
@@ -34,10 +36,13 @@ from numpy.typing import NDArray
 
 from service.engine.config import BorderMode, EngineConfig
 from service.engine.result import Counters, FrameResult, LockState
+from service.feeds.faults import FeedFaults
+from service.feeds.meta import build_meta, correction_px
 from service.feeds.models import FeedSpec, FeedStats, Which
-from service.feeds.stats import FrameRecord, RateLimitedLog, StatsCollector
+from service.feeds.snapshot import Snapshots
+from service.feeds.stats import FrameRecord, StatsCollector
 from service.quality import FeedQualityMeter
-from service.transport.meta import META_ENCODING, FrameMeta
+from service.transport.meta import META_ENCODING
 from service.transport.session import Channel, LatestSubscription, Message, Publisher, Transport
 from service.transport.wire import (
     DecodedFrame,
@@ -51,7 +56,6 @@ log = logging.getLogger(__name__)
 
 POLL_S = 0.2
 """How often idle threads check for stop, seconds."""
-SNAPSHOT_JPEG_QUALITY = 85
 MPVD_EMA = 0.05
 """Weight of the newest frame in the running mpvd of the meta (about 20 frames)."""
 
@@ -115,17 +119,6 @@ class _Processed:
     small: NDArray[np.uint8]
 
 
-class _Latest:
-    """The newest raw and stabilized frame, JPEG-encoded only when asked for."""
-
-    def __init__(self) -> None:
-        self.raw_jpeg: bytes | None = None
-        self.raw_image: NDArray[np.uint8] | None = None
-        self.stab_jpeg: bytes | None = None
-        self.stab_image: NDArray[np.uint8] | None = None
-        self.pending: tuple[NDArray[np.uint8], FrameResult] | None = None  # not rendered yet
-
-
 class FeedWorker:
     """Runs one feed. Thread-safe public methods; ``start`` once, ``stop`` once."""
 
@@ -158,19 +151,11 @@ class FeedWorker:
         self._decoded: queue.Queue[_Decoded] = queue.Queue()
         self._handoff: queue.Queue[_Processed] = queue.Queue(maxsize=1)
         self._threads: list[threading.Thread] = []
-        self._latest = _Latest()
-        self._version = 0
-        self._version_cond = threading.Condition()
+        self._snapshots = Snapshots(self._staged.render if self._staged is not None else None)
+        self._faults = FeedFaults(spec.id)
         self._processed = 0
         self._mpvd_running: float | None = None
         self._size: tuple[int, int] | None = None
-        self._size_changes = 0
-        self._engine_errors = 0
-        self._publish_errors = 0
-        self._encode_errors = 0
-        self._last_error: str | None = None
-        self._reject_log = RateLimitedLog()
-        self._error_log = RateLimitedLog()
 
     # ---- lifecycle -------------------------------------------------------------------
     @property
@@ -212,8 +197,7 @@ class FeedWorker:
         for pub in pubs:
             if pub is not None:
                 pub.close()
-        with self._version_cond:
-            self._version_cond.notify_all()
+        self._snapshots.close()
 
     @property
     def alive(self) -> bool:
@@ -297,11 +281,7 @@ class FeedWorker:
 
     def _reject(self, exc: WireError) -> None:
         self._stats.reject(exc.reason.value)
-        self._last_error = str(exc)
-        ok, suppressed = self._reject_log.allow()
-        if ok:
-            more = f" ({suppressed} more since the last report)" if suppressed else ""
-            log.warning("feed %s: rejected a frame: %s%s", self._spec.id, exc, more)
+        self._faults.rejected(str(exc))
 
     def _engine_loop(self) -> None:
         while not self._stop.is_set():
@@ -316,8 +296,7 @@ class FeedWorker:
             size = (item.frame.width, item.frame.height)
             size_changed = self._size is not None and size != self._size
             if size_changed:
-                self._size_changes += 1
-                log.info("feed %s: frame size %s -> %s", self._spec.id, self._size, size)
+                self._faults.size_changed(self._size, size)
             self._size = size
             t0 = time.perf_counter()
             try:
@@ -330,8 +309,7 @@ class FeedWorker:
                 else:
                     result = self._engine.process(item.frame.image, render=True)
             except Exception as exc:  # the engine should never raise; a bug must not kill us
-                self._engine_errors += 1
-                self._fail(f"engine error: {exc!r}")
+                self._faults.error("engine_errors", f"engine error: {exc!r}")
                 continue
             processed = _Processed(
                 msg=item.msg,
@@ -349,13 +327,6 @@ class FeedWorker:
                 except queue.Full:
                     continue
 
-    def _fail(self, message: str) -> None:
-        self._last_error = message
-        ok, suppressed = self._error_log.allow()
-        if ok:
-            more = f" ({suppressed} more since the last report)" if suppressed else ""
-            log.error("feed %s: %s%s", self._spec.id, message, more)
-
     def _emit_loop(self) -> None:
         while not self._stop.is_set():
             try:
@@ -365,13 +336,14 @@ class FeedWorker:
             try:
                 self._emit(item)
             except Exception as exc:  # defensive: never let one frame stop the feed
-                self._publish_errors += 1
-                self._fail(f"emit error: {exc!r}")
+                self._faults.error("publish_errors", f"emit error: {exc!r}")
 
     def _emit(self, item: _Processed) -> None:
+        """Render (when watched), encode and publish the frame, measure, update snapshot
+        and stats, publish the meta. State first, meta last: whoever receives the meta
+        finds stats and snapshot current."""
         spec = self._spec
-        res, frame, msg = item.result, item.frame, item.msg
-        engine_ms = item.engine_ms
+        frame, msg = item.frame, item.msg
         frame_pub = self._frame_pub
         watched = spec.output.publish_frames and frame_pub is not None and frame_pub.has_subscribers
         # Nobody subscribes to the frames: skip render + encode (the costliest stages after
@@ -379,97 +351,45 @@ class FeedWorker:
         # frame: each output is drawn over the previous one.
         lazy = (
             not watched
-            and res.output is None
+            and item.result.output is None
             and self._staged is not None
             and spec.engine.border is not BorderMode.KEEP
         )
-        if res.output is None and self._staged is not None and not lazy:
-            t0 = time.perf_counter()
-            try:
-                res = self._staged.render(frame.image, res)
-            except Exception as exc:  # never expected; publish the input rather than nothing
-                self._engine_errors += 1
-                self._fail(f"render error: {exc!r}")
-            engine_ms += (time.perf_counter() - t0) * 1e3
+        res, render_ms = (item.result, 0.0) if lazy else self._render(item)
+        engine_ms = item.engine_ms + render_ms
         output = res.output if res.output is not None else frame.image
         index = self._processed
-        source_ts = frame.header.ts
-        out_ts = source_ts if source_ts is not None else msg.received
-        stab_jpeg: bytes | None = None
-        if watched:
-            try:
-                encoded = encode_frame(
-                    output,
-                    spec.output.encoding,
-                    jpeg_quality=spec.output.jpeg_quality,
-                    index=index,
-                    ts=out_ts,
-                )
-            except ValueError as exc:  # e.g. i420 output of an odd-sized frame: meta still goes
-                self._encode_errors += 1
-                self._fail(f"cannot encode the output as {spec.output.encoding.value}: {exc}")
-            else:
-                if spec.output.encoding is FrameEncoding.JPEG:
-                    stab_jpeg = encoded.payload
-                self._put(True, encoded.payload, encoded.encoding, encoded.attachment)
+        stab_jpeg = self._publish_output(output, index, frame, msg) if watched else None
         latency_ms = (time.perf_counter() - msg.received_mono) * 1e3
-
-        if item.reset_quality:
-            self._quality.reset()
-            self._mpvd_running = None
-        mpvd, fd = self._quality.update(item.small, res.warp, (frame.width, frame.height))
-        if mpvd is not None:
-            prev = self._mpvd_running
-            self._mpvd_running = mpvd if prev is None else prev + MPVD_EMA * (mpvd - prev)
-        correction = float(np.mean(np.linalg.norm(res.corners, axis=1)))
-        meta = FrameMeta(
+        mpvd, fd = self._measure(item, res)
+        meta = build_meta(
             feed=spec.id,
             index=index,
-            source_index=frame.header.index,
-            source_ts=source_ts,
-            received_ts=msg.received,
-            width=frame.width,
-            height=frame.height,
-            warp=res.warp.tolist(),
-            corners=res.corners.tolist(),
-            correction_px=correction,
-            lock=res.lock.value,
-            registration_ok=res.registration_ok,
-            reference_reset=res.reference_reset,
+            result=res,
+            frame=frame,
+            message=msg,
             reference_index=item.reference_index,
-            short_tracked=res.short_tracked,
-            short_inliers=res.short_inliers,
-            reg_tracked=res.reg_tracked,
-            reg_inliers=res.reg_inliers,
             engine_ms=engine_ms,
             latency_ms=latency_ms,
             mpvd=self._mpvd_running,
         )
-        # State first, meta last: whoever receives the meta finds stats and snapshot current.
-
-        with self._version_cond:
-            latest = _Latest()
-            if frame.encoding is FrameEncoding.JPEG:
-                latest.raw_jpeg = msg.payload
-            else:
-                latest.raw_image = frame.image
-            if stab_jpeg is not None:
-                latest.stab_jpeg = stab_jpeg
-            elif lazy:
-                latest.pending = (frame.image, res)
-            else:  # engine outputs are fresh arrays (never reused), safe to keep
-                latest.stab_image = output
-            self._latest = latest
-            self._processed += 1
-            self._version += 1
-            self._version_cond.notify_all()
+        raw_jpeg = msg.payload if frame.encoding is FrameEncoding.JPEG else None
+        self._snapshots.update(
+            raw_jpeg=raw_jpeg,
+            raw_image=None if raw_jpeg is not None else frame.image,
+            stab_jpeg=stab_jpeg,
+            # engine outputs are fresh arrays (never reused), safe to keep
+            stab_image=None if stab_jpeg is not None or lazy else output,
+            pending=(frame.image, res) if lazy else None,
+        )
+        self._processed += 1
         self._stats.record(
             FrameRecord(
                 t=time.time(),
                 index=index,
                 latency_ms=latency_ms,
                 engine_ms=engine_ms,
-                correction_px=correction,
+                correction_px=correction_px(res),
                 lock=res.lock,
                 short_inliers=res.short_inliers,
                 reg_inliers=res.reg_inliers,
@@ -479,6 +399,52 @@ class FeedWorker:
         )
         self._put(False, meta.to_json_bytes(), META_ENCODING, None)
 
+    def _render(self, item: _Processed) -> tuple[FrameResult, float]:
+        """The result with its output rendered (staged engines render here), and the ms."""
+        res = item.result
+        if res.output is not None or self._staged is None:
+            return res, 0.0
+        t0 = time.perf_counter()
+        try:
+            res = self._staged.render(item.frame.image, res)
+        except Exception as exc:  # never expected; publish the input rather than nothing
+            self._faults.error("engine_errors", f"render error: {exc!r}")
+        return res, (time.perf_counter() - t0) * 1e3
+
+    def _publish_output(
+        self, output: NDArray[np.uint8], index: int, frame: DecodedFrame, msg: Message
+    ) -> bytes | None:
+        """Encode and put the stabilized frame; its JPEG bytes when the output is JPEG."""
+        out = self._spec.output
+        source_ts = frame.header.ts
+        try:
+            encoded = encode_frame(
+                output,
+                out.encoding,
+                jpeg_quality=out.jpeg_quality,
+                index=index,
+                ts=source_ts if source_ts is not None else msg.received,
+            )
+        except ValueError as exc:  # e.g. i420 output of an odd-sized frame: meta still goes
+            self._faults.error(
+                "encode_errors", f"cannot encode the output as {out.encoding.value}: {exc}"
+            )
+            return None
+        self._put(True, encoded.payload, encoded.encoding, encoded.attachment)
+        return encoded.payload if out.encoding is FrameEncoding.JPEG else None
+
+    def _measure(self, item: _Processed, res: FrameResult) -> tuple[float | None, float | None]:
+        """Online mpvd / fd of this frame (each None when not measured); keeps the running
+        mpvd of the meta."""
+        if item.reset_quality:
+            self._quality.reset()
+            self._mpvd_running = None
+        mpvd, fd = self._quality.update(item.small, res.warp, (item.frame.width, item.frame.height))
+        if mpvd is not None:
+            prev = self._mpvd_running
+            self._mpvd_running = mpvd if prev is None else prev + MPVD_EMA * (mpvd - prev)
+        return mpvd, fd
+
     def _put(self, frames: bool, payload: bytes, encoding: str, attachment: bytes | None) -> None:
         with self._ctl:
             pub = self._frame_pub if frames else self._meta_pub
@@ -487,42 +453,24 @@ class FeedWorker:
             try:
                 pub.put(payload, encoding=encoding, attachment=attachment)
             except Exception as exc:  # zenoh errors (e.g. session closing): count and go on
-                self._publish_errors += 1
-                self._fail(f"publish on {pub.key} failed: {exc!r}")
+                self._faults.error("publish_errors", f"publish on {pub.key} failed: {exc!r}")
 
     # ---- observation (any thread) ----------------------------------------------------
     @property
     def frame_version(self) -> int:
-        return self._version
+        return self._snapshots.version
 
     def wait_frame_version(self, after: int, timeout: float) -> int:
         """Block until ``frame_version > after`` or ``timeout`` s; returns the version."""
-        deadline = time.monotonic() + timeout
-        with self._version_cond:
-            while self._version <= after and not self._stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                self._version_cond.wait(remaining)
-            return self._version
+        return self._snapshots.wait(after, timeout)
 
     def snapshot_jpeg(self, which: Which = "stabilized") -> bytes | None:
         """The newest frame as JPEG, or None before the first frame."""
-        with self._version_cond:
-            latest = self._latest
-        if which == "raw":
-            if latest.raw_jpeg is None and latest.raw_image is not None:
-                latest.raw_jpeg = _jpeg(latest.raw_image)
-            return latest.raw_jpeg
-        if latest.stab_image is None and latest.pending is not None and self._staged is not None:
-            image, res = latest.pending
-            try:  # BLACK / REPLICATE warpers are stateless: safe beside the emit thread
-                latest.stab_image = self._staged.render(image, res).output
-            except Exception as exc:
-                self._fail(f"snapshot render error: {exc!r}")
-        if latest.stab_jpeg is None and latest.stab_image is not None:
-            latest.stab_jpeg = _jpeg(latest.stab_image)
-        return latest.stab_jpeg
+        try:
+            return self._snapshots.jpeg(which)
+        except Exception as exc:
+            self._faults.error("engine_errors", f"snapshot render error: {exc!r}")
+            return None
 
     def history(self, since: float | None = None) -> list[dict[str, Any]]:
         return self._stats.history(since)
@@ -535,12 +483,7 @@ class FeedWorker:
             dropped = self._base_dropped + (sub.dropped if sub else 0)
         engine_counters = self._engine.counters
         counters: dict[str, int] = {k: int(v) for k, v in asdict(engine_counters).items()}
-        counters.update(
-            input_size_changes=self._size_changes,
-            engine_errors=self._engine_errors,
-            publish_errors=self._publish_errors,
-            encode_errors=self._encode_errors,
-        )
+        counters.update(self._faults.counters.as_dict())
         counters.update({f"rejected_{k}": v for k, v in summary.rejections.items()})
         size = self._size
         lock: LockState | None = summary.lock
@@ -561,7 +504,7 @@ class FeedWorker:
             reference_resets=int(engine_counters.reference_resets),
             width=None if size is None else size[0],
             height=None if size is None else size[1],
-            last_error=self._last_error,
+            last_error=self._faults.last_error,
             counters=counters,
         )
 
@@ -570,7 +513,3 @@ def _ref_index(engine: Engine) -> int | None:
     """The engine's reference frame index, None before it has one (the engine says -1)."""
     ref = engine.reference_index
     return None if ref is None or ref < 0 else int(ref)
-
-
-def _jpeg(image: NDArray[np.uint8]) -> bytes:
-    return encode_frame(image, FrameEncoding.JPEG, jpeg_quality=SNAPSHOT_JPEG_QUALITY).payload

@@ -1,0 +1,237 @@
+"""The feed worker by its parts: meta as a pure function, the snapshot store, the fault
+counters, and one FeedWorker on a real loopback zenoh session without a FeedManager."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from service.engine import EngineConfig, FrameResult, LockState, Method, Stabilizer
+from service.feeds.faults import FeedFaults
+from service.feeds.meta import build_meta, correction_px
+from service.feeds.models import FeedSpec
+from service.feeds.snapshot import Snapshots
+from service.feeds.worker import Engine, FeedWorker
+from service.sim.synthetic import SyntheticClip
+from service.transport import Message, Transport
+from service.transport.wire import FrameEncoding, decode_frame, encode_frame
+from tests.fixtures import FeedClient, wait_until
+
+
+def _result(index: int = 3, lock: LockState = LockState.LOCKED) -> FrameResult:
+    warp = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+    return FrameResult(
+        index=index,
+        warp=warp,
+        corners=np.tile([2.0, -1.0], (4, 1)),
+        lock=lock,
+        short_tracked=150,
+        short_inliers=140,
+        reg_tracked=100,
+        reg_inliers=90,
+        registration_ok=True,
+    )
+
+
+def _message(payload: bytes, received: float = 1000.5) -> Message:
+    return Message("k", payload, "image/jpeg", None, received, time.perf_counter())
+
+
+# ------------------------------------------------------------------------------ meta
+def test_meta_is_a_pure_function_of_result_frame_and_message() -> None:
+    image = np.full((24, 32, 3), 90, np.uint8)
+    enc = encode_frame(image, FrameEncoding.JPEG, index=41, ts=999.25)
+    frame = decode_frame(enc.payload, enc.encoding, enc.attachment)
+    res = _result(index=7)
+    meta = build_meta(
+        feed="cam",
+        index=12,
+        result=res,
+        frame=frame,
+        message=_message(enc.payload),
+        reference_index=0,
+        engine_ms=3.5,
+        latency_ms=5.0,
+        mpvd=1.25,
+    )
+    assert meta.index == 12, "the feed's count of processed frames, not the engine's"
+    assert (meta.source_index, meta.source_ts, meta.received_ts) == (41, 999.25, 1000.5)
+    assert (meta.width, meta.height, meta.lock) == (32, 24, "locked")
+    assert (meta.short_tracked, meta.short_inliers, meta.reg_tracked, meta.reg_inliers) == (
+        150,
+        140,
+        100,
+        90,
+    )
+    assert meta.registration_ok and not meta.reference_reset
+    assert meta.warp == res.warp.tolist() and meta.corners == res.corners.tolist()
+    assert meta.correction_px == pytest.approx(np.hypot(2.0, 1.0)) == correction_px(res)
+    again = build_meta(
+        feed="cam",
+        index=12,
+        result=res,
+        frame=frame,
+        message=_message(enc.payload),
+        reference_index=0,
+        engine_ms=3.5,
+        latency_ms=5.0,
+        mpvd=1.25,
+    )
+    assert again == meta
+
+
+# ------------------------------------------------------------------------- snapshots
+def test_snapshots_render_pending_output_once_and_on_request() -> None:
+    calls: list[int] = []
+    out = np.full((8, 8, 3), 200, np.uint8)
+
+    def render(image: NDArray[np.uint8], res: FrameResult) -> FrameResult:
+        calls.append(res.index)
+        return FrameResult(res.index, res.warp, res.corners, res.lock, output=out)
+
+    snaps = Snapshots(render)
+    assert snaps.jpeg() is None and snaps.jpeg("raw") is None and snaps.version == 0
+    raw = np.zeros((8, 8, 3), np.uint8)
+    assert snaps.update(raw_image=raw, pending=(raw, _result(index=5))) == 1
+    assert calls == []  # nothing rendered until somebody asks
+    first = snaps.jpeg()
+    assert first is not None and snaps.jpeg() is first and calls == [5]
+    assert decode_frame(first, "image/jpeg").image.mean() > 150
+    assert snaps.jpeg("raw") is not None
+    snaps.update(stab_jpeg=b"\xff\xd8given", raw_jpeg=b"\xff\xd8raw")
+    assert snaps.jpeg() == b"\xff\xd8given" and snaps.jpeg("raw") == b"\xff\xd8raw"
+    assert calls == [5]
+
+
+def test_snapshot_waiters_wake_on_update_and_on_close() -> None:
+    snaps = Snapshots()
+    woke: list[int] = []
+    t = threading.Thread(target=lambda: woke.append(snaps.wait(0, timeout=30.0)))
+    t.start()
+    snaps.update(stab_jpeg=b"x")
+    t.join(10)
+    assert woke == [1]
+    assert snaps.wait(1, timeout=0.01) == 1  # nothing new: returns at the bound
+    t = threading.Thread(target=lambda: woke.append(snaps.wait(1, timeout=30.0)))
+    t.start()
+    snaps.close()
+    t.join(10)
+    assert not t.is_alive() and woke[-1] == 1
+
+
+# ---------------------------------------------------------------------------- faults
+def test_faults_count_by_kind_and_remember_the_last() -> None:
+    faults = FeedFaults("cam")
+    faults.error("engine_errors", "engine error: boom")
+    faults.error("engine_errors", "engine error: again")
+    faults.error("publish_errors", "publish failed")
+    faults.size_changed((320, 180), (640, 360))
+    assert faults.counters.as_dict() == {
+        "input_size_changes": 1,
+        "engine_errors": 2,
+        "publish_errors": 1,
+        "encode_errors": 0,
+    }
+    assert faults.last_error == "publish failed"
+    faults.rejected("empty: empty payload")
+    assert faults.last_error == "empty: empty payload"
+
+
+# ---------------------------------------------------------------------------- worker
+@pytest.fixture()
+def frames(small_clip: SyntheticClip) -> list[NDArray[np.uint8]]:
+    return [small_clip.frame(i) for i in range(12)]
+
+
+@pytest.fixture()
+def worker(service_transport: Transport) -> Iterator[FeedWorker]:
+    w = FeedWorker(FeedSpec(id="unit"), service_transport)
+    w.start()
+    yield w
+    w.stop()
+
+
+def test_worker_processes_frames_and_applies_control(
+    worker: FeedWorker, client_transport: Transport, frames: list[NDArray[np.uint8]]
+) -> None:
+    assert worker.alive
+    client = FeedClient(client_transport, worker.spec)
+    client.connect(frames[0], 0)
+    for i in range(1, 6):
+        meta = client.step(frames[i], i)
+        assert meta.lock == "locked" and meta.source_index == i
+    worker.reset_reference()
+    meta = client.step(frames[6], 6)
+    assert meta.reference_reset and meta.reference_index is not None
+    worker.update(worker.spec.model_copy(update={"engine": EngineConfig(method=Method.RAW)}))
+    meta = client.step(frames[7], 7)
+    assert meta.lock == "coasting" and np.allclose(meta.warp, np.eye(3))
+    stats = worker.stats()
+    assert stats.frames_processed == len(client.metas)
+    assert stats.counters["engine_errors"] == 0 and stats.width == 320
+    assert worker.snapshot_jpeg() is not None and worker.snapshot_jpeg("raw") is not None
+    worker.stop()
+    assert not worker.alive
+
+
+class _FlakyEngine:
+    """A real Stabilizer that raises on every third frame (a bug in a stage)."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        self._inner = Stabilizer(config)
+        self._calls = 0
+
+    def process(self, frame: NDArray[np.uint8], render: bool = True) -> FrameResult:
+        self._calls += 1
+        if self._calls % 3 == 0:
+            raise RuntimeError("injected engine fault")
+        return self._inner.process(frame, render)
+
+    def reset_reference(self) -> None:
+        self._inner.reset_reference()
+
+    def reconfigure(self, config: EngineConfig) -> None:
+        self._inner.reconfigure(config)
+
+    @property
+    def counters(self) -> object:
+        return self._inner.counters
+
+    @property
+    def reference_index(self) -> int:
+        return self._inner.reference_index
+
+
+def test_an_engine_fault_is_counted_and_the_feed_goes_on(
+    service_transport: Transport, client_transport: Transport, frames: list[NDArray[np.uint8]]
+) -> None:
+    def factory(config: EngineConfig) -> Engine:
+        engine: Engine = _FlakyEngine(config)  # type: ignore[assignment]
+        return engine
+
+    worker = FeedWorker(FeedSpec(id="flaky"), service_transport, factory)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, worker.spec, watch_frames=False)
+        client.connect(frames[0], 0, frames=False)
+        sent = 1
+        for i in range(1, 12):
+            client.send(frames[i], i)
+            sent += 1
+            wait_until(lambda: worker.stats().frames_processed + _errors(worker) >= sent, 10.0)
+        assert wait_until(lambda: _errors(worker) >= 3, 10.0)
+        assert worker.alive
+        assert worker.stats().last_error is not None
+        assert "injected engine fault" in (worker.stats().last_error or "")
+        assert worker.stats().frames_processed >= 6
+    finally:
+        worker.stop()
+
+
+def _errors(worker: FeedWorker) -> int:
+    return worker.stats().counters["engine_errors"]
