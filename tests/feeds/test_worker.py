@@ -223,7 +223,7 @@ def test_an_engine_fault_is_counted_and_the_feed_goes_on(
         for i in range(1, 12):
             client.send(frames[i], i)
             sent += 1
-            wait_until(lambda: worker.stats().frames_processed + _errors(worker) >= sent, 10.0)
+            wait_until(lambda n=sent: worker.stats().frames_processed + _errors(worker) >= n, 10.0)
         assert wait_until(lambda: _errors(worker) >= 3, 10.0)
         assert worker.alive
         assert worker.stats().last_error is not None
