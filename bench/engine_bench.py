@@ -13,7 +13,9 @@ Run ``make bench-engine`` (= ``python -m bench.engine_bench``); ``--quick`` for 
    swings), procedural texture: a ground-truth stand-in for the real clip.
 3. The real clip ``<shared>/media/topdown_parkinglot_intel_768x432.mp4`` (skipped if absent).
 
-Every setting sees the same frames: the loop runs over frames and, inside, over settings.
+Inputs are the evaluation's clip sources (``service.evaluation.clips``) and every setting
+sees the same frames through the evaluation's lockstep loop
+(``service.evaluation.runner.lockstep``: over frames and, inside, over settings).
 fd / mpvd / fgr are computed on the warped *input* at processing resolution (576 px wide,
 :class:`service.quality.MetricWarper`), fd reported in full-res px. Throughput is the
 wall time of ``Stabilizer.process(frame, render=True)`` (estimation plus the full-resolution
@@ -30,22 +32,24 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
 
-from service.engine import PipelinedStabilizer, Stabilizer
+from service.arrays import F64, U8
+from service.engine import FrameResult, PipelinedStabilizer, Stabilizer
 from service.engine.config import EngineConfig, Method
+from service.evaluation.clips import Profile, Source, SyntheticSpec, open_source, video_source
+from service.evaluation.meter import Timing
+from service.evaluation.runner import lockstep
+from service.media.shared import find_shared_dir
 from service.quality import MetricWarper, QualityMeter, registration_error
-from service.sim.synthetic import SceneConfig, SyntheticClip
 
 REAL_CLIP = "media/topdown_parkinglot_intel_768x432.mp4"
 # (file in <shared>/aerial, approximate ground sampling distance in m/px, from SOURCES.md)
@@ -54,14 +58,7 @@ AERIAL = (
     ("park_loop_road_parking_dji_4000x2250.jpg", 0.017),
     ("urban_street_parking_kite_2304x1536.jpg", 0.09),
 )
-PRESETS = {
-    "calm": SceneConfig.calm,
-    "windy": SceneConfig.windy,
-    "heavy": SceneConfig.heavy_traffic,
-}
-
-U8 = NDArray[np.uint8]
-F64 = NDArray[np.float64]
+PRESETS: dict[str, Profile] = {"calm": "calm", "windy": "windy", "heavy": "heavy_traffic"}
 
 
 @dataclass
@@ -103,114 +100,92 @@ class SequenceRun:
 
 
 # ------------------------------------------------------------------------- inputs
-def find_shared() -> Path | None:
-    env = os.environ.get("STILLPOINT_SHARED")
-    path = Path(env) if env else Path(__file__).resolve().parent.parent.parent / "shared"
-    return path if path.is_dir() else None
-
-
-def load_texture(spec: str, shared: Path | None) -> tuple[U8 | None, float | None, str]:
-    """Texture for the synthetic clip: ``auto`` (first orthophoto found, else procedural),
-    ``procedural`` or a path. Returns (texture or None, ground sampling m/px or None, note)."""
-    if spec == "procedural":
-        return None, None, "procedural texture"
-    if spec != "auto":
-        img = cv2.imread(spec, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        if img is None:
-            raise SystemExit(f"cannot read texture {spec}")
-        return np.asarray(img, np.uint8), None, f"texture {spec}"
-    if shared is not None:
-        for name, gsd in AERIAL:
-            path = shared / "aerial" / name
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-            if img is not None:
-                return np.asarray(img, np.uint8), gsd, f"real orthophoto aerial/{name}"
-    return None, None, "procedural texture (no orthophoto found in <shared>/aerial)"
-
-
-def build_scene(args: argparse.Namespace, shared: Path | None) -> tuple[SyntheticClip, str]:
-    texture, gsd, note = load_texture(args.texture, shared)
-    kwargs: dict[str, Any] = {
-        "width": args.width,
-        "height": args.height,
-        "n_frames": args.frames,
-        "seed": args.seed,
-        "n_cars": args.cars,
-        "texture": texture,
-    }
-    if gsd is not None:  # one texel per pixel at the reference view: cars to the photo's scale
-        kwargs["ground_width_m"] = gsd * args.width
-    clip = SyntheticClip(PRESETS[args.preset](**kwargs))
-    note += f", {clip.texels_per_px:.2f} texels/px, preset {args.preset}, {args.cars} cars"
-    return clip, note
-
-
-def video_frames(path: Path, limit: int | None) -> Iterator[U8]:
-    cap = cv2.VideoCapture(str(path))
-    try:
-        n = 0
-        while limit is None or n < limit:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            n += 1
-            yield np.asarray(frame, np.uint8)
-    finally:
-        cap.release()
+def synthetic_spec(args: argparse.Namespace, shared: Path | None) -> tuple[SyntheticSpec, str]:
+    """The main synthetic clip: ``--texture`` auto (the first orthophoto found, else
+    procedural), procedural, or a path. Returns (spec, note)."""
+    texture: str | None = None
+    gsd: float | None = None
+    note = "procedural texture"
+    if args.texture == "auto":
+        found = [
+            (n, g) for n, g in AERIAL if shared is not None and (shared / "aerial" / n).is_file()
+        ]
+        if found:
+            texture, gsd = found[0]
+            note = f"real orthophoto aerial/{texture}"
+        else:
+            note = "procedural texture (no orthophoto found in <shared>/aerial)"
+    elif args.texture != "procedural":
+        texture, note = args.texture, f"texture {args.texture}"
+    spec = SyntheticSpec(
+        "synthetic",
+        PRESETS[args.preset],
+        args.width,
+        args.height,
+        args.frames,
+        texture,
+        seed=args.seed,
+        gsd_m=gsd,  # one texel per pixel at the reference view: cars to the photo's scale
+        scene=(("n_cars", args.cars),),
+    )
+    return spec, note
 
 
 # ------------------------------------------------------------------------- the loop
 def run_sequence(
     name: str,
-    frames: Iterator[U8],
-    size: tuple[int, int],
-    fps: float,
+    source: Source,
     methods: Sequence[Method],
     note: str,
     proc_width: int,
     progress: bool,
 ) -> SequenceRun:
-    """Feed every frame to every setting; returns the per-setting measurements. (Computing
-    the metrics on a worker thread, overlapped with the engine, was measured slower here:
-    the engine already keeps both cores busy.)"""
+    """Feed every frame to every setting (the evaluation's :func:`lockstep`); returns the
+    per-setting measurements. (Computing the metrics on a worker thread, overlapped with the
+    engine, was measured slower here: the engine already keeps both cores busy.)"""
     t_start = time.perf_counter()
-    stabs = {m: Stabilizer(EngineConfig(method=m)) for m in methods}
-    meters = {m: QualityMeter(size, proc_width) for m in methods}
-    runs = {m: MethodRun(m.value) for m in methods}
+    size = (source.width, source.height)
+    stabs = {m.value: Stabilizer(EngineConfig(method=m)) for m in methods}
+    meters = {m.value: QualityMeter(size, proc_width) for m in methods}
+    runs = {m.value: MethodRun(m.value) for m in methods}
+    timings = {m.value: Timing() for m in methods}
     warper = MetricWarper(size, proc_width)
-    base_method = Method.COMBI_PER if Method.COMBI_PER in methods else methods[-1]
-    seq = SequenceRun(name, size, fps, note, list(runs.values()))
+    base = (Method.COMBI_PER if Method.COMBI_PER in methods else methods[-1]).value
+    seq = SequenceRun(name, size, source.fps, note, list(runs.values()))
+    small: list[U8] = []
 
-    for i, frame in enumerate(frames):
-        small = warper.downsize(frame)
-        for m in methods:
+    def before(i: int, frame: U8) -> None:
+        small[:] = [warper.downsize(frame)]
+
+    def observe(method: str, i: int, frame: U8, res: FrameResult) -> None:
+        warp = np.asarray(res.warp, dtype=np.float64)
+        runs[method].warps.append(warp)
+        meters[method].update_warped(warper.warp_small(small[0], warp))
+        if method == base:
             t0 = time.perf_counter()
-            res = stabs[m].process(frame, render=True)
-            runs[m].process_s += time.perf_counter() - t0
-            runs[m].frames += 1
-            warp = np.asarray(res.warp, dtype=np.float64)
-            runs[m].warps.append(warp)
-            meters[m].update_warped(warper.warp_small(small, warp))
-        t0 = time.perf_counter()
-        cv2.warpPerspective(frame, runs[base_method].warps[-1], size, flags=cv2.INTER_LINEAR)
-        seq.baseline_s += time.perf_counter() - t0
-        seq.frames += 1
+            cv2.warpPerspective(frame, warp, size, flags=cv2.INTER_LINEAR)
+            seq.baseline_s += time.perf_counter() - t0
+
+    def report(i: int) -> None:
         if progress and (i + 1) % 100 == 0:
             elapsed = time.perf_counter() - t_start
             print(f"  {name}: {i + 1} frames, {elapsed:.0f} s", file=sys.stderr, flush=True)
+
+    seq.frames = lockstep(source.frames(), stabs, observe, timings, before=before, progress=report)
     for m in methods:
-        q = meters[m].summary()
-        c = stabs[m].counters
-        r = runs[m]
+        q = meters[m.value].summary()
+        c = stabs[m.value].counters
+        r = runs[m.value]
+        r.process_s, r.frames = timings[m.value].seconds, timings[m.value].frames
         r.fd, r.mpvd, r.fgr = q.fd, q.mpvd, q.fgr
-        r.fd_median = float(np.nanmedian(meters[m].fd_values)) if r.frames else math.nan
+        r.fd_median = float(np.nanmedian(meters[m.value].fd_values)) if r.frames else math.nan
         r.locked, r.coasting, r.lost = c.locked, c.coasting, c.lost
     seq.wall_s = time.perf_counter() - t_start
     return seq
 
 
-def add_ground_truth(seq: SequenceRun, clip: SyntheticClip) -> None:
-    truths = [clip.homography(i) for i in range(seq.frames)]
+def add_ground_truth(seq: SequenceRun, source: Source) -> None:
+    truths = [source.ground_truth(i) for i in range(seq.frames)]
     for r in seq.methods:
         s = registration_error(r.warps, truths, seq.size, seq.fps)
         r.registration = {
@@ -435,37 +410,37 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = parse_settings(args.settings)
     if args.frames < 2 or args.width < 64 or args.height < 64:
         raise SystemExit("need --frames >= 2 and a frame of at least 64x64")
-    shared = find_shared()
+    shared = find_shared_dir()
     progress = not args.no_progress
     seqs: list[SequenceRun] = []
 
-    clip, note = build_scene(args, shared)
-    cfg = clip.config
+    spec, note = synthetic_spec(args, shared)
+    source = open_source(spec, shared)
+    clip = source.clip
+    assert clip is not None
+    note += f", {clip.texels_per_px:.2f} texels/px, preset {args.preset}, {args.cars} cars"
     syn = run_sequence(
-        "synthetic",
-        (clip.frame(i) for i in range(len(clip))),
-        (cfg.width, cfg.height),
-        cfg.fps,
-        methods,
-        "SYNTHETIC, " + note,
-        args.proc_width,
-        progress,
+        "synthetic", source, methods, "SYNTHETIC, " + note, args.proc_width, progress
     )
-    add_ground_truth(syn, clip)
+    add_ground_truth(syn, source)
     seqs.append(syn)
     print(format_sequence(syn), flush=True)
 
     if args.low_altitude_frames > 0:
-        low = SyntheticClip(
-            SceneConfig.low_altitude(
-                width=768, height=432, fps=12.5, n_frames=args.low_altitude_frames, seed=args.seed
-            )
-        )
-        seq = run_sequence(
+        low_spec = SyntheticSpec(
             "synthetic-low-altitude",
-            (low.frame(i) for i in range(len(low))),
-            (768, 432),
-            12.5,
+            "low_altitude",
+            768,
+            432,
+            args.low_altitude_frames,
+            None,
+            fps=12.5,
+            seed=args.seed,
+        )
+        low = open_source(low_spec, shared)
+        seq = run_sequence(
+            low_spec.name,
+            low,
             methods,
             "SYNTHETIC, procedural texture, preset low_altitude (30 m wide view, 8 large slow "
             "cars, 3 auto-exposure swings): a ground-truth stand-in for the real clip below",
@@ -485,19 +460,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.real != "none":
             print(f"\n== real clip skipped: {real or REAL_CLIP} not found", flush=True)
     else:
-        cap = cv2.VideoCapture(str(real))
-        size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-        fps = float(cap.get(cv2.CAP_PROP_FPS)) or 25.0
-        cap.release()
+        real_source = video_source(real.name, real, args.real_frames)
         seq = run_sequence(
-            real.name,
-            video_frames(real, args.real_frames),
-            size,
-            fps,
-            methods,
-            "REAL clip, no ground truth",
-            args.proc_width,
-            progress,
+            real.name, real_source, methods, "REAL clip, no ground truth", args.proc_width, progress
         )
         seqs.append(seq)
         print("\n" + format_sequence(seq), flush=True)
@@ -506,7 +471,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.throughput_frames > 0:
         method = parse_settings(args.throughput_method)[0]
         cached = [clip.frame(i) for i in range(min(len(clip), 100))]
-        thr = measure_throughput(cached, method, args.throughput_frames, (cfg.width, cfg.height))
+        size = (source.width, source.height)
+        thr = measure_throughput(cached, method, args.throughput_frames, size)
         del cached
         print("\n" + format_throughput(thr), flush=True)
 

@@ -10,36 +10,60 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.arrays import Matrix
+from service.arrays import U8, Matrix
 from service.media.shared import load_texture
 from service.media.video import probe, read_frames
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
-Profile = Literal["calm", "heavy_traffic", "windy"]
+Profile = Literal["calm", "heavy_traffic", "windy", "low_altitude"]
 
 
 @dataclass(frozen=True, slots=True)
 class SyntheticSpec:
-    """A synthetic clip: the simulator's preset ``profile`` over the orthophoto ``texture``."""
+    """A synthetic clip: the simulator's preset ``profile`` over the orthophoto ``texture``.
+
+    texture: a file name in ``shared/aerial/``, a path, or None (procedural texture).
+    gsd_m: the orthophoto's ground sampling distance (m/px): when given, the reference view
+    is ``gsd_m * width`` metres wide (one texel per px, cars to the photo's scale).
+    scene: further ``SceneConfig`` fields, as (name, value) pairs (e.g. ``("n_cars", 30)``).
+    """
 
     name: str
     profile: Profile
     width: int
     height: int
     n_frames: int
-    texture: str  # file name in shared/aerial/
+    texture: str | None  # file name in shared/aerial/, a path, or None (procedural)
     fps: float = 25.0
     seed: int = 0
+    gsd_m: float | None = None
+    scene: tuple[tuple[str, Any], ...] = ()
 
     @property
     def kind(self) -> str:
         return "synthetic"
+
+    def config(self, texture: U8 | None) -> SceneConfig:
+        """The scene of this spec over ``texture`` (None: procedural)."""
+        kwargs: dict[str, Any] = {
+            "width": self.width,
+            "height": self.height,
+            "n_frames": self.n_frames,
+            "fps": self.fps,
+            "seed": self.seed,
+            "texture": texture,
+            **dict(self.scene),
+        }
+        if self.gsd_m is not None and texture is not None:
+            kwargs["ground_width_m"] = self.gsd_m * self.width
+        preset: Any = getattr(SceneConfig, self.profile)
+        config: SceneConfig = preset(**kwargs)
+        return config
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,6 +139,7 @@ class Source:
         path: Path | None = None,
     ) -> None:
         self.name, self.kind = name, kind
+        self.clip = clip
         self.width, self.height, self.fps, self.n_frames = width, height, fps, n_frames
         self._clip = clip
         self._reference = reference
@@ -143,29 +168,22 @@ class Source:
             yield from read_frames(self.path, self.n_frames)
 
 
-def open_source(spec: ClipSpec, shared: Path) -> Source:
-    """Build the :class:`Source` of a spec; raises FileNotFoundError when its file is missing."""
+def texture_path(name: str, shared: Path | None) -> Path:
+    """A texture named by a spec: a file of ``shared/aerial/``, else a path as given."""
+    if shared is not None and (shared / "aerial" / name).is_file():
+        return shared / "aerial" / name
+    return Path(name)
+
+
+def open_source(spec: ClipSpec, shared: Path | None) -> Source:
+    """Build the :class:`Source` of a spec; raises FileNotFoundError when its file is missing
+    (``shared`` None: only procedural synthetic clips and explicit paths can be opened)."""
     if isinstance(spec, SyntheticSpec):
-        tex = load_texture(shared / "aerial" / spec.texture)
-        preset = getattr(SceneConfig, spec.profile)
-        cfg = preset(
-            width=spec.width,
-            height=spec.height,
-            n_frames=spec.n_frames,
-            fps=spec.fps,
-            seed=spec.seed,
-            texture=tex,
-        )
-        clip = SyntheticClip(cfg)
+        tex = None if spec.texture is None else load_texture(texture_path(spec.texture, shared))
+        clip = SyntheticClip(spec.config(tex))
         # The clip uses a caller texture unchanged, so frame 0's texture warp re-renders the
         # reference view without the per-frame additions (cars, noise, flicker).
-        ref = cv2.warpPerspective(
-            tex,
-            clip.texture_to_image(0),
-            (spec.width, spec.height),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
+        ref = clip.background(0)
         return Source(
             spec.name,
             "synthetic",
@@ -174,11 +192,18 @@ def open_source(spec: ClipSpec, shared: Path) -> Source:
             spec.fps,
             spec.n_frames,
             clip=clip,
-            reference=np.asarray(ref, dtype=np.uint8),
+            reference=ref,
         )
-    path = shared / "media" / spec.file
+    if shared is None:
+        raise FileNotFoundError(f"{spec.file}: shared materials not found")
+    return video_source(spec.name, shared / "media" / spec.file, spec.max_frames)
+
+
+def video_source(name: str, path: Path, max_frames: int | None = None) -> Source:
+    """A real clip from any video file (no ground truth), at most ``max_frames`` frames;
+    raises FileNotFoundError when it is missing."""
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found")
     w, h, fps, _ = probe(path)
-    count = sum(1 for _ in read_frames(path, spec.max_frames))  # containers misreport counts
-    return Source(spec.name, "real", w, h, fps, count, path=path)
+    count = sum(1 for _ in read_frames(path, max_frames))  # containers misreport counts
+    return Source(name, "real", w, h, fps, count, path=path)

@@ -1,8 +1,9 @@
 """One clip, every method, in one run: Stillpoint settings, raw input, and the peers.
 
-Stillpoint's settings and the raw input see the frames in memory, in lockstep (each frame is
-rendered or decoded once and handed to every stabilizer's ``process()``, whose time alone
-is the method's throughput). The same frames are written once to a lossless file for
+Stillpoint's settings and the raw input see the frames in memory, in lockstep
+(:func:`lockstep`: each frame is rendered or decoded once and handed to every stabilizer's
+``process()``, whose time alone is the method's throughput; the engine benchmark runs the
+same loop). The same frames are written once to a lossless file for
 the peers, which run as separate processes; their outputs are then read back in lockstep
 with the input file and measured like every other method.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from service.arrays import U8
 from service.engine.config import EngineConfig, Method
+from service.engine.result import FrameResult
 from service.engine.stabilizer import Stabilizer
 from service.evaluation.clips import Source
 from service.evaluation.ecc import EccResidualEstimator
@@ -53,6 +57,43 @@ def _describe(name: str) -> str:
     if name == RAW:
         return "the input, unprocessed"
     return f"Stillpoint {name} (service.engine.Stabilizer, online)"
+
+
+Observer = Callable[[str, int, U8, FrameResult], None]
+"""Called with (setting name, frame index, input frame, engine result) after each step."""
+
+
+def lockstep(
+    frames: Iterable[U8],
+    stabilizers: Mapping[str, Stabilizer],
+    observe: Observer,
+    timings: Mapping[str, Timing],
+    *,
+    before: Callable[[int, U8], None] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> int:
+    """Feed every frame to every stabilizer (``process(frame, render=True)``), in order.
+
+    Only ``process`` is timed (wall and CPU, into ``timings[name]``); ``before(i, frame)``
+    runs first for each frame (e.g. writing the peers' input), ``observe`` after each step,
+    ``progress(i)`` after each frame. Returns the number of frames.
+    """
+    n = 0
+    for i, frame in enumerate(frames):
+        if before is not None:
+            before(i, frame)
+        for name, stab in stabilizers.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            res = stab.process(frame, render=True)
+            timing = timings[name]
+            timing.seconds += time.perf_counter() - t0
+            timing.cpu_seconds += time.process_time() - c0
+            timing.frames += 1
+            observe(name, i, frame, res)
+        n += 1
+        if progress is not None:
+            progress(i)
+    return n
 
 
 def evaluate_clip(source: Source, peers: dict[str, Peer], opts: RunOptions) -> dict[str, Any]:
@@ -136,23 +177,22 @@ def _run_known(
         unit="f",
         leave=False,
     )
+
+    def before(i: int, frame: U8) -> None:
+        if writer is not None:
+            writer.write(frame)
+        if RAW in meters:
+            meters[RAW].add(i, frame, frame, eye)
+
+    def observe(name: str, i: int, frame: U8, res: FrameResult) -> None:
+        out = res.output if res.output is not None else np.zeros_like(frame)
+        meters[name].add(i, frame, out, res.warp)
+
     try:
-        for i, frame in enumerate(source.frames()):
-            if writer is not None:
-                writer.write(frame)
-            for n in names:
-                meter = meters[n]
-                if n == RAW:
-                    meter.add(i, frame, frame, eye)
-                    continue
-                c0, t0 = time.process_time(), time.perf_counter()
-                res = stabs[n].process(frame, render=True)
-                meter.timing.seconds += time.perf_counter() - t0
-                meter.timing.cpu_seconds += time.process_time() - c0
-                meter.timing.frames += 1
-                out = res.output if res.output is not None else np.zeros_like(frame)
-                meter.add(i, frame, out, res.warp)
-            bar.update(1)
+        timings = {n: meters[n].timing for n in stabs}
+        lockstep(
+            source.frames(), stabs, observe, timings, before=before, progress=lambda _: bar.update()
+        )
     finally:
         bar.close()
         if writer is not None:
