@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from service.feeds.stats import latency_percentiles
+
 TARGETS = {
     "1080p max": "sustained >= 50 fps",
     "1080p25": "0 drops, p99 added latency <= 40 ms",
@@ -301,8 +303,7 @@ def run_scenario(
                 proc.terminate()
     dropped = sum(after[f]["frames_dropped"] - before[f]["frames_dropped"] for f in feeds)
     rejected = sum(after[f]["frames_rejected"] - before[f]["frames_rejected"] for f in feeds)
-    p50 = float(np.percentile(lat, 50)) if lat else None
-    p99 = float(np.percentile(lat, 99)) if lat else None
+    p50, p99 = latency_percentiles(lat)
     return ScenarioResult(
         name=name,
         feeds=len(loads),
@@ -358,13 +359,7 @@ def transport_delivery(
         pub.join(20)
         if pub.is_alive():
             pub.terminate()
-    return DeliveryResult(
-        name,
-        sent,
-        counts[load.feed],
-        float(np.percentile(lat, 50)) if lat else None,
-        float(np.percentile(lat, 99)) if lat else None,
-    )
+    return DeliveryResult(name, sent, counts[load.feed], *latency_percentiles(lat))
 
 
 def _soak(pid: int, minutes: float) -> None:

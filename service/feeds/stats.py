@@ -8,6 +8,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +20,14 @@ STATS_WINDOW_S = 5.0
 """fps, latency percentiles and mean correction are over this many seconds."""
 HISTORY_S = 120.0
 """The dashboard history keeps this many seconds of per-frame records."""
+
+
+def latency_percentiles(values: Sequence[float]) -> tuple[float | None, float | None]:
+    """(p50, p99) of latencies in ms (linear interpolation), (None, None) when empty."""
+    if len(values) == 0:
+        return None, None
+    p50, p99 = np.percentile(np.asarray(values, dtype=np.float64), [50, 99])
+    return float(p50), float(p99)
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,8 +121,7 @@ class StatsCollector:
             # recent is newest first; fps over the span the window actually covers
             span = max(now - recent[-1].t, 1e-3) if len(recent) > 1 else self.window_s
             fps = len(recent) / min(span, self.window_s)
-            lat = np.array([r.latency_ms for r in recent])
-            p50, p99 = (float(v) for v in np.percentile(lat, [50, 99]))
+            p50, p99 = latency_percentiles([r.latency_ms for r in recent])
             corr = float(np.mean([r.correction_px for r in recent]))
             values = [r.mpvd for r in recent if r.mpvd is not None]
             mpvd = float(np.mean(values)) if values else None
