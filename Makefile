@@ -7,7 +7,7 @@ EXTRAS ?= dev
 comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: install demo test lint typecheck bench bench-engine bench-e2e evaluate evaluate-full clean
+.PHONY: install demo test check lint typecheck bench bench-engine bench-e2e evaluate evaluate-full clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,11 +23,13 @@ demo: $(STAMP)  ## run the embedded demo: service + synthetic drone feed + API o
 test: $(STAMP)  ## run the whole test suite
 	$(BIN)/python -m pytest
 
-lint: $(STAMP)
+check: lint typecheck  ## what CI checks before the tests (also a pre-commit hook set)
+
+lint: $(STAMP)  ## ruff lint and format check
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-typecheck: $(STAMP)
+typecheck: $(STAMP)  ## mypy --strict over service, clients, bench and tests
 	$(BIN)/mypy
 
 bench: bench-engine bench-e2e

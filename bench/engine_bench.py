@@ -185,7 +185,7 @@ def run_sequence(
 
 
 def add_ground_truth(seq: SequenceRun, source: Source) -> None:
-    truths = [source.ground_truth(i) for i in range(seq.frames)]
+    truths = source.ground_truths(seq.frames)
     for r in seq.methods:
         s = registration_error(r.warps, truths, seq.size, seq.fps)
         r.registration = {

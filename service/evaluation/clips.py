@@ -149,6 +149,12 @@ class Source:
     def has_ground_truth(self) -> bool:
         return self._clip is not None
 
+    def ground_truths(self, n: int) -> list[Matrix]:
+        """(3, 3) float64 frame-i px -> reference px for i < n; ValueError for a real clip."""
+        if self._clip is None:
+            raise ValueError(f"{self.name} has no ground truth")
+        return [self._clip.homography(i) for i in range(n)]
+
     def ground_truth(self, i: int) -> Matrix | None:
         """(3, 3) float64 frame-i px -> reference px, or None for a real clip."""
         return None if self._clip is None else self._clip.homography(i)

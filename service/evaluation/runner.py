@@ -191,7 +191,7 @@ def _run_known(
     try:
         timings = {n: meters[n].timing for n in stabs}
         lockstep(
-            source.frames(), stabs, observe, timings, before=before, progress=lambda _: bar.update()
+            source.frames(), stabs, observe, timings, before=before, progress=lambda _: _tick(bar)
         )
     finally:
         bar.close()
@@ -215,6 +215,10 @@ def _run_known(
             r.pop("throughput_fps", None)
         results[n] = r
     return path
+
+
+def _tick(bar: tqdm[Any]) -> None:
+    bar.update(1)
 
 
 def _codec_baseline(input_path: Path | None, workdir: Path, name: str) -> tuple[Cost, Cost]:

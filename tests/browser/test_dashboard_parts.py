@@ -12,11 +12,11 @@ from collections.abc import AsyncIterator
 
 import pytest
 
-from service.api.dashboard.frames import FrameCache, Which
+from service.api.dashboard.frames import FrameCache
 from service.api.dashboard.history import to_columns
 from service.api.dashboard.mjpeg import BOUNDARY, encode_part, mjpeg_stream
 from service.api.dashboard.static_files import STATIC_DIR, static_response
-from service.feeds.models import FeedNotFoundError
+from service.feeds.models import FeedNotFoundError, Which
 
 
 class CountingSource:

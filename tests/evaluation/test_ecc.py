@@ -34,7 +34,9 @@ def test_recovers_known_residuals_of_rendered_outputs(clip: SyntheticClip) -> No
         # an imperfect registration: ideal warp H_i followed by a known error P
         p = perturbation(rng, w, h, 5.0)
         warp = p @ clip.homography(i)
-        out = cv2.warpPerspective(clip.frame(i), warp, (w, h), flags=cv2.INTER_LINEAR)
+        out = np.asarray(
+            cv2.warpPerspective(clip.frame(i), warp, (w, h), flags=cv2.INTER_LINEAR), np.uint8
+        )
         true_residual = clip.homography(i) @ np.linalg.inv(warp)  # output -> reference
         e = est.estimate(out)
         assert e.ok, f"frame {i}: cc {e.cc}"
@@ -48,7 +50,9 @@ def test_large_residual_recovered_through_the_feature_fallback(clip: SyntheticCl
     w, h = clip.config.width, clip.config.height
     est = EccResidualEstimator(clip.frame(0))
     shift = np.array([[1, 0, 70.0], [0, 1, -45.0], [0, 0, 1]])  # beyond the ECC basin
-    out = cv2.warpPerspective(clip.frame(0), shift, (w, h), flags=cv2.INTER_LINEAR)
+    out = np.asarray(
+        cv2.warpPerspective(clip.frame(0), shift, (w, h), flags=cv2.INTER_LINEAR), np.uint8
+    )
     e = est.estimate(out)
     assert e.ok
     assert grid_distance(e.residual, np.linalg.inv(shift), w, h) < TOLERANCE_PX
@@ -71,7 +75,9 @@ def test_foreground_refinement_removes_the_traffic_bias() -> None:
         errs = []
         for i in range(8, 40, 8):
             warp = perturbation(rng, w, h, 1.0) @ busy.homography(i)
-            out = cv2.warpPerspective(busy.frame(i), warp, (w, h), flags=cv2.INTER_LINEAR)
+            out = np.asarray(
+                cv2.warpPerspective(busy.frame(i), warp, (w, h), flags=cv2.INTER_LINEAR), np.uint8
+            )
             e = est.estimate(out)
             errs.append(grid_distance(e.residual, busy.homography(i) @ np.linalg.inv(warp), w, h))
         means[refine] = float(np.mean(errs))

@@ -26,7 +26,7 @@ def rot(deg: float, cx: float = 0.0, cy: float = 0.0) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
     t = np.array([[1, 0, cx], [0, 1, cy], [0, 0, 1.0]])
     r = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-    return t @ r @ np.linalg.inv(t)
+    return np.asarray(t @ r @ np.linalg.inv(t), dtype=np.float64)
 
 
 def translation(tx: float, ty: float) -> np.ndarray:

@@ -26,7 +26,7 @@ def feed(source: Source, meter: MethodMeter, perfect: bool) -> None:
         truth = source.ground_truth(i)
         assert truth is not None
         warp = truth if perfect else np.eye(3)
-        out = cv2.warpPerspective(frame, warp, (W, H), flags=cv2.INTER_LINEAR)
+        out = np.asarray(cv2.warpPerspective(frame, warp, (W, H), flags=cv2.INTER_LINEAR), np.uint8)
         meter.add(i, frame, out, warp if meter.known_warps else None)
 
 
@@ -55,7 +55,7 @@ def test_raw_input_error_is_the_ground_truth_motion(source: Source) -> None:
     m = MethodMeter(source, known_warps=True)
     feed(source, m, perfect=False)
     r = m.result()
-    truths = [source.ground_truth(i) for i in range(N)]
+    truths = source.ground_truths(N)
     want = registration_error([np.eye(3)] * N, truths, (W, H), 25.0)
     assert r["registration"]["mean_px"] == pytest.approx(want.mean_px)
     assert r["registration"]["mean_px"] > 2.0

@@ -81,7 +81,7 @@ def test_throughput_target_on_1080p_only() -> None:
 
 def test_markdown_and_json(tmp_path: Path) -> None:
     c = clip("a", 1080, {"combi-per": method("stillpoint", 0.1, fps=90.0)})
-    payload = {
+    payload: dict[str, Any] = {
         "run": {"mode": "quick", "started": "now", "seconds": 1.0, "cpus": 2, "versions": {}},
         "clips": [c],
         "targets": {"registration": registration_targets([c]), "throughput": []},

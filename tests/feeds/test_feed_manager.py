@@ -20,12 +20,12 @@ from service.feeds.models import (
     FeedNotFoundError,
     FeedPatch,
     FeedSpec,
-    FrameEncoding,
     OutputConfig,
 )
 from service.feeds.worker import Engine
 from service.sim.synthetic import SyntheticClip
 from service.transport import Transport
+from service.transport.wire import FrameEncoding
 from tests.fixtures import FeedClient, wait_until
 
 RAW = EngineConfig(method=Method.RAW)

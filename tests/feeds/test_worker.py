@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from functools import partial
 
 import numpy as np
 import pytest
@@ -219,11 +220,9 @@ def test_an_engine_fault_is_counted_and_the_feed_goes_on(
     try:
         client = FeedClient(client_transport, worker.spec, watch_frames=False)
         client.connect(frames[0], 0, frames=False)
-        sent = 1
         for i in range(1, 12):
             client.send(frames[i], i)
-            sent += 1
-            wait_until(lambda n=sent: worker.stats().frames_processed + _errors(worker) >= n, 10.0)
+            wait_until(partial(_handled, worker, i + 1), 10.0)
         assert wait_until(lambda: _errors(worker) >= 3, 10.0)
         assert worker.alive
         assert worker.stats().last_error is not None
@@ -231,6 +230,11 @@ def test_an_engine_fault_is_counted_and_the_feed_goes_on(
         assert worker.stats().frames_processed >= 6
     finally:
         worker.stop()
+
+
+def _handled(worker: FeedWorker, n: int) -> bool:
+    """The worker processed or failed on at least ``n`` frames."""
+    return worker.stats().frames_processed + _errors(worker) >= n
 
 
 def _errors(worker: FeedWorker) -> int:
