@@ -114,12 +114,16 @@ class FeedClient:
         input_key: str | None = None,
         *,
         watch_frames: bool = True,
+        reliable: bool = False,
     ) -> None:
         self.spec = spec
         self.metas: list[FrameMeta] = []
         self.frames: dict[int, DecodedFrame] = {}
         self._cond = threading.Condition()
-        self.pub = transport.publisher(input_key or spec.resolved_input_key, Channel.FRAMES)
+        # a camera publishes with DROP (Channel.FRAMES); ``reliable`` blocks instead, for
+        # tests that count every frame sent
+        channel = Channel.CONTROL if reliable else Channel.FRAMES
+        self.pub = transport.publisher(input_key or spec.resolved_input_key, channel)
         transport.subscribe(spec.meta_key, self._on_meta)
         if watch_frames:
             transport.subscribe(spec.stabilized_key, self._on_frame)

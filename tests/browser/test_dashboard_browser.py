@@ -274,6 +274,8 @@ def test_dashboard_routes_over_http(service: Service, camera: Camera) -> None:
         config = c.get("/dashboard/config.json").json()
         assert "combi-per" in config["methods"]
         assert set(config["filter"]) == {"process_noise", "measurement_noise", "decay"}
+        # the camera has just started: wait for a history to cut (a condition, not a rate)
+        assert wait_until(lambda: len(c.get(f"/feeds/{FEED_ID}/history").json()["t"]) > 10)
         full = c.get(f"/feeds/{FEED_ID}/history").json()
         assert full["time_key"] == "t" and len(full["t"]) > 10
         assert {"correction_px", "reg_inliers", "latency_ms", "mpvd", "fd"} <= set(full["columns"])

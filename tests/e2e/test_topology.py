@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from clients.sdk import StillpointClient
-from service.feeds.models import FeedPatch, FeedSpec
+from service.feeds.models import FeedPatch, FeedSpec, FeedStats
 from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import FrameMeta, Message, Transport, ZenohOptions
 from service.transport.wire import parse_header
@@ -28,6 +28,15 @@ pytestmark = pytest.mark.e2e
 
 API_KEY = "e2e-topology-key-0123456789"
 W, H, FPS, SEED, N_FRAMES = 320, 180, 25.0, 7, 90
+CLIP_FRAMES = 1500  # longer than the test ever streams: the clip never wraps
+
+
+def _settled(stats: FeedStats) -> bool:
+    """No frame in flight: every received frame was processed, dropped, rejected or failed."""
+    done = stats.frames_processed + stats.frames_dropped + stats.frames_rejected
+    return stats.frames_received > 0 and done + stats.counters["engine_errors"] == (
+        stats.frames_received
+    )
 
 
 @dataclass
@@ -114,36 +123,47 @@ def test_router_service_publisher_subscriber(
         with Transport(viewer) as sub:
             sub.subscribe("stillpoint/demo/stabilized", received.on_frame)
             sub.subscribe("stillpoint/demo/meta", received.on_meta)
+            # The camera streams a long clip until the feed has processed N_FRAMES frames
+            # (a condition, not a share: a busy machine drops more under latest-frame-wins).
             camera = Proc(
                 "publisher",
                 ["-m", "clients.publisher", "synthetic:calm", f"--size={W}x{H}",
-                 f"--fps={FPS:g}", f"--clip-frames={N_FRAMES}", f"--max-frames={N_FRAMES}",
-                 f"--seed={SEED}", "--key=stillpoint/demo/raw", "--wait-subscriber=20",
+                 f"--fps={FPS:g}", f"--clip-frames={CLIP_FRAMES}",
+                 f"--max-frames={CLIP_FRAMES}", f"--seed={SEED}",
+                 "--key=stillpoint/demo/raw", "--wait-subscriber=20",
                  "--mode=client", f"--connect=tcp/127.0.0.1:{router_port}"],
             )  # fmt: skip
             procs.append(camera)
-            camera.wait_for("published", timeout_s=90.0)
-            assert camera.wait() == 0, camera.output
-            assert wait_until(lambda: received.counts()[1] >= N_FRAMES * 0.8, timeout_s=30.0)
+            assert wait_until(
+                lambda: api.stats("demo").frames_processed >= N_FRAMES, timeout_s=120.0
+            ), camera.output
+            camera.signal(signal.SIGINT)
+            assert camera.wait(30.0) == 0, camera.output
+            # every frame that reached the feed is processed, dropped or rejected
+            assert wait_until(lambda: _settled(api.stats("demo")), timeout_s=30.0)
             stats = api.stats("demo")
+            # metas go out with congestion control DROP: wait for them, assert no count
+            wait_until(lambda: received.counts()[1] >= stats.frames_processed, timeout_s=10.0)
 
             # PATCH over REST at run time, checked on the wire: method raw -> identity
             api.update_feed("demo", FeedPatch(engine={"method": "raw"}))
             mark = received.counts()[1]
             again = Proc(
                 "publisher2",
-                ["-m", "clients.publisher", "synthetic:calm", f"--size={W}x{H}",
-                 "--max-frames=10", "--key=stillpoint/demo/raw", "--mode=client",
+                ["-m", "clients.publisher", "synthetic:calm", f"--size={W}x{H}", "--loop",
+                 "--clip-frames=50", "--key=stillpoint/demo/raw", "--mode=client",
                  f"--connect=tcp/127.0.0.1:{router_port}"],
             )  # fmt: skip
             procs.append(again)
-            assert again.wait(60.0) == 0, again.output
-            assert wait_until(lambda: received.counts()[1] >= mark + 5, timeout_s=30.0)
+            assert wait_until(lambda: received.counts()[1] >= mark + 5, timeout_s=60.0)
+            again.signal(signal.SIGINT)
+            assert again.wait(30.0) == 0, again.output
         frames, metas = list(received.frames), list(received.metas)
 
     # -- stats through REST --
-    assert stats.frames_processed >= N_FRAMES * 0.8
-    assert stats.frames_rejected == 0
+    assert stats.frames_processed >= N_FRAMES
+    assert stats.frames_received <= CLIP_FRAMES
+    assert stats.frames_rejected == 0 and stats.counters["engine_errors"] == 0
     assert stats.width == W and stats.height == H
     assert stats.lock is not None
 
@@ -156,15 +176,19 @@ def test_router_service_publisher_subscriber(
     assert all(m.lock in {"locked", "coasting", "lost"} for m in metas)
     by_index = {m.index: m for m in first}
     joined = 0
+    assert frames, "stabilized frames reach the viewer"
     for msg in frames:
         header = parse_header(msg.attachment)
         image = cv2.imdecode(np.frombuffer(msg.payload, np.uint8), cv2.IMREAD_COLOR)
         assert image is not None and image.shape == (H, W, 3)
+        assert header.index is not None and header.index < stats.frames_processed + 10
         joined += header.index in by_index
-    assert joined >= N_FRAMES * 0.7, "stabilized frames join their meta on `index`"
+    assert joined > 0, "stabilized frames join their meta on `index`"
 
     # -- correctness against the clip's ground truth --
-    clip = SyntheticClip(SceneConfig.calm(width=W, height=H, n_frames=N_FRAMES, fps=FPS, seed=SEED))
+    clip = SyntheticClip(
+        SceneConfig.calm(width=W, height=H, n_frames=CLIP_FRAMES, fps=FPS, seed=SEED)
+    )
     source_of = {m.index: m.source_index for m in first}  # engine frame -> clip frame
     errors, raw_errors = [], []
     for m in first:
@@ -175,7 +199,7 @@ def test_router_service_publisher_subscriber(
         ideal = np.linalg.inv(clip.homography(ref)) @ clip.homography(m.source_index)
         errors.append(_corner_error(np.asarray(m.warp), ideal))
         raw_errors.append(_corner_error(np.eye(3), ideal))
-    assert len(errors) >= N_FRAMES * 0.5
+    assert len(errors) >= 20, f"{len(errors)} usable frames"
     mean_err, mean_raw = float(np.mean(errors)), float(np.mean(raw_errors))
     print(f"registration error {mean_err:.2f} px (unstabilized {mean_raw:.2f} px)")
     assert mean_err < 0.5 * mean_raw, "the output is registered to the reference"

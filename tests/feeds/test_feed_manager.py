@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import time
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.engine import Stabilizer
+from service.engine import Counters, FrameResult, Stabilizer
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedManager, JsonFileStore
 from service.feeds.models import (
@@ -20,6 +20,7 @@ from service.feeds.models import (
     FeedNotFoundError,
     FeedPatch,
     FeedSpec,
+    FeedStats,
     OutputConfig,
 )
 from service.feeds.worker import Engine
@@ -176,15 +177,16 @@ def test_frame_size_change_mid_stream(
     assert (stats.width, stats.height) == (160, 96)
 
 
-class _SlowEngine:
-    """The real Stabilizer, slowed down to make the feed fall behind its input."""
+class _GatedEngine:
+    """The real Stabilizer, held at a gate: while the gate is closed the feed falls behind
+    its input by as many frames as the test sends (no dependence on machine speed)."""
 
-    def __init__(self, config: EngineConfig, delay_s: float = 0.05) -> None:
+    def __init__(self, config: EngineConfig, gate: threading.Event) -> None:
         self._inner = Stabilizer(config)
-        self._delay_s = delay_s
+        self._gate = gate
 
-    def process(self, frame: NDArray[np.uint8], render: bool = True):  # type: ignore[no-untyped-def]
-        time.sleep(self._delay_s)
+    def process(self, frame: NDArray[np.uint8], render: bool = True) -> FrameResult:
+        self._gate.wait(30.0)  # the bound only keeps a broken test from hanging
         return self._inner.process(frame, render)
 
     def reset_reference(self) -> None:
@@ -194,7 +196,7 @@ class _SlowEngine:
         self._inner.reconfigure(config)
 
     @property
-    def counters(self):  # type: ignore[no-untyped-def]
+    def counters(self) -> Counters:
         return self._inner.counters
 
     @property
@@ -205,28 +207,36 @@ class _SlowEngine:
 def test_latest_frame_wins_counts_every_drop(
     service_transport: Transport, client_transport: Transport, frames: list[NDArray[np.uint8]]
 ) -> None:
+    gate = threading.Event()
+    gate.set()
+
     def factory(config: EngineConfig) -> Engine:
-        return _SlowEngine(config)
+        return _GatedEngine(config, gate)
 
     with FeedManager(service_transport, engine_factory=factory) as mgr:
         spec = mgr.create(FeedSpec(id="slow", engine=RAW))
-        client = FeedClient(client_transport, spec)
+        client = FeedClient(client_transport, spec, reliable=True)
         client.connect(frames[0], 0)
+        gate.clear()
+        client.send(frames[1], 999)  # the engine takes this one and waits at the gate
         burst = 40
+        received = mgr.stats("slow").frames_received
         for i in range(burst):
             client.send(frames[i % len(frames)], 1000 + i)
-        assert wait_until(lambda: mgr.stats("slow").frames_received >= burst + 1)
+        assert wait_until(lambda: mgr.stats("slow").frames_received >= received + burst)
+        gate.set()
         last = 1000 + burst - 1
         assert wait_until(lambda: any(m.source_index == last for m in client.metas))
-        time.sleep(0.2)  # let the pipeline drain: nothing may remain in flight
-        stats = mgr.stats("slow")
         # every received frame is processed, dropped as stale, or rejected
-        assert stats.frames_received == (
-            stats.frames_processed + stats.frames_dropped + stats.frames_rejected
-        )
-        assert stats.frames_dropped > 0
-        assert stats.frames_processed < burst  # it skipped stale frames, not queued them
-        assert client.metas[-1].source_index == last  # ... and ended on the newest
+        assert wait_until(lambda: _settled(mgr.stats("slow")))
+        stats = mgr.stats("slow")
+        assert stats.frames_dropped >= burst - 2  # at most one waits in the mailbox / hand-off
+        assert client.metas[-1].source_index == last  # ... and it ended on the newest
+
+
+def _settled(stats: FeedStats) -> bool:
+    done = stats.frames_processed + stats.frames_dropped + stats.frames_rejected
+    return done == stats.frames_received
 
 
 def test_runtime_method_change_and_reset_reference(
