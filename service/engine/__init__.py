@@ -1,7 +1,8 @@
 """Stillpoint's engine: long-term registration + stabilization of one video feed.
 
 Pure computation (numpy, OpenCV, filterpy; pydantic for the config), no I/O. Conventions
-(transform directions, coordinate spaces): docs/CONVENTIONS.md.
+(transform directions, coordinate spaces): docs/CONVENTIONS.md. The engine and its parts
+only: the simulator is ``service.sim``, the quality measures ``service.quality``.
 
     from service.engine import Stabilizer, EngineConfig, Method
     stab = Stabilizer(EngineConfig(method=Method.COMBI_PER))
