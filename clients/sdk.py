@@ -12,7 +12,6 @@ Every non-2xx answer raises :class:`ApiError` carrying the status and the server
 from __future__ import annotations
 
 import time
-from types import TracebackType
 from typing import Any
 
 import httpx
@@ -71,12 +70,7 @@ class StillpointClient:
     def __enter__(self) -> StillpointClient:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.close()
 
     def close(self) -> None:

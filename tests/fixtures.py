@@ -31,6 +31,7 @@ from fastapi.testclient import TestClient
 from numpy.typing import NDArray
 
 from service.api import create_app
+from service.engine import Counters, EngineConfig, FrameResult, Stabilizer
 from service.feeds import FeedManager, MemoryStore
 from service.feeds.models import FeedSpec
 from service.settings import Settings
@@ -185,6 +186,37 @@ class FeedClient:
         if not self.wait_metas(before + 1, timeout):
             raise AssertionError(f"no meta for frame {index}")
         return self.metas[before]
+
+
+class WrappedEngine:
+    """A real ``Stabilizer`` behind the feed's Engine protocol, with a hook that runs before
+    every ``process`` (tests inject faults or hold the engine at a gate with it)."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        self._inner = Stabilizer(config)
+        self.calls = 0
+
+    def before_process(self) -> None:
+        """Runs before each frame; override in a test's subclass."""
+
+    def process(self, frame: NDArray[np.uint8], render: bool = True) -> FrameResult:
+        self.calls += 1
+        self.before_process()
+        return self._inner.process(frame, render)
+
+    def reset_reference(self) -> None:
+        self._inner.reset_reference()
+
+    def reconfigure(self, config: EngineConfig) -> None:
+        self._inner.reconfigure(config)
+
+    @property
+    def counters(self) -> Counters:
+        return self._inner.counters
+
+    @property
+    def reference_index(self) -> int:
+        return self._inner.reference_index
 
 
 @dataclass

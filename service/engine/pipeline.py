@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from types import TracebackType
 
 from service.engine.result import FrameResult
 from service.engine.stabilizer import Frame, Prepared, Stabilizer
@@ -36,12 +35,7 @@ class PipelinedStabilizer:
     def __enter__(self) -> PipelinedStabilizer:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.close()
 
     def close(self) -> None:

@@ -11,7 +11,6 @@ import argparse
 import logging
 import threading
 from pathlib import Path
-from types import TracebackType
 
 from service.media.publish import PublisherConfig, PublishReport, publish
 from service.transport import ZenohOptions
@@ -78,11 +77,6 @@ class DemoPublisher:
         self._thread.start()
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self._stop.set()
         self._thread.join(10.0)

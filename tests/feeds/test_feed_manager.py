@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.engine import Counters, FrameResult, Stabilizer
+from service.engine import Stabilizer
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedManager, JsonFileStore
 from service.feeds.models import (
@@ -27,7 +27,7 @@ from service.feeds.worker import Engine
 from service.sim.synthetic import SyntheticClip
 from service.transport import Transport
 from service.transport.wire import FrameEncoding
-from tests.fixtures import FeedClient, wait_until
+from tests.fixtures import FeedClient, WrappedEngine, wait_until
 
 RAW = EngineConfig(method=Method.RAW)
 
@@ -177,31 +177,16 @@ def test_frame_size_change_mid_stream(
     assert (stats.width, stats.height) == (160, 96)
 
 
-class _GatedEngine:
+class _GatedEngine(WrappedEngine):
     """The real Stabilizer, held at a gate: while the gate is closed the feed falls behind
     its input by as many frames as the test sends (no dependence on machine speed)."""
 
     def __init__(self, config: EngineConfig, gate: threading.Event) -> None:
-        self._inner = Stabilizer(config)
+        super().__init__(config)
         self._gate = gate
 
-    def process(self, frame: NDArray[np.uint8], render: bool = True) -> FrameResult:
+    def before_process(self) -> None:
         self._gate.wait(30.0)  # the bound only keeps a broken test from hanging
-        return self._inner.process(frame, render)
-
-    def reset_reference(self) -> None:
-        self._inner.reset_reference()
-
-    def reconfigure(self, config: EngineConfig) -> None:
-        self._inner.reconfigure(config)
-
-    @property
-    def counters(self) -> Counters:
-        return self._inner.counters
-
-    @property
-    def reference_index(self) -> int:
-        return self._inner.reference_index
 
 
 def test_latest_frame_wins_counts_every_drop(

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.engine import EngineConfig, FrameResult, LockState, Method, Stabilizer
+from service.engine import EngineConfig, FrameResult, LockState, Method
 from service.feeds.faults import FeedFaults
 from service.feeds.meta import build_meta, correction_px
 from service.feeds.models import FeedSpec
@@ -21,7 +21,7 @@ from service.feeds.worker import Engine, FeedWorker
 from service.sim.synthetic import SyntheticClip
 from service.transport import Message, Transport
 from service.transport.wire import FrameEncoding, decode_frame, encode_frame
-from tests.fixtures import FeedClient, wait_until
+from tests.fixtures import FeedClient, WrappedEngine, wait_until
 
 
 def _result(index: int = 3, lock: LockState = LockState.LOCKED) -> FrameResult:
@@ -49,17 +49,18 @@ def test_meta_is_a_pure_function_of_result_frame_and_message() -> None:
     enc = encode_frame(image, FrameEncoding.JPEG, index=41, ts=999.25)
     frame = decode_frame(enc.payload, enc.encoding, enc.attachment)
     res = _result(index=7)
-    meta = build_meta(
-        feed="cam",
-        index=12,
-        result=res,
-        frame=frame,
-        message=_message(enc.payload),
-        reference_index=0,
-        engine_ms=3.5,
-        latency_ms=5.0,
-        mpvd=1.25,
-    )
+    inputs = {
+        "feed": "cam",
+        "index": 12,
+        "result": res,
+        "frame": frame,
+        "message": _message(enc.payload),
+        "reference_index": 0,
+        "engine_ms": 3.5,
+        "latency_ms": 5.0,
+        "mpvd": 1.25,
+    }
+    meta = build_meta(**inputs)  # type: ignore[arg-type]
     assert meta.index == 12, "the feed's count of processed frames, not the engine's"
     assert (meta.source_index, meta.source_ts, meta.received_ts) == (41, 999.25, 1000.5)
     assert (meta.width, meta.height, meta.lock) == (32, 24, "locked")
@@ -72,17 +73,7 @@ def test_meta_is_a_pure_function_of_result_frame_and_message() -> None:
     assert meta.registration_ok and not meta.reference_reset
     assert meta.warp == res.warp.tolist() and meta.corners == res.corners.tolist()
     assert meta.correction_px == pytest.approx(np.hypot(2.0, 1.0)) == correction_px(res)
-    again = build_meta(
-        feed="cam",
-        index=12,
-        result=res,
-        frame=frame,
-        message=_message(enc.payload),
-        reference_index=0,
-        engine_ms=3.5,
-        latency_ms=5.0,
-        mpvd=1.25,
-    )
+    again = build_meta(**inputs)  # type: ignore[arg-type]
     assert again == meta
 
 
@@ -180,40 +171,19 @@ def test_worker_processes_frames_and_applies_control(
     assert not worker.alive
 
 
-class _FlakyEngine:
+class _FlakyEngine(WrappedEngine):
     """A real Stabilizer that raises on every third frame (a bug in a stage)."""
 
-    def __init__(self, config: EngineConfig) -> None:
-        self._inner = Stabilizer(config)
-        self._calls = 0
-
-    def process(self, frame: NDArray[np.uint8], render: bool = True) -> FrameResult:
-        self._calls += 1
-        if self._calls % 3 == 0:
+    def before_process(self) -> None:
+        if self.calls % 3 == 0:
             raise RuntimeError("injected engine fault")
-        return self._inner.process(frame, render)
-
-    def reset_reference(self) -> None:
-        self._inner.reset_reference()
-
-    def reconfigure(self, config: EngineConfig) -> None:
-        self._inner.reconfigure(config)
-
-    @property
-    def counters(self) -> object:
-        return self._inner.counters
-
-    @property
-    def reference_index(self) -> int:
-        return self._inner.reference_index
 
 
 def test_an_engine_fault_is_counted_and_the_feed_goes_on(
     service_transport: Transport, client_transport: Transport, frames: list[NDArray[np.uint8]]
 ) -> None:
     def factory(config: EngineConfig) -> Engine:
-        engine: Engine = _FlakyEngine(config)  # type: ignore[assignment]
-        return engine
+        return _FlakyEngine(config)
 
     worker = FeedWorker(FeedSpec(id="flaky"), service_transport, factory)
     worker.start()

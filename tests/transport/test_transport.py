@@ -11,12 +11,16 @@ from service.transport import Channel, Message, Transport, decode_frame, encode_
 from service.transport.wire import FrameEncoding
 from tests.fixtures import wait_until, warm_up
 
+# Tests that count deliveries publish on a channel that blocks instead of dropping: FRAMES
+# and META drop under congestion by contract, which a saturated test machine can cause.
+RELIABLE = Channel.CONTROL
+
 
 def test_frame_round_trip_over_zenoh(
     service_transport: Transport, client_transport: Transport
 ) -> None:
     sub = service_transport.subscribe_latest("t/cam/raw")
-    pub = client_transport.publisher("t/cam/raw", Channel.FRAMES)
+    pub = client_transport.publisher("t/cam/raw", RELIABLE)
     warm_up(lambda: pub.put(b"probe", encoding="text/plain"), lambda: sub.received > 0)
     while sub.take(0.2) is not None:
         pass
@@ -50,7 +54,7 @@ def test_slow_consumer_gets_the_newest_and_counts_drops(
     service_transport: Transport, client_transport: Transport
 ) -> None:
     sub = service_transport.subscribe_latest("t/burst")
-    pub = client_transport.publisher("t/burst", Channel.FRAMES)
+    pub = client_transport.publisher("t/burst", RELIABLE)
     warm_up(lambda: pub.put(b"probe", encoding="text/plain"), lambda: sub.received > 0)
     assert sub.take(1.0) is not None
     base_received, base_dropped = sub.received, sub.dropped
@@ -92,7 +96,7 @@ def test_callback_subscription_and_close(
 
     probes: list[Message] = []
     sub = client_transport.subscribe("t/meta", on_message)
-    pub = service_transport.publisher("t/meta", Channel.META)
+    pub = service_transport.publisher("t/meta", RELIABLE)
     warm_up(lambda: pub.put(b"probe", encoding="text/plain"), lambda: bool(probes))
     for i in range(3):
         pub.put(b'{"i": %d}' % i, encoding="application/json")
@@ -127,7 +131,7 @@ def test_client_mode_through_a_router(port: int) -> None:
         Transport(ZenohOptions(mode="client", connect=(endpoint,))) as camera,
     ):
         sub = service.subscribe_latest("stillpoint/cam/raw")
-        pub = camera.publisher("stillpoint/cam/raw", Channel.FRAMES)
+        pub = camera.publisher("stillpoint/cam/raw", RELIABLE)
         warm_up(lambda: pub.put(b"probe", encoding="text/plain"), lambda: sub.received > 0)
         assert sub.take(1.0) is not None
         enc = encode_frame(np.zeros((8, 8), np.uint8), FrameEncoding.GRAY8, index=1)
