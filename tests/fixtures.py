@@ -115,14 +115,14 @@ class FeedClient:
         input_key: str | None = None,
         *,
         watch_frames: bool = True,
-        reliable: bool = False,
+        reliable: bool = True,
     ) -> None:
         self.spec = spec
         self.metas: list[FrameMeta] = []
         self.frames: dict[int, DecodedFrame] = {}
         self._cond = threading.Condition()
-        # a camera publishes with DROP (Channel.FRAMES); ``reliable`` blocks instead, for
-        # tests that count every frame sent
+        # a real camera publishes with DROP (Channel.FRAMES), which may drop on a saturated
+        # machine; tests count the frames they send, so by default this one blocks instead
         channel = Channel.CONTROL if reliable else Channel.FRAMES
         self.pub = transport.publisher(input_key or spec.resolved_input_key, channel)
         transport.subscribe(spec.meta_key, self._on_meta)

@@ -200,7 +200,7 @@ def test_latest_frame_wins_counts_every_drop(
 
     with FeedManager(service_transport, engine_factory=factory) as mgr:
         spec = mgr.create(FeedSpec(id="slow", engine=RAW))
-        client = FeedClient(client_transport, spec, reliable=True)
+        client = FeedClient(client_transport, spec)
         client.connect(frames[0], 0)
         gate.clear()
         client.send(frames[1], 999)  # the engine takes this one and waits at the gate
