@@ -29,7 +29,13 @@ from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
+
+from service.sim.imu import Calibration, ImuLog
+from service.sim.lens import Distortion, pixels_to_rays
+from service.sim.path import CameraPath, Vibration
+from service.sim.render import rays_to_plane
+from service.sim.sky import EFFECT_STREAMS, Effects, FrameMasks, sensor_footprints
 
 F64 = NDArray[np.float64]
 U8 = NDArray[np.uint8]
@@ -72,6 +78,37 @@ class SceneConfig:
     ``noise``: sensor noise std in 8-bit DN. ``flicker``: relative brightness amplitude.
     ``exposure_events``: auto-exposure swings, each a smooth brightness pulse of relative size
     up to ``exposure_event_gain`` (random sign) lasting ``exposure_event_s``.
+
+    The sky-hard effects (all off by default, so the presets above render what they always
+    did; units px, s, m, Hz; the truth they come with is in docs/CONVENTIONS.md):
+
+    - Motion: ``gust_px`` / ``gust_tilt_px`` (> 0) give the gusts' push and lean as image
+      displacement at the reference view instead of ``gust_m`` / ``gust_tilt_deg``;
+      ``heading_drift_deg`` and ``altitude_drift_frac``: one slow drift over the whole clip
+      (random sign); ``vibration_px``: (min, max) amplitude of the analytic vibration
+      (``vibration_tones`` sinusoids per axis in ``vibration_hz``, slowly varying amplitude).
+    - Sensor: ``readout_s`` rolling-shutter readout time (row y of frame i is exposed at
+      ``t_i + readout_s * y / height``); ``exposure_s`` > 0 renders motion blur as the mean
+      of sub-exposures (at most ``blur_step_px`` apart, at most ``blur_max_samples``);
+      ``distortion``: OpenCV (k1, k2, p1, p2, k3); ``map_step_px``: coarse-grid step of the
+      sensor maps.
+    - Scene: ``roof_cover`` share of the ground covered by flat roofs ``roof_height_m`` high
+      and ``roof_size_m`` wide; ``blank_frames`` blank frames (black/white/grey/noise, in
+      runs of 1-3); ``occluder_frames`` frames, in ``occluder_runs`` runs, with a blurred
+      object near the lens covering about ``occluder_cover`` of the view.
+    - Light: ``light_gain`` scene brightness (< 1: low light), ``shot_noise`` signal-dependent
+      noise std (DN at a 128 DN signal; ``noise`` is then the read noise);
+      ``illumination_swing`` peak-to-peak relative gain swing over periods of
+      ``illumination_period_s`` or longer; ``cloud_shadow`` depth of moving cloud shadows
+      (``cloud_cover``, ``cloud_scale_m``, ``cloud_speed_mps``); ``exposure_steps`` sudden
+      gain steps of up to ``exposure_step_gain``, recovering over ``exposure_step_recover_s``.
+    - Compression: ``h264_crf`` or ``h264_bitrate_kbps`` (> 0) encodes closed GOPs of
+      ``h264_gop`` frames with libx264 (``h264_preset``, one thread) and returns the decoded
+      frames.
+    - IMU (never changes the frames): ``imu_rate_hz``, ``gyro_delay_s`` (t_d),
+      ``gyro_noise`` (rad/s/sqrt(Hz)), ``gyro_bias_std`` (rad/s, initial), ``gyro_bias_walk``
+      (rad/s/sqrt(s)), ``cam_from_gyro_wxyz`` (unit quaternion of R_cam_from_gyro),
+      ``accel_noise`` (m/s^2/sqrt(Hz)), ``accel_bias_std``, ``accel_bias_walk``.
     """
 
     width: int = 1920
@@ -111,6 +148,57 @@ class SceneConfig:
     exposure_events: int = 0
     exposure_event_gain: float = 0.35
     exposure_event_s: float = 4.0
+    # --- the sky-hard effects (all off by default; docs/CONVENTIONS.md "Simulator") ---
+    # motion
+    gust_px: float = 0.0
+    gust_tilt_px: float = 0.0
+    heading_drift_deg: float = 0.0
+    altitude_drift_frac: float = 0.0
+    vibration_px: tuple[float, float] = (0.0, 0.0)
+    vibration_hz: tuple[float, float] = (8.0, 20.0)
+    vibration_tones: int = 3
+    # sensor
+    readout_s: float = 0.0
+    exposure_s: float = 0.0
+    blur_step_px: float = 1.0
+    blur_max_samples: int = 8
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    map_step_px: int = 8
+    # scene
+    roof_cover: float = 0.0
+    roof_height_m: tuple[float, float] = (10.0, 40.0)
+    roof_size_m: tuple[float, float] = (10.0, 30.0)
+    blank_frames: int = 0
+    occluder_frames: int = 0
+    occluder_runs: int = 1
+    occluder_cover: float = 0.25
+    # light
+    light_gain: float = 1.0
+    shot_noise: float = 0.0
+    illumination_swing: float = 0.0
+    illumination_period_s: float = 120.0
+    cloud_shadow: float = 0.0
+    cloud_cover: float = 0.4
+    cloud_scale_m: float = 150.0
+    cloud_speed_mps: float = 4.0
+    exposure_steps: int = 0
+    exposure_step_gain: float = 0.2
+    exposure_step_recover_s: float = 2.0
+    # stream compression (H.264, one closed GOP at a time)
+    h264_crf: float = 0.0
+    h264_bitrate_kbps: float = 0.0
+    h264_gop: int = 25
+    h264_preset: str = "veryfast"
+    # IMU (frames never depend on it)
+    imu_rate_hz: float = 200.0
+    gyro_delay_s: float = 0.0
+    gyro_noise: float = 0.0
+    gyro_bias_std: float = 0.0
+    gyro_bias_walk: float = 0.0
+    cam_from_gyro_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    accel_noise: float = 0.0
+    accel_bias_std: float = 0.0
+    accel_bias_walk: float = 0.0
 
     def __post_init__(self) -> None:
         if self.width < 16 or self.height < 16:
@@ -138,6 +226,27 @@ class SceneConfig:
             ok_shape = tex.ndim == 2 or (tex.ndim == 3 and tex.shape[2] == 3)
             if tex.dtype != np.uint8 or not ok_shape or min(tex.shape[:2]) < 16:
                 raise ValueError("texture must be a (h, w, 3) or (h, w) uint8 array, >= 16 px")
+        _validate_effects(self)
+
+    @property
+    def maps_needed(self) -> bool:
+        """True when frames need per-pixel sensor maps (rolling shutter, lens distortion,
+        roofs or motion blur) instead of one homography warp."""
+        return (
+            self.readout_s > 0.0
+            or any(self.distortion)
+            or self.roof_cover > 0.0
+            or self.exposure_s > 0.0
+        )
+
+    @property
+    def path_moves_between_frames(self) -> bool:
+        """True when a frame's middle-row pose differs from its frame-time knots."""
+        return self.readout_s > 0.0 or self.vibration_px[1] > 0.0
+
+    @property
+    def compressed(self) -> bool:
+        return self.h264_crf > 0.0 or self.h264_bitrate_kbps > 0.0
 
     @classmethod
     def calm(cls, **overrides: Any) -> SceneConfig:
@@ -186,6 +295,191 @@ class SceneConfig:
             "flicker": 0.02,
         }
         return cls(**{**base, **overrides})
+
+    # ------------------------------------------------------------ the sky-hard presets
+    # 720p, 30 s at 25 fps unless overridden: the harder clips that showed the failures.
+    @classmethod
+    def windy_hard(cls, **overrides: Any) -> SceneConfig:
+        """Windy, as measured on the harder clips: a tilt gust of about 110 px with a 0.5 s
+        time constant, a 7 degree yaw turn, a 3.5 % altitude change, 7 blank and 19
+        occluded frames, 40 cars."""
+        base: dict[str, Any] = {
+            **_HARD_BASE,
+            "drift_m": 2.5,
+            "sway_deg": 0.6,
+            "jitter_deg": 0.06,
+            "gusts": 1,
+            "gust_px": 30.0,
+            "gust_tilt_px": 110.0,
+            "gust_s": 0.5,
+            "yaw_events": 1,
+            "yaw_event_deg": 7.0,
+            "yaw_event_s": 4.0,
+            "altitude_events": 1,
+            "altitude_event_frac": 0.035,
+            "altitude_event_s": 5.0,
+            "blank_frames": 7,
+            "occluder_frames": 19,
+            "occluder_runs": 2,
+            "n_cars": 40,
+            "flicker": 0.02,
+        }
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def heading_drift(cls, **overrides: Any) -> SceneConfig:
+        """Slow heading drift of 26 degrees and altitude drift of 8 % over the clip."""
+        base: dict[str, Any] = {
+            **_HARD_BASE,
+            "heading_drift_deg": 26.0,
+            "altitude_drift_frac": 0.08,
+        }
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def rolling_shutter(cls, **overrides: Any) -> SceneConfig:
+        """Rolling shutter with 30 ms readout and 2-4 px vibration at 8-20 Hz, with a
+        realistic MEMS gyro (400 Hz, 4 ms delay, bias walk, a mounting rotation)."""
+        base: dict[str, Any] = {
+            **_HARD_BASE,
+            **_REAL_IMU,
+            "readout_s": 0.030,
+            "vibration_px": (2.0, 4.0),
+            "vibration_hz": (8.0, 20.0),
+        }
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def barrel(cls, **overrides: Any) -> SceneConfig:
+        """Barrel lens distortion, k1 = -0.12 (OpenCV model)."""
+        base: dict[str, Any] = {**_HARD_BASE, "distortion": (-0.12, 0.0, 0.0, 0.0, 0.0)}
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def rooftops(cls, **overrides: Any) -> SceneConfig:
+        """Flat roofs 10-40 m high over a quarter of the view (parallax)."""
+        base: dict[str, Any] = {**_HARD_BASE, "roof_cover": 0.25, "roof_height_m": (10.0, 40.0)}
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def low_light(cls, **overrides: Any) -> SceneConfig:
+        """Low light: gain 0.35, noise sigma about 6 DN (read 4 + shot), motion blur over a
+        20 ms exposure, H.264 at crf 30."""
+        base: dict[str, Any] = {
+            **_HARD_BASE,
+            "light_gain": 0.35,
+            "noise": 4.0,
+            "shot_noise": 7.5,
+            "exposure_s": 0.020,
+            "h264_crf": 30.0,
+        }
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def afternoon(cls, **overrides: Any) -> SceneConfig:
+        """6 minutes whose illumination swings slowly by up to 25 % (sun and clouds over an
+        afternoon), with drifting cloud shadows."""
+        base: dict[str, Any] = {
+            **_HARD_BASE,
+            "n_frames": 9000,
+            "illumination_swing": 0.25,
+            "illumination_period_s": 90.0,
+            "cloud_shadow": 0.3,
+            "exposure_steps": 2,
+        }
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def long_haul(cls, **overrides: Any) -> SceneConfig:
+        """30 minutes of hover for long-term tests: a 25 % illumination swing, cloud
+        shadows, slow heading and altitude drift."""
+        base: dict[str, Any] = {
+            **_HARD_BASE,
+            "n_frames": 45000,
+            "illumination_swing": 0.25,
+            "illumination_period_s": 300.0,
+            "cloud_shadow": 0.25,
+            "heading_drift_deg": 20.0,
+            "altitude_drift_frac": 0.05,
+        }
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def sky(cls, **overrides: Any) -> SceneConfig:
+        """Everything at once: windy_hard's gusts, turns and losses, rolling shutter with
+        vibration, barrel distortion, roofs, low light with blur and H.264, clouds."""
+        base: dict[str, Any] = {
+            **cls.windy_hard().__dict__,
+            **_REAL_IMU,
+            "readout_s": 0.030,
+            "vibration_px": (2.0, 4.0),
+            "distortion": (-0.12, 0.0, 0.0, 0.0, 0.0),
+            "roof_cover": 0.25,
+            "light_gain": 0.5,
+            "noise": 3.0,
+            "shot_noise": 5.0,
+            "exposure_s": 0.010,
+            "h264_crf": 28.0,
+            "illumination_swing": 0.15,
+            "cloud_shadow": 0.25,
+        }
+        return cls(**{**base, **overrides})
+
+
+_HARD_BASE: dict[str, Any] = {"width": 1280, "height": 720, "n_frames": 750, "fps": 25.0}
+_REAL_IMU: dict[str, Any] = {
+    "imu_rate_hz": 400.0,
+    "gyro_delay_s": 0.004,
+    "gyro_noise": 0.004,  # rad/s/sqrt(Hz): a consumer MEMS gyro
+    "gyro_bias_std": 0.01,
+    "gyro_bias_walk": 0.0005,
+    "cam_from_gyro_wxyz": (0.9990482, 0.0, 0.0, 0.0436194),  # 5 degrees about z
+    "accel_noise": 0.03,
+    "accel_bias_std": 0.05,
+    "accel_bias_walk": 0.002,
+}
+
+
+def _validate_effects(c: SceneConfig) -> None:
+    """Range checks of the sky-hard fields (ValueError)."""
+    checks: list[tuple[bool, str]] = [
+        (c.gust_px >= 0.0 and 0.0 <= c.gust_tilt_px <= 0.2 * c.width, "gust px out of range"),
+        (abs(c.altitude_drift_frac) < 0.5, "|altitude_drift_frac| must be < 0.5"),
+        (0.0 <= c.vibration_px[0] <= c.vibration_px[1] <= 50.0, "vibration_px: 0<=lo<=hi<=50"),
+        (0.0 < c.vibration_hz[0] <= c.vibration_hz[1], "vibration_hz: 0 < lo <= hi"),
+        (c.vibration_tones >= 1, "vibration_tones must be >= 1"),
+        (0.0 <= c.readout_s < 1.0 / c.fps, "readout_s must be in [0, 1/fps)"),
+        (0.0 <= c.exposure_s <= 1.0 / c.fps, "exposure_s must be in [0, 1/fps]"),
+        (c.blur_step_px > 0.0 and c.blur_max_samples >= 1, "blur step > 0 and samples >= 1"),
+        (len(c.distortion) == 5, "distortion is (k1, k2, p1, p2, k3)"),
+        (2 <= c.map_step_px <= 32, "map_step_px must be in [2, 32]"),
+        (0.0 <= c.roof_cover <= 0.6, "roof_cover must be in [0, 0.6]"),
+        (0.0 < c.roof_height_m[0] <= c.roof_height_m[1], "roof_height_m: 0 < lo <= hi"),
+        (2.0 <= c.roof_size_m[0] <= c.roof_size_m[1], "roof_size_m: 2 <= lo <= hi"),
+        (min(c.blank_frames, c.occluder_frames) >= 0, "blank/occluder frames must be >= 0"),
+        (c.occluder_runs >= 1 and 0.0 < c.occluder_cover <= 0.8, "occluder runs/cover"),
+        (0.0 < c.light_gain <= 2.0 and c.shot_noise >= 0.0, "light_gain in (0, 2], shot >= 0"),
+        (0.0 <= c.illumination_swing < 0.9, "illumination_swing must be in [0, 0.9)"),
+        (c.illumination_period_s > 0.0, "illumination_period_s must be > 0"),
+        (0.0 <= c.cloud_shadow < 0.9 and 0.0 < c.cloud_cover < 1.0, "cloud shadow/cover"),
+        (c.cloud_scale_m > 0.0 and c.cloud_speed_mps >= 0.0, "cloud scale > 0, speed >= 0"),
+        (c.exposure_steps >= 0 and 0.0 <= c.exposure_step_gain < 0.9, "exposure steps"),
+        (c.exposure_step_recover_s >= 0.0, "exposure_step_recover_s must be >= 0"),
+        (0.0 <= c.h264_crf <= 51.0 and c.h264_bitrate_kbps >= 0.0, "h264 crf/bitrate"),
+        (not (c.h264_crf > 0.0 and c.h264_bitrate_kbps > 0.0), "h264: crf or bitrate, not both"),
+        (c.h264_gop >= 1, "h264_gop must be >= 1"),
+        (c.imu_rate_hz > 0.0 and abs(c.gyro_delay_s) < 1.0, "imu rate > 0, |delay| < 1 s"),
+        (len(c.cam_from_gyro_wxyz) == 4, "cam_from_gyro_wxyz is a quaternion (w, x, y, z)"),
+        (abs(float(np.linalg.norm(c.cam_from_gyro_wxyz)) - 1.0) < 1e-6, "unit quaternion"),
+        (
+            min(c.gyro_noise, c.gyro_bias_std, c.gyro_bias_walk) >= 0.0
+            and min(c.accel_noise, c.accel_bias_std, c.accel_bias_walk) >= 0.0,
+            "IMU noise terms must be >= 0",
+        ),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
 
 
 def _ou(rng: np.random.Generator, n: int, dt: float, tau: float, std: float, dims: int) -> F64:
@@ -265,6 +559,9 @@ class SyntheticClip:
         cfg = config
         seeds = np.random.SeedSequence(cfg.seed).spawn(5)
         rng_cam, rng_ev, rng_road, rng_car, rng_img = (np.random.default_rng(s) for s in seeds)
+        # the sky-hard effects draw from their own streams, so the five above are unchanged
+        fx_seeds = np.random.SeedSequence(cfg.seed, spawn_key=(99,)).spawn(len(EFFECT_STREAMS))
+        self._fx_rng = dict(zip(EFFECT_STREAMS, fx_seeds, strict=True))
         self._w, self._h = cfg.width, cfg.height
         f = (cfg.width / 2.0) / math.tan(math.radians(cfg.fov_deg) / 2.0)
         self.intrinsics: F64 = np.array(
@@ -273,6 +570,12 @@ class SyntheticClip:
         self.gsd_m = cfg.ground_width_m / cfg.width  # metres per px at the reference view
         self.altitude_m = f * self.gsd_m
         self._ground_to_img = self._camera_path(rng_cam, rng_ev)
+        self._path: CameraPath | None = None
+        self.distortion: Distortion = tuple(float(v) for v in cfg.distortion)  # type: ignore[assignment]
+        if cfg.path_moves_between_frames:  # frame i's pose is its middle row's, with vibration
+            self._ground_to_img = self.path.ground_to_image(
+                self.middle_row_times(), self.intrinsics
+            )
         g0 = self._ground_to_img[0]
         inv = np.linalg.inv(self._ground_to_img)
         hs = g0[None] @ inv
@@ -291,6 +594,7 @@ class SyntheticClip:
         self._tex_to_img: F64 = self._ground_to_img @ a_inv
         self._noise_banks, self._noise_idx = self._make_noise(rng_noise)
         self._gain = self._brightness(rng_gain)
+        self._effects = Effects(self)
 
     # ---------------------------------------------------------------- public API
     def __len__(self) -> int:
@@ -323,11 +627,29 @@ class SyntheticClip:
         return (int(self._texture.shape[0]), int(self._texture.shape[1]))
 
     def background(self, i: int) -> U8:
-        """Frame i of the static scene only: (H, W, 3) uint8 BGR, no cars, noise or flicker."""
+        """Frame i of the static scene only: (H, W, 3) uint8 BGR, no cars, noise, light
+        effects or compression (with sensor maps: the sensor's view, roofs included)."""
+        i = self._index(i)
+        if self.config.maps_needed:
+            return self._effects.render(i, cars=False)
         return np.asarray(
             cv2.warpPerspective(
                 self._texture,
-                self._tex_to_img[self._index(i)],
+                self._tex_to_img[i],
+                (self._w, self._h),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            ),
+            dtype=np.uint8,
+        )
+
+    def reference_view(self) -> U8:
+        """(H, W, 3) uint8 BGR: the ground texture seen by the reference view (the ideal
+        pinhole camera at frame 0's middle-row pose), no cars, roofs or sensor effects."""
+        return np.asarray(
+            cv2.warpPerspective(
+                self._texture,
+                self._tex_to_img[0],
                 (self._w, self._h),
                 flags=cv2.INTER_LINEAR,
                 borderMode=cv2.BORDER_REPLICATE,
@@ -337,22 +659,112 @@ class SyntheticClip:
 
     def foreground_mask(self, i: int) -> NDArray[np.bool_]:
         """(H, W) bool: pixels of frame i covered by a car or its shadow (true movers)."""
+        i = self._index(i)
+        if self.config.maps_needed:
+            return self._effects.masks(i).cars
         mask = np.zeros((self._h, self._w), dtype=np.uint8)
-        self._draw_cars(mask, self._index(i), mask_only=True)
+        self._draw_cars(mask, i, mask_only=True)
         return mask > 0
 
+    def masks(self, i: int) -> FrameMasks:
+        """What frame i shows that is not the static ground: cars, structures (roofs and
+        walls), the occluder, and whether the frame is blank (at mid-exposure)."""
+        return self._effects.masks(self._index(i))
+
+    def ground_mask(self, i: int) -> NDArray[np.bool_]:
+        """(H, W) bool: pixels of frame i that show the static ground plane (what
+        ``true_points`` and ``homography`` describe)."""
+        return self.masks(i).ground
+
     def frame(self, i: int) -> U8:
-        """Render frame i: (H, W, 3) uint8 BGR. Costs one warpPerspective plus the cars."""
+        """Render frame i: (H, W, 3) uint8 BGR. Without sensor effects it costs one
+        warpPerspective plus the cars; see ``Effects`` for the rest."""
         i = self._index(i)
-        img = self.background(i)
-        self._draw_cars(img, i)
-        if self._gain[i] != 1.0:
-            img = np.asarray(cv2.convertScaleAbs(img, alpha=float(self._gain[i])), np.uint8)
-        if self._noise_banks is not None:
-            b, oy, ox = (int(v) for v in self._noise_idx[i])
-            crop = self._noise_banks[b, oy : oy + self._h, ox : ox + self._w]
-            img = np.asarray(cv2.add(img, crop, dtype=cv2.CV_8U), np.uint8)
-        return np.asarray(img, dtype=np.uint8)
+        if self._effects.codec is not None:
+            return self._effects.codec.frame(i)
+        return self.raw_frame(i)
+
+    def raw_frame(self, i: int) -> U8:
+        """Frame i before stream compression: (H, W, 3) uint8 BGR."""
+        i = self._index(i)
+        if not self._effects.active:
+            img = self.background(i)
+            self._draw_cars(img, i)
+            if self._gain[i] != 1.0:
+                img = np.asarray(cv2.convertScaleAbs(img, alpha=float(self._gain[i])), np.uint8)
+            if self._noise_banks is not None:
+                b, oy, ox = (int(v) for v in self._noise_idx[i])
+                crop = self._noise_banks[b, oy : oy + self._h, ox : ox + self._w]
+                img = np.asarray(cv2.add(img, crop, dtype=cv2.CV_8U), np.uint8)
+            return np.asarray(img, dtype=np.uint8)
+        return self._effects.frame(i)
+
+    # ---------------------------------------------------------------- continuous time, truth
+    @property
+    def path(self) -> CameraPath:
+        """The continuous camera path (splines through the frame-time knots + vibration)."""
+        if self._path is None:
+            cfg = self.config
+            t, tilt, yaw, pos, alt = self._knots
+            vib = None
+            if cfg.vibration_px[1] > 0.0:
+                half_diag = math.hypot(cfg.width, cfg.height) / 2.0
+                vib = Vibration.draw(
+                    np.random.default_rng(self._fx_rng["vibration"]),
+                    cfg.vibration_px,
+                    cfg.vibration_hz,
+                    cfg.vibration_tones,
+                    float(self.intrinsics[0, 0]),
+                    half_diag,
+                )
+            angles = np.asarray(np.column_stack([tilt, yaw]), dtype=np.float64)
+            times = np.asarray(t, dtype=np.float64)
+            self._path = CameraPath(times, angles, pos, alt, vib)
+        return self._path
+
+    def frame_time(self, i: int) -> float:
+        """t_i = i / fps: frame i's timestamp, camera clock (s); row 0 is exposed then."""
+        return self._index(i) / self.config.fps
+
+    def row_times(self, i: int, rows: ArrayLike | None = None) -> F64:
+        """Camera-clock times (s) at which sensor rows (default all, (H,)) of frame i are
+        exposed (mid-exposure): ``t_i + readout_s * y / H``."""
+        y = np.arange(self._h, dtype=np.float64) if rows is None else np.asarray(rows, float)
+        return np.asarray(self.frame_time(i) + self.config.readout_s * y / self._h)
+
+    def middle_row_times(self) -> F64:
+        """(n,) camera-clock time of every frame's middle row ``y = (H - 1) / 2``."""
+        cfg = self.config
+        mid = cfg.readout_s * ((self._h - 1) / 2.0) / self._h
+        return np.asarray(np.arange(cfg.n_frames) * (1.0 / cfg.fps) + mid, dtype=np.float64)
+
+    def true_points(self, i: int, pts: ArrayLike) -> F64:
+        """(N, 2) sensor px of frame i -> their exact positions (N, 2) in the reference view,
+        through the ground plane: undistort, the sensor row's time, the pose then, the ray's
+        ground point, projected by the reference view."""
+        p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        rays = pixels_to_rays(p, self.intrinsics, self.distortion)
+        times = self.row_times(i, p[:, 1])
+        ground, _ = rays_to_plane(self.path, rays, times)
+        q = np.column_stack([ground, np.ones(len(p))]) @ self._ground_to_img[0].T
+        return np.asarray(q[:, :2] / q[:, 2:3], dtype=np.float64)
+
+    def row_homographies(self, i: int) -> F64:
+        """(H, 3, 3): for each sensor row y of frame i, the ground-plane homography from the
+        ideal (undistorted) pinhole px of row y's pose to reference px. Without distortion it
+        maps the sensor pixels of row y themselves; undistort first otherwise."""
+        g = self.path.ground_to_image(self.row_times(i), self.intrinsics)
+        hs = self._ground_to_img[0][None] @ np.linalg.inv(g)
+        return np.asarray(hs / hs[:, 2:3, 2:3], dtype=np.float64)
+
+    def imu(self) -> ImuLog:
+        """The clip's IMU log (gyro clock): times, gyro, accelerometer and their biases."""
+        return self._effects.imu()
+
+    @property
+    def calibration(self) -> Calibration:
+        """The true calibration: K, distortion, readout, gyro delay, camera-gyro rotation."""
+        return self._effects.calibration()
 
     # ---------------------------------------------------------------- construction
     def _index(self, i: int) -> int:
@@ -383,15 +795,25 @@ class SyntheticClip:
             sign = rng_ev.choice([-1.0, 1.0])
             step = _smoothstep((t - t0) / cfg.altitude_event_s)
             alt *= 1.0 + sign * cfg.altitude_event_frac * step
+        gust_m = cfg.gust_px * self.gsd_m if cfg.gust_px > 0.0 else cfg.gust_m
+        lean = cfg.gust_tilt_deg
+        if cfg.gust_tilt_px > 0.0:
+            lean = math.degrees(math.atan(cfg.gust_tilt_px / self.intrinsics[0, 0]))
         for t0 in _event_times(rng_ev, cfg.gusts, n * dt):
             ang = rng_ev.uniform(0.0, 2.0 * math.pi)
             u = np.array([math.cos(ang), math.sin(ang)])
             x = (t - t0) / cfg.gust_s
             bump = np.where(x < 1.0, _smoothstep(x), np.exp(-np.maximum(x - 1.0, 0.0) / 3.0))
             bump = np.where(x < 0.0, 0.0, bump)
-            pos += cfg.gust_m * bump[:, None] * u
+            pos += gust_m * bump[:, None] * u
             # the drone leans into the gust: tilt about the axis perpendicular to the push
-            tilt += math.radians(cfg.gust_tilt_deg) * bump[:, None] * np.array([u[1], -u[0]])
+            tilt += math.radians(lean) * bump[:, None] * np.array([u[1], -u[0]])
+        if cfg.heading_drift_deg != 0.0 or cfg.altitude_drift_frac != 0.0:
+            r_drift = np.random.default_rng(self._fx_rng["drift"])
+            ramp = _smoothstep(np.asarray((t - 0.05 * n * dt) / (0.9 * n * dt), dtype=np.float64))
+            yaw = yaw + r_drift.choice([-1.0, 1.0]) * math.radians(cfg.heading_drift_deg) * ramp
+            alt = alt * (1.0 + r_drift.choice([-1.0, 1.0]) * cfg.altitude_drift_frac * ramp)
+        self._knots = (t, tilt, yaw, pos, alt)
         out = np.empty((n, 3, 3))
         k = self.intrinsics
         for i in range(n):
@@ -480,6 +902,8 @@ class SyntheticClip:
         """Texture (h, w, 3) uint8, texel size (m) and ground position (m) of texel (0, 0)."""
         cfg = self.config
         feet = self._footprints().reshape(-1, 2)
+        if cfg.maps_needed or cfg.path_moves_between_frames:
+            feet = np.vstack([feet, sensor_footprints(self).reshape(-1, 2)])
         lo, hi = feet.min(axis=0), feet.max(axis=0)
         margin = 4  # texels: bilinear support plus rounding
         want = self.gsd_m / cfg.texels_per_px
@@ -520,10 +944,8 @@ class SyntheticClip:
             banks[b] = np.clip(np.rint(z), -127, 127).astype(np.int8)
         return banks, idx
 
-    def _draw_cars(self, img: U8, i: int, mask_only: bool = False) -> None:
-        """Draw the cars of frame i into img (BGR), or their footprint (255) into a mask."""
-        if self.config.n_cars == 0:
-            return
+    def car_quads(self, i: int) -> F64:
+        """(3, c, 4, 2) ground quads (m) of frame i's cars: shadows, bodies, windscreens."""
         pos, head, dims = self._car_pos[i], self._car_head[i], self._car_dims
         side = np.stack([-head[:, 1], head[:, 0]], axis=-1)
         lo = (dims[:, 0] / 2.0)[:, None] * head
@@ -539,10 +961,20 @@ class SyntheticClip:
             axis=1,
         )
         shadow = body + np.array([0.7, 0.5])
-        quads = np.concatenate([shadow, body, front], axis=0).reshape(-1, 2)
+        return np.stack([shadow, body, front], axis=0)
+
+    def _draw_cars(self, img: U8, i: int, mask_only: bool = False) -> None:
+        """Draw the cars of frame i into img (BGR), or their footprint (255) into a mask."""
+        if self.config.n_cars == 0:
+            return
+        quads = self.car_quads(i).reshape(-1, 2)
         g = self._ground_to_img[i]
         ph = np.hstack([quads, np.ones((len(quads), 1))]) @ g.T
         pix = (ph[:, :2] / ph[:, 2:3]).reshape(3, -1, 4, 2)
+        self.draw_car_pixels(img, pix, mask_only)
+
+    def draw_car_pixels(self, img: U8, pix: F64, mask_only: bool = False) -> None:
+        """Draw cars given their quads' image px (3, c, 4, 2) into img (or 255 into a mask)."""
         fixed = np.rint(pix * 16.0).astype(np.int32)
         w, h = self._w, self._h
         for c in range(self.config.n_cars):
