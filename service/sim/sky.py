@@ -181,9 +181,8 @@ class Effects:
         )
         self.grid: SensorGrid | None = None
         if cfg.maps_needed or cfg.cloud_shadow > 0.0:
-            self.grid = SensorGrid(
-                cfg.width, cfg.height, clip.intrinsics, clip.distortion, cfg.map_step_px
-            )
+            step = cfg.map_step_px or (4 if any(clip.distortion) else 8)
+            self.grid = SensorGrid(cfg.width, cfg.height, clip.intrinsics, clip.distortion, step)
         corners = np.array([[-0.5, -0.5], [cfg.width - 0.5, cfg.height - 0.5]])
         corner_rays = pixels_to_rays(corners, clip.intrinsics, clip.distortion)
         self.r_max = 1.15 * float(np.hypot(corner_rays[:, 0], corner_rays[:, 1]).max())
@@ -440,36 +439,47 @@ class Effects:
         return px.reshape(quads.shape)
 
     def _render_once(
-        self, i: int, offset: float, cars: bool, mid: tuple[GroundMaps, _Structures | None]
+        self, i: int, offset: float, mid: tuple[GroundMaps, _Structures | None]
     ) -> U8:
-        clip = self.clip
+        """One sub-exposure of the static scene (ground, roofs, walls)."""
         gm0, st = mid
-        texel = gm0.texel.copy() if offset == 0.0 else self._maps(i, offset).texel
-        self._apply_structures(st, texel, gm0.texel)
-        img = np.asarray(
+        if offset == 0.0:
+            texel = gm0.texel.copy()
+            if st is not None:
+                flat = texel.reshape(-1, 2)
+                flat[st.roof_idx] = st.roof_texel
+                flat[st.shade_idx, 1] += np.float32(self.clip._texture.shape[0])
+        else:
+            texel = self._maps(i, offset).texel
+            self._apply_structures(st, texel, gm0.texel)
+        return np.asarray(
             cv2.remap(self.texture, texel, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
             dtype=np.uint8,
         )
-        pix = self._car_pixels(i, offset) if cars else None
+
+    def render(self, i: int, cars: bool = True) -> U8:
+        """The sensor render of frame i, (H, W, 3) uint8 BGR: the static scene averaged
+        over the sub-exposures (motion blur), then the cars at mid-exposure (not blurred),
+        hidden where a roof or wall stands in front of them."""
+        offsets = self.blur_offsets(i)
+        gm0 = self._maps(i, 0.0)
+        st = self._structures(gm0)
+        mid = (gm0, st)
+        if len(offsets) == 1:
+            img = self._render_once(i, float(offsets[0]), mid)
+        else:
+            acc = np.zeros((self.clip.config.height, self.clip.config.width, 3), np.float32)
+            for dt in offsets:
+                cv2.accumulate(self._render_once(i, float(dt), mid), acc)
+            img = np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / len(offsets)), dtype=np.uint8)
+        pix = self._car_pixels(i, 0.0) if cars else None
         if pix is not None:
             idx = None if st is None else st.all_idx
             saved = None if idx is None else img.reshape(-1, 3)[idx]
-            clip.draw_car_pixels(img, pix)
+            self.clip.draw_car_pixels(img, pix)
             if idx is not None and saved is not None:  # roofs and walls hide the cars
                 img.reshape(-1, 3)[idx] = saved
         return img
-
-    def render(self, i: int, cars: bool = True) -> U8:
-        """The sensor render of frame i (motion blur included), (H, W, 3) uint8 BGR."""
-        offsets = self.blur_offsets(i)
-        gm0 = self._maps(i, 0.0)
-        mid = (gm0, self._structures(gm0))
-        if len(offsets) == 1:
-            return self._render_once(i, float(offsets[0]), cars, mid)
-        acc = np.zeros((self.clip.config.height, self.clip.config.width, 3), np.float32)
-        for dt in offsets:
-            cv2.accumulate(self._render_once(i, float(dt), cars, mid), acc)
-        return np.asarray(cv2.convertScaleAbs(acc, alpha=1.0 / len(offsets)), dtype=np.uint8)
 
     def masks(self, i: int) -> FrameMasks:
         clip, cfg = self.clip, self.clip.config

@@ -91,7 +91,8 @@ class SceneConfig:
       ``t_i + readout_s * y / height``); ``exposure_s`` > 0 renders motion blur as the mean
       of sub-exposures (at most ``blur_step_px`` apart, at most ``blur_max_samples``);
       ``distortion``: OpenCV (k1, k2, p1, p2, k3); ``map_step_px``: coarse-grid step of the
-      sensor maps.
+      sensor maps (0: 4 px with distortion, else 8 px; both keep the maps within 0.01 px
+      of the truth for |k1| <= 0.12 at 720p, tests/sim/test_sensor.py).
     - Scene: ``roof_cover`` share of the ground covered by flat roofs ``roof_height_m`` high
       and ``roof_size_m`` wide; ``blank_frames`` blank frames (black/white/grey/noise, in
       runs of 1-3); ``occluder_frames`` frames, in ``occluder_runs`` runs, with a blurred
@@ -163,7 +164,7 @@ class SceneConfig:
     blur_step_px: float = 1.0
     blur_max_samples: int = 8
     distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    map_step_px: int = 8
+    map_step_px: int = 0
     # scene
     roof_cover: float = 0.0
     roof_height_m: tuple[float, float] = (10.0, 40.0)
@@ -452,7 +453,7 @@ def _validate_effects(c: SceneConfig) -> None:
         (0.0 <= c.exposure_s <= 1.0 / c.fps, "exposure_s must be in [0, 1/fps]"),
         (c.blur_step_px > 0.0 and c.blur_max_samples >= 1, "blur step > 0 and samples >= 1"),
         (len(c.distortion) == 5, "distortion is (k1, k2, p1, p2, k3)"),
-        (2 <= c.map_step_px <= 32, "map_step_px must be in [2, 32]"),
+        (c.map_step_px == 0 or 2 <= c.map_step_px <= 32, "map_step_px: 0 (auto) or 2..32"),
         (0.0 <= c.roof_cover <= 0.6, "roof_cover must be in [0, 0.6]"),
         (0.0 < c.roof_height_m[0] <= c.roof_height_m[1], "roof_height_m: 0 < lo <= hi"),
         (2.0 <= c.roof_size_m[0] <= c.roof_size_m[1], "roof_size_m: 2 <= lo <= hi"),
