@@ -438,9 +438,7 @@ class Effects:
         px = ground_to_sensor(clip, i, offset, quads.reshape(-1, 2), self.r_max)
         return px.reshape(quads.shape)
 
-    def _render_once(
-        self, i: int, offset: float, mid: tuple[GroundMaps, _Structures | None]
-    ) -> U8:
+    def _render_once(self, i: int, offset: float, mid: tuple[GroundMaps, _Structures | None]) -> U8:
         """One sub-exposure of the static scene (ground, roofs, walls)."""
         gm0, st = mid
         if offset == 0.0:

@@ -72,8 +72,14 @@ def test_sensor_maps_agree_with_true_points(kw: dict[str, object]) -> None:
     assert eff.grid is not None
     a = np.linalg.inv(clip.texture_to_image(0))  # reference px -> texels
     for i in (5, 33):
-        gm = GroundMaps(eff.grid, clip.path, clip.frame_time(i), clip.config.readout_s,
-                        clip._texel_m, clip._tex_origin)
+        gm = GroundMaps(
+            eff.grid,
+            clip.path,
+            clip.frame_time(i),
+            clip.config.readout_s,
+            clip._texel_m,
+            clip._tex_origin,
+        )
         ref = clip.true_points(i, _grid())
         q = np.column_stack([ref, np.ones(len(ref))]) @ a.T
         exact = (q[:, :2] / q[:, 2:3]).reshape(H, W, 2)
@@ -103,7 +109,13 @@ def test_rendering_agrees_with_true_points_under_lk(kw: dict[str, object]) -> No
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4)
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         lk, st, _ = cv2.calcOpticalFlowPyrLK(
-            img, expected, pts, pts.copy(), winSize=(15, 15), maxLevel=0, flags=flags,
+            img,
+            expected,
+            pts,
+            pts.copy(),
+            winSize=(15, 15),
+            maxLevel=0,
+            flags=flags,
             criteria=crit,
         )
         d = (lk - pts)[st.ravel() == 1]
@@ -125,8 +137,20 @@ def test_rolling_shutter_truth_differs_from_the_homography_by_the_row_time() -> 
     the image velocity of p times its row's time offset (to first order), and is 0 on the
     middle row; row_homographies reproduce true_points exactly."""
     tr = 0.03
-    clip = _clip(readout_s=tr, gusts=2, gust_px=80.0, gust_s=0.5, n_frames=60)
-    i = int(np.argmax([np.abs(clip.path.centre(clip.middle_row_times(), 1)).max(axis=1)]))
+    # a smooth yaw turn only (the OU wind is rough at frame rate), so a Taylor expansion in
+    # the row time holds; frame i at the fastest turn
+    still = {"drift_m": 0.0, "altitude_std_m": 0.0, "sway_deg": 0.0, "jitter_deg": 0.0}
+    clip = _clip(
+        readout_s=tr,
+        yaw_std_deg=0.0,
+        yaw_events=1,
+        yaw_event_deg=30.0,
+        yaw_event_s=1.0,
+        n_frames=60,
+        **still,
+    )
+    _, rates = clip.path.angles(clip.middle_row_times())
+    i = int(np.argmax(np.abs(rates[:, 2])))
     ys = np.array([0.0, H / 4, (H - 1) / 2.0, 3 * H / 4, H - 1.0])
     pts = np.array([[x, y] for y in ys for x in (60.0, W / 2, W - 60.0)])
     truth = clip.true_points(i, pts)
