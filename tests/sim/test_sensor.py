@@ -180,6 +180,6 @@ def test_rolling_shutter_truth_differs_from_the_homography_by_the_row_time() -> 
     assert np.abs(diff - expected).max() < 0.02 * np.abs(expected).max() + 1e-3
     rows = clip.row_homographies(i)
     for p, t in zip(hom, truth, strict=True):
-        r = rows[int(round(p[1]))] @ np.array([p[0], round(p[1]), 1.0])
-        if float(p[1]).is_integer():
+        if float(p[1]).is_integer():  # row homographies are per integer sensor row
+            r = rows[int(p[1])] @ p
             assert np.abs(r[:2] / r[2] - t).max() < 1e-6
