@@ -4,7 +4,8 @@ Frame i lies in GOP ``g = i // gop``; the GOP's uncompressed frames are rendered
 from a fresh encoder (``threads=1``, fixed preset, keyframe every ``gop`` frames, no scene
 cuts) and decoded again, and the decoded GOP is cached. Each GOP depends only on its own
 frames, and x264 with one thread is deterministic, so random access equals iteration and
-the same config gives the same bytes. Colour goes BGR -> YUV 4:2:0 (BT.601, limited range)
+the same config gives the same bytes (every source frame stays referenced until its GOP
+is flushed: the encoder reads them late). Colour goes BGR -> YUV 4:2:0 (BT.601, limited range)
 -> BGR, as in a real stream.
 """
 
@@ -61,9 +62,15 @@ class GopCodec:
         first, last = g * cfg.h264_gop, min((g + 1) * cfg.h264_gop, cfg.n_frames)
         enc = self._encoder()
         packets: list[av.Packet] = []  # type: ignore[type-arg]
-        for k, i in enumerate(range(first, last)):
-            frame = av.VideoFrame.from_ndarray(self._render(i), format="bgr24")
+        # render the whole GOP first, then encode: interleaving the renders with the
+        # encoder's calls made x264's output vary from run to run; every source array and
+        # frame also stays referenced until the GOP is flushed
+        sources = [np.ascontiguousarray(self._render(i)) for i in range(first, last)]
+        held = []
+        for k, src in enumerate(sources):
+            frame = av.VideoFrame.from_ndarray(src, format="bgr24")
             frame = frame.reformat(format="yuv420p")
+            held.append(frame)
             frame.pts = k
             packets.extend(enc.encode(frame))
         packets.extend(enc.encode(None))
@@ -74,7 +81,7 @@ class GopCodec:
         for p in [*packets, None]:
             for f in dec.decode(p):
                 assert isinstance(f, av.VideoFrame)
-                decoded.append(np.asarray(f.to_ndarray(format="bgr24"), dtype=np.uint8))
+                decoded.append(np.array(f.to_ndarray(format="bgr24"), dtype=np.uint8, copy=True))
         if len(decoded) != last - first:
             raise RuntimeError(f"H.264 round trip returned {len(decoded)} of {last - first} frames")
         self._frames = [np.ascontiguousarray(f, dtype=np.uint8) for f in decoded]

@@ -140,7 +140,7 @@ class Occluder:
     def draw(cls, rng: np.random.Generator, cover: float, aspect: float) -> Occluder:
         side = rng.integers(4)
         centre_in = rng.uniform(0.3, 0.7)
-        edges = [(-0.2, centre_in), (1.2, centre_in), (centre_in, -0.2), (centre_in, 1.2)]
+        edges = [(0.0, centre_in), (1.0, centre_in), (centre_in, 0.0), (centre_in, 1.0)]
         start = np.array(edges[side])
         stop = np.array([rng.uniform(0.3, 0.7), rng.uniform(0.3, 0.7)])
         a = math.sqrt(cover * aspect / math.pi) * rng.uniform(1.0, 1.6)  # semi-axis (width units)

@@ -444,7 +444,11 @@ _REAL_IMU: dict[str, Any] = {
 def _validate_effects(c: SceneConfig) -> None:
     """Range checks of the sky-hard fields (ValueError)."""
     checks: list[tuple[bool, str]] = [
-        (c.gust_px >= 0.0 and 0.0 <= c.gust_tilt_px <= 0.2 * c.width, "gust px out of range"),
+        (c.gust_px >= 0.0 and c.gust_tilt_px >= 0.0, "gust px must be >= 0"),
+        (
+            c.gust_tilt_px <= c.width / 2 / math.tan(math.radians(c.fov_deg) / 2) * 0.18,
+            "gust_tilt_px: a lean of at most 10 degrees",
+        ),
         (abs(c.altitude_drift_frac) < 0.5, "|altitude_drift_frac| must be < 0.5"),
         (0.0 <= c.vibration_px[0] <= c.vibration_px[1] <= 50.0, "vibration_px: 0<=lo<=hi<=50"),
         (0.0 < c.vibration_hz[0] <= c.vibration_hz[1], "vibration_hz: 0 < lo <= hi"),
