@@ -16,6 +16,7 @@ from fractions import Fraction
 from typing import TYPE_CHECKING
 
 import av
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -34,6 +35,10 @@ class GopCodec:
             raise ValueError("H.264 4:2:0 needs an even frame width and height")
         self._render = render
         self._cfg = cfg
+        # whole macroblocks: with a partial last macroblock row x264's output varied from
+        # run to run (it read the undefined rows below the picture); edge-replicated pad,
+        # cropped after decoding
+        self._padded = (-(-cfg.width // 16) * 16, -(-cfg.height // 16) * 16)
         self._gop = -1
         self._frames: list[U8] = []
         self._sizes: list[int] = []
@@ -42,7 +47,7 @@ class GopCodec:
         cfg = self._cfg
         enc = av.CodecContext.create("libx264", "w")
         assert isinstance(enc, av.VideoCodecContext)
-        enc.width, enc.height = cfg.width, cfg.height
+        enc.width, enc.height = self._padded
         enc.pix_fmt = "yuv420p"
         rate = Fraction(cfg.fps).limit_denominator(1001)
         enc.framerate = rate
@@ -65,7 +70,14 @@ class GopCodec:
         # render the whole GOP first, then encode: interleaving the renders with the
         # encoder's calls made x264's output vary from run to run; every source array and
         # frame also stays referenced until the GOP is flushed
-        sources = [np.ascontiguousarray(self._render(i)) for i in range(first, last)]
+        pw, ph = self._padded[0] - cfg.width, self._padded[1] - cfg.height
+        sources = [
+            np.ascontiguousarray(
+                cv2.copyMakeBorder(self._render(i), 0, ph, 0, pw, cv2.BORDER_REPLICATE),
+                dtype=np.uint8,
+            )
+            for i in range(first, last)
+        ]
         held = []
         for k, src in enumerate(sources):
             frame = av.VideoFrame.from_ndarray(src, format="bgr24")
@@ -74,14 +86,19 @@ class GopCodec:
             frame.pts = k
             packets.extend(enc.encode(frame))
         packets.extend(enc.encode(None))
+        sizes = {int(p.pts): p.size for p in packets if p.pts is not None}
+        # decode from byte copies, after the encoder is gone
+        payload = [bytes(p) for p in packets]
+        del enc, packets, held
+        packets = [av.Packet(b) for b in payload]
         dec = av.CodecContext.create("h264", "r")
         dec.thread_count = 1
         decoded: list[U8] = []
-        sizes = {int(p.pts): p.size for p in packets if p.pts is not None}
         for p in [*packets, None]:
             for f in dec.decode(p):
                 assert isinstance(f, av.VideoFrame)
-                decoded.append(np.array(f.to_ndarray(format="bgr24"), dtype=np.uint8, copy=True))
+                full = f.to_ndarray(format="bgr24")
+                decoded.append(np.array(full[: cfg.height, : cfg.width], dtype=np.uint8))
         if len(decoded) != last - first:
             raise RuntimeError(f"H.264 round trip returned {len(decoded)} of {last - first} frames")
         self._frames = [np.ascontiguousarray(f, dtype=np.uint8) for f in decoded]
