@@ -141,6 +141,12 @@ def stress_sweep(
         }
         for d in family:
             fields.update(_fields(d, rng, seconds))
+        scale = width / 1280.0  # magnitudes in px are drawn for 720p
+        for key in ("gust_px", "gust_tilt_px"):
+            if key in fields:
+                fields[key] *= scale
+        if "vibration_px" in fields:
+            fields["vibration_px"] = tuple(v * scale for v in fields["vibration_px"])
         name = f"s{k:02d}-" + ("all" if family == DISTURBANCES else "+".join(family))
         out.append(SweepClip(name, family, SceneConfig.calm(**fields)))
     return out
