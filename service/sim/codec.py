@@ -18,12 +18,11 @@ from typing import TYPE_CHECKING
 import av
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+
+from service.arrays import U8
 
 if TYPE_CHECKING:
     from service.sim.synthetic import SceneConfig
-
-U8 = NDArray[np.uint8]
 
 
 class GopCodec:
@@ -35,10 +34,12 @@ class GopCodec:
             raise ValueError("H.264 4:2:0 needs an even frame width and height")
         self._render = render
         self._cfg = cfg
-        # whole macroblocks: with a partial last macroblock row x264's output varied from
-        # run to run (it read the undefined rows below the picture); edge-replicated pad,
-        # cropped after decoding
-        self._padded = (-(-cfg.width // 16) * 16, -(-cfg.height // 16) * 16)
+        # x264's output varies from run to run in one process unless the chroma planes are
+        # a multiple of 64 px wide (measured: widths 320 and 448 gave 2 and 5 different
+        # streams in 40-120 runs, 384, 512 and 640 one) and the rows whole macroblocks:
+        # the frame is edge-padded to a width of a multiple of 128 and a height of a
+        # multiple of 16, and cropped after decoding
+        self._padded = (-(-cfg.width // 128) * 128, -(-cfg.height // 16) * 16)
         self._gop = -1
         self._frames: list[U8] = []
         self._sizes: list[int] = []
@@ -78,18 +79,21 @@ class GopCodec:
             )
             for i in range(first, last)
         ]
-        held = []
-        for k, src in enumerate(sources):
-            frame = av.VideoFrame.from_ndarray(src, format="bgr24")
-            frame = frame.reformat(format="yuv420p")
-            held.append(frame)
+        # colour conversion by OpenCV, not swscale: the planes handed to the encoder are
+        # plain arrays this code owns, kept referenced until the GOP is flushed
+        planes: list[U8] = [
+            np.ascontiguousarray(cv2.cvtColor(src, cv2.COLOR_BGR2YUV_I420), dtype=np.uint8)
+            for src in sources
+        ]
+        held = [av.VideoFrame.from_ndarray(yuv, format="yuv420p") for yuv in planes]
+        for k, frame in enumerate(held):
             frame.pts = k
             packets.extend(enc.encode(frame))
         packets.extend(enc.encode(None))
         sizes = {int(p.pts): p.size for p in packets if p.pts is not None}
         # decode from byte copies, after the encoder is gone
         payload = [bytes(p) for p in packets]
-        del enc, packets, held
+        del enc, packets, held, planes
         packets = [av.Packet(b) for b in payload]
         dec = av.CodecContext.create("h264", "r")
         dec.thread_count = 1
@@ -97,7 +101,8 @@ class GopCodec:
         for p in [*packets, None]:
             for f in dec.decode(p):
                 assert isinstance(f, av.VideoFrame)
-                full = f.to_ndarray(format="bgr24")
+                yuv = np.ascontiguousarray(f.to_ndarray(format="yuv420p"), dtype=np.uint8)
+                full = cv2.cvtColor(yuv, cv2.COLOR_YUV2BGR_I420)
                 decoded.append(np.array(full[: cfg.height, : cfg.width], dtype=np.uint8))
         if len(decoded) != last - first:
             raise RuntimeError(f"H.264 round trip returned {len(decoded)} of {last - first} frames")

@@ -27,13 +27,13 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
+
+from service.arrays import F64
 
 if TYPE_CHECKING:
     from service.sim.synthetic import SyntheticClip
 
-F64 = NDArray[np.float64]
 GRAVITY = 9.80665
 _CHUNK = 1 << 16
 

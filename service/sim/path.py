@@ -20,10 +20,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.interpolate import CubicSpline
 
-F64 = NDArray[np.float64]
+from service.arrays import F64
 
 
 def rotations(pitch: F64, roll: F64, yaw: F64) -> F64:

@@ -15,9 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import map_coordinates
 
-F64 = NDArray[np.float64]
-F32 = NDArray[np.float32]
-U8 = NDArray[np.uint8]
+from service.arrays import F32, F64, U8
 
 BLANK_KINDS = ("black", "white", "grey", "noise")
 

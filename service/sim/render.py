@@ -18,11 +18,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import F32, F64
 from service.sim.lens import Distortion, pixels_to_rays
 from service.sim.path import CameraPath
-
-F64 = NDArray[np.float64]
-F32 = NDArray[np.float32]
 
 
 def rays_to_plane(path: CameraPath, rays: F64, times: F64, plane_z: float = 0.0) -> tuple[F64, F64]:

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import F32, F64, U8, BoolMask
 from service.sim.codec import GopCodec
 from service.sim.imu import Calibration, ImuLog, simulate_imu
 from service.sim.lens import distort, is_monotone, pixels_to_rays
@@ -37,10 +38,6 @@ from service.sim.structures import Buildings, place_buildings
 if TYPE_CHECKING:
     from service.sim.synthetic import SyntheticClip
 
-F64 = NDArray[np.float64]
-F32 = NDArray[np.float32]
-U8 = NDArray[np.uint8]
-B = NDArray[np.bool_]
 
 EFFECT_STREAMS = (
     "vibration",
@@ -65,13 +62,13 @@ class FrameMasks:
     parts excluded), ``structures`` (roofs and walls), ``occluder``; ``blank``: the frame
     shows nothing of the scene."""
 
-    cars: B
-    structures: B
-    occluder: B
+    cars: BoolMask
+    structures: BoolMask
+    occluder: BoolMask
     blank: bool
 
     @property
-    def ground(self) -> B:
+    def ground(self) -> BoolMask:
         """Pixels that show the static ground plane."""
         if self.blank:
             return np.zeros_like(self.cars)
@@ -148,7 +145,7 @@ class _Structures:
     their texel coordinates, ``lam`` (k, 1) float32 the scale of their motion relative to
     their ground point's, ``shade_idx`` (m,) walls and parapets (shaded texture)."""
 
-    mask: B
+    mask: BoolMask
     roof_idx: NDArray[np.intp]
     roof_texel: F32
     lam: F32
@@ -344,7 +341,7 @@ class Effects:
         alt_rows = -gm.row_centre[:, 2]
         alt_c = -cc[:, 2][:, None, None]
 
-        def box(hit: B) -> tuple[slice, slice] | None:
+        def box(hit: BoolMask) -> tuple[slice, slice] | None:
             if not hit.any():
                 return None
             rr, cols = np.nonzero(hit)
@@ -404,7 +401,7 @@ class Effects:
 
     def _inside_texel(
         self, b: int, tex: F32, centre: F64, texel_m: float, grow_m: float = 0.0
-    ) -> B:
+    ) -> BoolMask:
         """(...,) bool: texel points (..., 2) inside building b grown by ``grow_m`` m."""
         bld = self.buildings
         ax = bld.axes[b].astype(np.float32)

@@ -16,8 +16,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-F64 = NDArray[np.float64]
-B = NDArray[np.bool_]
+from service.arrays import F64, BoolMask
 
 
 @dataclass(frozen=True)
@@ -45,7 +44,7 @@ class Buildings:
         ax = self.axes[b]
         return d0 * ax[0] + d1 * ax[1], -d0 * ax[1] + d1 * ax[0]
 
-    def inside(self, b: int, xy: NDArray[np.floating], margin: float = 0.0) -> B:
+    def inside(self, b: int, xy: NDArray[np.floating], margin: float = 0.0) -> BoolMask:
         """(...,) bool: points (..., 2) within building b's footprint grown by ``margin``."""
         u, v = self.local(b, xy)
         hx, hy = self.half[b] + margin

@@ -31,14 +31,12 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from service.arrays import F64, U8
 from service.sim.imu import Calibration, ImuLog
 from service.sim.lens import Distortion, pixels_to_rays
 from service.sim.path import CameraPath, Vibration
 from service.sim.render import rays_to_plane
 from service.sim.sky import EFFECT_STREAMS, Effects, FrameMasks, sensor_footprints
-
-F64 = NDArray[np.float64]
-U8 = NDArray[np.uint8]
 
 _CAR_COLOURS = np.array(
     [
@@ -688,6 +686,12 @@ class SyntheticClip:
         if self._effects.codec is not None:
             return self._effects.codec.frame(i)
         return self.raw_frame(i)
+
+    def packet_bytes(self, i: int) -> int:
+        """Size in bytes of frame i's H.264 packet (0 for a clip without compression)."""
+        i = self._index(i)
+        codec = self._effects.codec
+        return 0 if codec is None else codec.packet_bytes(i)
 
     def raw_frame(self, i: int) -> U8:
         """Frame i before stream compression: (H, W, 3) uint8 BGR."""

@@ -89,7 +89,7 @@ def test_engine_bench_clip_is_unchanged() -> None:
     """The engine benchmark's default clip: 1080p windy over the campus orthophoto."""
     import cv2
 
-    from service.evaluation.clips import find_shared_dir
+    from service.media.shared import find_shared_dir
 
     shared = find_shared_dir()
     path = None if shared is None else shared / "aerial" / _BENCH_TEXTURE

@@ -31,22 +31,7 @@ EFFECTS: dict[str, dict[str, Any]] = {
 }
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        pytest.param(
-            n,
-            marks=pytest.mark.xfail(
-                reason="known: x264 through PyAV occasionally encodes a GOP differently "
-                "in-process (identical source frames); cause not found yet",
-                strict=False,
-            ),
-        )
-        if n == "h264"
-        else n
-        for n in EFFECTS
-    ],
-)
+@pytest.mark.parametrize("name", list(EFFECTS))
 def test_each_effect_is_deterministic_and_randomly_accessible(name: str) -> None:
     cfg = SceneConfig.calm(**SMALL, **EFFECTS[name])
     a, b = SyntheticClip(cfg), SyntheticClip(cfg)
@@ -157,11 +142,11 @@ def test_h264_lowers_psnr_to_a_realistic_range() -> None:
     for crf in (20.0, 30.0, 38.0):
         clip = SyntheticClip(SceneConfig.windy(**kw, h264_crf=crf))
         psnr = np.mean([_psnr(clip.frame(i), clip.raw_frame(i)) for i in (0, 12, 24)])
-        kbps = sum(clip._effects.codec.packet_bytes(i) for i in range(25)) * 8 / 1000.0  # type: ignore[union-attr]
+        kbps = sum(clip.packet_bytes(i) for i in range(25)) * 8 / 1000.0
         out[crf] = (psnr, kbps)
     assert out[20.0][0] > out[30.0][0] > out[38.0][0]
     assert out[20.0][1] > out[30.0][1] > out[38.0][1]
     assert 28.0 < out[30.0][0] < 40.0  # crf 30: visibly lossy, still a usable stream
     rate = SyntheticClip(SceneConfig.windy(**kw, h264_bitrate_kbps=1000.0))
-    bits = sum(rate._effects.codec.packet_bytes(i) for i in range(25)) * 8 / 1000.0  # type: ignore[union-attr]
+    bits = sum(rate.packet_bytes(i) for i in range(25)) * 8 / 1000.0
     assert bits == pytest.approx(1000.0, rel=0.5)  # 1 s of video at ~1 Mbit/s
