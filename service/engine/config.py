@@ -9,8 +9,11 @@ engine itself only reads it.
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
 
+import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -140,6 +143,29 @@ class LossConfig(_Frozen):
         description="reject a registration whose frame corners land farther than this from "
         "the filter's prediction (full-res px)",
     )
+    rebase_px: float = Field(
+        3.0,
+        gt=0.0,
+        le=1e4,
+        description="a strong registration farther than this from the filter's prediction "
+        "(full-res px, frame corners) restarts the trajectory on it instead of being fused: "
+        "the trajectory jumped (it followed an occluder or a car), the registration did not",
+    )
+    strong_inliers: int = Field(
+        50,
+        ge=4,
+        le=2000,
+        description="a registration with at least this many RANSAC inliers (and "
+        "strong_ratio of its tracked points) is trusted over the short-term trajectory: "
+        "re-acquisition does not depend on the trajectory's state",
+    )
+    strong_ratio: float = Field(
+        0.75,
+        gt=0.0,
+        le=1.0,
+        description="share of the registration's tracked points that must be inliers for "
+        "it to count as strong",
+    )
     snap_after: int = Field(
         5,
         ge=1,
@@ -170,6 +196,39 @@ class LossConfig(_Frozen):
     )
 
 
+class CameraConfig(_Frozen):
+    """The feed's camera: pinhole intrinsics and OpenCV lens distortion, at the feed's
+    full resolution (docs/CONVENTIONS.md, "Camera model"). With a lens (any non-zero
+    distortion coefficient) the estimators and filters work in undistorted (ideal)
+    coordinates and the output is the undistorted, stabilized view, rendered in one remap.
+    """
+
+    focal_px: float | None = Field(
+        None, gt=0.0, le=1e6, description="focal length in full-res px; None: from fov_deg"
+    )
+    fov_deg: float = Field(
+        60.0, gt=1.0, lt=179.0, description="nominal horizontal field of view (no focal_px)"
+    )
+    cx: float | None = Field(None, description="principal point x, px; None: image centre")
+    cy: float | None = Field(None, description="principal point y, px; None: image centre")
+    distortion: tuple[float, float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 0.0, 0.0),
+        description="OpenCV distortion coefficients (k1, k2, p1, p2, k3); zeros: no lens",
+    )
+
+    @property
+    def has_lens(self) -> bool:
+        return any(c != 0.0 for c in self.distortion)
+
+    def matrix(self, width: int, height: int) -> NDArray[np.float64]:
+        """(3, 3) K for a (width, height) frame: focal (or from fov_deg), principal point
+        (or the image centre ``((W - 1) / 2, (H - 1) / 2)``)."""
+        f = self.focal_px or (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
+        cx = (width - 1) / 2.0 if self.cx is None else self.cx
+        cy = (height - 1) / 2.0 if self.cy is None else self.cy
+        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
 class EngineConfig(_Frozen):
     """Everything one feed's engine needs; JSON round-trips through the service."""
 
@@ -178,3 +237,4 @@ class EngineConfig(_Frozen):
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     filter: FilterConfig = Field(default_factory=FilterConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
+    camera: CameraConfig = Field(default_factory=CameraConfig)

@@ -8,6 +8,9 @@
   initial guess; best N by LK error, then a robust fit.
 
 Both return (3, 3) float64 matrices in processing-resolution px, or ``None`` on failure.
+With a :class:`~service.engine.lens.Lens` the tracked points stay sensor px (what KLT
+sees) and every fit is made on their ideal (undistorted) coordinates: the matrices map
+ideal px to ideal px.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from service.arrays import Points
 from service.engine.config import TrackerConfig
 from service.engine.fitting import ModelFitter
 from service.engine.image import Gray
+from service.engine.lens import Lens
 from service.engine.tracking import FeatureTracker, detect_corners
 from service.engine.warps import apply_matrix
 
@@ -46,13 +50,24 @@ class Estimate:
     inlier_pts: Points | None = None
 
 
+def _identity(pts: Points) -> Points:
+    return pts
+
+
 class ShortTermEstimator:
     """Consecutive-frame motion ``w_s(i-1, i)`` (maps frame i-1 px to frame i px)."""
 
-    def __init__(self, cfg: TrackerConfig, tracker: FeatureTracker, fitter: ModelFitter) -> None:
+    def __init__(
+        self,
+        cfg: TrackerConfig,
+        tracker: FeatureTracker,
+        fitter: ModelFitter,
+        lens: Lens | None = None,
+    ) -> None:
         self._cfg = cfg
         self._tracker = tracker
         self._fitter = fitter
+        self._ideal = lens.ideal_proc if lens is not None else _identity
         self._prev: Gray | None = None
         self._pts: Points = np.empty((0, 2), np.float32)
         self._seeded = False
@@ -88,7 +103,7 @@ class ShortTermEstimator:
             self._pts = detect_corners(self._prev, cfg)
         self._seeded = False
         tracks = self._tracker.track(self._prev, img, self._pts)
-        fit = self._fitter.fit(tracks.src, tracks.dst)
+        fit = self._fitter.fit(self._ideal(tracks.src), self._ideal(tracks.dst))
         self._prev = img
         if fit is None:
             self._pts = np.empty((0, 2), np.float32)
@@ -100,10 +115,18 @@ class ShortTermEstimator:
 class RegistrationEstimator:
     """Registration ``w_r(i, 0)`` (maps frame i px to reference px)."""
 
-    def __init__(self, cfg: TrackerConfig, tracker: FeatureTracker, fitter: ModelFitter) -> None:
+    def __init__(
+        self,
+        cfg: TrackerConfig,
+        tracker: FeatureTracker,
+        fitter: ModelFitter,
+        lens: Lens | None = None,
+    ) -> None:
         self._cfg = cfg
         self._tracker = tracker
         self._fitter = fitter
+        self._lens = lens
+        self._ideal = lens.ideal_proc if lens is not None else _identity
         self._ref: Gray | None = None
         self._ref_pts: Points = np.empty((0, 2), np.float32)
 
@@ -136,7 +159,9 @@ class RegistrationEstimator:
         init: Points | None = None
         if guess is not None:
             try:
-                init = apply_matrix(np.linalg.inv(guess), self._ref_pts).astype(np.float32)
+                ideal = apply_matrix(np.linalg.inv(guess), self._ideal(self._ref_pts))
+                lens = self._lens
+                init = (lens.sensor_proc(ideal) if lens else ideal).astype(np.float32)
             except (ValueError, np.linalg.LinAlgError):
                 init = None
             if init is not None and not np.all(np.isfinite(init)):
@@ -144,7 +169,7 @@ class RegistrationEstimator:
         tracks = self._tracker.track(self._ref, img, self._ref_pts, init).best(
             self._cfg.reg_best_points
         )
-        fit = self._fitter.fit(tracks.dst, tracks.src)
+        fit = self._fitter.fit(self._ideal(tracks.dst), self._ideal(tracks.src))
         if fit is None:
             return Estimate(None, len(tracks), 0)
         return Estimate(fit.matrix, len(tracks), fit.n_inliers, tracks.dst[fit.inliers])
@@ -154,24 +179,37 @@ class RegistrationEstimator:
     ) -> Estimate:
         assert self._ref is not None
         h, w = self._ref.shape
-        warped: Gray = np.asarray(
-            cv2.warpPerspective(
-                img, guess, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
-            ),
-            dtype=np.uint8,
-        )
+        lens = self._lens
+        if lens is None:
+            warped: Gray = np.asarray(
+                cv2.warpPerspective(
+                    img, guess, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+                ),
+                dtype=np.uint8,
+            )
+        else:  # into the reference's sensor geometry: ref sensor px -> ideal -> G^-1 -> sensor
+            try:
+                to_frame = np.asarray(np.linalg.inv(guess), dtype=np.float64)
+            except np.linalg.LinAlgError:
+                return Estimate(None, 0, 0)
+            rmap = lens.remap_map(to_frame, (w, h), proc=True, dst_sensor=True)
+            warped = np.asarray(
+                cv2.remap(img, rmap, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                dtype=np.uint8,
+            )
         levels = self._cfg.lk_levels if full_pyramid else min(self._cfg.lk_levels, PREWARP_LEVELS)
         tracks = self._tracker.track(self._ref, warped, self._ref_pts, None, levels).best(
             self._cfg.reg_best_points
         )
-        fit = self._fitter.fit(tracks.dst, tracks.src)  # warped frame -> reference
+        fit = self._fitter.fit(self._ideal(tracks.dst), self._ideal(tracks.src))  # warped -> ref
         if fit is None:
             return Estimate(None, len(tracks), 0)
         m = fit.matrix @ guess
         if not np.all(np.isfinite(m)) or abs(m[2, 2]) < 1e-12:
             return Estimate(None, len(tracks), 0)
-        try:  # inlier positions: warped-frame px -> frame px
-            pts = apply_matrix(np.linalg.inv(guess), tracks.dst[fit.inliers]).astype(np.float32)
+        try:  # inlier positions: warped-frame px -> frame px (ideal, then the lens)
+            ideal = apply_matrix(np.linalg.inv(guess), self._ideal(tracks.dst[fit.inliers]))
+            pts = (lens.sensor_proc(ideal) if lens else ideal).astype(np.float32)
         except (ValueError, np.linalg.LinAlgError):
             pts = None
         return Estimate(m / m[2, 2], len(tracks), fit.n_inliers, pts)

@@ -9,7 +9,7 @@ full-resolution warps; the notation is docs/CONVENTIONS.md's:
 - ``W_i``: frame i -> output (the applied warp).
 
 Per frame the stabilizer calls ``advance(S_i)``, then (registration modes)
-``registration_guess()`` and ``update(R_i or None)``.
+``registration_guesses()`` and ``update(R_i or None, strong)``.
 """
 
 from __future__ import annotations
@@ -52,12 +52,14 @@ class Combiner(Protocol):
         """A new frame with short-term motion ``S_i`` (None: unknown, identity assumed)."""
         ...
 
-    def registration_guess(self) -> Warp | None:
-        """Predicted ``R_i`` (frame i -> ref) to initialise the registration, or None."""
+    def registration_guesses(self) -> list[Warp]:
+        """Guesses of ``R_i`` (frame i -> ref) to initialise the registration, best first:
+        the prediction, then the last accepted registration (empty: no prior)."""
         ...
 
-    def update(self, reg: Warp | None) -> Step:
-        """Fuse ``R_i`` (None: failed) and return the applied warp."""
+    def update(self, reg: Warp | None, strong: bool = False) -> Step:
+        """Fuse ``R_i`` (None: failed) and return the applied warp. ``strong``: the
+        registration has overwhelming support (see :class:`Gate`)."""
         ...
 
     def resync(self, applied: Warp) -> None:
@@ -78,12 +80,15 @@ class Gate:
 
     Distances are max frame-corner distances in full-res px, threshold ``gate_px``:
 
-    - ACCEPT: the measurement is close to the filter's prediction.
+    - ACCEPT: the measurement is close to the filter's prediction (a strong registration
+      farther than ``rebase_px`` from it: REBASE, the trajectory jumped).
     - REBASE: it is not, but the registration itself is close to the last accepted
       registration: the trajectory jumped (e.g. the short-term estimate followed a
-      passing car), not the registration. Also after more than ``snap_after``
-      consecutive rejected registrations that agree with each other (re-acquisition
-      after a long coast, during which the camera may have moved).
+      passing car), not the registration. Or the registration is *strong* (at least
+      ``strong_inliers`` inliers and ``strong_ratio`` of its tracked points): its own
+      support outweighs the trajectory, whatever state the trajectory and the filter are
+      in (a fast gust, a lost short-term step, a long coast). Also after more than
+      ``snap_after`` consecutive rejected registrations that agree with each other.
     - REJECT: otherwise.
     """
 
@@ -95,17 +100,24 @@ class Gate:
         # The reference frame is registered to itself by definition.
         self._last_accepted: Warp = identity
 
-    def _close(self, a: Warp, b: Warp) -> bool:
+    def _close(self, a: Warp, b: Warp, px: float | None = None) -> bool:
         d = max_corner_distance(a.to_matrix(), b.to_matrix(), self._w, self._h)
-        return d <= self._cfg.gate_px
+        return d <= (self._cfg.gate_px if px is None else px)
 
-    def check(self, prior: Warp, z: Warp, reg: Warp) -> Verdict:
+    @property
+    def last_accepted(self) -> Warp:
+        """The last registration that was fused or trusted (frame -> reference)."""
+        return self._last_accepted
+
+    def check(self, prior: Warp, z: Warp, reg: Warp, strong: bool = False) -> Verdict:
         """Verdict on measurement ``z`` (the filter's measurement, built from the raw
-        registration ``reg``: frame i -> reference) against the filter's ``prior``."""
+        registration ``reg``: frame i -> reference) against the filter's ``prior``;
+        ``strong``: the registration's own support is overwhelming."""
         verdict = Verdict.REJECT
         if self._close(prior, z):
-            verdict = Verdict.ACCEPT
-        elif self._close(reg, self._last_accepted):
+            jumped = strong and not self._close(prior, z, self._cfg.rebase_px)
+            verdict = Verdict.REBASE if jumped else Verdict.ACCEPT
+        elif strong or self._close(reg, self._last_accepted):
             verdict = Verdict.REBASE
         else:
             last = self._last_rejected
@@ -135,10 +147,10 @@ class RawCombiner:
     def advance(self, short: Warp | None) -> None:
         return None
 
-    def registration_guess(self) -> Warp | None:
-        return None
+    def registration_guesses(self) -> list[Warp]:
+        return []
 
-    def update(self, reg: Warp | None) -> Step:
+    def update(self, reg: Warp | None, strong: bool = False) -> Step:
         return Step(self._id, False)
 
     def resync(self, applied: Warp) -> None:
@@ -165,10 +177,10 @@ class StabKalCombiner:
             self._t = short.compose(self._t)
         self._filter.predict()
 
-    def registration_guess(self) -> Warp | None:
-        return None
+    def registration_guesses(self) -> list[Warp]:
+        return []
 
-    def update(self, reg: Warp | None) -> Step:
+    def update(self, reg: Warp | None, strong: bool = False) -> Step:
         smooth = self._filter.update(self._t)
         return Step(smooth.compose(self._t.inverse()), False)
 
@@ -195,10 +207,10 @@ class RegLPosCombiner:
     def advance(self, short: Warp | None) -> None:
         self._coast = self._last if short is None else self._last.compose(short.inverse())
 
-    def registration_guess(self) -> Warp | None:
-        return self._last
+    def registration_guesses(self) -> list[Warp]:
+        return [self._last]
 
-    def update(self, reg: Warp | None) -> Step:
+    def update(self, reg: Warp | None, strong: bool = False) -> Step:
         self._last = reg if reg is not None else self._coast
         return Step(self._last, reg is not None)
 
@@ -230,12 +242,12 @@ class RegKalCombiner:
         self._short = short
         self._prior = self._filter.predict()
 
-    def registration_guess(self) -> Warp | None:
-        return self._prior
+    def registration_guesses(self) -> list[Warp]:
+        return [self._prior, self._gate.last_accepted]
 
-    def update(self, reg: Warp | None) -> Step:
+    def update(self, reg: Warp | None, strong: bool = False) -> Step:
         if reg is not None:
-            verdict = self._gate.check(self._prior, reg, reg)
+            verdict = self._gate.check(self._prior, reg, reg, strong)
             if verdict is Verdict.ACCEPT:
                 return Step(self._filter.update(reg), True)
             if verdict is Verdict.REBASE:
@@ -285,15 +297,15 @@ class CombiCombiner:
         self._broken = short is None  # this frame's trajectory step is unknown
         self._prior = self._filter.predict()
 
-    def registration_guess(self) -> Warp | None:
-        return self._prior.compose(self._t_inv)
+    def registration_guesses(self) -> list[Warp]:
+        return [self._prior.compose(self._t_inv), self._gate.last_accepted]
 
-    def update(self, reg: Warp | None) -> Step:
+    def update(self, reg: Warp | None, strong: bool = False) -> Step:
         accepted = False
         f = self._prior
         if reg is not None:
             d = reg.compose(self._t)
-            verdict = self._gate.check(self._prior, d, reg)
+            verdict = self._gate.check(self._prior, d, reg, strong)
             if verdict is Verdict.ACCEPT and self._broken:
                 verdict = Verdict.REBASE  # no short-term step: D is not a drift measurement
             accepted = verdict is not Verdict.REJECT

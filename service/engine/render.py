@@ -20,27 +20,37 @@ from numpy.typing import NDArray
 
 from service.arrays import U8 as Image
 from service.engine.config import BorderMode
+from service.engine.lens import Lens
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 
 
 class Warper(Protocol):
-    """Renders ``frame`` under ``warp`` (input px -> output px)."""
+    """Renders ``frame`` under ``warp`` (input px -> output px; with a ``lens``, ideal input
+    px -> ideal output px: the output is the undistorted view, in one remap)."""
 
-    def render(self, frame: Image, warp: NDArray[np.float64]) -> Image: ...
+    def render(
+        self, frame: Image, warp: NDArray[np.float64], lens: Lens | None = None
+    ) -> Image: ...
 
     def reset(self) -> None:
         """Forget any state carried between frames (new reference, new size)."""
         ...
 
 
-def _warp(frame: Image, warp: NDArray[np.float64], border: int, dst: Image | None) -> Image:
+def _warp(
+    frame: Image, warp: NDArray[np.float64], border: int, dst: Image | None, lens: Lens | None
+) -> Image:
     h, w = frame.shape[:2]
     inv = np.linalg.inv(warp)  # output px -> input px, the map warpPerspective samples
     src = frame[:, :, 0] if frame.ndim == 3 and frame.shape[2] == 1 else frame
     if dst is not None:
         dst = dst.reshape(src.shape)
-    out = cv2.warpPerspective(src, inv, (w, h), dst=dst, flags=_FLAGS, borderMode=border)
+    if lens is None:
+        out = cv2.warpPerspective(src, inv, (w, h), dst=dst, flags=_FLAGS, borderMode=border)
+    else:
+        rmap = lens.remap_map(np.asarray(inv, dtype=np.float64), (w, h), proc=False)
+        out = cv2.remap(src, rmap, None, cv2.INTER_LINEAR, dst=dst, borderMode=border)
     return np.asarray(out, dtype=np.uint8).reshape(frame.shape)
 
 
@@ -50,8 +60,8 @@ class BorderWarper:
     def __init__(self, border: int) -> None:
         self._border = border
 
-    def render(self, frame: Image, warp: NDArray[np.float64]) -> Image:
-        return _warp(frame, warp, self._border, None)
+    def render(self, frame: Image, warp: NDArray[np.float64], lens: Lens | None = None) -> Image:
+        return _warp(frame, warp, self._border, None, lens)
 
     def reset(self) -> None:
         return None
@@ -63,12 +73,12 @@ class KeepWarper:
     def __init__(self) -> None:
         self._prev: Image | None = None
 
-    def render(self, frame: Image, warp: NDArray[np.float64]) -> Image:
+    def render(self, frame: Image, warp: NDArray[np.float64], lens: Lens | None = None) -> Image:
         prev = self._prev
         # a copy: the array returned for the previous frame must not change under the caller
         fresh = prev is None or prev.shape != frame.shape
         dst = np.zeros_like(frame) if fresh or prev is None else prev.copy()
-        out = _warp(frame, warp, cv2.BORDER_TRANSPARENT, dst)
+        out = _warp(frame, warp, cv2.BORDER_TRANSPARENT, dst, lens)
         self._prev = out
         return out
 

@@ -8,6 +8,9 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from service.engine.lens import Lens
+from service.engine.warps import apply_matrix
+
 
 class LockState(StrEnum):
     """How the output is tied to the reference view.
@@ -41,9 +44,11 @@ class StageTimings:
 class FrameResult:
     """What the engine did with one frame.
 
-    warp: (3, 3) float64, maps input full-resolution pixels to output pixels.
+    warp: (3, 3) float64, maps input full-resolution pixels to output pixels (with a
+    ``lens``: ideal, undistorted input px to ideal output px).
     corners: (4, 2) float64, displacement of the input corners (TL, TR, BR, BL) under ``warp``.
     output: (H, W, C) uint8 rendered frame, or None when rendering was not requested.
+    lens: the feed's lens when it has one (docs/CONVENTIONS.md, "Camera model").
     """
 
     index: int
@@ -58,6 +63,13 @@ class FrameResult:
     reference_reset: bool = False
     timings: StageTimings = field(default_factory=StageTimings)
     output: NDArray[np.uint8] | None = None
+    lens: Lens | None = field(default=None, repr=False, compare=False)
+
+    def map_points(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(N, 2) input sensor px (full res) -> output px: what the rendered frame shows
+        where (the lens first, then ``warp``)."""
+        ideal = pts if self.lens is None else self.lens.ideal(pts)
+        return apply_matrix(self.warp, ideal)
 
     def scalars(self) -> dict[str, int | bool | str]:
         """The per-frame scalar fields, as reports and the wire meta carry them:

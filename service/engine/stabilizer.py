@@ -34,6 +34,7 @@ from service.engine.geometry import (
     max_corner_distance,
 )
 from service.engine.image import Gray, prepare, proc_size
+from service.engine.lens import Lens
 from service.engine.modes import Combiner, make_combiner
 from service.engine.render import Warper, make_warper
 from service.engine.result import Counters, FrameResult, LockState, StageTimings
@@ -86,6 +87,7 @@ class Stabilizer:
         self._weak_reference = False
         self._streak = 0
         self._last_warp: Matrix = np.eye(3)
+        self._lens: Lens | None = None
         self._warper: Warper = make_warper(self._config.border)
         # frame indices whose rendering must start afresh (render may run on another thread)
         self._fresh_at: set[int] = set()
@@ -109,14 +111,19 @@ class Stabilizer:
 
         Border and sanity-bound changes apply from the next frame and keep the state
         (the registration gate's new values apply from the next reference). Any other
-        change (method, tracker, filter) rebuilds the estimators and restarts the
+        change (method, tracker, filter, camera) rebuilds the estimators and restarts the
         reference on the next frame, as :meth:`reset_reference` describes.
         """
         old = self._config
         self._config = config
         if config.border != old.border:
             self._warper = make_warper(config.border)
-        if (config.method, config.tracker, config.filter) != (old.method, old.tracker, old.filter):
+        if (config.method, config.tracker, config.filter, config.camera) != (
+            old.method,
+            old.tracker,
+            old.filter,
+            old.camera,
+        ):
             self._needs_build = True
             self._pending_reset = True
         elif self._size is not None:
@@ -141,7 +148,7 @@ class Stabilizer:
         if res.index in self._fresh_at:  # a new reference: KEEP starts from black
             self._fresh_at.discard(res.index)
             self._warper.reset()
-        out = self._warper.render(frame, res.warp)
+        out = self._warper.render(frame, res.warp, self._lens)
         ms = (time.perf_counter() - t0) * 1e3
         return replace(res, output=out, timings=replace(res.timings, render_ms=ms))
 
@@ -183,10 +190,11 @@ class Stabilizer:
         self._usable = min(pw, ph) >= _MIN_PROC_SIDE
         self._space = cfg.method.space
         self._identity: Warp = identity_warp(self._space, w, h)
+        self._lens = Lens.of(cfg.camera, self._scaling)
         tracker = LKTracker(cfg.tracker)
         fitters = fitters_for(self._space, cfg.tracker.ransac_threshold, cfg.tracker.refine_iters)
-        self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short)
-        self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration)
+        self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short, self._lens)
+        self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration, self._lens)
         self._combiner: Combiner = make_combiner(self._identity, full, cfg)
         self._needs_build = False
         self._reseed_min = cfg.tracker.reseed_min
@@ -209,6 +217,7 @@ class Stabilizer:
         self._combiner.reset(self._identity)
         self._last_warp = np.eye(3)
         self._last_short: Matrix = np.eye(3)
+        self._last_raw_short: Matrix | None = None
         self._streak = 0
         needs_reg = self._combiner.uses_registration
         weak = needs_reg and (
@@ -224,6 +233,7 @@ class Stabilizer:
         self._set_lock(lock, reacquired=False)
         ms = (time.perf_counter() - t0) * 1e3
         return FrameResult(
+            lens=self._lens,
             index=self._index,
             warp=np.eye(3),
             corners=np.zeros((4, 2)),
@@ -246,28 +256,80 @@ class Stabilizer:
         assert self._size is not None
         return self._size
 
+    def _strong(self, est: Estimate) -> bool:
+        """The registration's own support outweighs the trajectory (LossConfig)."""
+        loss = self._config.loss
+        return (
+            est.matrix is not None
+            and est.inliers >= loss.strong_inliers
+            and est.inliers >= loss.strong_ratio * max(est.tracked, 1)
+        )
+
     def _register(
-        self, prep: Prepared, guess: Warp | None, weak: bool
-    ) -> tuple[Estimate, Warp | None]:
-        """Registration of this frame. ``weak``: the prediction lacks this frame's
-        short-term step, so it may be far off: LK gets its full pyramid at once and the
-        reference pose itself is tried too (the attempt with more inliers wins)."""
-        min_inl = self._config.loss.min_inliers
-        g = None if guess is None else self._scaling.to_proc(guess.to_matrix())
+        self, prep: Prepared, guesses: list[Warp], weak: bool
+    ) -> tuple[Estimate, Warp | None, bool]:
+        """Registration of this frame: (estimate, warp or None, strong).
 
-        def better(a: Estimate, b: Estimate) -> Estimate:
-            return b if b.matrix is not None and b.inliers > a.inliers else a
+        ``guesses`` (frame i -> reference, best first: the combiner's prediction, then its
+        last accepted registration); the reference pose itself (identity) is always a
+        hypothesis too. The first attempt starts from the prediction (LK on the base level
+        of a pre-warped frame; the full pyramid when ``weak``: the prediction lacks this
+        frame's short-term step). While no attempt is *strong* (:meth:`_strong`), the next
+        hypothesis is tried (the prediction with the full pyramid, the other guesses, the
+        reference pose); the attempt with the most inliers wins. It is also strong when it
+        is *corroborated*: an attempt started from a distinctly different pose (farther
+        than ``loss.gate_px``) converged to the same registration (within half that), which
+        a false optimum of a wrong initialisation (repetitive texture, a moving object)
+        does not do. A strong first attempt (the normal case) costs nothing more, and
+        re-acquisition never depends on the prediction alone.
+        """
+        loss = self._config.loss
+        w, h = self._size_or_fail()
+        starts = [g.to_matrix() for g in guesses] + [np.eye(3)]  # last: the reference pose
+        plan: list[tuple[int, bool]] = []  # (start index, full pyramid)
+        if guesses:
+            plan.append((0, weak))
+            if not weak:
+                plan.append((0, True))
+        plan += [(k, True) for k in range(1, len(starts))]
+        found: list[tuple[int, Estimate, Warp]] = []
+        best: tuple[int, Estimate, Warp] | None = None
+        reported = Estimate(None, 0, 0)  # the counts of the best attempt, for the result
+        for k, full in plan:
+            guess = None if k == len(starts) - 1 else self._scaling.to_proc(starts[k])
+            est = self._reg.estimate(prep.gray, guess, full_pyramid=full)
+            if est.inliers > reported.inliers or reported.matrix is None:
+                reported = est
+            warp = self._to_warp(est.matrix) if est.inliers >= loss.min_inliers else None
+            if warp is None:
+                continue
+            found.append((k, est, warp))
+            if best is None or est.inliers > best[1].inliers:
+                best = (k, est, warp)
+            if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
+                return best[1], best[2], True
+        if best is None:
+            return reported, None, False
+        return best[1], best[2], False
 
-        est = self._reg.estimate(prep.gray, g, full_pyramid=weak)
-        if (est.matrix is None or est.inliers < min_inl) and g is not None and not weak:
-            # The prediction may be off by more than the base LK level reaches.
-            est = better(est, self._reg.estimate(prep.gray, g, full_pyramid=True))
-        if g is not None and (weak or (self._streak > 0 and est.inliers < min_inl)):
-            # Coasting or no trajectory step: also try from the reference pose itself.
-            est = better(est, self._reg.estimate(prep.gray, None))
-        if est.matrix is None or est.inliers < min_inl:
-            return est, None
-        return est, self._to_warp(est.matrix)
+    def _corroborated(
+        self,
+        best: tuple[int, Estimate, Warp],
+        found: list[tuple[int, Estimate, Warp]],
+        starts: list[Matrix],
+        w: int,
+        h: int,
+    ) -> bool:
+        """Another attempt from a distinctly different start reached the same registration."""
+        gate = self._config.loss.gate_px
+        k0, _, w0 = best
+        m0 = w0.to_matrix()
+        for k, _, warp in found:
+            if k == k0 or max_corner_distance(starts[k], starts[k0], w, h) <= gate:
+                continue
+            if max_corner_distance(warp.to_matrix(), m0, w, h) <= 0.5 * gate:
+                return True
+        return False
 
     def _track(self, prep: Prepared) -> FrameResult:
         t0 = time.perf_counter()
@@ -282,13 +344,14 @@ class Stabilizer:
         attempted = False
         try:
             self._combiner.advance(s_warp)
+            strong = False
             if self._combiner.uses_registration and self._usable:
                 attempted = True
-                reg, r_warp = self._register(
-                    prep, self._combiner.registration_guess(), weak=s_warp is None
+                reg, r_warp, strong = self._register(
+                    prep, self._combiner.registration_guesses(), weak=s_warp is None
                 )
             t2 = time.perf_counter()
-            step = self._combiner.update(r_warp)
+            step = self._combiner.update(r_warp, strong)
             warp, accepted = step.warp.to_matrix(), step.accepted
             pts = reg.inlier_pts
             if accepted and pts is not None and 0 < self._reseed_min <= pts.shape[0]:
@@ -309,6 +372,7 @@ class Stabilizer:
         t3 = time.perf_counter()
         self._update_lock(accepted)
         return FrameResult(
+            lens=self._lens,
             index=self._index,
             warp=warp.copy(),
             corners=corner_offsets(warp, *self._size_or_fail()),
@@ -331,13 +395,19 @@ class Stabilizer:
 
         Consecutive inter-frame motions of a real camera differ little (inertia); a jump of
         more than ``loss.max_short_jump`` x the frame diagonal at the corners means the
-        estimate followed a moving object (e.g. a car crossing a low-texture view).
+        estimate followed a moving object (e.g. a car crossing a low-texture view), unless
+        the previous raw estimate made the same jump: a motion that persists is the
+        camera's own (a gust), and the inertia reference follows it.
         """
         if s_warp is None:
+            self._last_raw_short = None
             return None
         m = s_warp.to_matrix()
         w, h = self._size_or_fail()
-        if max_corner_distance(m, self._last_short, w, h) > self._max_jump:
+        previous, self._last_raw_short = self._last_raw_short, m
+        if max_corner_distance(m, self._last_short, w, h) > self._max_jump and (
+            previous is None or max_corner_distance(m, previous, w, h) > self._max_jump
+        ):
             self.counters.rejected_motions += 1
             return None
         self._last_short = m

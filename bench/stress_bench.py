@@ -1,0 +1,156 @@
+"""The stress sweep benchmark: ``python -m bench.stress_bench`` (``make bench-stress``).
+
+Every chosen setting on the simulator's seeded stress sweep (``service.sim.sweep``: 50
+short 720p clips across gusts, yaw turns, altitude changes, blanks, occluders, rolling
+shutter, lens distortion, motion blur, low light, H.264, roofs, illumination and drift,
+and their mixes), over real orthophotos from ``<shared>/aerial`` when present (else the
+procedural texture), scored against the clips' exact ground truth
+(``service.evaluation.stress``). Prints per clip and setting the mean, p95, max, drift,
+jitter and lock share, then the sweep's aggregates: mean over clips, the worst clip max,
+the share of clips where combi-per is worse than reglpos-per by more than 0.05 px, and
+the lock share on the real top-down parking-lot clip. All figures are from SYNTHETIC
+clips except the parking-lot line. Numbers are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.arrays import U8
+from service.engine import EngineConfig, Method, Stabilizer
+from service.evaluation.stress import ClipScore, score_clip, sweep_source
+from service.media.shared import find_shared_dir, load_texture
+from service.media.video import read_frames
+from service.sim.sweep import stress_sweep
+
+TEXTURES = (
+    "campus_roundabout_orthophoto_cropped_2612x3940.jpg",
+    "park_loop_road_parking_dji_4000x2250.jpg",
+    "urban_street_parking_kite_2304x1536.jpg",
+    "parking_lot_road_junction_sequoia_4608x3456.jpg",
+    "construction_dirt_roads_4000x3000.jpg",
+)
+PARKING = "media/topdown_parkinglot_intel_768x432.mp4"
+WORSE_PX = 0.05
+
+
+def _textures(shared: Path | None) -> list[U8]:
+    if shared is None:
+        return []
+    out = []
+    for name in TEXTURES:
+        path = shared / "aerial" / name
+        if path.is_file():
+            out.append(load_texture(path))
+    return out
+
+
+def parking_lock_share(path: Path, method: Method) -> tuple[float, int]:
+    """Share of frames locked on the real parking-lot clip, and its frame count."""
+    stab = Stabilizer(EngineConfig(method=method))
+    locked = n = 0
+    for frame in read_frames(path):
+        locked += stab.process(frame, render=False).lock.value == "locked"
+        n += 1
+    return (locked / n if n else math.nan), n
+
+
+def _row(s: ClipScore) -> str:
+    return (
+        f"{s.clip:<34} {s.method:<12} {s.mean_px:8.3f} {s.p95_px:8.3f} {s.max_px:8.2f} "
+        f"{s.drift_px_per_min:9.3f} {s.jitter_rms_px:8.3f} {100 * s.lock_share:6.1f} "
+        f"{s.observable:4d}/{s.frames:<4d} {s.fps:6.0f}"
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.stress_bench", description=__doc__)
+    p.add_argument("--n", type=int, default=50, help="clips in the sweep (50)")
+    p.add_argument("--seconds", type=float, default=4.0, help="clip length, s (4)")
+    p.add_argument("--width", type=int, default=1280)
+    p.add_argument("--height", type=int, default=720)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--methods", default="combi-per,reglpos-per")
+    p.add_argument("--procedural", action="store_true", help="no orthophoto textures")
+    p.add_argument("--quick", action="store_true", help="13 clips, 640x360, 3 s")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.n, args.width, args.height, args.seconds = 13, 640, 360, 3.0
+    methods = [Method(m.strip()) for m in args.methods.split(",") if m.strip()]
+    shared = find_shared_dir()
+    textures = [] if args.procedural else _textures(shared)
+    sweep = stress_sweep(args.n, args.seed, args.width, args.height, args.seconds)
+    print(
+        f"== stress sweep: {len(sweep)} SYNTHETIC clips {args.width}x{args.height}, "
+        f"{args.seconds:g} s each, textures: "
+        f"{len(textures)} real orthophotos"
+        if textures
+        else "procedural",
+        flush=True,
+    )
+    print(
+        f"{'clip':<34} {'setting':<12} {'mean':>8} {'p95':>8} {'max':>8} {'drift/min':>9} "
+        f"{'jitter':>8} {'lock%':>6} {'obs/frames':>9} {'fps':>6}"
+    )
+    scores: list[ClipScore] = []
+    t0 = time.perf_counter()
+    for k, item in enumerate(sweep):
+        tex = textures[k % len(textures)] if textures else None
+        for s in score_clip(sweep_source(item, tex), methods):
+            scores.append(s)
+            print(_row(s), flush=True)
+    by = {(s.clip, s.method): s for s in scores}
+    print(
+        f"\n== aggregates over {len(sweep)} clips (sweep wall time {time.perf_counter() - t0:.0f} s)"
+    )
+    for m in methods:
+        mine = [s for s in scores if s.method == m.value]
+        worst = max(mine, key=lambda s: s.max_px)
+        print(
+            f"{m.value:<12} mean of clip means {np.mean([s.mean_px for s in mine]):.3f} px, "
+            f"worst max {worst.max_px:.2f} px ({worst.clip}), "
+            f"mean lock {100 * np.mean([s.lock_share for s in mine]):.1f} %"
+        )
+    if Method.COMBI_PER in methods and Method.REGLPOS_PER in methods:
+        clips = [item.name for item in sweep]
+        worse = [
+            c
+            for c in clips
+            if by[(c, "combi-per")].mean_px > by[(c, "reglpos-per")].mean_px + WORSE_PX
+        ]
+        print(
+            f"clips where combi-per is worse than reglpos-per by > {WORSE_PX} px: "
+            f"{len(worse)}/{len(clips)} ({100 * len(worse) / len(clips):.0f} %) {worse}"
+        )
+    parking: dict[str, Any] = {}
+    if shared is not None and (shared / PARKING).is_file():
+        for m in methods:
+            share, n = parking_lock_share(shared / PARKING, m)
+            parking[m.value] = share
+            print(f"REAL parking-lot clip ({n} frames): {m.value} locked {100 * share:.1f} %")
+    else:
+        print("REAL parking-lot clip: skipped (../shared not found)")
+    if args.json is not None:
+        rows = [{k: v for k, v in asdict(s).items() if k != "per_frame"} for s in scores]
+        args.json.write_text(
+            json.dumps(
+                {"args": vars(args) | {"json": str(args.json)}, "scores": rows, "parking": parking},
+                indent=1,
+            )
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
