@@ -1,0 +1,624 @@
+"""Online camera-gyro calibration and synchronization: an EKF on the rolling-shutter
+coplanarity constraint (Jia & Evans, GlobalSIP 2013 / TIP; thesis chapter 2).
+
+State (11): ``f, cx, cy`` (px), ``t_r``, ``t_d`` (s), ``b_g`` (rad/s, 3), and ``dtheta`` (rad,
+3), the error of ``cam_from_gyro`` in the multiplicative form ``R_cg = Exp(dtheta) R_nom``;
+after every update ``dtheta`` is folded into ``R_nom`` and reset to 0 (the covariance is
+kept). Internally times are in ms and rates and angles in mrad(/s) so the covariance is well
+scaled; the public API is SI.
+
+Prediction copies the state; the gyro bias is a random walk (``P += Q dt``), the other
+parameters get a tiny process noise so the filter can follow a slow change.
+
+Measurement (implicit). For a track k from frame i (pixel ``u_k``, row ``y_k``) to frame j
+(``u'_k``, ``y'_k``), the row times ``t_k = t_i + t_d + t_r y_k / h`` (and ``t'_k``) give the
+camera's rotation to a common reference time ``t_ref``: ``C(t) = R_cg G(t) R_cg^T`` with
+``G(t)`` the integrated gyro (imu.py). With ``m = K^-1 u`` (undistorted) the bearings in the
+reference frame are ``a_k = C(t_k) m_k`` and ``b_k = C(t'_k) m'_k``. If the translation has
+one direction ``T`` between the two exposures of every track (constant velocity over a frame
+interval), ``T . (a_k x b_k) = 0`` for every k, so for any three tracks the normals
+``n_k = a_k x b_k`` are coplanar:
+
+    h(x, z) = det[n_1 | n_2 | n_3] = n_1 . (n_2 x n_3) = 0
+
+which involves neither the translation nor the depths. The EKF linearises h at the current
+state: ``H = dh/dx`` (analytic: cofactors times ``dn/dx``) and the pixel noise enters
+through ``J = dh/dz``, giving the effective noise ``R = J (sigma^2 I) J^T`` per triplet.
+The update is the EKF's with measurement ``0`` and prediction ``h`` (filterpy's
+ExtendedKalmanFilter), after a chi-square gate per triplet. Triplets are disjoint, so their
+noises are independent.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
+
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBuffer
+
+F64 = NDArray[np.float64]
+
+# state layout and internal units (internal = SI / scale)
+I_F, I_CX, I_CY, I_TR, I_TD = 0, 1, 2, 3, 4
+I_B = slice(5, 8)
+I_TH = slice(8, 11)
+DIM = 11
+_SCALE = np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+
+
+@dataclass(frozen=True, slots=True)
+class TrackPair:
+    """Point tracks between two frames (KLT survivors).
+
+    t0, t1: timestamps of the two frames, s, camera clock (t1 > t0 usually, any order works).
+    p0, p1: (N, 2) float64 distorted full-resolution px: track k is at p0[k] in frame t0 and
+    at p1[k] in frame t1. The row coordinate ``p[:, 1]`` sets each point's exposure time.
+    """
+
+    t0: float
+    t1: float
+    p0: F64
+    p1: F64
+
+
+class Constraint(StrEnum):
+    """How the coplanarity of the normals ``n_k`` is used as a measurement."""
+
+    COMMON = "common"  # all tracks of a pair share one plane; its normal T eliminated
+    TRIPLETS = "triplets"  # the thesis: det[n_i | n_j | n_k] = 0 per disjoint triplet
+    ROTATION = "rotation"  # n_k = 0: no parallax (distant scene, hovering), 2 rows per track
+
+
+class CalibrationConfig(BaseModel):
+    """Noise model, start uncertainty and robustness of the calibration EKF."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    sigma_px: float = Field(0.5, gt=0.0, le=20.0, description="track noise per coordinate, px")
+    init_f_rel: float = Field(
+        0.1, gt=0.0, le=1.0, description="start std of f, share of the start focal"
+    )
+    init_c_px: float = Field(20.0, gt=0.0, le=1e3, description="start std of cx, cy, px")
+    init_readout_s: float = Field(0.015, gt=0.0, le=0.2, description="start std of t_r, s")
+    init_delay_s: float = Field(0.02, gt=0.0, le=1.0, description="start std of t_d, s")
+    init_bias: float = Field(0.02, gt=0.0, le=1.0, description="start std of b_g, rad/s")
+    init_rot_deg: float = Field(
+        3.0, gt=0.0, le=90.0, description="start std of cam_from_gyro per axis, deg"
+    )
+    bias_walk: float = Field(
+        2e-4, ge=0.0, le=1.0, description="gyro bias random walk, rad/s/sqrt(s)"
+    )
+    drift_rel: float = Field(
+        1e-6,
+        ge=0.0,
+        le=1.0,
+        description="process noise of the other parameters: std per sqrt(s), as a share of "
+        "their start std",
+    )
+    estimate_principal_point: bool = Field(
+        True, description="false = cx, cy held at the start value (std kept at ~0)"
+    )
+    constraint: Constraint = Field(
+        Constraint.COMMON,
+        description="common: every track of a pair on one plane (its normal eliminated); "
+        "triplets: the thesis's per-triplet determinant",
+    )
+    max_triplets: int = Field(40, ge=1, le=1000, description="triplets per update (triplets)")
+    gate_chi2: float = Field(
+        16.0, gt=0.0, le=1e6, description="per-row normalised innovation gate (chi-square, 1 dof)"
+    )
+    iterations: int = Field(
+        2, ge=1, le=10, description="iterated EKF: relinearisations per update (1 = plain EKF)"
+    )
+    warmup_inflation: float = Field(
+        10.0,
+        ge=1.0,
+        le=1e4,
+        description="noise std multiplier of the first update, decaying linearly to 1 over "
+        "warmup_updates: damps the first, strongly nonlinear steps from a rough start",
+    )
+    warmup_updates: int = Field(60, ge=0, le=100000, description="length of the warm-up")
+    seed: int = Field(0, description="triplet sampling seed")
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationStd:
+    """One standard deviation of every estimate (SI; rotation in degrees per axis)."""
+
+    f_px: float
+    cx_px: float
+    cy_px: float
+    readout_s: float
+    delay_s: float
+    bias: tuple[float, float, float]
+    rot_deg: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationEstimate:
+    """The current estimate: a camera model (all parameters) and its uncertainties."""
+
+    camera: CameraModel
+    std: CalibrationStd
+    updates: int
+    frozen: bool
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateResult:
+    """What one :meth:`OnlineCalibrator.update` did. ``ok=False`` leaves the state unchanged
+    (reason: ``frozen``, ``few_tracks``, ``no_imu``, ``gated``, ``degenerate``)."""
+
+    ok: bool
+    reason: str = ""
+    triplets: int = 0
+    rejected: int = 0
+    nis: float = 0.0  # mean normalised innovation squared of the accepted triplets
+
+
+class OnlineCalibrator:
+    """The calibration EKF. Feed it track pairs and the IMU buffer; read ``estimate()``."""
+
+    def __init__(self, start: CameraModel, cfg: CalibrationConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else CalibrationConfig()
+        c = self.cfg
+        self._template = start
+        self._r_nom = start.r_cg
+        f0 = start.f
+        cx, cy = start.principal_point
+        x = np.array([f0, cx, cy, start.readout_s, start.gyro_delay_s, *start.bias, 0.0, 0.0, 0.0])
+        std = np.array(
+            [
+                c.init_f_rel * f0,
+                c.init_c_px,
+                c.init_c_px,
+                c.init_readout_s,
+                c.init_delay_s,
+                c.init_bias,
+                c.init_bias,
+                c.init_bias,
+                *([math.radians(c.init_rot_deg)] * 3),
+            ]
+        )
+        if not c.estimate_principal_point:
+            std[I_CX] = std[I_CY] = 1e-6
+        self._std0 = std
+        ekf = ExtendedKalmanFilter(dim_x=DIM, dim_z=1)
+        ekf.x = (x / _SCALE).reshape(-1, 1)
+        ekf.P = np.diag((std / _SCALE) ** 2)
+        ekf.F = np.eye(DIM)
+        self._ekf = ekf
+        self._frozen = False
+        self._updates = 0
+        self._last_t: float | None = None
+        self._rng = np.random.default_rng(c.seed)
+
+    # -- control ---------------------------------------------------------------------
+
+    def freeze(self) -> None:
+        """Stop updating (the estimate is kept); ``update`` returns ``ok=False, 'frozen'``."""
+        self._frozen = True
+
+    def unfreeze(self) -> None:
+        self._frozen = False
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
+
+    # -- state -----------------------------------------------------------------------
+
+    def _x_si(self) -> F64:
+        return np.asarray(self._ekf.x.reshape(-1) * _SCALE, dtype=np.float64)
+
+    def _rotation(self, x_si: F64) -> Rotation:
+        return Rotation.from_rotvec(x_si[I_TH]) * self._r_nom
+
+    @property
+    def camera(self) -> CameraModel:
+        """The current estimate as a camera model."""
+        x = self._x_si()
+        return self._template.with_calibration(
+            f=x[I_F],
+            cx=x[I_CX],
+            cy=x[I_CY],
+            readout_s=x[I_TR],
+            gyro_delay_s=x[I_TD],
+            gyro_bias=x[I_B],
+            cam_from_gyro=self._rotation(x),
+        )
+
+    def estimate(self) -> CalibrationEstimate:
+        sd = np.sqrt(np.clip(np.diag(self._ekf.P), 0.0, None)) * _SCALE
+        std = CalibrationStd(
+            f_px=float(sd[I_F]),
+            cx_px=float(sd[I_CX]),
+            cy_px=float(sd[I_CY]),
+            readout_s=float(sd[I_TR]),
+            delay_s=float(sd[I_TD]),
+            bias=(float(sd[5]), float(sd[6]), float(sd[7])),
+            rot_deg=tuple(float(math.degrees(v)) for v in sd[I_TH]),  # type: ignore[arg-type]
+        )
+        return CalibrationEstimate(self.camera, std, self._updates, self._frozen)
+
+    @property
+    def covariance(self) -> F64:
+        """(11, 11) covariance in SI units (layout in the module docstring)."""
+        return np.asarray(self._ekf.P * np.outer(_SCALE, _SCALE), dtype=np.float64)
+
+    # -- filter ----------------------------------------------------------------------
+
+    def predict(self, t: float) -> None:
+        """Advance the covariance to camera time ``t`` (random walks); the state is copied."""
+        if self._last_t is None:
+            self._last_t = t
+            return
+        dt = max(0.0, min(t - self._last_t, 60.0))
+        self._last_t = max(self._last_t, t)
+        q = (self.cfg.drift_rel * self._std0) ** 2 * dt
+        q[I_B] = self.cfg.bias_walk**2 * dt
+        if not self.cfg.estimate_principal_point:
+            q[I_CX] = q[I_CY] = 0.0
+        self._ekf.Q = np.diag(q / _SCALE**2)
+        self._ekf.predict()
+
+    def update(self, tracks: TrackPair, imu: ImuBuffer) -> UpdateResult:
+        """Predict to the later frame's time and fuse the coplanarity constraint of one
+        track pair. Never raises; ``ok=False`` leaves the state as predicted."""
+        if self._frozen:
+            return UpdateResult(False, "frozen")
+        try:
+            p0 = np.asarray(tracks.p0, dtype=np.float64).reshape(-1, 2)
+            p1 = np.asarray(tracks.p1, dtype=np.float64).reshape(-1, 2)
+        except (TypeError, ValueError):
+            return UpdateResult(False, "few_tracks")
+        if p0.shape != p1.shape:
+            return UpdateResult(False, "few_tracks")
+        good = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
+        p0, p1 = p0[good], p1[good]
+        if p0.shape[0] < self._min_tracks():
+            return UpdateResult(False, "few_tracks")
+        self.predict(max(tracks.t0, tracks.t1))
+        groups = self._groups(p0.shape[0])
+        x_prior = self._ekf.x.copy()
+        p_prior = self._ekf.P.copy()
+        keep: NDArray[np.bool_] | None = None
+        nis = 0.0
+        n_meas = 0
+        for it in range(self.cfg.iterations):
+            normals = _normals(
+                self._x_si(),
+                self._rotation,
+                tracks.t0,
+                tracks.t1,
+                p0,
+                p1,
+                imu,
+                self._template,
+                self.cfg,
+            )
+            if normals is None:
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "no_imu" if it == 0 else "degenerate")
+            if keep is None:
+                keep = self._gate(normals, groups, p_prior)
+                if keep is None:
+                    return UpdateResult(False, "gated", len(groups), len(groups))
+            meas = self._measure(normals, groups, keep)
+            if meas is None:
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "degenerate")
+            h, H = meas
+            infl = self._inflation()
+            h, H = h / infl, H / infl
+            if it > 0:  # iterated EKF: linearised residual at x_i, update taken from the prior
+                h = h + H @ (x_prior - self._ekf.x).reshape(-1)
+            if it == 0:
+                s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
+                nis = float(np.mean(h * h / s))
+                n_meas = int(h.shape[0])
+            self._ekf.x, self._ekf.P = x_prior.copy(), p_prior.copy()
+            # z = 0 (the constraint), prediction h, whitened noise R = I
+            self._ekf.update(
+                np.zeros((h.shape[0], 1)),
+                HJacobian=lambda _x, H=H: H,
+                Hx=lambda _x, h=h: h.reshape(-1, 1),
+                R=np.eye(h.shape[0]),
+            )
+        # fold the rotation error into the nominal rotation
+        x = self._x_si()
+        self._r_nom = self._rotation(x)
+        self._ekf.x[I_TH] = 0.0
+        self._updates += 1
+        assert keep is not None
+        return UpdateResult(True, "", n_meas, int((~keep).sum()), nis)
+
+    def _inflation(self) -> float:
+        c = self.cfg
+        if c.warmup_updates == 0:
+            return 1.0
+        share = max(0.0, 1.0 - self._updates / c.warmup_updates)
+        return 1.0 + (c.warmup_inflation - 1.0) * share
+
+    def _min_tracks(self) -> int:
+        return {Constraint.TRIPLETS: 3, Constraint.COMMON: 6, Constraint.ROTATION: 3}[
+            self.cfg.constraint
+        ]
+
+    def _groups(self, n: int) -> NDArray[np.int64]:
+        """Triplets (M, 3) of disjoint random tracks, or all tracks (1, N) for COMMON."""
+        if self.cfg.constraint == Constraint.TRIPLETS:
+            m = min(self.cfg.max_triplets, n // 3)
+            return np.asarray(self._rng.permutation(n)[: 3 * m].reshape(m, 3), dtype=np.int64)
+        return np.arange(n, dtype=np.int64).reshape(1, n)
+
+    def _gate(
+        self, nm: _Normals, groups: NDArray[np.int64], p_prior: F64
+    ) -> NDArray[np.bool_] | None:
+        """Per-group (TRIPLETS) or per-track (COMMON) chi-square gate at the prior."""
+        gate = self.cfg.gate_chi2
+        if self.cfg.constraint == Constraint.TRIPLETS:
+            h, H = _triplet_rows(nm, groups)
+            s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
+            with np.errstate(invalid="ignore"):
+                keep = np.isfinite(h) & (h * h / s < gate)
+        elif self.cfg.constraint == Constraint.ROTATION:
+            r, hr = _rotation_rows(nm)  # (N, 2), (N, 2, DIM)
+            s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
+            with np.errstate(invalid="ignore"):
+                d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
+                keep = np.isfinite(d2) & (d2 < 2.0 * gate)
+        else:
+            keep = np.ones(nm.n.shape[0], dtype=bool)
+            for _ in range(2):  # refit the plane without the worst tracks once
+                rows = _common_rows(nm, keep)
+                if rows is None:
+                    return None
+                r, hr = rows[0], rows[1]
+                s = np.einsum("ij,jk,ik->i", hr, p_prior, hr) + 1.0
+                with np.errstate(invalid="ignore"):
+                    keep = np.isfinite(r) & (r * r / s < gate)
+                if keep.sum() < self._min_tracks():
+                    return None
+        return keep if keep.any() else None
+
+    def _measure(
+        self, nm: _Normals, groups: NDArray[np.int64], keep: NDArray[np.bool_]
+    ) -> tuple[F64, F64] | None:
+        """Whitened implicit measurement (h, H) with unit noise, internal units."""
+        if self.cfg.constraint == Constraint.TRIPLETS:
+            h, H = _triplet_rows(nm, groups)
+            return h[keep], H[keep]
+        if self.cfg.constraint == Constraint.ROTATION:
+            r, hr = _rotation_rows(nm)
+            return r[keep].reshape(-1), hr[keep].reshape(-1, DIM)
+        return _common_projected(nm, keep)
+
+
+@dataclass(frozen=True, slots=True)
+class _Normals:
+    """Coplanarity normals of N tracks and their derivatives, at one state.
+
+    n: (N, 3) ``a_k x b_k``; dn_dx: (N, 3, DIM) w.r.t. the state, internal units;
+    dn_dz: (N, 3, 4) w.r.t. the track's pixels (u0, v0, u1, v1); sigma: px.
+    """
+
+    n: F64
+    dn_dx: F64
+    dn_dz: F64
+    sigma: float
+    a0: F64  # (N, 3) bearings of the first frame's points, reference camera frame
+
+
+def _normals(
+    x: F64,
+    rotation: Callable[[F64], Rotation],
+    t0: float,
+    t1: float,
+    p0: F64,
+    p1: F64,
+    imu: ImuBuffer,
+    cam: CameraModel,
+    cfg: CalibrationConfig,
+) -> _Normals | None:
+    """The normals ``n_k = a_k x b_k`` at state x (SI) with analytic Jacobians."""
+    h_img = float(cam.height)
+    f, cx, cy, tr, td = x[I_F], x[I_CX], x[I_CY], x[I_TR], x[I_TD]
+    bias = x[I_B]
+    r_cg = rotation(x).as_matrix()
+    n = p0.shape[0]
+    pts = np.concatenate([p0, p1])
+    rows = pts[:, 1]
+    t_frame = np.concatenate([np.full(n, t0), np.full(n, t1)])
+    times = t_frame + td + tr * rows / h_img
+    t_ref = t0 + td + 0.5 * tr
+    g = imu.orientations(times, bias, t_ref)
+    w = imu.gyro_at(times)
+    if g is None or w is None:
+        return None
+    gm = g.as_matrix()  # (2N, 3, 3) gyro at t -> gyro at t_ref
+    c = np.einsum("ij,njk,lk->nil", r_cg, gm, r_cg)  # camera at t -> camera at t_ref
+    w_cam = (w - bias) @ r_cg.T  # (2N, 3) camera-frame rate
+    m, dm_dk, dm_duv = _bearings(pts, f, cx, cy, cam)
+    a = np.einsum("nij,nj->ni", c, m)
+
+    # d a / d x, (2N, 3, DIM), SI units
+    da = np.zeros((2 * n, 3, DIM))
+    da[:, :, I_F : I_CY + 1] = np.einsum("nij,njk->nik", c, dm_dk)
+    wxm = np.einsum("nij,nj->ni", c, np.cross(w_cam, m))  # d a / d t = C (w x m)
+    da[:, :, I_TD] = wxm
+    da[:, :, I_TR] = wxm * (rows / h_img)[:, None]
+    m_g = m @ r_cg  # R_cg^T m
+    dt_ref = (times - t_ref)[:, None, None]
+    rg = np.einsum("ij,njk->nik", r_cg, gm)
+    da[:, :, I_B] = dt_ref * np.einsum("nij,njk->nik", rg, _skew(m_g))
+    da[:, :, I_TH] = -_skew(a) + np.einsum("nij,njk->nik", c, _skew(m))
+    if not cfg.estimate_principal_point:
+        da[:, :, I_CX] = da[:, :, I_CY] = 0.0
+    da_duv = np.einsum("nij,njk->nik", c, dm_duv)  # (2N, 3, 2)
+
+    a0, a1 = a[:n], a[n:]
+    nk = np.cross(a0, a1)  # (N, 3)
+    # d n / d x = da0 x a1 - da1 x a0, column-wise
+    dn = np.cross(da[:n], a1[:, :, None], axis=1) - np.cross(da[n:], a0[:, :, None], axis=1)
+    dn_z0 = np.cross(da_duv[:n], a1[:, :, None], axis=1)  # (N, 3, 2)
+    dn_z1 = -np.cross(da_duv[n:], a0[:, :, None], axis=1)
+    dn_z = np.concatenate([dn_z0, dn_z1], axis=2)  # (N, 3, 4): u0, v0, u1, v1
+    if not np.isfinite(nk).all() or not np.isfinite(dn).all():
+        return None
+    return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0)
+
+
+def _triplet_rows(nm: _Normals, triplets: NDArray[np.int64]) -> tuple[F64, F64]:
+    """The thesis's measurement: ``det[n_i | n_j | n_k]`` per triplet, whitened by its
+    effective noise ``J sigma^2 J^T`` (J = d det / d pixels): (h (M,), H (M, DIM))."""
+    i, j, k = triplets[:, 0], triplets[:, 1], triplets[:, 2]
+    n, dn, dz = nm.n, nm.dn_dx, nm.dn_dz
+    ni, nj, nk = n[i], n[j], n[k]
+    cof_i, cof_j, cof_k = np.cross(nj, nk), np.cross(nk, ni), np.cross(ni, nj)
+    h = np.einsum("mi,mi->m", ni, cof_i)
+    H = (
+        np.einsum("mi,mij->mj", cof_i, dn[i])
+        + np.einsum("mi,mij->mj", cof_j, dn[j])
+        + np.einsum("mi,mij->mj", cof_k, dn[k])
+    )
+    jz = np.concatenate(
+        [
+            np.einsum("mi,mij->mj", cof_i, dz[i]),
+            np.einsum("mi,mij->mj", cof_j, dz[j]),
+            np.einsum("mi,mij->mj", cof_k, dz[k]),
+        ],
+        axis=1,
+    )
+    sd = nm.sigma * np.linalg.norm(jz, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h / sd, H / sd[:, None]
+
+
+def _rotation_rows(nm: _Normals) -> tuple[F64, F64]:
+    """No-parallax measurement: ``n_k = a_k x b_k = 0`` (the rotated bearings coincide).
+    Two rows per track, the components of n_k across a_k, whitened by their 2 x 2 noise:
+    (r (N, 2), H (N, 2, DIM)). Valid when the translation between the two exposures is
+    negligible against the depth (parallax below the track noise)."""
+    a = nm.a0 / np.linalg.norm(nm.a0, axis=1, keepdims=True)
+    helper = np.where(np.abs(a[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), [[0.0, 1.0, 0.0]])
+    e1 = np.cross(a, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(a, e1)
+    basis = np.stack([e1, e2], axis=1)  # (N, 2, 3)
+    r = np.einsum("nij,nj->ni", basis, nm.n)
+    hx = np.einsum("nij,njk->nik", basis, nm.dn_dx)
+    jz = np.einsum("nij,njk->nik", basis, nm.dn_dz)  # (N, 2, 4)
+    cov = nm.sigma**2 * np.einsum("nik,njk->nij", jz, jz) + 1e-30 * np.eye(2)
+    chol = np.linalg.cholesky(cov)
+    rw = np.linalg.solve(chol, r[:, :, None])[:, :, 0]
+    hw = np.linalg.solve(chol, hx)
+    return np.asarray(rw, np.float64), np.asarray(hw, np.float64)
+
+
+def _plane_normal(n: F64, wts: F64) -> F64:
+    """Unit vector T minimising sum w_k (T . n_k)^2: the translation direction (3,)."""
+    _, vecs = np.linalg.eigh((n * wts[:, None]).T @ n)
+    return np.asarray(vecs[:, 0], dtype=np.float64)
+
+
+def _common_rows(nm: _Normals, keep: NDArray[np.bool_]) -> tuple[F64, F64, F64, F64] | None:
+    """Whitened residuals ``T . n_k / sd_k`` of every track (N,), their Jacobians (N, DIM),
+    T (3,) the weighted best plane normal of the kept tracks, and sd (N,) the residuals'
+    noise std."""
+    n, dn, dz = nm.n, nm.dn_dx, nm.dn_dz
+    if keep.sum() < 3:
+        return None
+    t = _plane_normal(n[keep], np.ones(int(keep.sum())))
+    for _ in range(2):  # reweight by the residual's noise at the current T
+        sd = nm.sigma * np.linalg.norm(np.einsum("i,nij->nj", t, dz), axis=1)
+        if not np.all(sd[keep] > 0):
+            return None
+        t = _plane_normal(n[keep], 1.0 / sd[keep] ** 2)
+    sd = nm.sigma * np.linalg.norm(np.einsum("i,nij->nj", t, dz), axis=1)
+    r = (n @ t) / sd
+    H = np.einsum("i,nij->nj", t, dn) / sd[:, None]
+    return r, H, t, sd
+
+
+def _common_projected(nm: _Normals, keep: NDArray[np.bool_]) -> tuple[F64, F64] | None:
+    """All kept normals coplanar, the plane's normal T eliminated: the whitened residuals
+    ``T . n_k / sd_k`` projected onto the orthogonal complement of their derivative with
+    respect to T's two degrees of freedom (first-order elimination of the nuisance, as in
+    MSCKF). K tracks give K - 2 independent unit-noise rows; K = 3 is the triplet det."""
+    rows = _common_rows(nm, keep)
+    if rows is None:
+        return None
+    r, H, t, sd = rows[0][keep], rows[1][keep], rows[2], rows[3][keep]
+    n = nm.n[keep]
+    basis = np.linalg.svd(t.reshape(1, 3))[2][1:].T  # (3, 2), orthonormal, _|_ T
+    a = (n @ basis) / sd[:, None]  # (K, 2): d r / d (T's tangent coordinates)
+    q, _ = np.linalg.qr(a, mode="complete")
+    q_perp = q[:, 2:]
+    return q_perp.T @ r, q_perp.T @ H
+
+
+def _skew(v: F64) -> F64:
+    """(N, 3) -> (N, 3, 3) cross-product matrices: skew(v) @ u = v x u."""
+    z = np.zeros(v.shape[0])
+    return np.stack(
+        [
+            np.stack([z, -v[:, 2], v[:, 1]], axis=1),
+            np.stack([v[:, 2], z, -v[:, 0]], axis=1),
+            np.stack([-v[:, 1], v[:, 0], z], axis=1),
+        ],
+        axis=1,
+    )
+
+
+def _bearings(
+    pts: F64, f: float, cx: float, cy: float, template: CameraModel
+) -> tuple[F64, F64, F64]:
+    """Undistorted bearings m = K^-1 u (N, 3, z = 1), dm/d(f, cx, cy) (N, 3, 3), dm/d(u, v)
+    (N, 3, 2). Analytic without distortion, central differences through OpenCV's
+    undistortion with it."""
+    n = pts.shape[0]
+    if not template.has_distortion:
+        xy = (pts - np.array([cx, cy])) / f
+        m = np.concatenate([xy, np.ones((n, 1))], axis=1)
+        dk = np.zeros((n, 3, 3))
+        dk[:, 0, 0] = -xy[:, 0] / f
+        dk[:, 1, 0] = -xy[:, 1] / f
+        dk[:, 0, 1] = -1.0 / f
+        dk[:, 1, 2] = -1.0 / f
+        duv = np.zeros((n, 3, 2))
+        duv[:, 0, 0] = duv[:, 1, 1] = 1.0 / f
+        return m, dk, duv
+
+    def norm(ff: float, ccx: float, ccy: float, p: F64) -> F64:
+        cam = template.model_copy(update={"focal_px": ff, "cx": ccx, "cy": ccy})
+        return cam.normalize(p)
+
+    m = norm(f, cx, cy, pts)
+    eps = 1e-2
+    dk = np.stack(
+        [
+            (norm(f + eps, cx, cy, pts) - norm(f - eps, cx, cy, pts)) / (2 * eps),
+            (norm(f, cx + eps, cy, pts) - norm(f, cx - eps, cy, pts)) / (2 * eps),
+            (norm(f, cx, cy + eps, pts) - norm(f, cx, cy - eps, pts)) / (2 * eps),
+        ],
+        axis=2,
+    )
+    ex, ey = np.array([eps, 0.0]), np.array([0.0, eps])
+    duv = np.stack(
+        [
+            (norm(f, cx, cy, pts + ex) - norm(f, cx, cy, pts - ex)) / (2 * eps),
+            (norm(f, cx, cy, pts + ey) - norm(f, cx, cy, pts - ey)) / (2 * eps),
+        ],
+        axis=2,
+    )
+    return m, dk, duv

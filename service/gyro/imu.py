@@ -1,0 +1,422 @@
+"""IMU sample batches, a robust time-ordered buffer, and gyro integration on SO(3).
+
+Everything here is on the **gyro clock** and in **gyro axes** (docs/CONVENTIONS.md, "Gyro,
+rolling shutter and 3D rotation"); the camera model maps frame times and camera axes to
+them. :class:`ImuBuffer` never raises on bad input: every sample it refuses is counted by
+:class:`DropReason`, and a query it cannot answer returns ``None``.
+
+Integration rule (``ImuBuffer.orientations``): the bias-corrected rate ``w(t) = g(t) - b``
+is interpolated linearly between samples; over a step of length ``h`` from sample k to
+k + 1 the body-frame rotation increment is ``Exp(phi)`` with the two-term Magnus series of
+a linear rate,
+
+    phi = h (w_k + w_k+1) / 2  +  h^2 / 12 (w_k x w_k+1)        (trapezoid + coning term)
+
+and the orientation is the ordered product ``R(t_k+1) = R(t_k) Exp(phi)``. A query between
+samples uses the same rule on the partial step. For a rate that really is linear between
+samples the local error is O(h^5 |w|^2 |w'|) (the next Magnus term); for a real signal the
+linear interpolation dominates: ``h^3 |w''| / 12`` per step, e.g. 0.5 µrad per 2 ms step
+for a 20 Hz, 0.4 rad/s vibration (w'' = 6.3e3 rad/s^3), oscillating rather than
+accumulating over a vibration period. ``tests/gyro/test_imu.py`` measures it against an
+analytic trajectory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
+
+F64 = NDArray[np.float64]
+
+
+class DropReason(StrEnum):
+    """Why the buffer refused a sample."""
+
+    BAD_SHAPE = "bad_shape"  # the batch's arrays do not describe N samples of 3 axes
+    NON_FINITE = "non_finite"  # NaN or inf in the timestamp or the gyro reading
+    OUT_OF_RANGE = "out_of_range"  # |gyro| above max_rate_rad_s (saturated or garbage)
+    ABSURD_TIME = "absurd_time"  # negative, beyond max_time_s, or a jump ahead not confirmed
+    LATE = "late"  # at or before the committed watermark, or older than the retention
+    DUPLICATE = "duplicate"  # within duplicate_tol_s of a sample already held
+
+
+@dataclass(frozen=True, slots=True)
+class ImuBatch:
+    """A batch of IMU samples as received (no validation: the buffer validates).
+
+    t: (N,) float64 s, gyro clock. gyro: (N, 3) float64 rad/s, gyro axes.
+    accel: (N, 3) float64 m/s^2, gyro axes, or None when the IMU has no accelerometer.
+    """
+
+    t: F64
+    gyro: F64
+    accel: F64 | None = None
+
+
+class ImuBufferConfig(BaseModel):
+    """Validation and retention limits of :class:`ImuBuffer`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_rate_rad_s: float = Field(
+        60.0, gt=0.0, le=1e4, description="gyro readings above this norm are dropped, rad/s"
+    )
+    max_time_s: float = Field(
+        1e11, gt=0.0, description="timestamps above this (s) are absurd (3000 years)"
+    )
+    duplicate_tol_s: float = Field(
+        1e-6, ge=0.0, le=1e-2, description="samples closer than this to a held one, s"
+    )
+    max_gap_s: float = Field(
+        0.05,
+        gt=0.0,
+        le=10.0,
+        description="no integration across a gap longer than this between samples, s",
+    )
+    retention_s: float = Field(
+        10.0, gt=0.0, le=3600.0, description="samples older than newest - retention are pruned"
+    )
+    max_jump_s: float = Field(
+        5.0,
+        gt=0.0,
+        le=3600.0,
+        description="a sample further ahead of the newest than this is a clock jump candidate",
+    )
+    rebase_after: int = Field(
+        50,
+        ge=1,
+        le=100000,
+        description="consecutive, mutually consistent jump candidates that restart the buffer "
+        "on the new clock (IMU reboot)",
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class PushReport:
+    """What one :meth:`ImuBuffer.push` did with its batch."""
+
+    received: int
+    accepted: int
+    reordered: int  # accepted although older than the newest sample held (merged in place)
+    dropped: dict[DropReason, int]
+    gaps: tuple[tuple[float, float], ...]  # (t_before, t_after) of new gaps > max_gap_s
+    clock_reset: bool
+
+
+@dataclass(slots=True)
+class ImuCounters:
+    """Running counters of one buffer."""
+
+    received: int = 0
+    accepted: int = 0
+    reordered: int = 0
+    dropped: dict[DropReason, int] = field(default_factory=lambda: dict.fromkeys(DropReason, 0))
+    gaps: int = 0
+    clock_resets: int = 0
+    pruned: int = 0
+
+
+def _empty(cols: int) -> F64:
+    return np.zeros((0, cols), dtype=np.float64) if cols else np.zeros(0, dtype=np.float64)
+
+
+class ImuBuffer:
+    """Time-ordered gyro (+ accelerometer) samples of one feed; answers rotation queries."""
+
+    def __init__(self, cfg: ImuBufferConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else ImuBufferConfig()
+        self.counters = ImuCounters()
+        self._t = _empty(0)
+        self._g = _empty(3)
+        self._a = _empty(3)
+        self._watermark = -np.inf
+        self._pending_t = _empty(0)
+        self._pending_g = _empty(3)
+        self._pending_a = _empty(3)
+        self._gaps: list[tuple[float, float]] = []
+
+    # -- state -----------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return int(self._t.shape[0])
+
+    @property
+    def span(self) -> tuple[float, float] | None:
+        """(oldest, newest) sample time held, s, or None when empty."""
+        if len(self) == 0:
+            return None
+        return float(self._t[0]), float(self._t[-1])
+
+    @property
+    def gaps(self) -> tuple[tuple[float, float], ...]:
+        """Gaps longer than ``max_gap_s`` seen since the start, (t_before, t_after)."""
+        return tuple(self._gaps)
+
+    @property
+    def times(self) -> F64:
+        """(N,) float64 sample times held, s (read-only view)."""
+        v = self._t.view()
+        v.flags.writeable = False
+        return v
+
+    def commit(self, t: float) -> None:
+        """Declare every time up to ``t`` consumed: samples at or before it are late from now on."""
+        if np.isfinite(t):
+            self._watermark = max(self._watermark, float(t))
+
+    def prune(self, before: float) -> int:
+        """Drop samples older than ``before`` (the last one at or before it is kept for
+        interpolation); returns how many were dropped."""
+        k = int(np.searchsorted(self._t, before, side="right")) - 1
+        if k <= 0:
+            return 0
+        self._t, self._g, self._a = self._t[k:], self._g[k:], self._a[k:]
+        self.counters.pruned += k
+        return k
+
+    def clear(self) -> None:
+        """Forget every sample (counters kept)."""
+        self._t, self._g, self._a = _empty(0), _empty(3), _empty(3)
+        self._watermark = -np.inf
+
+    # -- input -----------------------------------------------------------------------
+
+    def push(self, batch: ImuBatch) -> PushReport:
+        """Validate and merge one batch. Never raises; refused samples are counted."""
+        dropped = dict.fromkeys(DropReason, 0)
+        arrays = _coerce(batch)
+        if arrays is None:
+            n = _guess_len(batch)
+            dropped[DropReason.BAD_SHAPE] = n
+            return self._report(n, 0, 0, dropped, (), False)
+        t, g, a = arrays
+        n = int(t.shape[0])
+        cfg = self.cfg
+
+        finite = np.isfinite(t) & np.isfinite(g).all(axis=1)
+        dropped[DropReason.NON_FINITE] = int((~finite).sum())
+        norm = np.linalg.norm(np.where(finite[:, None], g, 0.0), axis=1)
+        in_range = finite & (norm <= cfg.max_rate_rad_s)
+        dropped[DropReason.OUT_OF_RANGE] = int((finite & ~in_range).sum())
+        t_ok = in_range & (t >= 0.0) & (t <= cfg.max_time_s)
+        dropped[DropReason.ABSURD_TIME] = int((in_range & ~t_ok).sum())
+        t, g, a = t[t_ok], g[t_ok], a[t_ok]
+
+        newest = float(self._t[-1]) if len(self) else None
+        clock_reset = False
+        if newest is not None and t.shape[0]:
+            ahead = t > newest + cfg.max_jump_s
+            if ahead.any():
+                self._pending_t = np.concatenate([self._pending_t, t[ahead]])
+                self._pending_g = np.concatenate([self._pending_g, g[ahead]])
+                self._pending_a = np.concatenate([self._pending_a, a[ahead]])
+                t, g, a = t[~ahead], g[~ahead], a[~ahead]
+                if self._pending_consistent() and (self._pending_t.shape[0] >= cfg.rebase_after):
+                    t, g, a = self._pending_t, self._pending_g, self._pending_a
+                    self.clear()
+                    self._pending_t, self._pending_g, self._pending_a = (
+                        _empty(0),
+                        _empty(3),
+                        _empty(3),
+                    )
+                    self.counters.clock_resets += 1
+                    clock_reset = True
+                    newest = None
+            if t.shape[0] and not clock_reset:
+                # a sample on the old clock breaks a run of jump candidates: they were garbage
+                dropped[DropReason.ABSURD_TIME] += int(self._pending_t.shape[0])
+                self._pending_t, self._pending_g, self._pending_a = _empty(0), _empty(3), _empty(3)
+
+        # arrival order: older than everything seen before it -> reordered (if not late)
+        prev = newest if newest is not None else -np.inf
+        running = np.maximum.accumulate(np.concatenate([[prev], t]))[:-1]
+        out_of_order = t < running
+        late = t <= self._watermark
+        if newest is not None:
+            late |= t < newest - cfg.retention_s
+        dropped[DropReason.LATE] = int(late.sum())
+        keep = ~late
+        t, g, a, out_of_order = t[keep], g[keep], a[keep], out_of_order[keep]
+
+        order = np.argsort(t, kind="stable")
+        t, g, a, out_of_order = t[order], g[order], a[order], out_of_order[order]
+        dup = np.zeros(t.shape[0], dtype=bool)
+        if t.shape[0] > 1:
+            dup[1:] = np.diff(t) <= cfg.duplicate_tol_s
+        if len(self) and t.shape[0]:
+            j = np.clip(np.searchsorted(self._t, t), 1, len(self) - 1) if len(self) > 1 else None
+            if j is None:
+                near = np.abs(t - self._t[0])
+            else:
+                near = np.minimum(np.abs(t - self._t[j - 1]), np.abs(t - self._t[j]))
+            dup |= near <= cfg.duplicate_tol_s
+        dropped[DropReason.DUPLICATE] = int(dup.sum())
+        t, g, a, out_of_order = t[~dup], g[~dup], a[~dup], out_of_order[~dup]
+
+        gaps = self._merge(t, g, a)
+        accepted = int(t.shape[0])
+        if len(self):
+            self._prune_retention()
+        return self._report(n, accepted, int(out_of_order.sum()), dropped, gaps, clock_reset)
+
+    def _pending_consistent(self) -> bool:
+        p = np.sort(self._pending_t)
+        return bool(p.shape[0] < 2 or np.diff(p).max() <= self.cfg.max_gap_s)
+
+    def _merge(self, t: F64, g: F64, a: F64) -> tuple[tuple[float, float], ...]:
+        if t.shape[0] == 0:
+            return ()
+        all_t = np.concatenate([self._t, t])
+        order = np.argsort(all_t, kind="stable")
+        is_new = np.concatenate([np.zeros(len(self), bool), np.ones(t.shape[0], bool)])[order]
+        self._t = all_t[order]
+        self._g = np.concatenate([self._g, g])[order]
+        self._a = np.concatenate([self._a, a])[order]
+        gaps: list[tuple[float, float]] = []
+        if self._t.shape[0] > 1:
+            d = np.diff(self._t)
+            idx = np.nonzero((d > self.cfg.max_gap_s) & (is_new[1:] | is_new[:-1]))[0]
+            gaps = [(float(self._t[i]), float(self._t[i + 1])) for i in idx]
+        self._gaps.extend(gaps)
+        return tuple(gaps)
+
+    def _prune_retention(self) -> None:
+        self.prune(float(self._t[-1]) - self.cfg.retention_s)
+
+    def _report(
+        self,
+        n: int,
+        accepted: int,
+        reordered: int,
+        dropped: dict[DropReason, int],
+        gaps: tuple[tuple[float, float], ...],
+        clock_reset: bool,
+    ) -> PushReport:
+        c = self.counters
+        c.received += n
+        c.accepted += accepted
+        c.reordered += reordered
+        for k, v in dropped.items():
+            c.dropped[k] += v
+        c.gaps += len(gaps)
+        return PushReport(n, accepted, reordered, dropped, gaps, clock_reset)
+
+    # -- queries ---------------------------------------------------------------------
+
+    def covers(self, lo: float, hi: float) -> bool:
+        """Whether [lo, hi] lies within the samples held, without a gap > max_gap_s."""
+        return self._segment(lo, hi) is not None
+
+    def gyro_at(self, times: F64) -> F64 | None:
+        """(M, 3) gyro rate (rad/s, raw, no bias removed) linearly interpolated at ``times``
+        (M,) s; None when the times are not covered."""
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        if times.shape[0] == 0 or self._segment(float(times.min()), float(times.max())) is None:
+            return None
+        return np.stack([np.interp(times, self._t, self._g[:, k]) for k in range(3)], axis=1)
+
+    def accel_at(self, times: F64) -> F64 | None:
+        """(M, 3) accelerometer (m/s^2, NaN where absent) at ``times``; None if not covered."""
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        if times.shape[0] == 0 or self._segment(float(times.min()), float(times.max())) is None:
+            return None
+        return np.stack([np.interp(times, self._t, self._a[:, k]) for k in range(3)], axis=1)
+
+    def _segment(self, lo: float, hi: float) -> tuple[int, int] | None:
+        """Indices (i0, i1) with t[i0] <= lo <= hi <= t[i1] and no gap in between."""
+        if not (np.isfinite(lo) and np.isfinite(hi)) or len(self) < 2 or lo > hi:
+            return None
+        i0 = int(np.searchsorted(self._t, lo, side="right")) - 1
+        i1 = int(np.searchsorted(self._t, hi, side="left"))
+        if i0 < 0 or i1 >= len(self):
+            return None
+        i1 = max(i1, i0 + 1)
+        if np.diff(self._t[i0 : i1 + 1]).max() > self.cfg.max_gap_s:
+            return None
+        return i0, i1
+
+    def orientations(self, times: F64, bias: F64, t_ref: float) -> Rotation | None:
+        """Gyro-frame rotations ``G[k] = R(t_ref)^-1 R(times[k])`` (M of them).
+
+        ``R(t)`` is the gyro's orientation (gyro axes -> a fixed world frame); so ``G[k]``
+        maps a gyro-frame vector at ``times[k]`` to the gyro frame at ``t_ref``.
+        times: (M,) float64 s, gyro clock; bias: (3,) rad/s subtracted from every reading;
+        t_ref: s, gyro clock. None when the span is not covered or crosses a gap.
+        """
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        if times.shape[0] == 0:
+            return None
+        seg = self._segment(min(float(times.min()), t_ref), max(float(times.max()), t_ref))
+        if seg is None:
+            return None
+        i0, i1 = seg
+        ts = self._t[i0 : i1 + 1]
+        w = self._g[i0 : i1 + 1] - np.asarray(bias, dtype=np.float64).reshape(1, 3)
+        prefix = _prefix_orientations(ts, w)
+        q = np.concatenate([times, [t_ref]])
+        r = _interpolate(ts, w, prefix, q)
+        return r[-1].inv() * r[:-1]
+
+    def rotation_between(self, t0: float, t1: float, bias: F64) -> Rotation | None:
+        """``R(t0)^-1 R(t1)``: gyro frame at t1 -> gyro frame at t0 (None if not covered)."""
+        g = self.orientations(np.array([t1]), bias, t0)
+        return None if g is None else g[0]
+
+
+def _step_rotvec(w0: F64, w1: F64, h: F64) -> F64:
+    """Rotation vector of a step of length h (K,) with linear rate w0 -> w1 (K, 3)."""
+    hh = h[:, None]
+    return np.asarray(0.5 * hh * (w0 + w1) + (hh * hh / 12.0) * np.cross(w0, w1), np.float64)
+
+
+def _prefix_orientations(ts: F64, w: F64) -> Rotation:
+    """R(t_k) relative to R(t_0) for every sample k, by a log-depth scan of the increments."""
+    inc = Rotation.from_rotvec(_step_rotvec(w[:-1], w[1:], np.diff(ts)))
+    p = Rotation.concatenate([Rotation.identity(), inc])
+    s = 1
+    n = len(p)
+    while s < n:  # Hillis-Steele scan: p[j] <- p[j - s] p[j]
+        p = Rotation.concatenate([p[:s], p[: n - s] * p[s:]])
+        s *= 2
+    return p
+
+
+def _interpolate(ts: F64, w: F64, prefix: Rotation, q: F64) -> Rotation:
+    """Orientation at query times q (relative to R(t_0)): the prefix times a partial step."""
+    k = np.clip(np.searchsorted(ts, q, side="right") - 1, 0, ts.shape[0] - 2)
+    h = ts[k + 1] - ts[k]
+    s = q - ts[k]
+    frac = (s / h)[:, None]
+    w_s = w[k] + (w[k + 1] - w[k]) * frac
+    return prefix[k] * Rotation.from_rotvec(_step_rotvec(w[k], w_s, s))
+
+
+def _coerce(batch: object) -> tuple[F64, F64, F64] | None:
+    """The batch as (t (N,), gyro (N, 3), accel (N, 3) with NaN when absent), or None."""
+    try:
+        t = np.asarray(getattr(batch, "t", None), dtype=np.float64).reshape(-1)
+        g = np.asarray(getattr(batch, "gyro", None), dtype=np.float64)
+        acc = getattr(batch, "accel", None)
+        if g.ndim != 2 or g.shape[1] != 3 or g.shape[0] != t.shape[0]:
+            return None
+        if acc is None:
+            a = np.full_like(g, np.nan)
+        else:
+            a = np.asarray(acc, dtype=np.float64)
+            if a.shape != g.shape:
+                a = np.full_like(g, np.nan)
+        return t, g, a
+    except (TypeError, ValueError):
+        return None
+
+
+def _guess_len(batch: object) -> int:
+    try:
+        return int(np.asarray(getattr(batch, "t", ()), dtype=object).reshape(-1).shape[0])
+    except (TypeError, ValueError):
+        return 0
