@@ -75,7 +75,7 @@ class Constraint(StrEnum):
 
     COMMON = "common"  # all tracks of a pair share one plane; its normal T eliminated
     TRIPLETS = "triplets"  # the thesis: det[n_i | n_j | n_k] = 0 per disjoint triplet
-    ROTATION = "rotation"  # n_k = 0: no parallax (distant scene, hovering), 2 rows per track
+    ROTATION = "rotation"  # no parallax (distant scene, hovering): reprojection, 2 px rows
 
 
 class CalibrationConfig(BaseModel):
@@ -108,9 +108,13 @@ class CalibrationConfig(BaseModel):
         True, description="false = cx, cy held at the start value (std kept at ~0)"
     )
     constraint: Constraint = Field(
-        Constraint.COMMON,
-        description="common: every track of a pair on one plane (its normal eliminated); "
-        "triplets: the thesis's per-triplet determinant",
+        Constraint.ROTATION,
+        description="rotation: no parallax, reprojection in px (hovering, distant scene: the "
+        "default); common: coplanarity, every track of a pair on one plane (its normal "
+        "eliminated); triplets: the thesis's per-triplet coplanarity determinant",
+    )
+    max_tracks: int = Field(
+        60, ge=3, le=10000, description="tracks used per update (random subset; cost ~ N^2)"
     )
     max_triplets: int = Field(40, ge=1, le=1000, description="triplets per update (triplets)")
     gate_chi2: float = Field(
@@ -287,6 +291,9 @@ class OnlineCalibrator:
         p0, p1 = p0[good], p1[good]
         if p0.shape[0] < self._min_tracks():
             return UpdateResult(False, "few_tracks")
+        if p0.shape[0] > self.cfg.max_tracks:
+            pick = np.sort(self._rng.choice(p0.shape[0], self.cfg.max_tracks, replace=False))
+            p0, p1 = p0[pick], p1[pick]
         self.predict(max(tracks.t0, tracks.t1))
         groups = self._groups(p0.shape[0])
         x_prior = self._ekf.x.copy()
@@ -417,6 +424,8 @@ class _Normals:
     dn_dz: F64
     sigma: float
     a0: F64  # (N, 3) bearings of the first frame's points, reference camera frame
+    reproj: F64 | None = None  # (N, 2) whitened reprojection residual (ROTATION only)
+    reproj_dx: F64 | None = None  # (N, 2, DIM) its Jacobian, internal units
 
 
 def _normals(
@@ -475,7 +484,73 @@ def _normals(
     dn_z = np.concatenate([dn_z0, dn_z1], axis=2)  # (N, 3, 4): u0, v0, u1, v1
     if not np.isfinite(nk).all() or not np.isfinite(dn).all():
         return None
-    return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0)
+    if cfg.constraint != Constraint.ROTATION:
+        return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0)
+
+    # no parallax: the first frame's point, rotated into the second frame's camera at the
+    # row time of its track, reprojects onto the tracked pixel: r = project(C1^T a0) - u1
+    c1 = c[n:]
+    d = np.einsum("nji,nj->ni", c1, a0)  # C1^T a0, camera at t'_k
+    dcv = np.zeros((n, 3, DIM))  # d (C1 v) / d x at v = d, rotation parameters
+    wxd = np.einsum("nij,nj->ni", c1, np.cross(w_cam[n:], d))
+    dcv[:, :, I_TD] = wxd
+    dcv[:, :, I_TR] = wxd * (rows[n:] / h_img)[:, None]
+    dcv[:, :, I_B] = dt_ref[n:] * np.einsum("nij,njk->nik", rg[n:], _skew(d @ r_cg))
+    dcv[:, :, I_TH] = -_skew(a0) + np.einsum("nij,njk->nik", c1, _skew(d))
+    dd = np.einsum("nji,njk->nik", c1, da[:n] - dcv)  # d d / d x (SI)
+    proj, dp_dd, dp_dk = _projection(d, f, cx, cy, cam)
+    dp = np.einsum("nij,njk->nik", dp_dd, dd)
+    dp[:, :, I_F : I_CY + 1] += dp_dk
+    if not cfg.estimate_principal_point:
+        dp[:, :, I_CX] = dp[:, :, I_CY] = 0.0
+    j0 = np.einsum("nij,nkj,nkl->nil", dp_dd, c1, da_duv[:n])  # d p / d u0, (N, 2, 2)
+    cov = cfg.sigma_px**2 * (np.eye(2) + np.einsum("nik,njk->nij", j0, j0))
+    chol = np.linalg.cholesky(cov)
+    res = np.asarray(np.linalg.solve(chol, (proj - p1)[:, :, None])[:, :, 0], np.float64)
+    jac = np.asarray(np.linalg.solve(chol, dp * _SCALE), np.float64)
+    if not (np.isfinite(res).all() and np.isfinite(jac).all()):
+        return None
+    return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0, res, jac)
+
+
+def _projection(
+    d: F64, f: float, cx: float, cy: float, template: CameraModel
+) -> tuple[F64, F64, F64]:
+    """Pixels (N, 2) of directions d (N, 3), d p / d d (N, 2, 3), d p / d (f, cx, cy)
+    (N, 2, 3). Analytic without distortion, central differences through OpenCV with it."""
+    n = d.shape[0]
+    if not template.has_distortion:
+        xy = d[:, :2] / d[:, 2:3]
+        p = xy * f + np.array([cx, cy])
+        dpd = np.zeros((n, 2, 3))
+        dpd[:, 0, 0] = dpd[:, 1, 1] = f / d[:, 2]
+        dpd[:, :, 2] = -f * xy / d[:, 2:3]
+        dk = np.zeros((n, 2, 3))
+        dk[:, :, 0] = xy
+        dk[:, 0, 1] = dk[:, 1, 2] = 1.0
+        return p, dpd, dk
+
+    def proj(ff: float, ccx: float, ccy: float, v: F64) -> F64:
+        return template.model_copy(update={"focal_px": ff, "cx": ccx, "cy": ccy}).project(v)
+
+    p = proj(f, cx, cy, d)
+    eps_d = 1e-6 * np.abs(d[:, 2:3])
+    cols = []
+    for k in range(3):
+        e = np.zeros((1, 3))
+        e[0, k] = 1.0
+        cols.append((proj(f, cx, cy, d + eps_d * e) - proj(f, cx, cy, d - eps_d * e)) / (2 * eps_d))
+    dpd = np.stack(cols, axis=2)
+    eps = 1e-2
+    dk = np.stack(
+        [
+            (proj(f + eps, cx, cy, d) - proj(f - eps, cx, cy, d)) / (2 * eps),
+            (proj(f, cx + eps, cy, d) - proj(f, cx - eps, cy, d)) / (2 * eps),
+            (proj(f, cx, cy + eps, d) - proj(f, cx, cy - eps, d)) / (2 * eps),
+        ],
+        axis=2,
+    )
+    return p, dpd, dk
 
 
 def _triplet_rows(nm: _Normals, triplets: NDArray[np.int64]) -> tuple[F64, F64]:
@@ -505,24 +580,13 @@ def _triplet_rows(nm: _Normals, triplets: NDArray[np.int64]) -> tuple[F64, F64]:
 
 
 def _rotation_rows(nm: _Normals) -> tuple[F64, F64]:
-    """No-parallax measurement: ``n_k = a_k x b_k = 0`` (the rotated bearings coincide).
-    Two rows per track, the components of n_k across a_k, whitened by their 2 x 2 noise:
-    (r (N, 2), H (N, 2, DIM)). Valid when the translation between the two exposures is
-    negligible against the depth (parallax below the track noise)."""
-    a = nm.a0 / np.linalg.norm(nm.a0, axis=1, keepdims=True)
-    helper = np.where(np.abs(a[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), [[0.0, 1.0, 0.0]])
-    e1 = np.cross(a, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(a, e1)
-    basis = np.stack([e1, e2], axis=1)  # (N, 2, 3)
-    r = np.einsum("nij,nj->ni", basis, nm.n)
-    hx = np.einsum("nij,njk->nik", basis, nm.dn_dx)
-    jz = np.einsum("nij,njk->nik", basis, nm.dn_dz)  # (N, 2, 4)
-    cov = nm.sigma**2 * np.einsum("nik,njk->nij", jz, jz) + 1e-30 * np.eye(2)
-    chol = np.linalg.cholesky(cov)
-    rw = np.linalg.solve(chol, r[:, :, None])[:, :, 0]
-    hw = np.linalg.solve(chol, hx)
-    return np.asarray(rw, np.float64), np.asarray(hw, np.float64)
+    """No-parallax measurement: the first frame's bearing, rotated by the gyro into the
+    camera at the second point's row time, reprojects onto the tracked pixel. Two rows per
+    track in px, whitened by ``sigma^2 (I + J0 J0^T)`` (J0 = d p / d u0): (r (N, 2),
+    H (N, 2, DIM)). Valid when the translation between the two exposures is negligible
+    against the depth (parallax below the track noise)."""
+    assert nm.reproj is not None and nm.reproj_dx is not None
+    return nm.reproj, nm.reproj_dx
 
 
 def _plane_normal(n: F64, wts: F64) -> F64:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
@@ -53,9 +53,9 @@ class ImuBatch:
     accel: (N, 3) float64 m/s^2, gyro axes, or None when the IMU has no accelerometer.
     """
 
-    t: F64
-    gyro: F64
-    accel: F64 | None = None
+    t: ArrayLike
+    gyro: ArrayLike
+    accel: ArrayLike | None = None
 
 
 class ImuBufferConfig(BaseModel):

@@ -1,0 +1,148 @@
+"""Calibration EKF: the measurement and its Jacobians, and convergence from a rough start
+on synthetic data with known parameters."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.gyro.calibration import (
+    _SCALE,
+    CalibrationConfig,
+    Constraint,
+    OnlineCalibrator,
+    TrackPair,
+    _common_rows,
+    _normals,
+    _rotation_rows,
+    _triplet_rows,
+)
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBuffer, ImuBufferConfig
+from service.gyro.synthetic import RigSpec, SyntheticRig
+
+HOVER = {"velocity_m_s": (0.02, 0.01, 0.0), "depth_m": (40.0, 80.0)}
+WALK = {"velocity_m_s": (1.5, 0.3, 0.6), "depth_m": (2.0, 10.0)}
+
+
+def _setup(**spec: object) -> tuple[SyntheticRig, ImuBuffer]:
+    rig = SyntheticRig(RigSpec(**spec))  # type: ignore[arg-type]
+    buf = ImuBuffer(ImuBufferConfig(retention_s=1e3))
+    buf.push(rig.all_imu())
+    return rig, buf
+
+
+@pytest.mark.parametrize("constraint", list(Constraint))
+def test_jacobians_match_finite_differences(constraint: Constraint) -> None:
+    rig, buf = _setup(**WALK)
+    cam = rig.spec.camera.model_copy(update={"distortion": (-0.2, 0.05, 0.001, 0.0, 0.0)})
+    cal = OnlineCalibrator(cam, CalibrationConfig(constraint=constraint))
+    tr = rig.tracks(10)
+    x = cal._x_si()
+    x[0] *= 1.03
+    x[4] += 0.004
+    x[5:8] += 0.01
+    x[8:11] += 0.01
+
+    def rows(xx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        nm = _normals(xx, cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam, cal.cfg)
+        assert nm is not None
+        if constraint == Constraint.ROTATION:
+            r, h = _rotation_rows(nm)
+            return r.reshape(-1), h.reshape(-1, 11)
+        return nm.n.reshape(-1), nm.dn_dx.reshape(-1, 11)
+
+    _, jac = rows(x)
+    steps = np.array([1e-2, 1e-2, 1e-2, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    for j in range(11):
+        xp, xm = x.copy(), x.copy()
+        xp[j] += steps[j]
+        xm[j] -= steps[j]
+        fd = (rows(xp)[0] - rows(xm)[0]) / (2 * steps[j]) * _SCALE[j]
+        # analytic = exact for f, c; first order in the rotation over a frame interval for
+        # the bias, and neglecting the bias change of the rate for t_d, t_r: within 3 %
+        rel = np.abs(fd - jac[:, j]).max() / np.abs(fd).max()
+        assert rel < 0.03, (j, rel)
+
+
+def test_constraints_vanish_at_the_truth_without_noise() -> None:
+    rig, buf = _setup(pixel_noise_px=0.0, gyro_noise_density=0.0, bias_walk=0.0, **WALK)
+    cam = rig.spec.camera
+    for constraint in (Constraint.TRIPLETS, Constraint.COMMON):
+        cal = OnlineCalibrator(cam, CalibrationConfig(constraint=constraint))
+        tr = rig.tracks(20)
+        nm = _normals(cal._x_si(), cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam, cal.cfg)
+        assert nm is not None
+        keep = np.ones(nm.n.shape[0], bool)
+        trip = np.arange(nm.n.shape[0] // 3 * 3).reshape(-1, 3)
+        h_trip, _ = _triplet_rows(nm, trip)
+        common = _common_rows(nm, keep)
+        assert common is not None
+        # whitened residuals (units of the track noise sigma = 0.5 px): only the gyro
+        # integration error (~1e-5 rad -> ~0.01 px) remains
+        assert np.abs(h_trip).max() < 0.2
+        assert np.abs(common[0]).max() < 0.2
+    rig, buf = _setup(pixel_noise_px=0.0, gyro_noise_density=0.0, velocity_m_s=(0.0, 0.0, 0.0))
+    cal = OnlineCalibrator(rig.spec.camera, CalibrationConfig(constraint=Constraint.ROTATION))
+    tr = rig.tracks(20)
+    nm = _normals(
+        cal._x_si(), cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, rig.spec.camera, cal.cfg
+    )
+    assert nm is not None
+    assert np.abs(_rotation_rows(nm)[0]).max() < 0.2
+
+
+def test_converges_from_a_rough_start() -> None:
+    """20 s of a hovering rig at 30 fps from t_d = 0, t_r = 0, f from a nominal 70 deg field
+    of view, centred principal point, zero bias and identity cam_from_gyro."""
+    rig, buf = _setup(**HOVER)
+    truth = rig.spec.camera
+    start = CameraModel.nominal(truth.width, truth.height, hfov_deg=70.0)
+    cal = OnlineCalibrator(start, CalibrationConfig())
+    ok = 0
+    for i in range(rig.n_frames - 1):
+        ok += cal.update(rig.tracks(i), buf).ok
+    assert ok >= 0.95 * (rig.n_frames - 1)
+    est = cal.estimate()
+    cam, std = est.camera, est.std
+    err_td = abs(cam.gyro_delay_s - truth.gyro_delay_s)
+    err_tr = abs(cam.readout_s - truth.readout_s)
+    err_f = abs(cam.f / truth.f - 1.0)
+    err_q = math.degrees((cam.r_cg * truth.r_cg.inv()).magnitude())
+    print(
+        f"td {err_td * 1e3:.3f} ms, tr {err_tr * 1e3:.3f} ms, f {err_f * 100:.3f} %, "
+        f"q {err_q:.3f} deg; std td {std.delay_s * 1e3:.3f} ms, tr {std.readout_s * 1e3:.3f}"
+        f" ms, f {std.f_px / truth.f * 100:.3f} %"
+    )
+    # Tolerances: the issue's targets. The filter's own 1-sigma after 20 s (~0.02 ms,
+    # ~0.035 ms, ~0.09 %, ~0.1 deg) is 4-25 times smaller than each target except f (5x),
+    # whose error is dominated by a bias of ~0.3-0.4 % (the gyro integration error at
+    # 400 Hz and the residual parallax) rather than by noise: see the report.
+    assert err_td < 0.5e-3
+    assert err_tr < 1e-3
+    assert err_f < 0.005
+    assert err_q < 0.3
+    assert std.delay_s < 0.5e-3 / 4 and std.readout_s < 1e-3 / 4
+
+
+def test_freeze_and_bad_input_never_raise() -> None:
+    rig, buf = _setup(duration_s=2.0)
+    cal = OnlineCalibrator(CameraModel.nominal(1280, 720))
+    before = cal.estimate()
+    bad = [
+        TrackPair(1.0, 1.03, np.full((10, 2), np.nan), np.zeros((10, 2))),
+        TrackPair(1.0, 1.03, np.zeros((10, 2)), np.zeros((9, 2))),
+        TrackPair(1.0, 1.03, np.zeros((2, 2)), np.zeros((2, 2))),
+        TrackPair(900.0, 900.03, rig.tracks(0).p0, rig.tracks(0).p1),  # no IMU there
+    ]
+    for tr in bad:
+        assert not cal.update(tr, buf).ok
+    assert cal.estimate().camera == before.camera
+    cal.freeze()
+    res = cal.update(rig.tracks(0), buf)
+    assert not res.ok and res.reason == "frozen"
+    assert cal.estimate().frozen
+    cal.unfreeze()
+    assert cal.update(rig.tracks(0), buf).ok

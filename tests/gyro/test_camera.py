@@ -1,0 +1,67 @@
+"""CameraModel: JSON round trip, resolved defaults, row times, projection round trip."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+from scipy.spatial.transform import Rotation
+
+from service.gyro.camera import CameraModel, focal_from_hfov
+
+
+def _full() -> CameraModel:
+    q = Rotation.from_euler("xyz", [1.0, -2.0, 0.5], degrees=True).as_quat()
+    return CameraModel(
+        width=1920,
+        height=1080,
+        focal_px=1400.0,
+        cx=955.0,
+        cy=545.0,
+        distortion=(-0.2, 0.05, 0.001, -0.0005, 0.0),
+        readout_s=0.03,
+        gyro_delay_s=-0.012,
+        gyro_bias=(0.01, -0.02, 0.003),
+        cam_from_gyro=tuple(q),
+    )
+
+
+def test_json_round_trip() -> None:
+    cam = _full()
+    again = CameraModel.model_validate_json(cam.model_dump_json())
+    assert again == cam
+    assert np.allclose(again.K, cam.K)
+
+
+def test_nominal_defaults() -> None:
+    cam = CameraModel.nominal(1280, 720, hfov_deg=90.0)
+    assert cam.f == pytest.approx(640.0)
+    assert cam.principal_point == (639.5, 359.5)
+    assert cam.readout_s == 0.0 and cam.gyro_delay_s == 0.0
+    assert focal_from_hfov(1000, 60.0) == pytest.approx(500.0 / math.tan(math.radians(30.0)))
+
+
+def test_quaternion_normalised_and_rejected() -> None:
+    cam = CameraModel(width=64, height=48, cam_from_gyro=(0.0, 0.0, 0.0, -2.0))
+    assert cam.cam_from_gyro == (0.0, 0.0, 0.0, 1.0)
+    with pytest.raises(ValidationError):
+        CameraModel(width=64, height=48, cam_from_gyro=(0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValidationError):
+        CameraModel(width=64, height=48, readout_s=-0.01)
+
+
+def test_row_time_formula() -> None:
+    cam = _full()
+    t = cam.row_time(10.0, np.array([0.0, 540.0, 1080.0]))
+    assert np.allclose(t, [10.0 - 0.012, 10.0 - 0.012 + 0.015, 10.0 - 0.012 + 0.03])
+    assert cam.mid_time(10.0) == pytest.approx(10.0 - 0.012 + 0.03 * 539.5 / 1080)
+
+
+def test_project_normalize_round_trip() -> None:
+    cam = _full()
+    rng = np.random.default_rng(0)
+    p = np.stack([rng.uniform(0, 1919, 200), rng.uniform(0, 1079, 200)], axis=1)
+    back = cam.project(cam.normalize(p))
+    assert np.abs(back - p).max() < 1e-6

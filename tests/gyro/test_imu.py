@@ -1,0 +1,127 @@
+"""ImuBuffer: integration accuracy against an analytic trajectory, and robustness: every
+malformed input is counted, never raised."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from service.gyro.imu import DropReason, ImuBatch, ImuBuffer, ImuBufferConfig
+from service.gyro.synthetic import RigSpec, SyntheticRig
+
+
+def _clean_rig() -> SyntheticRig:
+    return SyntheticRig(RigSpec(gyro_noise_density=0.0, bias_walk=0.0, duration_s=3.0))
+
+
+def test_integration_matches_analytic_trajectory() -> None:
+    rig = _clean_rig()
+    cam = rig.spec.camera
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0))
+    buf.push(rig.all_imu())
+    t_ref = 1.3
+    ts = np.linspace(1.3, 1.6, 61)
+    g = buf.orientations(ts, cam.bias, t_ref)
+    assert g is not None
+    # R_wg = R_wc R_cg (gyro axes -> world); G = R_wg(t_ref)^-1 R_wg(t)
+    r_g = rig.orientation(ts) * cam.r_cg
+    truth = (rig.orientation(np.array([t_ref])) * cam.r_cg).inv() * r_g
+    err = (truth.inv() * g).magnitude().max()
+    # Tolerance: the trapezoid on a sampled rate errs by h^2 / 12 (w'(b) - w'(a)) in the
+    # integral; |w'| <= sum A (2 pi f)^2 over the vibration components.
+    h = 1.0 / rig.spec.gyro_rate_hz
+    w_dot = sum(math.radians(a) * (2 * math.pi * f) ** 2 for f, a in rig.spec.vibration)
+    tol = h * h / 12.0 * 2.0 * w_dot * 1.5
+    assert err < tol, (err, tol)
+
+
+def test_coning_term_exact_for_linear_rate() -> None:
+    a, b = np.array([3.0, -1.0, 2.0]), np.array([-20.0, 30.0, 10.0])
+    big_t = 0.05
+    buf = ImuBuffer(ImuBufferConfig(max_gap_s=1.0))
+    ts = np.array([0.0, big_t])
+    buf.push(ImuBatch(ts, a + np.outer(ts, b)))
+    got = buf.rotation_between(0.0, big_t, np.zeros(3))
+    # fine midpoint integration as the reference
+    n = 20000
+    h = big_t / n
+    mids = (np.arange(n) + 0.5) * h
+    ref = Rotation.identity()
+    for inc in Rotation.from_rotvec((a + np.outer(mids, b)) * h):
+        ref = ref * inc
+    assert got is not None
+    # without the coning term the error is |h^2/12 w0 x w1| = 1.3e-3 rad here
+    assert (ref.inv() * got).magnitude() < 2e-5
+
+
+def test_malformed_inputs_are_counted_never_raised() -> None:
+    buf = ImuBuffer(ImuBufferConfig(max_gap_s=0.02, retention_s=5.0, rebase_after=5))
+    t = 100.0 + np.arange(50) * 0.005
+    g = np.zeros((50, 3))
+    rep = buf.push(ImuBatch(t, g))
+    assert rep.accepted == 50
+    # out of order within the batch and against the buffer (merged), duplicates, NaN
+    t2 = np.array([100.27, 100.255, 100.26, 100.26, np.nan, 100.265, 100.2451])
+    g2 = np.zeros((7, 3))
+    g2[5] = [np.inf, 0.0, 0.0]
+    rep = buf.push(ImuBatch(t2, g2))
+    assert rep.dropped[DropReason.NON_FINITE] == 2
+    assert rep.dropped[DropReason.DUPLICATE] == 1
+    assert rep.reordered >= 1
+    assert np.all(np.diff(buf.times) > 0)
+    # late: before the committed watermark
+    buf.commit(100.2)
+    rep = buf.push(ImuBatch(np.array([100.1]), np.zeros((1, 3))))
+    assert rep.dropped[DropReason.LATE] == 1
+    # absurd: negative, huge, saturated rate, a lone jump ahead
+    rates = np.zeros((4, 3))
+    rates[2, 0] = 1e3
+    rep = buf.push(ImuBatch(np.array([-1.0, 1e15, 100.3, 4000.0]), rates))
+    assert rep.dropped[DropReason.ABSURD_TIME] == 2
+    assert rep.dropped[DropReason.OUT_OF_RANGE] == 1
+    # a gap is reported and integration refuses to cross it
+    rep = buf.push(ImuBatch(np.array([100.5, 100.505]), np.zeros((2, 3))))
+    assert rep.gaps and buf.orientations(np.array([100.4]), np.zeros(3), 100.2) is None
+    # bad shapes, wrong types
+    assert buf.push(ImuBatch(np.arange(3.0), np.zeros((2, 3)))).dropped[DropReason.BAD_SHAPE] == 3
+    assert buf.push(ImuBatch(np.arange(3.0), np.zeros((3, 2)))).accepted == 0
+    assert buf.push("garbage").accepted == 0  # type: ignore[arg-type]
+    assert buf.push(ImuBatch(np.zeros(0), np.zeros((0, 3)))).accepted == 0
+    c = buf.counters
+    assert c.dropped[DropReason.NON_FINITE] == 2 and c.gaps >= 1
+    # every received sample is accounted for (the lone jump candidate, 4000 s, was dropped
+    # as absurd when the old clock's samples resumed)
+    assert c.received == c.accepted + sum(c.dropped.values())
+    assert c.dropped[DropReason.ABSURD_TIME] == 3
+
+
+def test_clock_jump_rebases_after_consistent_run() -> None:
+    buf = ImuBuffer(ImuBufferConfig(rebase_after=10, max_jump_s=1.0))
+    buf.push(ImuBatch(np.arange(20) * 0.005, np.zeros((20, 3))))
+    # one lone sample ahead is held as a candidate, then dropped when the old clock resumes
+    buf.push(ImuBatch(np.array([500.0]), np.zeros((1, 3))))
+    buf.push(ImuBatch(np.array([0.1]), np.zeros((1, 3))))
+    assert buf.counters.dropped[DropReason.ABSURD_TIME] == 1
+    # a consistent run on a new clock (IMU reboot) restarts the buffer
+    rep = buf.push(ImuBatch(1000.0 + np.arange(12) * 0.005, np.zeros((12, 3))))
+    assert rep.clock_reset and buf.counters.clock_resets == 1
+    span = buf.span
+    assert span is not None and span[0] >= 1000.0
+
+
+def test_empty_buffer_answers_none() -> None:
+    buf = ImuBuffer()
+    assert buf.orientations(np.array([1.0]), np.zeros(3), 1.0) is None
+    assert buf.gyro_at(np.array([1.0])) is None
+    assert not buf.covers(0.0, 1.0)
+    assert buf.span is None
+
+
+def test_retention_prunes_old_samples() -> None:
+    buf = ImuBuffer(ImuBufferConfig(retention_s=1.0))
+    buf.push(ImuBatch(np.arange(1000) * 0.005, np.zeros((1000, 3))))
+    span = buf.span
+    assert span is not None and span[1] - span[0] <= 1.0 + 0.005
+    assert buf.counters.pruned > 0
