@@ -1,0 +1,383 @@
+"""Gyro stack benchmark: calibration from a rough start, 1080p rectification throughput,
+smoother and regression costs, and the EuRoC clip against the dataset's calibration.
+
+Run ``python -m bench.gyro_bench`` (``--quick`` for a short run). Numbers are printed, never
+asserted. Sections:
+
+1. Calibration error over time from a rough start (t_d = 0, t_r = 0, f from a nominal
+   70 deg FOV, centred principal point, zero bias, identity cam_from_gyro) on SYNTHETIC
+   tracks (service.gyro.synthetic): the default no-parallax measurement on a hovering rig,
+   and the two coplanarity forms on a walking rig (strong translation).
+2. Rectification + stabilization + full-resolution warp at 1920x1080 BGR (row rotations
+   from the IMU buffer, SLERP smoother, coarse map, one remap) against a bare
+   ``cv2.warpPerspective`` of the same frame in the same run; then the same loop with the
+   calibration EKF running on a second thread.
+3. Smoother cost per frame (SLERP, UKF, both with the border projection).
+4. Regression cost per iteration on a 20 s clip, both solvers, and their convergence.
+5. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
+   from the dataset's intrinsics and an identity rotation, compared with T_BS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from service.gyro.calibration import CalibrationConfig, Constraint, OnlineCalibrator, TrackPair
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
+from service.gyro.motion import OrientationTracker, row_rotations
+from service.gyro.rectify import Rectifier, RectifyConfig
+from service.gyro.regression import RegressionConfig, Solver, solve
+from service.gyro.smoothing import (
+    BorderConstraint,
+    SlerpConfig,
+    SlerpSmoother,
+    UkfConfig,
+    UkfSmoother,
+)
+from service.gyro.synthetic import RigSpec, SyntheticRig
+
+REPO = Path(__file__).resolve().parent.parent
+HOVER = {"velocity_m_s": (0.02, 0.01, 0.0), "depth_m": (40.0, 80.0)}
+WALK = {"velocity_m_s": (1.5, 0.3, 0.6), "depth_m": (2.0, 10.0)}
+
+
+def _shared() -> Path | None:
+    env = os.environ.get("STILLPOINT_SHARED")
+    p = Path(env) if env else REPO.parent / "shared"
+    return p if p.is_dir() else None
+
+
+def calibration(quick: bool) -> None:
+    print("\n== 1. calibration from a rough start (SYNTHETIC tracks, 1280x720, 30 fps) ==")
+    dur = 10.0 if quick else 20.0
+    cases = [("rotation (default), hovering rig", Constraint.ROTATION, HOVER)]
+    cases += [("coplanarity common-T, walking rig", Constraint.COMMON, WALK)]
+    if not quick:
+        cases += [("coplanarity triplets (thesis), walking rig", Constraint.TRIPLETS, WALK)]
+    marks = [1.0, 2.0, 5.0, 10.0, 20.0]
+    for name, constraint, spec in cases:
+        rig = SyntheticRig(RigSpec(duration_s=dur, **spec))  # type: ignore[arg-type]
+        truth = rig.spec.camera
+        buf = ImuBuffer(ImuBufferConfig(retention_s=1e3))
+        buf.push(rig.all_imu())
+        cal = OnlineCalibrator(
+            CameraModel.nominal(truth.width, truth.height, 70.0),
+            CalibrationConfig(constraint=constraint),
+        )
+        print(
+            f"-- {name}: truth f {truth.f:.0f} px, t_r {truth.readout_s * 1e3:.0f} ms, "
+            f"t_d {truth.gyro_delay_s * 1e3:.0f} ms, |b| "
+            f"{np.linalg.norm(truth.bias) * 1e3:.1f} mrad/s, q_c "
+            f"{math.degrees(truth.r_cg.magnitude()):.2f} deg from the start"
+        )
+        print(
+            f"{'t (s)':>6} {'t_d ms':>8} {'t_r ms':>8} {'f %':>8} {'b mrad/s':>9} "
+            f"{'q_c deg':>8} {'std t_d':>8} {'std f %':>8} {'ms/upd':>7}"
+        )
+        spent = 0.0
+        k = 0
+        for n, i in enumerate(range(rig.n_frames - 1), start=1):
+            tr = rig.tracks(i)
+            t0 = time.perf_counter()
+            cal.update(tr, buf)
+            spent += time.perf_counter() - t0
+            t_rel = tr.t1 - rig.frame_time(0)
+            if k < len(marks) and t_rel >= marks[k] - 1e-9:
+                k += 1
+                e = cal.estimate()
+                c = e.camera
+                j = int(np.searchsorted(rig.gyro_t, c.mid_time(tr.t1)))
+                b_err = np.linalg.norm(c.bias - rig.bias_t[min(j, len(rig.bias_t) - 1)])
+                print(
+                    f"{t_rel:6.1f} {(c.gyro_delay_s - truth.gyro_delay_s) * 1e3:+8.3f} "
+                    f"{(c.readout_s - truth.readout_s) * 1e3:+8.3f} "
+                    f"{(c.f / truth.f - 1) * 100:+8.3f} {b_err * 1e3:9.3f} "
+                    f"{math.degrees((c.r_cg * truth.r_cg.inv()).magnitude()):8.3f} "
+                    f"{e.std.delay_s * 1e3:8.3f} {e.std.f_px / truth.f * 100:8.3f} "
+                    f"{spent / n * 1e3:7.2f}"
+                )
+
+
+def _timeit(fn, n: int) -> float:  # type: ignore[no-untyped-def]
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def throughput(quick: bool) -> None:
+    print("\n== 2. rectification + stabilization + full-res warp, 1920x1080 BGR ==")
+    n = 60 if quick else 300
+    cam = CameraModel(
+        width=1920,
+        height=1080,
+        focal_px=1400.0,
+        distortion=(-0.12, 0.02, 0.0, 0.0, 0.0),
+        readout_s=0.03,
+        gyro_delay_s=0.01,
+    )
+    rig = SyntheticRig(RigSpec(camera=cam, duration_s=n / 30.0 + 1.0))
+    buf = ImuBuffer(ImuBufferConfig(retention_s=1e3))
+    buf.push(rig.all_imu())
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
+    frame = np.asarray(cv2.GaussianBlur(noise, (0, 0), 2), dtype=np.uint8)
+    zoom = 1.08
+    results = {}
+    for label, fixed in (("float map", False), ("fixed-point map", True)):
+        rect = Rectifier(cam, RectifyConfig(zoom=zoom, fixed_point=fixed))
+        smoother = SlerpSmoother(SlerpConfig(alpha=0.95), BorderConstraint(cam, zoom, 4.0))
+        tracker = OrientationTracker()
+        state = {"i": 0}
+
+        def step(
+            rect: Rectifier = rect,
+            smoother: SlerpSmoother = smoother,
+            tracker: OrientationTracker = tracker,
+            state: dict[str, int] = state,
+        ) -> None:
+            t = rig.frame_time(state["i"] % (n - 1))
+            state["i"] += 1
+            rows = row_rotations(buf, cam, t, rect.cfg.bands)
+            assert rows is not None
+            r_meas, _ = tracker.update(buf, cam, t)
+            res = smoother.update(r_meas)
+            rect.warp(frame, rows, res.stab)
+
+        results[label] = _timeit(step, n)
+    h = np.array([[1.001, 0.002, 3.0], [-0.001, 1.0, 2.0], [1e-7, 0.0, 1.0]])
+    bare = _timeit(lambda: cv2.warpPerspective(frame, h, (1920, 1080)), n)
+    print(f"bare cv2.warpPerspective: {1 / bare:7.1f} frames/s ({bare * 1e3:.2f} ms)")
+    for label, dt in results.items():
+        print(
+            f"gyro warp, {label:15s}: {1 / dt:7.1f} frames/s ({dt * 1e3:.2f} ms), "
+            f"ratio to bare warp {bare / dt:.2f}"
+        )
+    rect = Rectifier(cam, RectifyConfig(zoom=zoom))
+    rows0 = row_rotations(buf, cam, rig.frame_time(3), 32)
+    assert rows0 is not None
+    print(
+        f"  of which: row rotations "
+        f"{_timeit(lambda: row_rotations(buf, cam, rig.frame_time(3), 32), n) * 1e3:.2f} ms, "
+        f"coarse map {_timeit(lambda: rect.coarse_map(rows0, None), n) * 1e3:.2f} ms, "
+        f"full map {_timeit(lambda: rect.maps(rows0, None), n) * 1e3:.2f} ms"
+    )
+
+    # with the calibration EKF on a second thread, fed synthetic 720p tracks
+    crig = SyntheticRig(RigSpec(duration_s=10.0, **HOVER))  # type: ignore[arg-type]
+    cbuf = ImuBuffer(ImuBufferConfig(retention_s=1e3))
+    cbuf.push(crig.all_imu())
+    tracks = [crig.tracks(i) for i in range(120)]
+    cal = OnlineCalibrator(CameraModel.nominal(1280, 720), CalibrationConfig())
+    stop = threading.Event()
+    count = [0]
+
+    def calibrate() -> None:
+        # not on every frame pair: 10 updates/s (every third pair at 30 fps)
+        nxt = time.perf_counter()
+        while not stop.is_set():
+            cal.update(tracks[count[0] % len(tracks)], cbuf)
+            count[0] += 1
+            nxt += 0.1
+            stop.wait(max(0.0, nxt - time.perf_counter()))
+
+    rect = Rectifier(cam, RectifyConfig(zoom=zoom))
+    smoother = SlerpSmoother(SlerpConfig(alpha=0.95), BorderConstraint(cam, zoom, 4.0))
+    tracker = OrientationTracker()
+    th = threading.Thread(target=calibrate, daemon=True)
+    th.start()
+    t0 = time.perf_counter()
+    for i in range(n):
+        t = rig.frame_time(i % (n - 1))
+        rows = row_rotations(buf, cam, t, 32)
+        assert rows is not None
+        r_meas, _ = tracker.update(buf, cam, t)
+        rect.warp(frame, rows, smoother.update(r_meas).stab)
+    dt = (time.perf_counter() - t0) / n
+    stop.set()
+    th.join()
+    elapsed = dt * n
+    print(
+        f"gyro warp with the calibration EKF alongside: {1 / dt:7.1f} frames/s, "
+        f"ratio to bare warp {bare / dt:.2f}; EKF updates {count[0] / elapsed:.1f}/s"
+    )
+
+
+def smoothers(quick: bool) -> None:
+    print("\n== 3. online smoothers, cost per frame (border projection on) ==")
+    rig = SyntheticRig(RigSpec(duration_s=10.0))
+    cam = rig.spec.camera
+    meas = rig.orientation(np.array([cam.mid_time(rig.frame_time(i)) for i in range(300)]))
+    border = BorderConstraint(cam, 1.06)
+    for name, sm in (
+        ("SLERP (IIR)", SlerpSmoother(SlerpConfig(alpha=0.97), border)),
+        (
+            "UKF (constant velocity)",
+            UkfSmoother(UkfConfig(accel_std=0.05, meas_std_deg=2.0), border),
+        ),
+    ):
+        betas = []
+        t0 = time.perf_counter()
+        for k in range(len(meas)):
+            betas.append(sm.update(meas[k]).beta)
+        dt = (time.perf_counter() - t0) / len(meas)
+        print(
+            f"{name:24s}: {dt * 1e3:.3f} ms/frame, projection active on "
+            f"{np.mean(np.array(betas) < 1) * 100:.0f}% of frames (thesis, Matlab: 1.54 / "
+            f"6.97 ms)"
+        )
+
+
+def regression(quick: bool) -> None:
+    print("\n== 4. offline manifold regression, 20 s at 30 fps (600 frames) ==")
+    rig = SyntheticRig(RigSpec(duration_s=20.0))
+    cam = rig.spec.camera
+    meas = rig.orientation(np.array([cam.mid_time(rig.frame_time(i)) for i in range(600)]))
+    r0 = BorderConstraint(cam, 1.06).ball_radius()
+    print(f"r0 from a 1.06 zoom crop: {math.degrees(r0):.3f} deg")
+    for solver in Solver:
+        cfg = RegressionConfig(alpha=50.0, r0=r0, solver=solver, max_iter=300 if quick else 5000)
+        t0 = time.perf_counter()
+        res = solve(meas, cfg)
+        dt = time.perf_counter() - t0
+        it = len(res.log) - 1
+        obj = [lg.objective for lg in res.log]
+        picks = sorted({0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, it} & set(range(it + 1)))
+        print(
+            f"{solver.value:20s}: {it} iterations ({'converged' if res.converged else 'cap'}),"
+            f" {dt / max(it, 1) * 1e3:.2f} ms/iteration = "
+            f"{dt / max(it, 1) / 600 * 1e6:.1f} us/iteration/frame, max violation "
+            f"{max(lg.max_violation for lg in res.log):.1e} rad"
+        )
+        print("   objective: " + ", ".join(f"[{p}] {obj[p]:.6f}" for p in picks))
+
+
+def _euroc_tracks(video: Path, n_max: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    cap = cv2.VideoCapture(str(video))
+    prev = None
+    out = []
+    i = 0
+    while i < n_max:
+        ok, img = cap.read()
+        if not ok:
+            break
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+        if prev is not None:
+            p0 = cv2.goodFeaturesToTrack(prev, 300, 0.01, 12)
+            if p0 is not None:
+                p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, winSize=(21, 21))
+                p1b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, winSize=(21, 21))
+                fb = np.linalg.norm((p1b - p0).reshape(-1, 2), axis=1)
+                good = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < 0.3)
+                out.append((i - 1, p0.reshape(-1, 2)[good], p1.reshape(-1, 2)[good]))
+        prev = gray
+        i += 1
+    return out
+
+
+def euroc(quick: bool) -> None:
+    print("\n== 5. EuRoC V1_01 cam0 + imu0 (real data) ==")
+    shared = _shared()
+    meta = shared / "media/mav_euroc_v101_meta" if shared else None
+    video = shared / "media/mav_euroc_v101_cam0_752x480_lossless.mp4" if shared else None
+    if meta is None or video is None or not meta.is_dir() or not video.exists():
+        print("skipped: <shared>/media/mav_euroc_v101_* not found")
+        return
+    camy = yaml.safe_load((meta / "cam0_sensor.yaml").read_text().replace("%YAML:1.0", ""))
+    t_bs = np.array(camy["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
+    fu, fv, cu, cv = camy["intrinsics"]
+    k1, k2, p1, p2 = camy["distortion_coefficients"]
+    # body = IMU frame (imu0 T_BS = I): R_BS maps camera -> IMU, so cam_from_gyro = R_BS^T
+    r_cg_truth = Rotation.from_matrix(t_bs[:3, :3].T)
+    imu = np.loadtxt(meta / "imu0_window.csv", delimiter=",", comments="#")
+    cams = np.loadtxt(meta / "cam0_data.csv", delimiter=",", comments="#", usecols=0)
+    t0 = cams[0] * 1e-9 - 1.0  # a small epoch keeps float64 precision (ns -> s)
+    t_imu = imu[:, 0] * 1e-9 - t0
+    t_cam = cams * 1e-9 - t0
+    buf = ImuBuffer(ImuBufferConfig(retention_s=1e3))
+    rep = buf.push(ImuBatch(t_imu, imu[:, 1:4], imu[:, 4:7]))
+    print(
+        f"IMU: {rep.accepted} of {rep.received} samples accepted, gaps {len(rep.gaps)}, "
+        f"rate {1 / np.median(np.diff(t_imu)):.0f} Hz; mean gyro "
+        f"{np.round(imu[:, 1:4].mean(0) * 1e3, 2)} mrad/s, std "
+        f"{np.round(imu[:, 1:4].std(0) * 1e3, 2)} mrad/s"
+    )
+    tracks = _euroc_tracks(video, 40 if quick else 95)
+    flow = np.median(np.concatenate([np.linalg.norm(b - a, axis=1) for _, a, b in tracks]))
+    print(
+        f"KLT: {len(tracks)} frame pairs, median {np.median([len(a) for _, a, _ in tracks]):.0f}"
+        f" tracks, median image motion {flow:.3f} px/frame"
+    )
+    start = CameraModel(
+        width=752,
+        height=480,
+        focal_px=0.5 * (fu + fv),
+        cx=cu,
+        cy=cv,
+        distortion=(k1, k2, p1, p2, 0.0),
+    )
+    # the rough start of the rotation: T_BS rounded to the nearest axis permutation (the
+    # nominal mounting an installer would enter), a few degrees from the truth
+    nominal = np.round(r_cg_truth.as_matrix())
+    start = start.model_copy(
+        update={"cam_from_gyro": tuple(Rotation.from_matrix(nominal).as_quat())}
+    )
+    start = CameraModel.model_validate(start.model_dump())
+    cfg = CalibrationConfig(init_f_rel=0.02, init_c_px=2.0, init_rot_deg=3.0, sigma_px=0.3)
+    cal = OnlineCalibrator(start, cfg)
+    oks = 0
+    for i, a, b in tracks:
+        oks += cal.update(TrackPair(t_cam[i], t_cam[i + 1], a, b), buf).ok
+    e = cal.estimate()
+    c = e.camera
+    rot_err = math.degrees((c.r_cg * r_cg_truth.inv()).magnitude())
+    print(
+        f"calibration ({oks} of {len(tracks)} updates accepted), start: dataset intrinsics, "
+        f"identity rotation ({math.degrees(r_cg_truth.magnitude()):.2f} deg from T_BS), "
+        f"t_d = t_r = 0, zero bias"
+    )
+    print(
+        f"  f {c.f:.2f} px (dataset {0.5 * (fu + fv):.2f}, std {e.std.f_px:.2f}); t_d "
+        f"{c.gyro_delay_s * 1e3:+.2f} ms (std {e.std.delay_s * 1e3:.2f}); t_r "
+        f"{c.readout_s * 1e3:.2f} ms (std {e.std.readout_s * 1e3:.2f}; the MT9M034 is "
+        f"global shutter: 0)"
+    )
+    print(
+        f"  bias {np.round(c.bias * 1e3, 2)} mrad/s (std {np.round(np.array(e.std.bias) * 1e3, 2)})"
+    )
+    print(
+        f"  cam_from_gyro vs T_BS: {rot_err:.2f} deg apart (std per axis "
+        f"{np.round(e.std.rot_deg, 2)} deg)"
+    )
+    rate = np.linalg.norm(imu[:, 1:4] - c.bias, axis=1)
+    print(
+        f"  observability: |w - b| median {np.median(rate) * 1e3:.1f} mrad/s -> "
+        f"{np.median(rate) / 20 * c.f:.2f} px/frame of rotation-induced motion"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short run")
+    args = ap.parse_args()
+    calibration(args.quick)
+    throughput(args.quick)
+    smoothers(args.quick)
+    regression(args.quick)
+    euroc(args.quick)
+
+
+if __name__ == "__main__":
+    main()
