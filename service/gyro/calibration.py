@@ -1,5 +1,6 @@
 """Online camera-gyro calibration and synchronization: an EKF on the rolling-shutter
-coplanarity constraint (Jia & Evans, GlobalSIP 2013 / TIP; thesis chapter 2).
+coplanarity constraint (Jia & Evans, GlobalSIP 2013 / TIP; thesis chapter 2). Conventions:
+docs/CONVENTIONS.md ("Gyro, rolling shutter and 3D rotation").
 
 State (11): ``f, cx, cy`` (px), ``t_r``, ``t_d`` (s), ``b_g`` (rad/s, 3), and ``dtheta`` (rad,
 3), the error of ``cam_from_gyro`` in the multiplicative form ``R_cg = Exp(dtheta) R_nom``;
@@ -16,17 +17,39 @@ camera's rotation to a common reference time ``t_ref``: ``C(t) = R_cg G(t) R_cg^
 ``G(t)`` the integrated gyro (imu.py). With ``m = K^-1 u`` (undistorted) the bearings in the
 reference frame are ``a_k = C(t_k) m_k`` and ``b_k = C(t'_k) m'_k``. If the translation has
 one direction ``T`` between the two exposures of every track (constant velocity over a frame
-interval), ``T . (a_k x b_k) = 0`` for every k, so for any three tracks the normals
-``n_k = a_k x b_k`` are coplanar:
+interval), ``T . (a_k x b_k) = 0`` for every k: the normals ``n_k = a_k x b_k`` are
+coplanar. Neither the translation's size nor any depth appears. Three forms
+(``Constraint``):
 
-    h(x, z) = det[n_1 | n_2 | n_3] = n_1 . (n_2 x n_3) = 0
+- ``TRIPLETS``, the thesis's: ``h = det[n_1 | n_2 | n_3] = 0`` per disjoint triplet, H from
+  the cofactors, noise ``J sigma^2 J^T`` (J = dh/dpixels). It is algebraic: the same noisy
+  bearings enter h and H, and on our synthetic rigs this correlation drags f (and with it
+  b_g, q_c) away from the truth even when started there (bench section 1).
+- ``COMMON`` (default): the same coplanarity as a geometric error. The plane through the
+  camera centre containing T and ``a_k`` is, in the camera at ``t'_k``,
+  ``nu_k = C(t'_k)^T (T x a_k)``; its image is the epipolar line of the track and the
+  residual is the signed distance of ``u'_k`` from it, in (undistorted) px:
 
-which involves neither the translation nor the depths. The EKF linearises h at the current
-state: ``H = dh/dx`` (analytic: cofactors times ``dn/dx``) and the pixel noise enters
-through ``J = dh/dz``, giving the effective noise ``R = J (sigma^2 I) J^T`` per triplet.
-The update is the EKF's with measurement ``0`` and prediction ``h`` (filterpy's
-ExtendedKalmanFilter), after a chi-square gate per triplet. Triplets are disjoint, so their
-noises are independent.
+      r_k = (nu_x (u'_x - cx) + nu_y (u'_y - cy) + f nu_z) / |nu_xy|,
+      var r_k = sigma^2 (1 + |d r_k / d u_k|^2).
+
+  It is affine in ``u'_k`` with a unit normal, so the second point's noise does not
+  correlate with the Jacobian. T (the weighted smallest eigenvector of the ``n_k``) is a
+  nuisance: the whitened residuals of the pair's K tracks are projected onto the
+  orthogonal complement of ``d r / d T`` (T's two tangent directions), leaving K - 2
+  unit-noise rows that no translation direction can explain (the first-order elimination
+  of MSCKF). Under pure rotation (hovering) the plane is fitted to noise, but the
+  projected rows still carry the rotation (tests, bench).
+- ``ROTATION``: no parallax at all, ``project(C(t'_k)^-1 a_k) = u'_k`` (2 px rows per
+  track): stronger when the scene is far and the platform holds position, biased by
+  parallax otherwise (a steady translation is absorbed into b_g, ~v / depth).
+
+The EKF linearises the rows at the current state (analytic Jacobians, checked against
+finite differences in the tests), gates each row (or track) by its normalised innovation
+against the prior, and updates with measurement 0 and prediction h (filterpy's
+ExtendedKalmanFilter; ``iterations`` > 1 relinearises: iterated EKF). The first
+``warmup_updates`` updates inflate the noise (from ``warmup_inflation`` down to 1) to damp
+the large, strongly nonlinear first steps from a rough start.
 """
 
 from __future__ import annotations
@@ -73,7 +96,7 @@ class TrackPair:
 class Constraint(StrEnum):
     """How the coplanarity of the normals ``n_k`` is used as a measurement."""
 
-    COMMON = "common"  # all tracks of a pair share one plane; its normal T eliminated
+    COMMON = "common"  # epipolar distances in px, one translation direction T eliminated
     TRIPLETS = "triplets"  # the thesis: det[n_i | n_j | n_k] = 0 per disjoint triplet
     ROTATION = "rotation"  # no parallax (distant scene, hovering): reprojection, 2 px rows
 
@@ -108,13 +131,14 @@ class CalibrationConfig(BaseModel):
         True, description="false = cx, cy held at the start value (std kept at ~0)"
     )
     constraint: Constraint = Field(
-        Constraint.ROTATION,
-        description="rotation: no parallax, reprojection in px (hovering, distant scene: the "
-        "default); common: coplanarity, every track of a pair on one plane (its normal "
-        "eliminated); triplets: the thesis's per-triplet coplanarity determinant",
+        Constraint.COMMON,
+        description="common (default): rolling-shutter coplanarity, every track's distance "
+        "to its epipolar line with the pair's translation direction eliminated; rotation: "
+        "no parallax (reprojection; hovering over a distant scene); triplets: the thesis's "
+        "per-triplet determinant (algebraic, biased: kept for comparison)",
     )
     max_tracks: int = Field(
-        60, ge=3, le=10000, description="tracks used per update (random subset; cost ~ N^2)"
+        100, ge=3, le=10000, description="tracks used per update (random subset; cost ~ N^2)"
     )
     max_triplets: int = Field(40, ge=1, le=1000, description="triplets per update (triplets)")
     gate_chi2: float = Field(
@@ -333,6 +357,11 @@ class OnlineCalibrator:
                 s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
                 nis = float(np.mean(h * h / s))
                 n_meas = int(h.shape[0])
+            if h.shape[0] > DIM:
+                # lossless compression (R = I): [H | h] = Q [R_H | Q^T h] keeps H^T H and
+                # H^T h, hence the update, with at most DIM rows instead of K
+                q, H = np.linalg.qr(H)
+                h = q.T @ h
             self._ekf.x, self._ekf.P = x_prior.copy(), p_prior.copy()
             # z = 0 (the constraint), prediction h, whitened noise R = I
             self._ekf.update(
@@ -390,7 +419,7 @@ class OnlineCalibrator:
                 rows = _common_rows(nm, keep)
                 if rows is None:
                     return None
-                r, hr = rows[0], rows[1]
+                r, hr = rows.r, rows.H
                 s = np.einsum("ij,jk,ik->i", hr, p_prior, hr) + 1.0
                 with np.errstate(invalid="ignore"):
                     keep = np.isfinite(r) & (r * r / s < gate)
@@ -426,6 +455,26 @@ class _Normals:
     a0: F64  # (N, 3) bearings of the first frame's points, reference camera frame
     reproj: F64 | None = None  # (N, 2) whitened reprojection residual (ROTATION only)
     reproj_dx: F64 | None = None  # (N, 2, DIM) its Jacobian, internal units
+    epi: _Epipolar | None = None  # what the epipolar distance needs (COMMON only)
+
+
+@dataclass(frozen=True, slots=True)
+class _Epipolar:
+    """Pieces of the point-to-epipolar-line distance in the second frame (COMMON).
+
+    c1: (N, 3, 3) camera at t'_k -> reference; da0: (N, 3, DIM) d a0 / d x (SI);
+    da0_duv: (N, 3, 2); dcv: v (N, 3) -> (N, 3, DIM) d (C1 v) / d x (rotation parameters);
+    u1: (N, 2) undistorted px of the second points; f, cx, cy: the intrinsics used.
+    """
+
+    c1: F64
+    da0: F64
+    da0_duv: F64
+    dcv: Callable[[F64], F64]
+    u1: F64
+    f: float
+    cx: float
+    cy: float
 
 
 def _normals(
@@ -484,20 +533,31 @@ def _normals(
     dn_z = np.concatenate([dn_z0, dn_z1], axis=2)  # (N, 3, 4): u0, v0, u1, v1
     if not np.isfinite(nk).all() or not np.isfinite(dn).all():
         return None
+    c1 = c[n:]
+
+    def dcv_fn(v: F64) -> F64:
+        """d (C1 v) / d x for fixed v (N, 3): the rotation parameters' columns (SI)."""
+        out = np.zeros((n, 3, DIM))
+        wxv = np.einsum("nij,nj->ni", c1, np.cross(w_cam[n:], v))
+        out[:, :, I_TD] = wxv
+        out[:, :, I_TR] = wxv * (rows[n:] / h_img)[:, None]
+        out[:, :, I_B] = dt_ref[n:] * np.einsum("nij,njk->nik", rg[n:], _skew(v @ r_cg))
+        out[:, :, I_TH] = -_skew(np.einsum("nij,nj->ni", c1, v)) + np.einsum(
+            "nij,njk->nik", c1, _skew(v)
+        )
+        return out
+
+    if cfg.constraint == Constraint.COMMON:
+        u1 = m[n:, :2] * f + np.array([cx, cy])
+        epi = _Epipolar(c1, da[:n], da_duv[:n], dcv_fn, u1, f, cx, cy)
+        return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0, epi=epi)
     if cfg.constraint != Constraint.ROTATION:
         return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0)
 
     # no parallax: the first frame's point, rotated into the second frame's camera at the
     # row time of its track, reprojects onto the tracked pixel: r = project(C1^T a0) - u1
-    c1 = c[n:]
     d = np.einsum("nji,nj->ni", c1, a0)  # C1^T a0, camera at t'_k
-    dcv = np.zeros((n, 3, DIM))  # d (C1 v) / d x at v = d, rotation parameters
-    wxd = np.einsum("nij,nj->ni", c1, np.cross(w_cam[n:], d))
-    dcv[:, :, I_TD] = wxd
-    dcv[:, :, I_TR] = wxd * (rows[n:] / h_img)[:, None]
-    dcv[:, :, I_B] = dt_ref[n:] * np.einsum("nij,njk->nik", rg[n:], _skew(d @ r_cg))
-    dcv[:, :, I_TH] = -_skew(a0) + np.einsum("nij,njk->nik", c1, _skew(d))
-    dd = np.einsum("nji,njk->nik", c1, da[:n] - dcv)  # d d / d x (SI)
+    dd = np.einsum("nji,njk->nik", c1, da[:n] - dcv_fn(d))  # d d / d x (SI)
     proj, dp_dd, dp_dk = _projection(d, f, cx, cy, cam)
     dp = np.einsum("nij,njk->nik", dp_dd, dd)
     dp[:, :, I_F : I_CY + 1] += dp_dk
@@ -595,40 +655,77 @@ def _plane_normal(n: F64, wts: F64) -> F64:
     return np.asarray(vecs[:, 0], dtype=np.float64)
 
 
-def _common_rows(nm: _Normals, keep: NDArray[np.bool_]) -> tuple[F64, F64, F64, F64] | None:
-    """Whitened residuals ``T . n_k / sd_k`` of every track (N,), their Jacobians (N, DIM),
-    T (3,) the weighted best plane normal of the kept tracks, and sd (N,) the residuals'
-    noise std."""
-    n, dn, dz = nm.n, nm.dn_dx, nm.dn_dz
-    if keep.sum() < 3:
+def _common_rows(nm: _Normals, keep: NDArray[np.bool_]) -> _EpiRows | None:
+    """Whitened point-to-epipolar-line distances of every track (N,), their Jacobians
+    (N, DIM) and T-derivatives (N, 3), with T the best plane normal of the kept normals.
+
+    The plane through the camera centre containing T and ``a_k`` has the normal
+    ``nu = C1^T (T x a_k)`` in the camera at t'_k; its image is the epipolar line, and the
+    residual is the signed distance (undistorted px) of the tracked point ``u'_k`` from it:
+
+        r_k = (nu_x (u'_x - cx) + nu_y (u'_y - cy) + f nu_z) / |nu_xy|
+
+    Affine in ``u'_k`` with a unit normal, so the second point's noise does not correlate
+    with the Jacobian; the first point's enters through the smooth ``a_k``. Noise variance
+    ``sigma^2 (1 + |d r / d u_k|^2)``."""
+    if keep.sum() < 3 or nm.epi is None:
         return None
-    t = _plane_normal(n[keep], np.ones(int(keep.sum())))
-    for _ in range(2):  # reweight by the residual's noise at the current T
-        sd = nm.sigma * np.linalg.norm(np.einsum("i,nij->nj", t, dz), axis=1)
-        if not np.all(sd[keep] > 0):
-            return None
-        t = _plane_normal(n[keep], 1.0 / sd[keep] ** 2)
-    sd = nm.sigma * np.linalg.norm(np.einsum("i,nij->nj", t, dz), axis=1)
-    r = (n @ t) / sd
-    H = np.einsum("i,nij->nj", t, dn) / sd[:, None]
-    return r, H, t, sd
+    e = nm.epi
+    t = _plane_normal(nm.n[keep], np.ones(int(keep.sum())))
+    w = np.cross(t, nm.a0)  # T x a0
+    nu = np.einsum("nji,nj->ni", e.c1, w)
+    norm = np.linalg.norm(nu[:, :2], axis=1)
+    if not np.all(norm > 0):
+        return None
+    du = e.u1 - np.array([e.cx, e.cy])
+    r = (nu[:, 0] * du[:, 0] + nu[:, 1] * du[:, 1] + e.f * nu[:, 2]) / norm
+    dr_dnu = np.stack(
+        [
+            du[:, 0] / norm - r * nu[:, 0] / norm**2,
+            du[:, 1] / norm - r * nu[:, 1] / norm**2,
+            e.f / norm,
+        ],
+        axis=1,
+    )
+    # d nu / d x = C1^T (T x d a0) + d (C1^T) w = C1^T (T x d a0) - C1^T dcv(nu)
+    t_da0 = np.cross(t[None, :, None], e.da0, axis=1)
+    dnu = np.einsum("nji,njk->nik", e.c1, t_da0 - e.dcv(nu))
+    H = np.einsum("ni,nij->nj", dr_dnu, dnu)
+    H[:, I_F] += nu[:, 2] / norm
+    H[:, I_CX] -= nu[:, 0] / norm
+    H[:, I_CY] -= nu[:, 1] / norm
+    if np.all(e.da0[:, :, I_CX] == 0.0):  # principal point held
+        H[:, I_CX] = H[:, I_CY] = 0.0
+    dr_du0 = np.einsum(
+        "ni,nji,njk->nk", dr_dnu, e.c1, np.cross(t[None, :, None], e.da0_duv, axis=1)
+    )
+    sd = nm.sigma * np.sqrt(1.0 + np.sum(dr_du0**2, axis=1))
+    # d r / d T = dr_dnu C1^T (-[a0]x)
+    dr_dt = -np.einsum("ni,nji,njk->nk", dr_dnu, e.c1, _skew(nm.a0))
+    return _EpiRows(r / sd, H * _SCALE / sd[:, None], t, dr_dt / sd[:, None])
+
+
+@dataclass(frozen=True, slots=True)
+class _EpiRows:
+    r: F64  # (N,) whitened residuals
+    H: F64  # (N, DIM) whitened Jacobian, internal units
+    t: F64  # (3,) the plane normal (translation direction)
+    dt: F64  # (N, 3) whitened d r / d T
 
 
 def _common_projected(nm: _Normals, keep: NDArray[np.bool_]) -> tuple[F64, F64] | None:
-    """All kept normals coplanar, the plane's normal T eliminated: the whitened residuals
-    ``T . n_k / sd_k`` projected onto the orthogonal complement of their derivative with
-    respect to T's two degrees of freedom (first-order elimination of the nuisance, as in
-    MSCKF). K tracks give K - 2 independent unit-noise rows; K = 3 is the triplet det."""
+    """All kept tracks' epipolar distances with the translation direction T eliminated:
+    projected onto the orthogonal complement of their derivative with respect to T's two
+    degrees of freedom (first-order elimination of the nuisance, as in MSCKF). K tracks
+    give K - 2 independent unit-noise rows."""
     rows = _common_rows(nm, keep)
     if rows is None:
         return None
-    r, H, t, sd = rows[0][keep], rows[1][keep], rows[2], rows[3][keep]
-    n = nm.n[keep]
-    basis = np.linalg.svd(t.reshape(1, 3))[2][1:].T  # (3, 2), orthonormal, _|_ T
-    a = (n @ basis) / sd[:, None]  # (K, 2): d r / d (T's tangent coordinates)
+    basis = np.linalg.svd(rows.t.reshape(1, 3))[2][1:].T  # (3, 2), orthonormal, _|_ T
+    a = rows.dt[keep] @ basis  # (K, 2)
     q, _ = np.linalg.qr(a, mode="complete")
     q_perp = q[:, 2:]
-    return q_perp.T @ r, q_perp.T @ H
+    return q_perp.T @ rows.r[keep], q_perp.T @ rows.H[keep]
 
 
 def _skew(v: F64) -> F64:

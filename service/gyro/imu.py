@@ -6,18 +6,21 @@ them. :class:`ImuBuffer` never raises on bad input: every sample it refuses is c
 :class:`DropReason`, and a query it cannot answer returns ``None``.
 
 Integration rule (``ImuBuffer.orientations``): the bias-corrected rate ``w(t) = g(t) - b``
-is interpolated linearly between samples; over a step of length ``h`` from sample k to
-k + 1 the body-frame rotation increment is ``Exp(phi)`` with the two-term Magnus series of
-a linear rate,
+is interpolated between samples by the cubic Hermite through the samples with the
+derivatives ``w'_k`` of ``np.gradient`` (second-order central differences); over a step of
+length ``h`` from sample k to k + 1 the body-frame increment is ``Exp(phi)`` with
 
-    phi = h (w_k + w_k+1) / 2  +  h^2 / 12 (w_k x w_k+1)        (trapezoid + coning term)
+    phi = h (w_k + w_k+1) / 2 + h^2 / 12 (w'_k - w'_k+1)       (integral of the cubic)
+        + h^2 / 12 (w_k x w_k+1)                                (coning: 2nd Magnus term)
 
-and the orientation is the ordered product ``R(t_k+1) = R(t_k) Exp(phi)``. A query between
-samples uses the same rule on the partial step. For a rate that really is linear between
-samples the local error is O(h^5 |w|^2 |w'|) (the next Magnus term); for a real signal the
-linear interpolation dominates: ``h^3 |w''| / 12`` per step, e.g. 0.5 µrad per 2 ms step
-for a 20 Hz, 0.4 rad/s vibration (w'' = 6.3e3 rad/s^3), oscillating rather than
-accumulating over a vibration period. ``tests/gyro/test_imu.py`` measures it against an
+and the orientation is the ordered product ``R(t_k+1) = R(t_k) Exp(phi)``; a query between
+samples integrates the same cubic over the partial step. Error: the coning term is exact
+for a linear rate (the next Magnus term is O(h^5 |w|^2 |w'|)); the rate's quadrature errs
+by about ``h^4 / 72 (w^(3)(b) - w^(3)(a))`` (the central differences' error inside the end
+correction), bounded, not accumulating: 4e-7 rad at 400 Hz for the synthetic rig's
+9-17.5 Hz vibration, where the plain trapezoid (``cubic=False``, a linear rate) errs by
+``h^2 / 12 (w'(b) - w'(a))`` = 3e-5 rad and biases the focal estimate by ~0.3 % (it
+shrinks the vibration's amplitude). ``tests/gyro/test_imu.py`` measures both against an
 analytic trajectory.
 """
 
@@ -86,6 +89,11 @@ class ImuBufferConfig(BaseModel):
         gt=0.0,
         le=3600.0,
         description="a sample further ahead of the newest than this is a clock jump candidate",
+    )
+    cubic: bool = Field(
+        True,
+        description="integrate the cubic Hermite of the rate (true) or the linear one "
+        "(false, the plain trapezoid)",
     )
     rebase_after: int = Field(
         50,
@@ -355,11 +363,22 @@ class ImuBuffer:
         if seg is None:
             return None
         i0, i1 = seg
-        ts = self._t[i0 : i1 + 1]
-        w = self._g[i0 : i1 + 1] - np.asarray(bias, dtype=np.float64).reshape(1, 3)
-        prefix = _prefix_orientations(ts, w)
+        # one neighbour on each side (when not across a gap) for the rate's derivative
+        j0 = i0 - 1 if i0 > 0 and self._t[i0] - self._t[i0 - 1] <= self.cfg.max_gap_s else i0
+        j1 = i1 + 1
+        if j1 >= len(self) or self._t[j1] - self._t[i1] > self.cfg.max_gap_s:
+            j1 = i1
+        ts_ext = self._t[j0 : j1 + 1]
+        w_ext = self._g[j0 : j1 + 1] - np.asarray(bias, dtype=np.float64).reshape(1, 3)
+        if self.cfg.cubic:
+            dw_ext = np.asarray(np.gradient(w_ext, ts_ext, axis=0), dtype=np.float64)
+        else:
+            dw_ext = np.zeros_like(w_ext)
+        a, b = i0 - j0, i1 - j0 + 1
+        ts, w, dw = ts_ext[a:b], w_ext[a:b], dw_ext[a:b]
+        prefix = _prefix_orientations(ts, w, dw)
         q = np.concatenate([times, [t_ref]])
-        r = _interpolate(ts, w, prefix, q)
+        r = _interpolate(ts, w, dw, prefix, q)
         return r[-1].inv() * r[:-1]
 
     def rotation_between(self, t0: float, t1: float, bias: F64) -> Rotation | None:
@@ -368,15 +387,38 @@ class ImuBuffer:
         return None if g is None else g[0]
 
 
-def _step_rotvec(w0: F64, w1: F64, h: F64) -> F64:
-    """Rotation vector of a step of length h (K,) with linear rate w0 -> w1 (K, 3)."""
-    hh = h[:, None]
-    return np.asarray(0.5 * hh * (w0 + w1) + (hh * hh / 12.0) * np.cross(w0, w1), np.float64)
+def _hermite(w0: F64, w1: F64, d0: F64, d1: F64, h: F64, u: F64) -> tuple[F64, F64]:
+    """Integral over [0, u h] (K, 3) and value at u h (K, 3) of the cubic Hermite with values
+    w0, w1 and derivatives d0, d1 at 0 and h (K,); u (K,) in [0, 1]."""
+    hh, uu = h[:, None], u[:, None]
+    u2, u3, u4 = uu**2, uu**3, uu**4
+    integral = hh * (
+        (u4 / 2 - u3 + uu) * w0
+        + (u4 / 4 - 2 * u3 / 3 + u2 / 2) * hh * d0
+        + (-u4 / 2 + u3) * w1
+        + (u4 / 4 - u3 / 3) * hh * d1
+    )
+    value = (
+        (2 * u3 - 3 * u2 + 1) * w0
+        + (u3 - 2 * u2 + uu) * hh * d0
+        + (-2 * u3 + 3 * u2) * w1
+        + (u3 - u2) * hh * d1
+    )
+    return np.asarray(integral, np.float64), np.asarray(value, np.float64)
 
 
-def _prefix_orientations(ts: F64, w: F64) -> Rotation:
+def _step_rotvec(w0: F64, w_end: F64, integral: F64, s: F64) -> F64:
+    """Rotation vector of a step of length s (K,): the rate's integral plus the coning term
+    ``s^2 / 12 (w0 x w_end)`` of the two-term Magnus series."""
+    ss = s[:, None]
+    return np.asarray(integral + (ss * ss / 12.0) * np.cross(w0, w_end), np.float64)
+
+
+def _prefix_orientations(ts: F64, w: F64, dw: F64) -> Rotation:
     """R(t_k) relative to R(t_0) for every sample k, by a log-depth scan of the increments."""
-    inc = Rotation.from_rotvec(_step_rotvec(w[:-1], w[1:], np.diff(ts)))
+    h = np.diff(ts)
+    integral, _ = _hermite(w[:-1], w[1:], dw[:-1], dw[1:], h, np.ones_like(h))
+    inc = Rotation.from_rotvec(_step_rotvec(w[:-1], w[1:], integral, h))
     p = Rotation.concatenate([Rotation.identity(), inc])
     s = 1
     n = len(p)
@@ -386,14 +428,13 @@ def _prefix_orientations(ts: F64, w: F64) -> Rotation:
     return p
 
 
-def _interpolate(ts: F64, w: F64, prefix: Rotation, q: F64) -> Rotation:
+def _interpolate(ts: F64, w: F64, dw: F64, prefix: Rotation, q: F64) -> Rotation:
     """Orientation at query times q (relative to R(t_0)): the prefix times a partial step."""
     k = np.clip(np.searchsorted(ts, q, side="right") - 1, 0, ts.shape[0] - 2)
     h = ts[k + 1] - ts[k]
     s = q - ts[k]
-    frac = (s / h)[:, None]
-    w_s = w[k] + (w[k + 1] - w[k]) * frac
-    return prefix[k] * Rotation.from_rotvec(_step_rotvec(w[k], w_s, s))
+    integral, w_s = _hermite(w[k], w[k + 1], dw[k], dw[k + 1], h, s / h)
+    return prefix[k] * Rotation.from_rotvec(_step_rotvec(w[k], w_s, integral, s))
 
 
 def _coerce(batch: object) -> tuple[F64, F64, F64] | None:

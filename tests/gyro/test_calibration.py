@@ -78,12 +78,12 @@ def test_constraints_vanish_at_the_truth_without_noise() -> None:
         keep = np.ones(nm.n.shape[0], bool)
         trip = np.arange(nm.n.shape[0] // 3 * 3).reshape(-1, 3)
         h_trip, _ = _triplet_rows(nm, trip)
-        common = _common_rows(nm, keep)
-        assert common is not None
+        common = _common_rows(nm, keep) if constraint == Constraint.COMMON else None
         # whitened residuals (units of the track noise sigma = 0.5 px): only the gyro
         # integration error (~1e-5 rad -> ~0.01 px) remains
         assert np.abs(h_trip).max() < 0.2
-        assert np.abs(common[0]).max() < 0.2
+        if common is not None:
+            assert np.abs(common.r).max() < 0.2
     rig, buf = _setup(pixel_noise_px=0.0, gyro_noise_density=0.0, velocity_m_s=(0.0, 0.0, 0.0))
     cal = OnlineCalibrator(rig.spec.camera, CalibrationConfig(constraint=Constraint.ROTATION))
     tr = rig.tracks(20)
@@ -94,37 +94,41 @@ def test_constraints_vanish_at_the_truth_without_noise() -> None:
     assert np.abs(_rotation_rows(nm)[0]).max() < 0.2
 
 
-def test_converges_from_a_rough_start() -> None:
-    """20 s of a hovering rig at 30 fps from t_d = 0, t_r = 0, f from a nominal 70 deg field
-    of view, centred principal point, zero bias and identity cam_from_gyro."""
-    rig, buf = _setup(**HOVER)
+@pytest.mark.parametrize(
+    ("constraint", "rig_kind"),
+    [(Constraint.COMMON, "hover"), (Constraint.COMMON, "walk"), (Constraint.ROTATION, "hover")],
+)
+def test_converges_from_a_rough_start(constraint: Constraint, rig_kind: str) -> None:
+    """20 s of video at 30 fps, calibrating on every frame pair (599 updates), from
+    t_d = 0, t_r = 0, f from a nominal 70 deg field of view, centred principal point, zero
+    bias and identity cam_from_gyro (truth: f 960 px = 67 deg, t_r 24 ms, t_d 12 ms,
+    |b_g| 15 mrad/s, q_c 2.7 deg)."""
+    rig, buf = _setup(**(HOVER if rig_kind == "hover" else WALK))
     truth = rig.spec.camera
     start = CameraModel.nominal(truth.width, truth.height, hfov_deg=70.0)
-    cal = OnlineCalibrator(start, CalibrationConfig())
-    ok = 0
-    for i in range(rig.n_frames - 1):
-        ok += cal.update(rig.tracks(i), buf).ok
-    assert ok >= 0.95 * (rig.n_frames - 1)
+    cal = OnlineCalibrator(start, CalibrationConfig(constraint=constraint))
+    pairs = range(rig.n_frames - 1)
+    ok = sum(cal.update(rig.tracks(i), buf).ok for i in pairs)
+    assert ok >= 0.95 * len(pairs)
     est = cal.estimate()
     cam, std = est.camera, est.std
     err_td = abs(cam.gyro_delay_s - truth.gyro_delay_s)
     err_tr = abs(cam.readout_s - truth.readout_s)
     err_f = abs(cam.f / truth.f - 1.0)
     err_q = math.degrees((cam.r_cg * truth.r_cg.inv()).magnitude())
+    sd_q = max(std.rot_deg)
     print(
-        f"td {err_td * 1e3:.3f} ms, tr {err_tr * 1e3:.3f} ms, f {err_f * 100:.3f} %, "
-        f"q {err_q:.3f} deg; std td {std.delay_s * 1e3:.3f} ms, tr {std.readout_s * 1e3:.3f}"
-        f" ms, f {std.f_px / truth.f * 100:.3f} %"
+        f"{constraint.value}/{rig_kind}: td {err_td * 1e3:.3f} ms, tr {err_tr * 1e3:.3f} ms, "
+        f"f {err_f * 100:.3f} %, q {err_q:.3f} deg; std td {std.delay_s * 1e3:.3f} ms, tr "
+        f"{std.readout_s * 1e3:.3f} ms, f {std.f_px / truth.f * 100:.3f} %, q {sd_q:.3f} deg"
     )
-    # Tolerances: the issue's targets. The filter's own 1-sigma after 20 s (~0.02 ms,
-    # ~0.035 ms, ~0.09 %, ~0.1 deg) is 4-25 times smaller than each target except f (5x),
-    # whose error is dominated by a bias of ~0.3-0.4 % (the gyro integration error at
-    # 400 Hz and the residual parallax) rather than by noise: see the report.
-    assert err_td < 0.5e-3
-    assert err_tr < 1e-3
-    assert err_f < 0.005
-    assert err_q < 0.3
-    assert std.delay_s < 0.5e-3 / 4 and std.readout_s < 1e-3 / 4
+    # Tolerances: the issue's targets (t_d 0.5 ms, t_r 1 ms, f 0.5 %, q_c 0.3 deg) are what
+    # must hold. They are also consistent with the filter: each error must lie within 4 of
+    # its own reported sigmas (for q_c the per-axis sigmas bound the angle by sqrt(3) x).
+    assert err_td < min(0.5e-3, 4 * std.delay_s + 1e-5)
+    assert err_tr < min(1e-3, 4 * std.readout_s + 1e-5)
+    assert err_f < min(0.005, 4 * std.f_px / truth.f)
+    assert err_q < min(0.3, 4 * math.sqrt(3) * sd_q)
 
 
 def test_freeze_and_bad_input_never_raise() -> None:

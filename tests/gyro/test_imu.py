@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from service.gyro.imu import DropReason, ImuBatch, ImuBuffer, ImuBufferConfig
@@ -16,10 +17,11 @@ def _clean_rig() -> SyntheticRig:
     return SyntheticRig(RigSpec(gyro_noise_density=0.0, bias_walk=0.0, duration_s=3.0))
 
 
-def test_integration_matches_analytic_trajectory() -> None:
+@pytest.mark.parametrize("cubic", [True, False])
+def test_integration_matches_analytic_trajectory(cubic: bool) -> None:
     rig = _clean_rig()
     cam = rig.spec.camera
-    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0))
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0, cubic=cubic))
     buf.push(rig.all_imu())
     t_ref = 1.3
     ts = np.linspace(1.3, 1.6, 61)
@@ -29,11 +31,17 @@ def test_integration_matches_analytic_trajectory() -> None:
     r_g = rig.orientation(ts) * cam.r_cg
     truth = (rig.orientation(np.array([t_ref])) * cam.r_cg).inv() * r_g
     err = (truth.inv() * g).magnitude().max()
-    # Tolerance: the trapezoid on a sampled rate errs by h^2 / 12 (w'(b) - w'(a)) in the
-    # integral; |w'| <= sum A (2 pi f)^2 over the vibration components.
+    # Tolerances from the quadrature errors of the rate, with |w^(n)| <= sum A (2 pi f)^(n+1)
+    # over the vibration components (the slow motion adds < 1 %), x 1.5:
+    # trapezoid (linear rate): h^2 / 12 (w'(b) - w'(a));
+    # cubic with central-difference slopes: h^4 / 72 (w^(3)(b) - w^(3)(a)).
     h = 1.0 / rig.spec.gyro_rate_hz
-    w_dot = sum(math.radians(a) * (2 * math.pi * f) ** 2 for f, a in rig.spec.vibration)
-    tol = h * h / 12.0 * 2.0 * w_dot * 1.5
+
+    def bound(order: int) -> float:
+        vib = rig.spec.vibration
+        return sum(math.radians(a) * (2 * math.pi * f) ** (order + 1) for f, a in vib)
+
+    tol = 1.5 * (h**4 / 72.0 * 2.0 * bound(3) if cubic else h**2 / 12.0 * 2.0 * bound(1))
     assert err < tol, (err, tol)
 
 
