@@ -6,8 +6,9 @@ asserted. Sections:
 
 1. Calibration error over time from a rough start (t_d = 0, t_r = 0, f from a nominal
    70 deg FOV, centred principal point, zero bias, identity cam_from_gyro) on SYNTHETIC
-   tracks (service.gyro.synthetic): the default no-parallax measurement on a hovering rig,
-   and the two coplanarity forms on a walking rig (strong translation).
+   tracks (service.gyro.synthetic): the default coplanarity (epipolar distance, translation
+   direction eliminated) on a hovering rig (40-80 m depth, 2 cm/s) and a walking rig
+   (2-10 m depth, 1.6 m/s), the no-parallax form, and the thesis's triplet determinant.
 2. Rectification + stabilization + full-resolution warp at 1920x1080 BGR (row rotations
    from the IMU buffer, SLERP smoother, coarse map, one remap) against a bare
    ``cv2.warpPerspective`` of the same frame in the same run; then the same loop with the
@@ -61,8 +62,11 @@ def _shared() -> Path | None:
 def calibration(quick: bool) -> None:
     print("\n== 1. calibration from a rough start (SYNTHETIC tracks, 1280x720, 30 fps) ==")
     dur = 10.0 if quick else 20.0
-    cases = [("rotation (default), hovering rig", Constraint.ROTATION, HOVER)]
-    cases += [("coplanarity common-T, walking rig", Constraint.COMMON, WALK)]
+    cases = [
+        ("coplanarity common-T (default), hovering rig", Constraint.COMMON, HOVER),
+        ("coplanarity common-T (default), walking rig", Constraint.COMMON, WALK),
+        ("no parallax (rotation), hovering rig", Constraint.ROTATION, HOVER),
+    ]
     if not quick:
         cases += [("coplanarity triplets (thesis), walking rig", Constraint.TRIPLETS, WALK)]
     marks = [1.0, 2.0, 5.0, 10.0, 20.0]
