@@ -16,7 +16,8 @@ asserted. Sections:
 3. Smoother cost per frame (SLERP, UKF, both with the border projection).
 4. Regression cost per iteration on a 20 s clip, both solvers, and their convergence.
 5. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
-   from the dataset's intrinsics and an identity rotation, compared with T_BS.
+   from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
+   nominal mounting), compared with T_BS.
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ def calibration(quick: bool) -> None:
             cal.update(tr, buf)
             spent += time.perf_counter() - t0
             t_rel = tr.t1 - rig.frame_time(0)
-            if k < len(marks) and t_rel >= marks[k] - 1e-9:
+            last = i == rig.n_frames - 2
+            if (k < len(marks) and t_rel >= marks[k] - 1e-9) or last:
                 k += 1
                 e = cal.estimate()
                 c = e.camera
@@ -349,7 +351,8 @@ def euroc(quick: bool) -> None:
     rot_err = math.degrees((c.r_cg * r_cg_truth.inv()).magnitude())
     print(
         f"calibration ({oks} of {len(tracks)} updates accepted), start: dataset intrinsics, "
-        f"identity rotation ({math.degrees(r_cg_truth.magnitude()):.2f} deg from T_BS), "
+        f"T_BS rounded to axes ({math.degrees((start.r_cg * r_cg_truth.inv()).magnitude()):.2f}"
+        f" deg from T_BS), "
         f"t_d = t_r = 0, zero bias"
     )
     print(
@@ -365,6 +368,42 @@ def euroc(quick: bool) -> None:
         f"  cam_from_gyro vs T_BS: {rot_err:.2f} deg apart (std per axis "
         f"{np.round(e.std.rot_deg, 2)} deg)"
     )
+    # observability probes: start at the dataset's calibration (and the bias just found)
+    # with one parameter off, and see whether the clip pulls it back
+    base = start.model_copy(
+        update={
+            "cam_from_gyro": tuple(r_cg_truth.as_quat()),
+            "gyro_bias": tuple(float(v) for v in c.bias),
+        }
+    )
+    probes = {
+        "f +3 %": {"focal_px": 1.03 * 0.5 * (fu + fv)},
+        "q_c 3 deg about x": {
+            "cam_from_gyro": tuple(
+                (Rotation.from_rotvec([math.radians(3.0), 0.0, 0.0]) * r_cg_truth).as_quat()
+            )
+        },
+        "t_d +10 ms": {"gyro_delay_s": 0.01},
+    }
+    for name, upd in probes.items():
+        pc = CameraModel.model_validate({**base.model_dump(), **upd})
+        cal_p = OnlineCalibrator(pc, cfg.model_copy(update={"warmup_updates": 0}))
+        for i, a, b in tracks:
+            cal_p.update(TrackPair(t_cam[i], t_cam[i + 1], a, b), buf)
+        ep = cal_p.estimate()
+        cp = ep.camera
+        if name.startswith("f"):
+            res = f"f {cp.f:.2f} px (start {pc.f:.2f}, dataset {0.5 * (fu + fv):.2f}, std "
+            res += f"{ep.std.f_px:.2f})"
+        elif name.startswith("q"):
+            res = (
+                f"{math.degrees((cp.r_cg * r_cg_truth.inv()).magnitude()):.2f} deg from T_BS"
+                f" (start 3.00, std per axis {np.round(ep.std.rot_deg, 2)})"
+            )
+        else:
+            res = f"t_d {cp.gyro_delay_s * 1e3:+.2f} ms (start +10.00, std "
+            res += f"{ep.std.delay_s * 1e3:.2f})"
+        print(f"  probe {name:18s} -> {res}")
     rate = np.linalg.norm(imu[:, 1:4] - c.bias, axis=1)
     print(
         f"  observability: |w - b| median {np.median(rate) * 1e3:.1f} mrad/s -> "
