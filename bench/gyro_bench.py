@@ -6,9 +6,10 @@ asserted. Sections:
 
 1. Calibration error over time from a rough start (t_d = 0, t_r = 0, f from a nominal
    70 deg FOV, centred principal point, zero bias, identity cam_from_gyro) on SYNTHETIC
-   tracks (service.gyro.synthetic): the default coplanarity (epipolar distance, translation
-   direction eliminated) on a hovering rig (40-80 m depth, 2 cm/s) and a walking rig
-   (2-10 m depth, 1.6 m/s), the no-parallax form, and the thesis's triplet determinant.
+   tracks (service.gyro.synthetic) on a hovering rig (40-80 m depth, 2 cm/s) and a walking
+   rig (2-10 m depth, 1.6 m/s): the default (auto: no-parallax rows on pairs without
+   parallax, else the coplanarity as an epipolar distance with the translation direction
+   eliminated), each form alone, and the thesis's triplet determinant.
 2. Rectification + stabilization + full-resolution warp at 1920x1080 BGR (row rotations
    from the IMU buffer, SLERP smoother, coarse map, one remap) against a bare
    ``cv2.warpPerspective`` of the same frame in the same run; then the same loop with the
@@ -50,6 +51,7 @@ from service.gyro.smoothing import (
 from service.gyro.synthetic import RigSpec, SyntheticRig
 
 REPO = Path(__file__).resolve().parent.parent
+CONSTRAINT = Constraint(os.environ.get("GYRO_BENCH_CONSTRAINT", "auto"))
 HOVER = {"velocity_m_s": (0.02, 0.01, 0.0), "depth_m": (40.0, 80.0)}
 WALK = {"velocity_m_s": (1.5, 0.3, 0.6), "depth_m": (2.0, 10.0)}
 
@@ -64,8 +66,9 @@ def calibration(quick: bool) -> None:
     print("\n== 1. calibration from a rough start (SYNTHETIC tracks, 1280x720, 30 fps) ==")
     dur = 10.0 if quick else 20.0
     cases = [
-        ("coplanarity common-T (default), hovering rig", Constraint.COMMON, HOVER),
-        ("coplanarity common-T (default), walking rig", Constraint.COMMON, WALK),
+        ("auto (default), hovering rig", Constraint.AUTO, HOVER),
+        ("auto (default), walking rig", Constraint.AUTO, WALK),
+        ("coplanarity common-T, hovering rig", Constraint.COMMON, HOVER),
         ("no parallax (rotation), hovering rig", Constraint.ROTATION, HOVER),
     ]
     if not quick:
@@ -88,15 +91,17 @@ def calibration(quick: bool) -> None:
         )
         print(
             f"{'t (s)':>6} {'t_d ms':>8} {'t_r ms':>8} {'f %':>8} {'b mrad/s':>9} "
-            f"{'q_c deg':>8} {'std t_d':>8} {'std f %':>8} {'ms/upd':>7}"
+            f"{'q_c deg':>8} {'std t_d':>8} {'std f %':>8} {'ms/upd':>7} {'forms':>12}"
         )
         spent = 0.0
         k = 0
+        n_rot = 0
         for n, i in enumerate(range(rig.n_frames - 1), start=1):
             tr = rig.tracks(i)
             t0 = time.perf_counter()
-            cal.update(tr, buf)
+            res = cal.update(tr, buf)
             spent += time.perf_counter() - t0
+            n_rot += res.form == Constraint.ROTATION
             t_rel = tr.t1 - rig.frame_time(0)
             last = i == rig.n_frames - 2
             if (k < len(marks) and t_rel >= marks[k] - 1e-9) or last:
@@ -111,7 +116,7 @@ def calibration(quick: bool) -> None:
                     f"{(c.f / truth.f - 1) * 100:+8.3f} {b_err * 1e3:9.3f} "
                     f"{math.degrees((c.r_cg * truth.r_cg.inv()).magnitude()):8.3f} "
                     f"{e.std.delay_s * 1e3:8.3f} {e.std.f_px / truth.f * 100:8.3f} "
-                    f"{spent / n * 1e3:7.2f}"
+                    f"{spent / n * 1e3:7.2f} {n_rot:5d} rot/{n:<4d}"
                 )
 
 
@@ -341,7 +346,9 @@ def euroc(quick: bool) -> None:
         update={"cam_from_gyro": tuple(Rotation.from_matrix(nominal).as_quat())}
     )
     start = CameraModel.model_validate(start.model_dump())
-    cfg = CalibrationConfig(init_f_rel=0.02, init_c_px=2.0, init_rot_deg=3.0, sigma_px=0.3)
+    cfg = CalibrationConfig(
+        init_f_rel=0.02, init_c_px=2.0, init_rot_deg=3.0, sigma_px=0.3, constraint=CONSTRAINT
+    )
     cal = OnlineCalibrator(start, cfg)
     oks = 0
     for i, a, b in tracks:

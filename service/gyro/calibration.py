@@ -25,7 +25,7 @@ coplanar. Neither the translation's size nor any depth appears. Three forms
   the cofactors, noise ``J sigma^2 J^T`` (J = dh/dpixels). It is algebraic: the same noisy
   bearings enter h and H, and on our synthetic rigs this correlation drags f (and with it
   b_g, q_c) away from the truth even when started there (bench section 1).
-- ``COMMON`` (default): the same coplanarity as a geometric error. The plane through the
+- ``COMMON``: the same coplanarity as a geometric error. The plane through the
   camera centre containing T and ``a_k`` is, in the camera at ``t'_k``,
   ``nu_k = C(t'_k)^T (T x a_k)``; its image is the epipolar line of the track and the
   residual is the signed distance of ``u'_k`` from it, in (undistorted) px:
@@ -41,8 +41,13 @@ coplanar. Neither the translation's size nor any depth appears. Three forms
   of MSCKF). Under pure rotation (hovering) the plane is fitted to noise, but the
   projected rows still carry the rotation (tests, bench).
 - ``ROTATION``: no parallax at all, ``project(C(t'_k)^-1 a_k) = u'_k`` (2 px rows per
-  track): stronger when the scene is far and the platform holds position, biased by
-  parallax otherwise (a steady translation is absorbed into b_g, ~v / depth).
+  track): the limit of the coplanarity when the translation vanishes against the depth
+  (then T, fitted to noise, makes ``COMMON`` overconfident: on the static EuRoC clip it
+  reports f to 0.1 px while a 3 % error stays put); biased by parallax otherwise (a
+  steady translation is absorbed into b_g, ~v / depth).
+- ``AUTO`` (default): per pair, ``ROTATION`` when its no-parallax rows are consistent with
+  the noise and the prior (median normalised innovation below ``parallax_ratio`` times
+  that of chi-square(2)), else ``COMMON``.
 
 The EKF linearises the rows at the current state (analytic Jacobians, checked against
 finite differences in the tests), gates each row (or track) by its normalised innovation
@@ -96,9 +101,10 @@ class TrackPair:
 class Constraint(StrEnum):
     """How the coplanarity of the normals ``n_k`` is used as a measurement."""
 
-    COMMON = "common"  # epipolar distances in px, one translation direction T eliminated
+    COMMON = "common"  # epipolar distances in px, the translation direction T eliminated
     TRIPLETS = "triplets"  # the thesis: det[n_i | n_j | n_k] = 0 per disjoint triplet
     ROTATION = "rotation"  # no parallax (distant scene, hovering): reprojection, 2 px rows
+    AUTO = "auto"  # per pair: ROTATION when its rows show no parallax, else COMMON
 
 
 class CalibrationConfig(BaseModel):
@@ -131,10 +137,11 @@ class CalibrationConfig(BaseModel):
         True, description="false = cx, cy held at the start value (std kept at ~0)"
     )
     constraint: Constraint = Field(
-        Constraint.COMMON,
-        description="common (default): rolling-shutter coplanarity, every track's distance "
-        "to its epipolar line with the pair's translation direction eliminated; rotation: "
-        "no parallax (reprojection; hovering over a distant scene); triplets: the thesis's "
+        Constraint.AUTO,
+        description="auto (default): per pair, rotation when its tracks show no parallax, "
+        "else common; common: rolling-shutter coplanarity, every track's distance to its "
+        "epipolar line with the pair's translation direction eliminated; rotation: no "
+        "parallax (reprojection; hovering over a distant scene); triplets: the thesis's "
         "per-triplet determinant (algebraic, biased: kept for comparison)",
     )
     max_tracks: int = Field(
@@ -146,6 +153,13 @@ class CalibrationConfig(BaseModel):
     )
     iterations: int = Field(
         2, ge=1, le=10, description="iterated EKF: relinearisations per update (1 = plain EKF)"
+    )
+    parallax_ratio: float = Field(
+        2.0,
+        gt=0.0,
+        le=1e3,
+        description="auto: a pair whose no-parallax rows have a median normalised innovation "
+        "below this times chi-square(2)'s median is fused as rotation, else as common",
     )
     warmup_inflation: float = Field(
         10.0,
@@ -183,14 +197,15 @@ class CalibrationEstimate:
 
 @dataclass(frozen=True, slots=True)
 class UpdateResult:
-    """What one :meth:`OnlineCalibrator.update` did. ``ok=False`` leaves the state unchanged
+    """What one :meth:`OnlineCalibrator.update` did. ``ok=False`` leaves the state as predicted
     (reason: ``frozen``, ``few_tracks``, ``no_imu``, ``gated``, ``degenerate``)."""
 
     ok: bool
     reason: str = ""
-    triplets: int = 0
+    rows: int = 0  # measurement rows (triplets, tracks x 2, or tracks - 2)
     rejected: int = 0
-    nis: float = 0.0  # mean normalised innovation squared of the accepted triplets
+    nis: float = 0.0  # mean normalised innovation squared of the accepted rows
+    form: Constraint | None = None  # the measurement form used (AUTO decides per pair)
 
 
 class OnlineCalibrator:
@@ -323,6 +338,7 @@ class OnlineCalibrator:
         x_prior = self._ekf.x.copy()
         p_prior = self._ekf.P.copy()
         keep: NDArray[np.bool_] | None = None
+        form = self.cfg.constraint
         nis = 0.0
         n_meas = 0
         for it in range(self.cfg.iterations):
@@ -341,10 +357,11 @@ class OnlineCalibrator:
                 self._ekf.x, self._ekf.P = x_prior, p_prior
                 return UpdateResult(False, "no_imu" if it == 0 else "degenerate")
             if keep is None:
-                keep = self._gate(normals, groups, p_prior)
+                form = self._select(normals, p_prior)
+                keep = self._gate(normals, groups, p_prior, form)
                 if keep is None:
-                    return UpdateResult(False, "gated", len(groups), len(groups))
-            meas = self._measure(normals, groups, keep)
+                    return UpdateResult(False, "gated", len(groups), len(groups), form=form)
+            meas = self._measure(normals, groups, keep, form)
             if meas is None:
                 self._ekf.x, self._ekf.P = x_prior, p_prior
                 return UpdateResult(False, "degenerate")
@@ -376,7 +393,7 @@ class OnlineCalibrator:
         self._ekf.x[I_TH] = 0.0
         self._updates += 1
         assert keep is not None
-        return UpdateResult(True, "", n_meas, int((~keep).sum()), nis)
+        return UpdateResult(True, "", n_meas, int((~keep).sum()), nis, form)
 
     def _inflation(self) -> float:
         c = self.cfg
@@ -386,9 +403,28 @@ class OnlineCalibrator:
         return 1.0 + (c.warmup_inflation - 1.0) * share
 
     def _min_tracks(self) -> int:
-        return {Constraint.TRIPLETS: 3, Constraint.COMMON: 6, Constraint.ROTATION: 3}[
-            self.cfg.constraint
-        ]
+        return {
+            Constraint.TRIPLETS: 3,
+            Constraint.COMMON: 6,
+            Constraint.ROTATION: 3,
+            Constraint.AUTO: 6,
+        }[self.cfg.constraint]
+
+    def _select(self, nm: _Normals, p_prior: F64) -> Constraint:
+        """The form for this pair: AUTO picks ROTATION when the no-parallax rows are
+        consistent with the track noise and the prior (median normalised innovation below
+        ``parallax_ratio`` times chi-square(2)'s median), else COMMON."""
+        if self.cfg.constraint != Constraint.AUTO:
+            return self.cfg.constraint
+        r, hr = _rotation_rows(nm)
+        s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
+        with np.errstate(invalid="ignore"):
+            d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
+        d2 = d2[np.isfinite(d2)]
+        median_chi2_2 = 2.0 * math.log(2.0)
+        if d2.size and float(np.median(d2)) < self.cfg.parallax_ratio * median_chi2_2:
+            return Constraint.ROTATION
+        return Constraint.COMMON
 
     def _groups(self, n: int) -> NDArray[np.int64]:
         """Triplets (M, 3) of disjoint random tracks, or all tracks (1, N) for COMMON."""
@@ -398,16 +434,16 @@ class OnlineCalibrator:
         return np.arange(n, dtype=np.int64).reshape(1, n)
 
     def _gate(
-        self, nm: _Normals, groups: NDArray[np.int64], p_prior: F64
+        self, nm: _Normals, groups: NDArray[np.int64], p_prior: F64, form: Constraint
     ) -> NDArray[np.bool_] | None:
-        """Per-group (TRIPLETS) or per-track (COMMON) chi-square gate at the prior."""
+        """Per-group (TRIPLETS) or per-track chi-square gate at the prior."""
         gate = self.cfg.gate_chi2
-        if self.cfg.constraint == Constraint.TRIPLETS:
+        if form == Constraint.TRIPLETS:
             h, H = _triplet_rows(nm, groups)
             s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
             with np.errstate(invalid="ignore"):
                 keep = np.isfinite(h) & (h * h / s < gate)
-        elif self.cfg.constraint == Constraint.ROTATION:
+        elif form == Constraint.ROTATION:
             r, hr = _rotation_rows(nm)  # (N, 2), (N, 2, DIM)
             s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
             with np.errstate(invalid="ignore"):
@@ -428,13 +464,17 @@ class OnlineCalibrator:
         return keep if keep.any() else None
 
     def _measure(
-        self, nm: _Normals, groups: NDArray[np.int64], keep: NDArray[np.bool_]
+        self,
+        nm: _Normals,
+        groups: NDArray[np.int64],
+        keep: NDArray[np.bool_],
+        form: Constraint,
     ) -> tuple[F64, F64] | None:
         """Whitened implicit measurement (h, H) with unit noise, internal units."""
-        if self.cfg.constraint == Constraint.TRIPLETS:
+        if form == Constraint.TRIPLETS:
             h, H = _triplet_rows(nm, groups)
             return h[keep], H[keep]
-        if self.cfg.constraint == Constraint.ROTATION:
+        if form == Constraint.ROTATION:
             r, hr = _rotation_rows(nm)
             return r[keep].reshape(-1), hr[keep].reshape(-1, DIM)
         return _common_projected(nm, keep)
@@ -547,12 +587,12 @@ def _normals(
         )
         return out
 
-    if cfg.constraint == Constraint.COMMON:
+    epi = None
+    if cfg.constraint in (Constraint.COMMON, Constraint.AUTO):
         u1 = m[n:, :2] * f + np.array([cx, cy])
         epi = _Epipolar(c1, da[:n], da_duv[:n], dcv_fn, u1, f, cx, cy)
+    if cfg.constraint not in (Constraint.ROTATION, Constraint.AUTO):
         return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0, epi=epi)
-    if cfg.constraint != Constraint.ROTATION:
-        return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0)
 
     # no parallax: the first frame's point, rotated into the second frame's camera at the
     # row time of its track, reprojects onto the tracked pixel: r = project(C1^T a0) - u1
@@ -570,7 +610,7 @@ def _normals(
     jac = np.asarray(np.linalg.solve(chol, dp * _SCALE), np.float64)
     if not (np.isfinite(res).all() and np.isfinite(jac).all()):
         return None
-    return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0, res, jac)
+    return _Normals(nk, dn * _SCALE, dn_z, cfg.sigma_px, a0, res, jac, epi)
 
 
 def _projection(

@@ -96,7 +96,7 @@ def test_constraints_vanish_at_the_truth_without_noise() -> None:
 
 @pytest.mark.parametrize(
     ("constraint", "rig_kind"),
-    [(Constraint.COMMON, "hover"), (Constraint.COMMON, "walk"), (Constraint.ROTATION, "hover")],
+    [(Constraint.AUTO, "hover"), (Constraint.COMMON, "walk")],
 )
 def test_converges_from_a_rough_start(constraint: Constraint, rig_kind: str) -> None:
     """20 s of video at 30 fps, calibrating on every frame pair (599 updates), from
@@ -129,6 +129,14 @@ def test_converges_from_a_rough_start(constraint: Constraint, rig_kind: str) -> 
     assert err_tr < min(1e-3, 4 * std.readout_s + 1e-5)
     assert err_f < min(0.005, 4 * std.f_px / truth.f)
     assert err_q < min(0.3, 4 * math.sqrt(3) * sd_q)
+
+
+def test_auto_selects_the_form_by_parallax() -> None:
+    for spec, expected in ((HOVER, Constraint.ROTATION), (WALK, Constraint.COMMON)):
+        rig, buf = _setup(duration_s=2.0, **spec)
+        cal = OnlineCalibrator(rig.spec.camera, CalibrationConfig(constraint=Constraint.AUTO))
+        forms = [cal.update(rig.tracks(i), buf).form for i in range(20)]
+        assert forms.count(expected) >= 19, (spec, forms)
 
 
 def test_freeze_and_bad_input_never_raise() -> None:
