@@ -208,7 +208,8 @@ class ImuBuffer:
 
         finite = np.isfinite(t) & np.isfinite(g).all(axis=1)
         dropped[DropReason.NON_FINITE] = int((~finite).sum())
-        norm = np.linalg.norm(np.where(finite[:, None], g, 0.0), axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):  # 1e308 readings: inf norm
+            norm = np.linalg.norm(np.where(finite[:, None], g, 0.0), axis=1)
         in_range = finite & (norm <= cfg.max_rate_rad_s)
         dropped[DropReason.OUT_OF_RANGE] = int((finite & ~in_range).sum())
         t_ok = in_range & (t >= 0.0) & (t <= cfg.max_time_s)

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from service.gyro.imu import DropReason, ImuBatch, ImuBuffer, ImuBufferConfig
@@ -133,3 +135,34 @@ def test_retention_prunes_old_samples() -> None:
     span = buf.span
     assert span is not None and span[1] - span[0] <= 1.0 + 0.005
     assert buf.counters.pruned > 0
+
+
+_values = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(min_value=-1e3, max_value=1e3),
+)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(
+    batches=st.lists(
+        st.tuples(
+            st.lists(st.one_of(_values, st.floats(min_value=99.0, max_value=101.0)), max_size=12),
+            st.lists(st.lists(_values, min_size=2, max_size=4), max_size=12),
+        ),
+        max_size=8,
+    )
+)
+def test_fuzzed_batches_never_raise(batches: list[tuple[list[float], list[list[float]]]]) -> None:
+    buf = ImuBuffer(ImuBufferConfig(rebase_after=3, retention_s=1.0))
+    for t, g in batches:
+        try:
+            gyro = np.array(g, dtype=np.float64)
+        except ValueError:  # ragged rows: pass them through as an object array
+            gyro = np.array(g, dtype=object)
+        buf.push(ImuBatch(np.array(t, dtype=np.float64), gyro))
+        times = buf.times
+        assert np.all(np.isfinite(times)) and np.all(np.diff(times) > 0)
+        buf.orientations(np.array([100.0, 100.5]), np.zeros(3), 100.2)
+    c = buf.counters
+    assert c.received >= c.accepted + sum(c.dropped.values())
