@@ -380,13 +380,19 @@ class OnlineCalibrator:
                 q, H = np.linalg.qr(H)
                 h = q.T @ h
             self._ekf.x, self._ekf.P = x_prior.copy(), p_prior.copy()
-            # z = 0 (the constraint), prediction h, whitened noise R = I
-            self._ekf.update(
-                np.zeros((h.shape[0], 1)),
-                HJacobian=lambda _x, H=H: H,
-                Hx=lambda _x, h=h: h.reshape(-1, 1),
-                R=np.eye(h.shape[0]),
-            )
+            try:  # z = 0 (the constraint), prediction h, whitened noise R = I
+                self._ekf.update(
+                    np.zeros((h.shape[0], 1)),
+                    HJacobian=lambda _x, H=H: H,
+                    Hx=lambda _x, h=h: h.reshape(-1, 1),
+                    R=np.eye(h.shape[0]),
+                )
+            except (np.linalg.LinAlgError, ValueError):
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "degenerate", form=form)
+            if not (np.isfinite(self._ekf.x).all() and np.isfinite(self._ekf.P).all()):
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "degenerate", form=form)
         # fold the rotation error into the nominal rotation
         x = self._x_si()
         self._r_nom = self._rotation(x)

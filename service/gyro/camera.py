@@ -208,17 +208,24 @@ class CameraModel(BaseModel):
         gyro_bias: NDArray[np.float64],
         cam_from_gyro: Rotation,
     ) -> CameraModel:
-        """A copy with the estimated parameters (validated again)."""
+        """A copy with the estimated parameters, clipped to the fields' ranges (an estimate
+        that ran away must not make the model invalid) and validated again."""
         q = cam_from_gyro.as_quat()
+
+        def clip(v: float, lo: float, hi: float, default: float) -> float:
+            return float(min(max(v, lo), hi)) if math.isfinite(v) else default
+
         data = self.model_dump()
         data.update(
-            focal_px=float(f),
-            cx=float(cx),
-            cy=float(cy),
-            readout_s=float(min(max(readout_s, 0.0), 0.2)),
-            gyro_delay_s=float(gyro_delay_s),
-            gyro_bias=tuple(float(b) for b in gyro_bias),
-            cam_from_gyro=tuple(float(c) for c in q),
+            focal_px=clip(f, 1.0 + 1e-9, 1e6, self.f),
+            cx=clip(cx, -1e6, 1e6, self.principal_point[0]),
+            cy=clip(cy, -1e6, 1e6, self.principal_point[1]),
+            readout_s=clip(readout_s, 0.0, 0.2, 0.0),
+            gyro_delay_s=clip(gyro_delay_s, -2.0, 2.0, 0.0),
+            gyro_bias=tuple(clip(float(b), -1e3, 1e3, 0.0) for b in gyro_bias),
+            cam_from_gyro=tuple(float(c) for c in q)
+            if np.isfinite(q).all()
+            else self.cam_from_gyro,
         )
         return CameraModel.model_validate(data)
 

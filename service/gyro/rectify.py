@@ -12,10 +12,11 @@ output pixel ``p`` the input pixel is found as
     y_k+1 = row of project(M(y_k)^-1 d_mid)   (M(y): row-y camera -> middle-row camera)
     p_in = project(M(y_n)^-1 d_mid)           (project = K and the lens distortion)
 
-``iterations`` fixed-point steps on the input row (each one shrinks the error by about
-``t_r |w| f / h`` ~ 1e-2, so 2 suffice). The map is evaluated on a coarse grid of nodes every
-``grid_step`` px (one node beyond each image edge) and upsampled to full resolution by
-``cv2.resize`` (bilinear, node-exact), then used by one remap.
+``iterations`` fixed-point steps on the input row (each one shrinks the row error by about
+``t_r |w| f / h`` ~ 2e-2; one leaves ~0.01 px at 1080p and 0.5 rad/s). The map is
+evaluated on a coarse grid of nodes every ``grid_step`` px (one node beyond each image
+edge) and upsampled to full resolution by ``cv2.resize`` (bilinear, node-exact), then used
+by one remap (3-channel frames as BGRA: OpenCV vectorises the 4-channel remap only).
 """
 
 from __future__ import annotations
@@ -46,12 +47,23 @@ class RectifyConfig(BaseModel):
     bands: int = Field(
         32, ge=1, le=4096, description="rows sampled for the per-row rotation (motion.py)"
     )
-    iterations: int = Field(2, ge=0, le=10, description="fixed-point steps on the input row")
+    iterations: int = Field(
+        1,
+        ge=0,
+        le=10,
+        description="fixed-point steps on the input row (1: ~0.01 px left at 1080p, 0.5 rad/s)",
+    )
     zoom: float = Field(
         1.0, ge=1.0, le=4.0, description="output focal / input focal (> 1 crops the borders)"
     )
     fixed_point: bool = Field(
         False, description="convert the map to OpenCV's fixed-point CV_16SC2 before remap"
+    )
+    four_channel: bool = Field(
+        True,
+        description="remap 3-channel frames as BGRA (OpenCV's 4-channel remap is vectorised, "
+        "the 3-channel one is not: ~1.3 instead of ~2.2 x a bare warpPerspective at 1080p; "
+        "bit-identical output)",
     )
 
 
@@ -83,10 +95,12 @@ class Rectifier:
         d_mid = rays if stab is None else rays @ stab.as_matrix().T
         d = d_mid
         out = np.full((rays.shape[0], 2), np.nan)
-        for _ in range(self.cfg.iterations + 1):
+        for it in range(self.cfg.iterations + 1):
             front = d[:, 2] > 1e-6
             out[:] = np.nan
             out[front] = cam.project(d[front])
+            if it == self.cfg.iterations:
+                break
             y = np.where(front, np.nan_to_num(out[:, 1], nan=0.5 * cam.height), 0.5 * cam.height)
             y = np.clip(y, 0.0, cam.height - 1.0)
             m = rows.at(y)  # row camera -> mid camera; its inverse is the transpose
@@ -119,6 +133,10 @@ class Rectifier:
     ) -> NDArray[np.uint8]:
         """frame: (H, W[, C]) uint8 -> the rectified (and stabilised) frame, same shape."""
         m1, m2 = self.maps(rows, stab)
+        if self.cfg.four_channel and frame.ndim == 3 and frame.shape[2] == 3:
+            bgra = cv2.cvtColor(frame, cv2.COLOR_BGR2BGRA)
+            out4 = cv2.remap(bgra, m1, m2, cv2.INTER_LINEAR, borderMode=border)
+            return np.asarray(cv2.cvtColor(out4, cv2.COLOR_BGRA2BGR), dtype=np.uint8)
         out = cv2.remap(frame, m1, m2, cv2.INTER_LINEAR, borderMode=border)
         return np.asarray(out, dtype=np.uint8)
 

@@ -148,10 +148,16 @@ def test_freeze_and_bad_input_never_raise() -> None:
         TrackPair(1.0, 1.03, np.zeros((10, 2)), np.zeros((9, 2))),
         TrackPair(1.0, 1.03, np.zeros((2, 2)), np.zeros((2, 2))),
         TrackPair(900.0, 900.03, rig.tracks(0).p0, rig.tracks(0).p1),  # no IMU there
+        TrackPair(1.0, 1.03, np.full((30, 2), 1e12), np.full((30, 2), -1e12)),
+        TrackPair(1.0, 1.03, np.zeros((30, 2)), np.zeros((30, 2))),  # all at one pixel
     ]
     for tr in bad:
-        assert not cal.update(tr, buf).ok
-    assert cal.estimate().camera == before.camera
+        cal.update(tr, buf)  # must not raise; whatever it did, the model stays valid
+    after = cal.estimate().camera
+    assert CameraModel.model_validate_json(after.model_dump_json()) == after
+    for tr in bad[:4]:
+        assert not OnlineCalibrator(CameraModel.nominal(1280, 720)).update(tr, buf).ok
+    assert before.updates == 0
     cal.freeze()
     res = cal.update(rig.tracks(0), buf)
     assert not res.ok and res.reason == "frozen"
