@@ -28,6 +28,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -146,35 +147,49 @@ def throughput(quick: bool) -> None:
     noise = rng.integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
     frame = np.asarray(cv2.GaussianBlur(noise, (0, 0), 2), dtype=np.uint8)
     zoom = 1.08
-    results = {}
-    for label, fixed in (("float map", False), ("fixed-point map", True)):
-        rect = Rectifier(cam, RectifyConfig(zoom=zoom, fixed_point=fixed))
+    h = np.array([[1.001, 0.002, 3.0], [-0.001, 1.0, 2.0], [1e-7, 0.0, 1.0]])
+    print(f"(machine load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; the bare")
+    print(" warp and each variant alternate frame by frame, so the ratios share the load)")
+
+    def pipeline(rect: Rectifier) -> Callable[[int], None]:
         smoother = SlerpSmoother(SlerpConfig(alpha=0.95), BorderConstraint(cam, zoom, 4.0))
         tracker = OrientationTracker()
-        state = {"i": 0}
 
-        def step(
-            rect: Rectifier = rect,
-            smoother: SlerpSmoother = smoother,
-            tracker: OrientationTracker = tracker,
-            state: dict[str, int] = state,
-        ) -> None:
-            t = rig.frame_time(state["i"] % (n - 1))
-            state["i"] += 1
-            rows = row_rotations(buf, cam, t, rect.cfg.bands)
+        def step(i: int) -> None:
+            t = rig.frame_time(i % (n - 1))
+            rows = row_rotations(buf, cam, t, rect.cfg.bands)  # per-row rotations (IMU)
             assert rows is not None
-            r_meas, _ = tracker.update(buf, cam, t)
-            res = smoother.update(r_meas)
-            rect.warp(frame, rows, res.stab)
+            r_meas, _ = tracker.update(buf, cam, t)  # mid-row orientation
+            rect.warp(frame, rows, smoother.update(r_meas).stab)  # smoothing + one remap
 
-        results[label] = _timeit(step, n)
-    h = np.array([[1.001, 0.002, 3.0], [-0.001, 1.0, 2.0], [1e-7, 0.0, 1.0]])
-    bare = _timeit(lambda: cv2.warpPerspective(frame, h, (1920, 1080)), n)
-    print(f"bare cv2.warpPerspective: {1 / bare:7.1f} frames/s ({bare * 1e3:.2f} ms)")
-    for label, dt in results.items():
+        return step
+
+    variants = {
+        "BGRA remap (default)": pipeline(Rectifier(cam, RectifyConfig(zoom=zoom))),
+        "BGR remap": pipeline(Rectifier(cam, RectifyConfig(zoom=zoom, four_channel=False))),
+        "fixed-point map": pipeline(Rectifier(cam, RectifyConfig(zoom=zoom, fixed_point=True))),
+    }
+
+    def bare() -> None:
+        cv2.warpPerspective(frame, h, (1920, 1080))
+
+    def alternate(label: str, fn: Callable[[int], None]) -> tuple[float, float]:
+        tb, tg = [], []
+        fn(0)
+        for i in range(n):
+            t0 = time.perf_counter()
+            bare()
+            t1 = time.perf_counter()
+            fn(i)
+            tg.append(time.perf_counter() - t1)
+            tb.append(t1 - t0)
+        return float(np.mean(tb)), float(np.mean(tg))
+
+    for label, fn in variants.items():
+        tb, tg = alternate(label, fn)
         print(
-            f"gyro warp, {label:15s}: {1 / dt:7.1f} frames/s ({dt * 1e3:.2f} ms), "
-            f"ratio to bare warp {bare / dt:.2f}"
+            f"{label:22s}: {1 / tg:7.1f} frames/s ({tg * 1e3:.2f} ms); bare warpPerspective "
+            f"{1 / tb:7.1f} frames/s ({tb * 1e3:.2f} ms); ratio {tb / tg:.2f}"
         )
     rect = Rectifier(cam, RectifyConfig(zoom=zoom))
     rows0 = row_rotations(buf, cam, rig.frame_time(3), 32)
@@ -204,25 +219,17 @@ def throughput(quick: bool) -> None:
             nxt += 0.1
             stop.wait(max(0.0, nxt - time.perf_counter()))
 
-    rect = Rectifier(cam, RectifyConfig(zoom=zoom))
-    smoother = SlerpSmoother(SlerpConfig(alpha=0.95), BorderConstraint(cam, zoom, 4.0))
-    tracker = OrientationTracker()
     th = threading.Thread(target=calibrate, daemon=True)
+    t_start = time.perf_counter()
     th.start()
-    t0 = time.perf_counter()
-    for i in range(n):
-        t = rig.frame_time(i % (n - 1))
-        rows = row_rotations(buf, cam, t, 32)
-        assert rows is not None
-        r_meas, _ = tracker.update(buf, cam, t)
-        rect.warp(frame, rows, smoother.update(r_meas).stab)
-    dt = (time.perf_counter() - t0) / n
+    tb, tg = alternate("with EKF", variants["BGRA remap (default)"])
     stop.set()
     th.join()
-    elapsed = dt * n
+    elapsed = time.perf_counter() - t_start
     print(
-        f"gyro warp with the calibration EKF alongside: {1 / dt:7.1f} frames/s, "
-        f"ratio to bare warp {bare / dt:.2f}; EKF updates {count[0] / elapsed:.1f}/s"
+        f"{'... with the EKF alongside':22s}: {1 / tg:7.1f} frames/s ({tg * 1e3:.2f} ms); bare "
+        f"warpPerspective {1 / tb:7.1f} frames/s; ratio {tb / tg:.2f}; EKF updates "
+        f"{count[0] / elapsed:.1f}/s on a second thread"
     )
 
 
