@@ -8,6 +8,7 @@ OpenCV; no I/O. Conventions: docs/CONVENTIONS.md, "Gyro, rolling shutter and 3D 
 - motion.py: per-row rotations of a frame, camera orientation per frame.
 - rectify.py: :class:`Rectifier`, RS rectification + stabilization + undistortion, one remap.
 - calibration.py: :class:`OnlineCalibrator`, the EKF of the camera-gyro calibration.
+- measurement.py: its measurements (coplanarity forms) with analytic Jacobians.
 - smoothing.py: SLERP and UKF online rotation smoothers with the black-border projection.
 - regression.py: offline constrained manifold regression (gradient / two-metric projection).
 - synthetic.py: ground truth at the level of rotations and point tracks.
@@ -24,13 +25,13 @@ from service.gyro.calibration import (
     CalibrationConfig,
     CalibrationEstimate,
     CalibrationStd,
-    Constraint,
     OnlineCalibrator,
     TrackPair,
     UpdateResult,
 )
 from service.gyro.camera import CameraModel, focal_from_hfov
 from service.gyro.imu import DropReason, ImuBatch, ImuBuffer, ImuBufferConfig, PushReport
+from service.gyro.measurement import Constraint
 from service.gyro.motion import OrientationTracker, RowRotations, camera_rotations, row_rotations
 from service.gyro.rectify import Rectifier, RectifyConfig, output_matrix
 from service.gyro.regression import RegressionConfig, RegressionResult, Solver, solve

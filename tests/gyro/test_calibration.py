@@ -8,19 +8,17 @@ import math
 import numpy as np
 import pytest
 
-from service.gyro.calibration import (
-    _SCALE,
-    CalibrationConfig,
-    Constraint,
-    OnlineCalibrator,
-    TrackPair,
-    _common_rows,
-    _normals,
-    _rotation_rows,
-    _triplet_rows,
-)
+from service.gyro.calibration import CalibrationConfig, OnlineCalibrator, TrackPair
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer, ImuBufferConfig
+from service.gyro.measurement import (
+    SCALE,
+    Constraint,
+    common_rows,
+    normals,
+    rotation_rows,
+    triplet_rows,
+)
 from service.gyro.synthetic import RigSpec, SyntheticRig
 
 HOVER = {"velocity_m_s": (0.02, 0.01, 0.0), "depth_m": (40.0, 80.0)}
@@ -47,10 +45,10 @@ def test_jacobians_match_finite_differences(constraint: Constraint) -> None:
     x[8:11] += 0.01
 
     def rows(xx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        nm = _normals(xx, cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam, cal.cfg)
+        nm = normals(xx, cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam, constraint, 0.5)
         assert nm is not None
         if constraint == Constraint.ROTATION:
-            r, h = _rotation_rows(nm)
+            r, h = rotation_rows(nm)
             return r.reshape(-1), h.reshape(-1, 11)
         return nm.n.reshape(-1), nm.dn_dx.reshape(-1, 11)
 
@@ -60,7 +58,7 @@ def test_jacobians_match_finite_differences(constraint: Constraint) -> None:
         xp, xm = x.copy(), x.copy()
         xp[j] += steps[j]
         xm[j] -= steps[j]
-        fd = (rows(xp)[0] - rows(xm)[0]) / (2 * steps[j]) * _SCALE[j]
+        fd = (rows(xp)[0] - rows(xm)[0]) / (2 * steps[j]) * SCALE[j]
         # analytic = exact for f, c; first order in the rotation over a frame interval for
         # the bias, and neglecting the bias change of the rate for t_d, t_r: within 3 %
         rel = np.abs(fd - jac[:, j]).max() / np.abs(fd).max()
@@ -73,12 +71,13 @@ def test_constraints_vanish_at_the_truth_without_noise() -> None:
     for constraint in (Constraint.TRIPLETS, Constraint.COMMON):
         cal = OnlineCalibrator(cam, CalibrationConfig(constraint=constraint))
         tr = rig.tracks(20)
-        nm = _normals(cal._x_si(), cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam, cal.cfg)
+        x = cal._x_si()
+        nm = normals(x, cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam, constraint, 0.5)
         assert nm is not None
         keep = np.ones(nm.n.shape[0], bool)
         trip = np.arange(nm.n.shape[0] // 3 * 3).reshape(-1, 3)
-        h_trip, _ = _triplet_rows(nm, trip)
-        common = _common_rows(nm, keep) if constraint == Constraint.COMMON else None
+        h_trip, _ = triplet_rows(nm, trip)
+        common = common_rows(nm, keep) if constraint == Constraint.COMMON else None
         # whitened residuals (units of the track noise sigma = 0.5 px): only the gyro
         # integration error (~1e-5 rad -> ~0.01 px) remains
         assert np.abs(h_trip).max() < 0.2
@@ -87,11 +86,12 @@ def test_constraints_vanish_at_the_truth_without_noise() -> None:
     rig, buf = _setup(pixel_noise_px=0.0, gyro_noise_density=0.0, velocity_m_s=(0.0, 0.0, 0.0))
     cal = OnlineCalibrator(rig.spec.camera, CalibrationConfig(constraint=Constraint.ROTATION))
     tr = rig.tracks(20)
-    nm = _normals(
-        cal._x_si(), cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, rig.spec.camera, cal.cfg
+    x = cal._x_si()
+    nm = normals(
+        x, cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, rig.spec.camera, Constraint.ROTATION, 0.5
     )
     assert nm is not None
-    assert np.abs(_rotation_rows(nm)[0]).max() < 0.2
+    assert np.abs(rotation_rows(nm)[0]).max() < 0.2
 
 
 @pytest.mark.parametrize(
