@@ -59,6 +59,12 @@ class RectifyConfig(BaseModel):
     fixed_point: bool = Field(
         False, description="convert the map to OpenCV's fixed-point CV_16SC2 before remap"
     )
+    strip_rows: int = Field(
+        256,
+        ge=0,
+        le=16384,
+        description="output rows per remap strip (the map stays in cache); 0 = whole frame",
+    )
     four_channel: bool = Field(
         True,
         description="remap 3-channel frames as BGRA (OpenCV's 4-channel remap is vectorised, "
@@ -131,14 +137,40 @@ class Rectifier:
         stab: Rotation | None = None,
         border: int = cv2.BORDER_CONSTANT,
     ) -> NDArray[np.uint8]:
-        """frame: (H, W[, C]) uint8 -> the rectified (and stabilised) frame, same shape."""
-        m1, m2 = self.maps(rows, stab)
-        if self.cfg.four_channel and frame.ndim == 3 and frame.shape[2] == 3:
-            bgra = cv2.cvtColor(frame, cv2.COLOR_BGR2BGRA)
-            out4 = cv2.remap(bgra, m1, m2, cv2.INTER_LINEAR, borderMode=border)
-            return np.asarray(cv2.cvtColor(out4, cv2.COLOR_BGRA2BGR), dtype=np.uint8)
-        out = cv2.remap(frame, m1, m2, cv2.INTER_LINEAR, borderMode=border)
-        return np.asarray(out, dtype=np.uint8)
+        """frame: (H, W[, C]) uint8 -> the rectified (and stabilised) frame, same shape.
+
+        One remap over the pixels, done in horizontal strips of about ``strip_rows`` output
+        rows: each strip's full-resolution map is upsampled from the coarse one just before
+        its remap, so it is read from cache instead of memory (same output bit for bit)."""
+        cam = self.camera
+        s = self.cfg.grid_step
+        coarse = self.coarse_map(rows, stab)
+        four = self.cfg.four_channel and frame.ndim == 3 and frame.shape[2] == 3
+        src = cv2.cvtColor(frame, cv2.COLOR_BGR2BGRA) if four else frame
+        out = np.empty_like(frame)
+        cells = self._ny - 2 if self.cfg.strip_rows == 0 else max(1, self.cfg.strip_rows // s)
+        tmp = np.empty((cells * s, cam.width, 4), np.uint8) if four else None
+        for j in range(0, self._ny - 2, cells):
+            y0 = j * s
+            if y0 >= cam.height:
+                break
+            j1 = min(j + cells, self._ny - 2)
+            y1 = min(j1 * s, cam.height)
+            big = cv2.resize(
+                coarse[j : j1 + 2], (self._nx * s, (j1 - j + 2) * s), interpolation=cv2.INTER_LINEAR
+            )
+            m1: Map = big[s : s + y1 - y0, s : s + cam.width]
+            m2: Map | None = None
+            if self.cfg.fixed_point:
+                c1, c2 = cv2.convertMaps(m1, None, cv2.CV_16SC2)  # type: ignore[call-overload]
+                m1, m2 = np.asarray(c1), np.asarray(c2)
+            if tmp is not None:
+                part = tmp[: y1 - y0]
+                cv2.remap(src, m1, m2, cv2.INTER_LINEAR, dst=part, borderMode=border)
+                cv2.cvtColor(part, cv2.COLOR_BGRA2BGR, dst=out[y0:y1])
+            else:
+                cv2.remap(src, m1, m2, cv2.INTER_LINEAR, dst=out[y0:y1], borderMode=border)
+        return out
 
 
 def output_matrix(camera: CameraModel, zoom: float = 1.0) -> F64:

@@ -122,3 +122,26 @@ def test_no_imu_leaves_the_frame_unchanged() -> None:
     frame = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
     out = Rectifier(cam).warp(frame, RowRotations.identity(H))
     assert np.array_equal(out, frame)
+
+
+def test_strips_and_bgra_are_bit_identical_to_one_whole_remap() -> None:
+    cam = CameraModel(
+        width=W, height=H, focal_px=F, distortion=(-0.15, 0.03, 0.0, 0.0, 0.0), readout_s=0.03
+    )
+    ys = np.linspace(0, H - 1, 17)
+    rows = RowRotations(ys, _wobble(ys))
+    stab = Rotation.from_rotvec([0.004, -0.003, 0.002])
+    rng = np.random.default_rng(2)
+    frame = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    ref = Rectifier(cam, RectifyConfig(zoom=1.05, strip_rows=0, four_channel=False))
+    m1, _ = ref.maps(rows, stab)
+    want = cv2.remap(frame, m1, None, cv2.INTER_LINEAR)
+    for strip_rows in (0, 64, 100, 256):
+        for four in (True, False):
+            rect = Rectifier(
+                cam, RectifyConfig(zoom=1.05, strip_rows=strip_rows, four_channel=four)
+            )
+            assert np.array_equal(rect.warp(frame, rows, stab), want), (strip_rows, four)
+    gray = np.ascontiguousarray(frame[:, :, 1])
+    got = Rectifier(cam, RectifyConfig(zoom=1.05)).warp(gray, rows, stab)
+    assert np.array_equal(got, cv2.remap(gray, m1, None, cv2.INTER_LINEAR))
