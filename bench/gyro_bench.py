@@ -36,9 +36,10 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from service.gyro.calibration import CalibrationConfig, Constraint, OnlineCalibrator, TrackPair
+from service.gyro.calibration import CalibrationConfig, OnlineCalibrator, TrackPair
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
+from service.gyro.measurement import Constraint
 from service.gyro.motion import OrientationTracker, row_rotations
 from service.gyro.rectify import Rectifier, RectifyConfig
 from service.gyro.regression import RegressionConfig, Solver, solve
@@ -157,10 +158,9 @@ def throughput(quick: bool) -> None:
 
         def step(i: int) -> None:
             t = rig.frame_time(i % (n - 1))
-            rows = row_rotations(buf, cam, t, rect.cfg.bands)  # per-row rotations (IMU)
-            assert rows is not None
-            r_meas, _ = tracker.update(buf, cam, t)  # mid-row orientation
-            rect.warp(frame, rows, smoother.update(r_meas).stab)  # smoothing + one remap
+            fm = tracker.advance(buf, cam, t, rect.cfg.bands)  # rows + mid-row orientation
+            assert fm.rows is not None
+            rect.warp(frame, fm.rows, smoother.update(fm.orientation).stab)  # smooth + remap
 
         return step
 

@@ -14,9 +14,9 @@ OpenCV; no I/O. Conventions: docs/CONVENTIONS.md, "Gyro, rolling shutter and 3D 
 - synthetic.py: ground truth at the level of rotations and point tracks.
 
     imu = ImuBuffer(); imu.push(ImuBatch(t, gyro))           # gyro clock, rad/s
-    rows = row_rotations(imu, camera, frame_ts)              # None without IMU
-    r_k, ok = tracker.update(imu, camera, frame_ts)          # OrientationTracker
-    res = smoother.update(r_k)                               # SmoothResult: stab, beta
+    fm = tracker.advance(imu, camera, frame_ts)              # OrientationTracker
+    res = smoother.update(fm.orientation)                    # SmoothResult: stab, beta
+    rows = fm.rows or RowRotations.identity(camera.height)   # None without IMU
     out = Rectifier(camera, RectifyConfig(zoom=1.1)).warp(frame, rows, res.stab)
     calibrator.update(TrackPair(t0, t1, p0, p1), imu)        # OnlineCalibrator
 """
@@ -32,7 +32,13 @@ from service.gyro.calibration import (
 from service.gyro.camera import CameraModel, focal_from_hfov
 from service.gyro.imu import DropReason, ImuBatch, ImuBuffer, ImuBufferConfig, PushReport
 from service.gyro.measurement import Constraint
-from service.gyro.motion import OrientationTracker, RowRotations, camera_rotations, row_rotations
+from service.gyro.motion import (
+    FrameMotion,
+    OrientationTracker,
+    RowRotations,
+    camera_rotations,
+    row_rotations,
+)
 from service.gyro.rectify import Rectifier, RectifyConfig, output_matrix
 from service.gyro.regression import RegressionConfig, RegressionResult, Solver, solve
 from service.gyro.smoothing import (
@@ -52,6 +58,7 @@ __all__ = [
     "CameraModel",
     "Constraint",
     "DropReason",
+    "FrameMotion",
     "ImuBatch",
     "ImuBuffer",
     "ImuBufferConfig",

@@ -75,6 +75,20 @@ def row_rotations(
     return RowRotations(ys, np.asarray(c.as_matrix(), dtype=np.float64))
 
 
+@dataclass(frozen=True, slots=True)
+class FrameMotion:
+    """The gyro's view of one frame.
+
+    orientation: R_wc at the frame's middle row (camera axes -> world).
+    rows: the per-row rotations, or None when the IMU did not cover the frame.
+    ok: whether the orientation chain advanced through this frame.
+    """
+
+    orientation: Rotation
+    rows: RowRotations | None
+    ok: bool
+
+
 class OrientationTracker:
     """The camera's orientation at the middle row of successive frames, chained from the
     gyro: ``R_i = R_{i-1} C(t_mid,i-1 -> t_mid,i)``. World frame: the camera at the first
@@ -93,6 +107,26 @@ class OrientationTracker:
     def orientation(self) -> Rotation:
         """R_wc at the last frame's middle row (camera axes -> world)."""
         return self._r
+
+    def advance(
+        self, imu: ImuBuffer, camera: CameraModel, t_frame: float, bands: int = 32
+    ) -> FrameMotion:
+        """:meth:`update` and :func:`row_rotations` of the same frame from one integration
+        of the gyro (the rows and the previous middle row relative to this middle row)."""
+        ys = np.linspace(0.0, camera.height - 1.0, max(int(bands), 1) + 1)
+        t_mid = camera.mid_time(t_frame)
+        times = camera.row_time(t_frame, ys)
+        first = self._t_mid is None
+        if not first:
+            times = np.concatenate([times, [self._t_mid]])
+        c = camera_rotations(imu, camera, times, t_mid)
+        self._t_mid = t_mid
+        if c is None:
+            return FrameMotion(self._r, None, first)
+        rows = RowRotations(ys, np.asarray(c[: ys.shape[0]].as_matrix(), dtype=np.float64))
+        if not first:  # c[-1]: previous middle row -> this middle row; R_i = R_{i-1} c[-1]^-1
+            self._r = self._r * c[-1].inv()
+        return FrameMotion(self._r, rows, True)
 
     def update(self, imu: ImuBuffer, camera: CameraModel, t_frame: float) -> tuple[Rotation, bool]:
         """Advance to the frame stamped ``t_frame``; (orientation, whether the IMU covered it)."""
