@@ -40,7 +40,7 @@ from service.gyro.calibration import CalibrationConfig, OnlineCalibrator, TrackP
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
 from service.gyro.measurement import Constraint
-from service.gyro.motion import OrientationTracker, row_rotations
+from service.gyro.motion import OrientationTracker
 from service.gyro.rectify import Rectifier, RectifyConfig
 from service.gyro.regression import RegressionConfig, Solver, solve
 from service.gyro.smoothing import (
@@ -191,14 +191,42 @@ def throughput(quick: bool) -> None:
             f"{label:22s}: {1 / tg:7.1f} frames/s ({tg * 1e3:.2f} ms); bare warpPerspective "
             f"{1 / tb:7.1f} frames/s ({tb * 1e3:.2f} ms); ratio {tb / tg:.2f}"
         )
+    # per-stage cost, each stage timed right after a bare warp (medians, robust to load)
     rect = Rectifier(cam, RectifyConfig(zoom=zoom))
-    rows0 = row_rotations(buf, cam, rig.frame_time(3), 32)
-    assert rows0 is not None
+    rect_whole = Rectifier(cam, RectifyConfig(zoom=zoom, strip_rows=0, four_channel=False))
+    tracker = OrientationTracker()
+    smoother = SlerpSmoother(SlerpConfig(alpha=0.95), BorderConstraint(cam, zoom, 4.0))
+    fm0 = tracker.advance(buf, cam, rig.frame_time(0))
+    assert fm0.rows is not None
+    rows0 = fm0.rows
+    stab0 = smoother.update(fm0.orientation).stab
+    stages: dict[str, Callable[[int], object]] = {
+        "gyro: rows + orientation": lambda i: tracker.advance(buf, cam, rig.frame_time(i % n)),
+        "SLERP smoother + border": lambda i: smoother.update(fm0.orientation),
+        "coarse map": lambda i: rect.coarse_map(rows0, stab0),
+        "warp (strips, BGRA)": lambda i: rect.warp(frame, rows0, stab0),
+        "warp (whole, BGR)": lambda i: rect_whole.warp(frame, rows0, stab0),
+    }
+    med: dict[str, list[float]] = {k: [] for k in ["bare", *stages]}
+    for i in range(n):
+        t0 = time.perf_counter()
+        bare()
+        med["bare"].append(time.perf_counter() - t0)
+        for k, stage in stages.items():
+            t0 = time.perf_counter()
+            stage(i)
+            med[k].append(time.perf_counter() - t0)
+    wp = float(np.median(med["bare"]))
+    print(f"  per stage (median, x bare warpPerspective = {wp * 1e3:.2f} ms):")
+    for k in stages:
+        m = float(np.median(med[k]))
+        print(f"    {k:26s} {m * 1e3:6.2f} ms  {m / wp:5.2f} x")
+    total = sum(float(np.median(med[k])) for k in list(stages)[:2]) + float(
+        np.median(med["warp (strips, BGRA)"])
+    )
     print(
-        f"  of which: row rotations "
-        f"{_timeit(lambda: row_rotations(buf, cam, rig.frame_time(3), 32), n) * 1e3:.2f} ms, "
-        f"coarse map {_timeit(lambda: rect.coarse_map(rows0, None), n) * 1e3:.2f} ms, "
-        f"full map {_timeit(lambda: rect.maps(rows0, None), n) * 1e3:.2f} ms"
+        f"    {'pipeline (first two + warp)':26s} {total * 1e3:6.2f} ms  {total / wp:5.2f} x"
+        f" -> {1 / total:.0f} frames/s"
     )
 
     # with the calibration EKF on a second thread, fed synthetic 720p tracks
