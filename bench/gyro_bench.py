@@ -291,8 +291,8 @@ def regression(quick: bool) -> None:
     rig = SyntheticRig(RigSpec(duration_s=20.0))
     cam = rig.spec.camera
     meas = rig.orientation(np.array([cam.mid_time(rig.frame_time(i)) for i in range(600)]))
-    r0 = BorderConstraint(cam, 1.06).ball_radius()
-    print(f"r0 from a 1.06 zoom crop: {math.degrees(r0):.3f} deg")
+    r0 = BorderConstraint(cam, 1.03).ball_radius()
+    print(f"r0 from a 1.03 zoom crop: {math.degrees(r0):.3f} deg")
     for solver in Solver:
         cfg = RegressionConfig(alpha=50.0, r0=r0, solver=solver, max_iter=300 if quick else 5000)
         t0 = time.perf_counter()
@@ -305,7 +305,9 @@ def regression(quick: bool) -> None:
             f"{solver.value:20s}: {it} iterations ({'converged' if res.converged else 'cap'}),"
             f" {dt / max(it, 1) * 1e3:.2f} ms/iteration = "
             f"{dt / max(it, 1) / 600 * 1e6:.1f} us/iteration/frame, max violation "
-            f"{max(lg.max_violation for lg in res.log):.1e} rad"
+            f"{max(lg.max_violation for lg in res.log):.1e} rad, "
+            f"{int(np.sum((meas.inv() * res.rotations).magnitude() > 0.999 * r0))} of 600 frames"
+            f" on their ball's boundary"
         )
         print("   objective: " + ", ".join(f"[{p}] {obj[p]:.6f}" for p in picks))
 
