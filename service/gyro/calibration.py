@@ -1,0 +1,496 @@
+"""Online camera-gyro calibration and synchronization: an EKF on the rolling-shutter
+coplanarity constraint (Jia & Evans, GlobalSIP 2013 / TIP; thesis chapter 2). Conventions:
+docs/CONVENTIONS.md ("Gyro, rolling shutter and 3D rotation").
+
+State (11): ``f, cx, cy`` (px), ``t_r``, ``t_d`` (s), ``b_g`` (rad/s, 3), and ``dtheta`` (rad,
+3), the error of ``cam_from_gyro`` in the multiplicative form ``R_cg = Exp(dtheta) R_nom``;
+after every update ``dtheta`` is folded into ``R_nom`` and reset to 0 (the covariance is
+kept). Internally times are in ms and rates and angles in mrad(/s) so the covariance is well
+scaled; the public API is SI.
+
+Prediction copies the state; the gyro bias is a random walk (``P += Q dt``), the other
+parameters get a tiny process noise so the filter can follow a slow change.
+
+Measurement (implicit). For a track k from frame i (pixel ``u_k``, row ``y_k``) to frame j
+(``u'_k``, ``y'_k``), the row times ``t_k = t_i + t_d + t_r y_k / h`` (and ``t'_k``) give the
+camera's rotation to a common reference time ``t_ref``: ``C(t) = R_cg G(t) R_cg^T`` with
+``G(t)`` the integrated gyro (imu.py). With ``m = K^-1 u`` (undistorted) the bearings in the
+reference frame are ``a_k = C(t_k) m_k`` and ``b_k = C(t'_k) m'_k``. If the translation has
+one direction ``T`` between the two exposures of every track (constant velocity over a frame
+interval), ``T . (a_k x b_k) = 0`` for every k: the normals ``n_k = a_k x b_k`` are
+coplanar. Neither the translation's size nor any depth appears. Three forms
+(``Constraint``):
+
+- ``TRIPLETS``, the thesis's: ``h = det[n_1 | n_2 | n_3] = 0`` per disjoint triplet, H from
+  the cofactors, noise ``J sigma^2 J^T`` (J = dh/dpixels). It is algebraic: the same noisy
+  bearings enter h and H, and on our synthetic rigs this correlation drags f (and with it
+  b_g, q_c) away from the truth even when started there (bench section 1).
+- ``COMMON``: the same coplanarity as a geometric error. The plane through the
+  camera centre containing T and ``a_k`` is, in the camera at ``t'_k``,
+  ``nu_k = C(t'_k)^T (T x a_k)``; its image is the epipolar line of the track and the
+  residual is the signed distance of ``u'_k`` from it, in (undistorted) px:
+
+      r_k = (nu_x (u'_x - cx) + nu_y (u'_y - cy) + f nu_z) / |nu_xy|,
+      var r_k = sigma^2 (1 + |d r_k / d u_k|^2).
+
+  It is affine in ``u'_k`` with a unit normal, so the second point's noise does not
+  correlate with the Jacobian. T (the weighted smallest eigenvector of the ``n_k``) is a
+  nuisance: the whitened residuals of the pair's K tracks are projected onto the
+  orthogonal complement of ``d r / d T`` (T's two tangent directions), leaving K - 2
+  unit-noise rows that no translation direction can explain (the first-order elimination
+  of MSCKF). Under pure rotation (hovering) the plane is fitted to noise, but the
+  projected rows still carry the rotation (tests, bench).
+- ``ROTATION``: no parallax at all, ``project(C(t'_k)^-1 a_k) = u'_k`` (2 px rows per
+  track): the limit of the coplanarity when the translation vanishes against the depth
+  (then T, fitted to noise, makes ``COMMON`` overconfident: on the static EuRoC clip it
+  reports f to 0.1 px while a 3 % error stays put); biased by parallax otherwise (a
+  steady translation is absorbed into b_g, ~v / depth).
+- ``AUTO`` (default): per pair, ``ROTATION`` when its no-parallax rows are consistent with
+  the noise and the prior (median normalised innovation below ``parallax_ratio`` times
+  that of chi-square(2)), else ``COMMON``.
+
+The EKF linearises the rows at the current state (analytic Jacobians, checked against
+finite differences in the tests), gates each row (or track) by its normalised innovation
+against the prior, and updates with measurement 0 and prediction h (filterpy's
+ExtendedKalmanFilter; ``iterations`` > 1 relinearises: iterated EKF). The first
+``warmup_updates`` updates inflate the noise (from ``warmup_inflation`` down to 1) to damp
+the large, strongly nonlinear first steps from a rough start.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.linalg import LinAlgWarning
+from scipy.spatial.transform import Rotation
+
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBuffer
+from service.gyro.measurement import (
+    DIM,
+    I_B,
+    I_CX,
+    I_CY,
+    I_F,
+    I_TD,
+    I_TH,
+    I_TR,
+    SCALE,
+    Constraint,
+    Normals,
+    common_projected,
+    common_rows,
+    normals,
+    rotation_rows,
+    triplet_rows,
+)
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class TrackPair:
+    """Point tracks between two frames (KLT survivors).
+
+    t0, t1: timestamps of the two frames, s, camera clock (t1 > t0 usually, any order works).
+    p0, p1: (N, 2) float64 distorted full-resolution px: track k is at p0[k] in frame t0 and
+    at p1[k] in frame t1. The row coordinate ``p[:, 1]`` sets each point's exposure time.
+    """
+
+    t0: float
+    t1: float
+    p0: F64
+    p1: F64
+
+
+class CalibrationConfig(BaseModel):
+    """Noise model, start uncertainty and robustness of the calibration EKF."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    sigma_px: float = Field(0.5, gt=0.0, le=20.0, description="track noise per coordinate, px")
+    init_f_rel: float = Field(
+        0.1, gt=0.0, le=1.0, description="start std of f, share of the start focal"
+    )
+    init_c_px: float = Field(20.0, gt=0.0, le=1e3, description="start std of cx, cy, px")
+    init_readout_s: float = Field(0.015, gt=0.0, le=0.2, description="start std of t_r, s")
+    init_delay_s: float = Field(0.02, gt=0.0, le=1.0, description="start std of t_d, s")
+    init_bias: float = Field(0.02, gt=0.0, le=1.0, description="start std of b_g, rad/s")
+    init_rot_deg: float = Field(
+        3.0, gt=0.0, le=90.0, description="start std of cam_from_gyro per axis, deg"
+    )
+    bias_walk: float = Field(
+        2e-4, ge=0.0, le=1.0, description="gyro bias random walk, rad/s/sqrt(s)"
+    )
+    drift_rel: float = Field(
+        1e-6,
+        ge=0.0,
+        le=1.0,
+        description="process noise of the other parameters: std per sqrt(s), as a share of "
+        "their start std",
+    )
+    estimate_principal_point: bool = Field(
+        True, description="false = cx, cy held at the start value (std kept at ~0)"
+    )
+    constraint: Constraint = Field(
+        Constraint.AUTO,
+        description="auto (default): per pair, rotation when its tracks show no parallax, "
+        "else common; common: rolling-shutter coplanarity, every track's distance to its "
+        "epipolar line with the pair's translation direction eliminated; rotation: no "
+        "parallax (reprojection; hovering over a distant scene); triplets: the thesis's "
+        "per-triplet determinant (algebraic, biased: kept for comparison)",
+    )
+    max_tracks: int = Field(
+        100, ge=3, le=10000, description="tracks used per update (random subset; cost ~ N^2)"
+    )
+    max_triplets: int = Field(40, ge=1, le=1000, description="triplets per update (triplets)")
+    gate_chi2: float = Field(
+        16.0, gt=0.0, le=1e6, description="per-row normalised innovation gate (chi-square, 1 dof)"
+    )
+    iterations: int = Field(
+        2, ge=1, le=10, description="iterated EKF: relinearisations per update (1 = plain EKF)"
+    )
+    parallax_ratio: float = Field(
+        2.0,
+        gt=0.0,
+        le=1e3,
+        description="auto: a pair whose no-parallax rows have a median normalised innovation "
+        "below this times chi-square(2)'s median is fused as rotation, else as common",
+    )
+    warmup_inflation: float = Field(
+        10.0,
+        ge=1.0,
+        le=1e4,
+        description="noise std multiplier of the first update, decaying linearly to 1 over "
+        "warmup_updates: damps the first, strongly nonlinear steps from a rough start",
+    )
+    warmup_updates: int = Field(60, ge=0, le=100000, description="length of the warm-up")
+    seed: int = Field(0, description="triplet sampling seed")
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationStd:
+    """One standard deviation of every estimate (SI; rotation in degrees per axis)."""
+
+    f_px: float
+    cx_px: float
+    cy_px: float
+    readout_s: float
+    delay_s: float
+    bias: tuple[float, float, float]
+    rot_deg: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationEstimate:
+    """The current estimate: a camera model (all parameters) and its uncertainties."""
+
+    camera: CameraModel
+    std: CalibrationStd
+    updates: int
+    frozen: bool
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateResult:
+    """What one :meth:`OnlineCalibrator.update` did. ``ok=False`` leaves the state as predicted
+    (reason: ``frozen``, ``few_tracks``, ``no_imu``, ``gated``, ``degenerate``)."""
+
+    ok: bool
+    reason: str = ""
+    rows: int = 0  # measurement rows (triplets, tracks x 2, or tracks - 2)
+    rejected: int = 0
+    nis: float = 0.0  # mean normalised innovation squared of the accepted rows
+    form: Constraint | None = None  # the measurement form used (AUTO decides per pair)
+
+
+class OnlineCalibrator:
+    """The calibration EKF. Feed it track pairs and the IMU buffer; read ``estimate()``."""
+
+    def __init__(self, start: CameraModel, cfg: CalibrationConfig | None = None) -> None:
+        self.cfg = cfg if cfg is not None else CalibrationConfig()
+        c = self.cfg
+        self._template = start
+        self._r_nom = start.r_cg
+        f0 = start.f
+        cx, cy = start.principal_point
+        x = np.array([f0, cx, cy, start.readout_s, start.gyro_delay_s, *start.bias, 0.0, 0.0, 0.0])
+        std = np.array(
+            [
+                c.init_f_rel * f0,
+                c.init_c_px,
+                c.init_c_px,
+                c.init_readout_s,
+                c.init_delay_s,
+                c.init_bias,
+                c.init_bias,
+                c.init_bias,
+                *([math.radians(c.init_rot_deg)] * 3),
+            ]
+        )
+        if not c.estimate_principal_point:
+            std[I_CX] = std[I_CY] = 1e-6
+        self._std0 = std
+        ekf = ExtendedKalmanFilter(dim_x=DIM, dim_z=1)
+        ekf.x = (x / SCALE).reshape(-1, 1)
+        ekf.P = np.diag((std / SCALE) ** 2)
+        ekf.F = np.eye(DIM)
+        self._ekf = ekf
+        self._frozen = False
+        self._updates = 0
+        self._last_t: float | None = None
+        self._rng = np.random.default_rng(c.seed)
+
+    # -- control ---------------------------------------------------------------------
+
+    def freeze(self) -> None:
+        """Stop updating (the estimate is kept); ``update`` returns ``ok=False, 'frozen'``."""
+        self._frozen = True
+
+    def unfreeze(self) -> None:
+        self._frozen = False
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
+
+    # -- state -----------------------------------------------------------------------
+
+    def _x_si(self) -> F64:
+        return np.asarray(self._ekf.x.reshape(-1) * SCALE, dtype=np.float64)
+
+    def _rotation(self, x_si: F64) -> Rotation:
+        return Rotation.from_rotvec(x_si[I_TH]) * self._r_nom
+
+    @property
+    def camera(self) -> CameraModel:
+        """The current estimate as a camera model."""
+        x = self._x_si()
+        return self._template.with_calibration(
+            f=x[I_F],
+            cx=x[I_CX],
+            cy=x[I_CY],
+            readout_s=x[I_TR],
+            gyro_delay_s=x[I_TD],
+            gyro_bias=x[I_B],
+            cam_from_gyro=self._rotation(x),
+        )
+
+    def estimate(self) -> CalibrationEstimate:
+        sd = np.sqrt(np.clip(np.diag(self._ekf.P), 0.0, None)) * SCALE
+        std = CalibrationStd(
+            f_px=float(sd[I_F]),
+            cx_px=float(sd[I_CX]),
+            cy_px=float(sd[I_CY]),
+            readout_s=float(sd[I_TR]),
+            delay_s=float(sd[I_TD]),
+            bias=(float(sd[5]), float(sd[6]), float(sd[7])),
+            rot_deg=tuple(float(math.degrees(v)) for v in sd[I_TH]),  # type: ignore[arg-type]
+        )
+        return CalibrationEstimate(self.camera, std, self._updates, self._frozen)
+
+    @property
+    def covariance(self) -> F64:
+        """(11, 11) covariance in SI units (layout in the module docstring)."""
+        return np.asarray(self._ekf.P * np.outer(SCALE, SCALE), dtype=np.float64)
+
+    # -- filter ----------------------------------------------------------------------
+
+    def predict(self, t: float) -> None:
+        """Advance the covariance to camera time ``t`` (random walks); the state is copied."""
+        if self._last_t is None:
+            self._last_t = t
+            return
+        dt = max(0.0, min(t - self._last_t, 60.0))
+        self._last_t = max(self._last_t, t)
+        q = (self.cfg.drift_rel * self._std0) ** 2 * dt
+        q[I_B] = self.cfg.bias_walk**2 * dt
+        if not self.cfg.estimate_principal_point:
+            q[I_CX] = q[I_CY] = 0.0
+        self._ekf.Q = np.diag(q / SCALE**2)
+        self._ekf.predict()
+
+    def update(self, tracks: TrackPair, imu: ImuBuffer) -> UpdateResult:
+        """Predict to the later frame's time and fuse the coplanarity constraint of one
+        track pair. Never raises; ``ok=False`` leaves the state as predicted."""
+        if self._frozen:
+            return UpdateResult(False, "frozen")
+        try:
+            p0 = np.asarray(tracks.p0, dtype=np.float64).reshape(-1, 2)
+            p1 = np.asarray(tracks.p1, dtype=np.float64).reshape(-1, 2)
+        except (TypeError, ValueError):
+            return UpdateResult(False, "few_tracks")
+        if p0.shape != p1.shape:
+            return UpdateResult(False, "few_tracks")
+        good = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
+        w, h_img = self._template.width, self._template.height
+        for p in (p0, p1):  # a tracked point far outside the frame is garbage
+            with np.errstate(invalid="ignore"):
+                good &= (np.abs(p[:, 0] - 0.5 * w) < w) & (np.abs(p[:, 1] - 0.5 * h_img) < h_img)
+        p0, p1 = p0[good], p1[good]
+        if p0.shape[0] < self._min_tracks():
+            return UpdateResult(False, "few_tracks")
+        if p0.shape[0] > self.cfg.max_tracks:
+            pick = np.sort(self._rng.choice(p0.shape[0], self.cfg.max_tracks, replace=False))
+            p0, p1 = p0[pick], p1[pick]
+        self.predict(max(tracks.t0, tracks.t1))
+        groups = self._groups(p0.shape[0])
+        x_prior = self._ekf.x.copy()
+        p_prior = self._ekf.P.copy()
+        keep: NDArray[np.bool_] | None = None
+        form = self.cfg.constraint
+        nis = 0.0
+        n_meas = 0
+        for it in range(self.cfg.iterations):
+            nm = normals(
+                self._x_si(),
+                self._rotation,
+                tracks.t0,
+                tracks.t1,
+                p0,
+                p1,
+                imu,
+                self._template,
+                self.cfg.constraint,
+                self.cfg.sigma_px,
+                not self.cfg.estimate_principal_point,
+            )
+            if nm is None:
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "no_imu" if it == 0 else "degenerate")
+            if keep is None:
+                form = self._select(nm, p_prior)
+                keep = self._gate(nm, groups, p_prior, form)
+                if keep is None:
+                    return UpdateResult(False, "gated", len(groups), len(groups), form=form)
+            meas = self._measure(nm, groups, keep, form)
+            if meas is None:
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "degenerate")
+            h, H = meas
+            infl = self._inflation()
+            h, H = h / infl, H / infl
+            if it > 0:  # iterated EKF: linearised residual at x_i, update taken from the prior
+                h = h + H @ (x_prior - self._ekf.x).reshape(-1)
+            if it == 0:
+                s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
+                nis = float(np.mean(h * h / s))
+                n_meas = int(h.shape[0])
+            if h.shape[0] > DIM:
+                # lossless compression (R = I): [H | h] = Q [R_H | Q^T h] keeps H^T H and
+                # H^T h, hence the update, with at most DIM rows instead of K
+                q, H = np.linalg.qr(H)
+                h = q.T @ h
+            self._ekf.x, self._ekf.P = x_prior.copy(), p_prior.copy()
+            try:  # z = 0 (the constraint), prediction h, whitened noise R = I
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error", LinAlgWarning)  # ill-conditioned S
+                    self._ekf.update(
+                        np.zeros((h.shape[0], 1)),
+                        HJacobian=lambda _x, H=H: H,
+                        Hx=lambda _x, h=h: h.reshape(-1, 1),
+                        R=np.eye(h.shape[0]),
+                    )
+            except (np.linalg.LinAlgError, ValueError, LinAlgWarning):
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "degenerate", form=form)
+            if not (np.isfinite(self._ekf.x).all() and np.isfinite(self._ekf.P).all()):
+                self._ekf.x, self._ekf.P = x_prior, p_prior
+                return UpdateResult(False, "degenerate", form=form)
+        # fold the rotation error into the nominal rotation
+        x = self._x_si()
+        self._r_nom = self._rotation(x)
+        self._ekf.x[I_TH] = 0.0
+        self._updates += 1
+        assert keep is not None
+        return UpdateResult(True, "", n_meas, int((~keep).sum()), nis, form)
+
+    def _inflation(self) -> float:
+        c = self.cfg
+        if c.warmup_updates == 0:
+            return 1.0
+        share = max(0.0, 1.0 - self._updates / c.warmup_updates)
+        return 1.0 + (c.warmup_inflation - 1.0) * share
+
+    def _min_tracks(self) -> int:
+        return {
+            Constraint.TRIPLETS: 3,
+            Constraint.COMMON: 6,
+            Constraint.ROTATION: 3,
+            Constraint.AUTO: 6,
+        }[self.cfg.constraint]
+
+    def _select(self, nm: Normals, p_prior: F64) -> Constraint:
+        """The form for this pair: AUTO picks ROTATION when the no-parallax rows are
+        consistent with the track noise and the prior (median normalised innovation below
+        ``parallax_ratio`` times chi-square(2)'s median), else COMMON."""
+        if self.cfg.constraint != Constraint.AUTO:
+            return self.cfg.constraint
+        r, hr = rotation_rows(nm)
+        s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
+        with np.errstate(invalid="ignore"):
+            d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
+        d2 = d2[np.isfinite(d2)]
+        median_chi2_2 = 2.0 * math.log(2.0)
+        if d2.size and float(np.median(d2)) < self.cfg.parallax_ratio * median_chi2_2:
+            return Constraint.ROTATION
+        return Constraint.COMMON
+
+    def _groups(self, n: int) -> NDArray[np.int64]:
+        """Triplets (M, 3) of disjoint random tracks, or all tracks (1, N) for COMMON."""
+        if self.cfg.constraint == Constraint.TRIPLETS:
+            m = min(self.cfg.max_triplets, n // 3)
+            return np.asarray(self._rng.permutation(n)[: 3 * m].reshape(m, 3), dtype=np.int64)
+        return np.arange(n, dtype=np.int64).reshape(1, n)
+
+    def _gate(
+        self, nm: Normals, groups: NDArray[np.int64], p_prior: F64, form: Constraint
+    ) -> NDArray[np.bool_] | None:
+        """Per-group (TRIPLETS) or per-track chi-square gate at the prior."""
+        gate = self.cfg.gate_chi2
+        if form == Constraint.TRIPLETS:
+            h, H = triplet_rows(nm, groups)
+            s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
+            with np.errstate(invalid="ignore"):
+                keep = np.isfinite(h) & (h * h / s < gate)
+        elif form == Constraint.ROTATION:
+            r, hr = rotation_rows(nm)  # (N, 2), (N, 2, DIM)
+            s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
+            with np.errstate(invalid="ignore"):
+                d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
+                keep = np.isfinite(d2) & (d2 < 2.0 * gate)
+        else:
+            keep = np.ones(nm.n.shape[0], dtype=bool)
+            for _ in range(2):  # refit the plane without the worst tracks once
+                rows = common_rows(nm, keep)
+                if rows is None:
+                    return None
+                r, hr = rows.r, rows.H
+                s = np.einsum("ij,jk,ik->i", hr, p_prior, hr) + 1.0
+                with np.errstate(invalid="ignore"):
+                    keep = np.isfinite(r) & (r * r / s < gate)
+                if keep.sum() < self._min_tracks():
+                    return None
+        return keep if keep.any() else None
+
+    def _measure(
+        self,
+        nm: Normals,
+        groups: NDArray[np.int64],
+        keep: NDArray[np.bool_],
+        form: Constraint,
+    ) -> tuple[F64, F64] | None:
+        """Whitened implicit measurement (h, H) with unit noise, internal units."""
+        if form == Constraint.TRIPLETS:
+            h, H = triplet_rows(nm, groups)
+            return h[keep], H[keep]
+        if form == Constraint.ROTATION:
+            r, hr = rotation_rows(nm)
+            return r[keep].reshape(-1), hr[keep].reshape(-1, DIM)
+        return common_projected(nm, keep)
