@@ -111,9 +111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             scores.append(s)
             print(_row(s), flush=True)
     by = {(s.clip, s.method): s for s in scores}
-    print(
-        f"\n== aggregates over {len(sweep)} clips (sweep wall time {time.perf_counter() - t0:.0f} s)"
-    )
+    wall = time.perf_counter() - t0
+    print(f"\n== aggregates over {len(sweep)} clips (sweep wall time {wall:.0f} s)")
     for m in methods:
         mine = [s for s in scores if s.method == m.value]
         worst = max(mine, key=lambda s: s.max_px)

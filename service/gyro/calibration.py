@@ -70,6 +70,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.linalg import LinAlgWarning
 from scipy.spatial.transform import Rotation
 
+from service.arrays import F64
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer
 from service.gyro.measurement import (
@@ -90,8 +91,6 @@ from service.gyro.measurement import (
     rotation_rows,
     triplet_rows,
 )
-
-F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from scipy.spatial.transform import Rotation
 
-Matrix = NDArray[np.float64]  # (3, 3) float64
+from service.arrays import Matrix
 
 
 def focal_from_hfov(width: int, hfov_deg: float) -> float:

@@ -30,11 +30,11 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
-F64 = NDArray[np.float64]
+from service.arrays import F64
 
 
 class DropReason(StrEnum):

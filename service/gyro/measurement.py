@@ -16,10 +16,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from service.arrays import F64
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer
-
-F64 = NDArray[np.float64]
 
 # state layout and internal units (internal = SI / scale)
 I_F, I_CX, I_CY, I_TR, I_TD = 0, 1, 2, 3, 4

@@ -13,13 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from service.arrays import F64
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer
-
-F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,11 +30,10 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
+from service.arrays import F32, F64
 from service.gyro.camera import CameraModel
 from service.gyro.motion import RowRotations
 
-F64 = NDArray[np.float64]
-F32 = NDArray[np.float32]
 Map = NDArray[np.integer[Any] | np.floating[Any]]  # a cv2.remap map
 
 

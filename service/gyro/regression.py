@@ -32,12 +32,11 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.linalg import solve_banded
 from scipy.spatial.transform import Rotation
 
-F64 = NDArray[np.float64]
+from service.arrays import F64
 
 
 class Solver(StrEnum):

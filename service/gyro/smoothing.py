@@ -22,14 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation, Slerp
 
+from service.arrays import F64
 from service.gyro.camera import CameraModel
 from service.gyro.rectify import output_matrix
-
-F64 = NDArray[np.float64]
 
 
 class BorderConstraint:

@@ -17,14 +17,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from service.arrays import F64
 from service.gyro.calibration import TrackPair
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBatch
 
-F64 = NDArray[np.float64]
 T_START = 1.0  # s, timestamp of frame 0 (camera clock); the gyro starts 0.5 s earlier
 
 
