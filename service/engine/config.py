@@ -104,6 +104,18 @@ class TrackerConfig(_Frozen):
         "short-term tracker follows those inliers (static background) into the next frame "
         "instead of its own corners; 0 = never (the paper)",
     )
+    photometric: bool = Field(
+        True,
+        description="local contrast normalisation of the processing image before tracking "
+        "(service.engine.image.normalize_local): registration to a fixed reference holds "
+        "through illumination swings, cloud shadows and exposure steps; false = raw grey",
+    )
+    photometric_sigma: float = Field(
+        8.0, ge=1.0, le=64.0, description="scale of the local normalisation, proc px"
+    )
+    photometric_floor: float = Field(
+        4.0, ge=0.0, le=64.0, description="noise floor of the local normalisation, grey levels"
+    )
     redetect_below: float = Field(
         0.6,
         ge=0.0,

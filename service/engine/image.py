@@ -69,3 +69,21 @@ def downsize(frame: U8, size: tuple[int, int]) -> Gray:
     if (gray.shape[1], gray.shape[0]) == size:
         return gray
     return np.asarray(cv2.resize(gray, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+
+
+def normalize_local(gray: Gray, sigma: float, floor: float) -> Gray:
+    """Local contrast normalisation: ``128 + 40 (g - mu) / (sd + floor)``, clipped to uint8.
+
+    ``mu`` and ``sd`` are the Gaussian-weighted (``sigma`` px) local mean and standard
+    deviation of ``gray``. What the trackers see then no longer depends on the scene's
+    illumination: a global gain or offset (sun, auto-exposure steps) and slow spatial
+    changes (cloud shadows, vignetting) cancel, and KLT's brightness-constancy assumption
+    holds between a frame and a reference taken hours earlier. ``floor`` (grey levels)
+    keeps flat, noisy regions from being amplified into texture.
+    """
+    g = gray.astype(np.float32)
+    mu = cv2.GaussianBlur(g, (0, 0), sigma)
+    d = g - mu
+    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma))
+    out = 128.0 + 40.0 * d / (sd + np.float32(floor))
+    return np.asarray(np.clip(out, 0.0, 255.0), dtype=np.uint8)

@@ -4,14 +4,16 @@
 improvements Stillpoint makes by default switched off (see docs/CONVENTIONS.md,
 "Beyond the paper"): no pre-warp before registration LK, no least-squares refit on the
 inlier core, short-term corners re-detected on every frame and never reseeded from the
-registration's inliers.
+registration's inliers, raw grey images (no photometric normalisation).
 """
 
 from __future__ import annotations
 
 from service.engine.config import EngineConfig, Method, TrackerConfig
 
-PAPER_TRACKER = TrackerConfig(prewarp=False, refine_iters=0, reseed_min=0, redetect_below=1.0)
+PAPER_TRACKER = TrackerConfig(
+    prewarp=False, refine_iters=0, reseed_min=0, redetect_below=1.0, photometric=False
+)
 
 
 def paper(method: Method = Method.COMBI_PER, **overrides: object) -> EngineConfig:

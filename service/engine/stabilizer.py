@@ -33,7 +33,7 @@ from service.engine.geometry import (
     identity_warp,
     max_corner_distance,
 )
-from service.engine.image import Gray, prepare, proc_size
+from service.engine.image import Gray, normalize_local, prepare, proc_size
 from service.engine.lens import Lens
 from service.engine.modes import Combiner, make_combiner
 from service.engine.render import Warper, make_warper
@@ -50,9 +50,12 @@ _MIN_PROC_SIDE = 32
 
 @dataclass(frozen=True, slots=True)
 class Prepared:
-    """A frame's processing image. gray: (h, w) uint8; ms: time it took."""
+    """A frame's processing images, (h, w) uint8 each: ``gray`` the grey frame at processing
+    resolution (what a viewer or a quality meter looks at), ``features`` what the trackers
+    see (``gray`` photometrically normalised, or ``gray`` itself). ms: time it took."""
 
     gray: Gray
+    features: Gray
     full: tuple[int, int]
     ms: float
 
@@ -134,8 +137,14 @@ class Stabilizer:
         """Grayscale + resize to processing resolution (pure; safe on a worker thread)."""
         t0 = time.perf_counter()
         full = check_frame(frame)
-        gray = prepare(frame, proc_size(*full, self._config.tracker.proc_width))
-        return Prepared(gray, full, (time.perf_counter() - t0) * 1e3)
+        tracker = self._config.tracker
+        gray = prepare(frame, proc_size(*full, tracker.proc_width))
+        features = (
+            normalize_local(gray, tracker.photometric_sigma, tracker.photometric_floor)
+            if tracker.photometric
+            else gray
+        )
+        return Prepared(gray, features, full, (time.perf_counter() - t0) * 1e3)
 
     def process(self, frame: Frame, render: bool = True) -> FrameResult:
         """Estimate (and by default render) one frame; see the module docstring."""
@@ -212,8 +221,8 @@ class Stabilizer:
         t0 = time.perf_counter()
         self._pending_reset = False
         if self._usable:
-            self._reg.set_reference(prep.gray)
-            self._short.reset(prep.gray)
+            self._reg.set_reference(prep.features)
+            self._short.reset(prep.features)
         self._combiner.reset(self._identity)
         self._last_warp = np.eye(3)
         self._last_short: Matrix = np.eye(3)
@@ -297,7 +306,7 @@ class Stabilizer:
         reported = Estimate(None, 0, 0)  # the counts of the best attempt, for the result
         for k, full in plan:
             guess = None if k == len(starts) - 1 else self._scaling.to_proc(starts[k])
-            est = self._reg.estimate(prep.gray, guess, full_pyramid=full)
+            est = self._reg.estimate(prep.features, guess, full_pyramid=full)
             if est.inliers > reported.inliers or reported.matrix is None:
                 reported = est
             warp = self._to_warp(est.matrix) if est.inliers >= loss.min_inliers else None
@@ -336,7 +345,7 @@ class Stabilizer:
         short = Estimate(None, 0, 0)
         s_warp: Warp | None = None
         if self._usable and self._combiner.uses_trajectory:
-            short = self._short.estimate(prep.gray)
+            short = self._short.estimate(prep.features)
             s_warp = self._plausible(self._to_warp(short.matrix))
         t1 = time.perf_counter()
         reg = Estimate(None, 0, 0)
