@@ -104,6 +104,15 @@ class TrackerConfig(_Frozen):
         "short-term tracker follows those inliers (static background) into the next frame "
         "instead of its own corners; 0 = never (the paper)",
     )
+    parallax_px: float = Field(
+        0.15,
+        ge=0.0,
+        le=10.0,
+        description="a reference corner whose residual under the accepted registrations is "
+        "consistently biased by more than this (proc px, a running mean over about 10 "
+        "accepted frames) lies off the ground plane (a roof: parallax) and is left out of "
+        "the fit until it agrees again; 0 = never (the paper)",
+    )
     photometric: bool = Field(
         True,
         description="local contrast normalisation of the processing image before tracking "

@@ -23,10 +23,10 @@ from numpy.typing import NDArray
 
 from service.arrays import Points
 from service.engine.config import TrackerConfig
-from service.engine.fitting import ModelFitter
+from service.engine.fitting import Fit, ModelFitter
 from service.engine.image import Gray
 from service.engine.lens import Lens
-from service.engine.tracking import FeatureTracker, detect_corners
+from service.engine.tracking import FeatureTracker, Tracks, detect_corners
 from service.engine.warps import apply_matrix
 
 # Pyramid levels above the base for LK on a pre-warped frame: the residual motion is the
@@ -34,6 +34,11 @@ from service.engine.warps import apply_matrix
 # (~window / 2). Measured on 1080p windy: 0 levels is both the most accurate (0.056 vs
 # 0.061 px with 2) and the cheapest (-1.5 ms). A failed attempt is retried with all levels.
 PREWARP_LEVELS = 0
+# Running-mean weight of one accepted frame in a reference corner's residual bias (about 10
+# frames): long enough to average LK noise (0.05 proc px -> about 0.012), short enough to
+# follow parallax that grows as the camera drifts.
+PARALLAX_MEMORY = 0.1
+MIN_FIT_POINTS = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,6 +53,9 @@ class Estimate:
     tracked: int
     inliers: int
     inlier_pts: Points | None = None
+    residuals: tuple[NDArray[np.intp], NDArray[np.float64]] | None = None
+    """registration only: (reference corner index, residual vector (proc px, reference
+    ideal coordinates) under this fit) of every tracked corner, for :meth:`learn`."""
 
 
 def _identity(pts: Points) -> Points:
@@ -129,15 +137,61 @@ class RegistrationEstimator:
         self._ideal = lens.ideal_proc if lens is not None else _identity
         self._ref: Gray | None = None
         self._ref_pts: Points = np.empty((0, 2), np.float32)
+        self._bias: NDArray[np.float64] = np.zeros((0, 2))
 
     @property
     def reference_corners(self) -> int:
         return int(self._ref_pts.shape[0])
 
+    @property
+    def excluded_corners(self) -> int:
+        """Reference corners currently left out of the fit as off the ground plane."""
+        return int(np.count_nonzero(self._off_plane(np.arange(len(self._bias)))))
+
     def set_reference(self, img: Gray) -> None:
         """Make ``img`` the reference; its corners are detected once, here."""
         self._ref = img
         self._ref_pts = detect_corners(img, self._cfg)
+        self._bias = np.zeros((len(self._ref_pts), 2))
+
+    def learn(self, est: Estimate) -> None:
+        """Fold an *accepted* registration's residuals into each reference corner's running
+        bias (parallax rejection, ``cfg.parallax_px``): points on a raised plane are
+        consistently off the ground homography, in a direction that persists frame after
+        frame; noise and passing cars are not."""
+        if est.residuals is None or self._cfg.parallax_px <= 0.0:
+            return
+        index, vectors = est.residuals
+        a = PARALLAX_MEMORY
+        self._bias[index] = (1.0 - a) * self._bias[index] + a * vectors
+
+    def _off_plane(self, index: NDArray[np.intp]) -> NDArray[np.bool_]:
+        """Of the reference corners ``index``, those whose bias marks them off the plane."""
+        thr = self._cfg.parallax_px
+        if thr <= 0.0 or len(self._bias) == 0:
+            return np.zeros(len(index), dtype=bool)
+        norm = np.hypot(self._bias[:, 0], self._bias[:, 1])
+        limit = max(thr, 3.0 * float(np.median(norm)))
+        return np.asarray(norm[index] > limit, dtype=bool)
+
+    def _fit(self, tracks: Tracks) -> tuple[Fit | None, Tracks]:
+        """Fit frame -> reference on ``tracks`` without the off-plane corners (unless too few
+        would remain); returns the fit and the tracks it used (its inliers index those)."""
+        off = self._off_plane(tracks.index)
+        used = tracks
+        if off.any() and int(np.count_nonzero(~off)) >= max(MIN_FIT_POINTS, len(tracks) // 2):
+            used = tracks.select(~off)
+        return self._fitter.fit(self._ideal(used.dst), self._ideal(used.src)), used
+
+    def _residuals(
+        self, m: NDArray[np.float64], tracks: Tracks
+    ) -> tuple[NDArray[np.intp], NDArray[np.float64]] | None:
+        """Residual vectors of every tracked corner under ``m`` (tracked -> reference)."""
+        try:
+            r = apply_matrix(m, self._ideal(tracks.dst)) - self._ideal(tracks.src)
+        except ValueError:
+            return None
+        return tracks.index, np.asarray(r, dtype=np.float64)
 
     def estimate(
         self, img: Gray, guess: NDArray[np.float64] | None, full_pyramid: bool = False
@@ -169,10 +223,21 @@ class RegistrationEstimator:
         tracks = self._tracker.track(self._ref, img, self._ref_pts, init).best(
             self._cfg.reg_best_points
         )
-        fit = self._fitter.fit(self._ideal(tracks.dst), self._ideal(tracks.src))
+        fit, tracks = self._fit(tracks)
         if fit is None:
             return Estimate(None, len(tracks), 0)
-        return Estimate(fit.matrix, len(tracks), fit.n_inliers, tracks.dst[fit.inliers])
+        used = (
+            tracks
+            if fit.inliers.shape[0] == len(tracks)
+            else tracks.select(~self._off_plane(tracks.index))
+        )
+        return Estimate(
+            fit.matrix,
+            len(tracks),
+            fit.n_inliers,
+            used.dst[fit.inliers],
+            self._residuals(fit.matrix, tracks),
+        )
 
     def _estimate_prewarped(
         self, img: Gray, guess: NDArray[np.float64], full_pyramid: bool
@@ -201,15 +266,22 @@ class RegistrationEstimator:
         tracks = self._tracker.track(self._ref, warped, self._ref_pts, None, levels).best(
             self._cfg.reg_best_points
         )
-        fit = self._fitter.fit(self._ideal(tracks.dst), self._ideal(tracks.src))  # warped -> ref
+        fit, tracks = self._fit(tracks)  # warped frame -> reference
         if fit is None:
             return Estimate(None, len(tracks), 0)
         m = fit.matrix @ guess
         if not np.all(np.isfinite(m)) or abs(m[2, 2]) < 1e-12:
             return Estimate(None, len(tracks), 0)
+        used = (
+            tracks
+            if fit.inliers.shape[0] == len(tracks)
+            else tracks.select(~self._off_plane(tracks.index))
+        )
         try:  # inlier positions: warped-frame px -> frame px (ideal, then the lens)
-            ideal = apply_matrix(np.linalg.inv(guess), self._ideal(tracks.dst[fit.inliers]))
+            ideal = apply_matrix(np.linalg.inv(guess), self._ideal(used.dst[fit.inliers]))
             pts = (lens.sensor_proc(ideal) if lens else ideal).astype(np.float32)
         except (ValueError, np.linalg.LinAlgError):
             pts = None
-        return Estimate(m / m[2, 2], len(tracks), fit.n_inliers, pts)
+        return Estimate(
+            m / m[2, 2], len(used), fit.n_inliers, pts, self._residuals(fit.matrix, tracks)
+        )

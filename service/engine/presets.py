@@ -12,7 +12,12 @@ from __future__ import annotations
 from service.engine.config import EngineConfig, Method, TrackerConfig
 
 PAPER_TRACKER = TrackerConfig(
-    prewarp=False, refine_iters=0, reseed_min=0, redetect_below=1.0, photometric=False
+    prewarp=False,
+    refine_iters=0,
+    reseed_min=0,
+    redetect_below=1.0,
+    photometric=False,
+    parallax_px=0.0,
 )
 
 

@@ -362,6 +362,8 @@ class Stabilizer:
             t2 = time.perf_counter()
             step = self._combiner.update(r_warp, strong)
             warp, accepted = step.warp.to_matrix(), step.accepted
+            if accepted:
+                self._reg.learn(reg)
             pts = reg.inlier_pts
             if accepted and pts is not None and 0 < self._reseed_min <= pts.shape[0]:
                 self._short.reseed(pts)

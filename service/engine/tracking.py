@@ -40,22 +40,28 @@ class Tracks:
     """Result of tracking ``src`` points from one image into another.
 
     src, dst: (N, 2) float32 corresponding points (only successfully tracked ones);
-    err: (N,) float32 LK matching error (mean absolute intensity difference per window px).
+    err: (N,) float32 LK matching error (mean absolute intensity difference per window px);
+    index: (N,) intp position of each track in the point set that was tracked.
     """
 
     src: Points
     dst: Points
     err: NDArray[np.float32]
+    index: NDArray[np.intp]
 
     def __len__(self) -> int:
         return int(self.src.shape[0])
+
+    def select(self, keep: NDArray[np.bool_]) -> Tracks:
+        """The tracks where ``keep`` ((N,) bool) is true."""
+        return Tracks(self.src[keep], self.dst[keep], self.err[keep], self.index[keep])
 
     def best(self, n: int) -> Tracks:
         """The ``n`` tracks with the lowest LK error (stable order: ties keep index order)."""
         if len(self) <= n:
             return self
         keep = np.sort(np.argsort(self.err, kind="stable")[:n])
-        return Tracks(self.src[keep], self.dst[keep], self.err[keep])
+        return Tracks(self.src[keep], self.dst[keep], self.err[keep], self.index[keep])
 
 
 class FeatureTracker(Protocol):
@@ -88,7 +94,7 @@ class LKTracker:
         """Track ``pts`` from ``prev`` into ``nxt``; ``levels`` overrides cfg.lk_levels."""
         if pts.shape[0] == 0:
             empty = np.empty((0, 2), np.float32)
-            return Tracks(empty, empty, np.empty(0, np.float32))
+            return Tracks(empty, empty, np.empty(0, np.float32), np.empty(0, np.intp))
         win = (self.cfg.lk_window, self.cfg.lk_window)
         flags = 0
         init = None
@@ -117,4 +123,9 @@ class LKTracker:
             & (p1[:, 0] <= w - 1)
             & (p1[:, 1] <= h - 1)
         )
-        return Tracks(pts[ok], np.asarray(p1[ok], np.float32), np.asarray(err[ok], np.float32))
+        return Tracks(
+            pts[ok],
+            np.asarray(p1[ok], np.float32),
+            np.asarray(err[ok], np.float32),
+            np.flatnonzero(ok).astype(np.intp),
+        )
