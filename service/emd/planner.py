@@ -1,0 +1,132 @@
+"""Path optimisation between the two passes: from pass 1's motions to every frame's warp.
+
+1. The global path ``S_t = S_{t-1} T_t`` (T_t: frame t -> t-1) as the 4D signal
+   (scale, angle, x, y), x and y the displacement of the frame centre.
+2. The bundled cell paths' offsets e_i(t), made spatially consistent by Eq. 1-2.
+3. Temporal smoothing of every signal: EMD, IMF ratios (Eq. 4), feature-centric Eq. 5.
+   The global path's four components are smoothed once; each cell's offset (x, y) on its
+   own, so neighbouring cells can differ by no more than their (small) offsets do.
+4. ``C_t`` from the smoothed signals and ``B_i(t) = S_i(t)^-1 C_i(t)`` at every vertex.
+Conventions: docs/CONVENTIONS.md, "Offline stabilizer".
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from service.emd.config import EmdConfig
+from service.emd.geometry import mesh_vertices, scale_angle, similarity
+from service.emd.mesh import accumulate_offsets, mesh_samples, spatial_consistency
+from service.emd.results import Analysis, Plan, SignalFit
+from service.emd.signal import smooth_signal
+from service.emd.smoothing import feature_centric
+
+Progress = Callable[[float], None]
+
+
+def global_path(to_previous: NDArray[np.float64], centre: NDArray[np.float64]) -> tuple[
+    NDArray[np.float64], NDArray[np.float64]
+]:  # fmt: skip
+    """(S (N, 3, 3), signal (N, 4)) of the chained path, frame t -> frame 0 px.
+
+    to_previous: (N, 3, 3) similarities T_t (row 0 ignored). The angle is accumulated (not
+    wrapped) so the signal is continuous through +-pi.
+    """
+    n = to_previous.shape[0]
+    paths = np.empty((n, 3, 3))
+    sig = np.empty((n, 4))
+    s, angle, cur = 1.0, 0.0, np.eye(3)
+    for t in range(n):
+        if t > 0:
+            cur = cur @ to_previous[t]
+            ds, da = scale_angle(to_previous[t])
+            s, angle = s * ds, angle + da
+        paths[t] = cur
+        moved = cur[:2, :2] @ centre + cur[:2, 2]
+        sig[t] = (s, angle, moved[0] - centre[0], moved[1] - centre[1])
+    return paths, sig
+
+
+def path_from_signal(sig: NDArray[np.float64], centre: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3, 3) similarities from (N, 4) (scale, angle, x, y): the inverse of the above."""
+    return np.stack([similarity(s, a, centre, np.array([x, y])) for s, a, x, y in sig])
+
+
+def _smooth(
+    sig: NDArray[np.float64], cfg: EmdConfig, unit: float
+) -> tuple[NDArray[np.float64], SignalFit]:
+    """One signal through Eq. 4 and, if enabled, Eq. 5 (``unit``: px per signal unit)."""
+    t_hat, fit = smooth_signal(sig, cfg.signal)
+    sm = cfg.smoothing
+    if sm.enabled:
+        t_hat = feature_centric(sig, t_hat, sm.window, sm.sigma / unit, sm.weight)
+    return t_hat, fit
+
+
+def plan_paths(analysis: Analysis, cfg: EmdConfig, progress: Progress | None = None) -> Plan:
+    """The smoothed paths and every frame's mesh warp for a clip analysed by pass 1."""
+    t0 = time.perf_counter()
+    w, h = analysis.width, analysis.height
+    rows, cols = cfg.mesh.rows, cfg.mesh.cols
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    motions = analysis.motions
+    n = len(motions)
+    to_prev = np.stack([m.to_previous for m in motions])
+    paths, sig = global_path(to_prev, centre)
+    residual = np.stack([m.cell_residual for m in motions])
+    saliency = np.stack([m.saliency for m in motions])
+    offsets = accumulate_offsets(paths[:, :2, :2], residual)
+    offsets = spatial_consistency(offsets, saliency, cfg.mesh.consistency, cfg.mesh.jacobi_iters)
+
+    half_diag = 0.5 * math.hypot(w, h)
+    units = (half_diag, half_diag, 1.0, 1.0)  # px per unit of scale, angle, x, y
+    total = 4 + rows * cols * 2
+    done = 0
+    smoothed = np.empty_like(sig)
+    fits: list[SignalFit] = []
+    for c in range(4):
+        smoothed[:, c], fit = _smooth(sig[:, c], cfg, units[c])
+        fits.append(fit)
+        done += 1
+        if progress is not None:
+            progress(done / total)
+    smoothed_offsets = np.empty_like(offsets)
+    for r in range(rows):
+        for c in range(cols):
+            for k in range(2):
+                smoothed_offsets[:, r, c, k], _ = _smooth(offsets[:, r, c, k], cfg, 1.0)
+                done += 1
+            if progress is not None:
+                progress(done / total)
+
+    target = path_from_signal(smoothed, centre)
+    base = np.linalg.inv(paths) @ target  # B_t = S_t^-1 C_t: output px -> input px
+    verts = mesh_vertices(w, h, rows, cols)
+    samples = mesh_samples(base, paths, offsets, smoothed_offsets, verts)
+    warps = np.stack([_fit_warp(samples[t], verts) for t in range(n)])
+    return Plan(
+        original=sig,
+        smoothed=smoothed,
+        offsets=offsets,
+        smoothed_offsets=smoothed_offsets,
+        vertices=samples,
+        warps=warps,
+        fits=tuple(fits),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _fit_warp(samples: NDArray[np.float64], verts: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Least-squares homography input px -> output px through the mesh's vertices."""
+    src = samples.reshape(-1, 2)
+    dst = verts.reshape(-1, 2)
+    hom, _ = cv2.findHomography(src, dst, 0)
+    if hom is None:
+        return np.eye(3)
+    return np.asarray(hom / hom[2, 2], dtype=np.float64)

@@ -1,0 +1,112 @@
+"""Rendering through the mesh: one ``cv2.remap`` per image, maps built on a coarse grid.
+
+A *sampling map* gives, for every output pixel, the source pixel it reads (output px ->
+source px, the paper's B_t). It is evaluated exactly on a coarse grid every ``step`` px
+(the mesh's bilinear interpolation, and any homography composed after it), then upsampled
+bilinearly with ``cv2.resize``. The coarse grid extends one step beyond the frame on every
+side so the upsampled map is a true linear interpolation up to the image edges (resize
+clamps only in the outer half step, which is cropped away).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from service.emd.geometry import Mat3
+
+Image = NDArray[np.uint8]
+CoarseMap = NDArray[np.float64]  # (ny, nx, 2) source px at the grid's coarse points
+DenseMap = NDArray[np.float32]  # (H, W, 2) source px of every output px, for cv2.remap
+
+_PAD = 1  # coarse steps beyond the frame on each side
+
+
+def _linear_weights(pos: NDArray[np.float64], knots: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(len(pos), len(knots)) weights of piecewise-linear interpolation on sorted ``knots``,
+    extrapolated linearly beyond the first and last interval."""
+    n = knots.shape[0]
+    w = np.zeros((pos.shape[0], n))
+    if n == 1:
+        w[:, 0] = 1.0
+        return w
+    idx = np.clip(np.searchsorted(knots, pos, side="right") - 1, 0, n - 2)
+    frac = (pos - knots[idx]) / (knots[idx + 1] - knots[idx])
+    rows = np.arange(pos.shape[0])
+    w[rows, idx] = 1.0 - frac
+    w[rows, idx + 1] = frac
+    return w
+
+
+class MapGrid:
+    """The coarse grid of one output size. width, height: px; step: px between points."""
+
+    def __init__(self, width: int, height: int, step: int) -> None:
+        self.width, self.height, self.step = width, height, step
+        nx = math.ceil(width / step) + 2 * _PAD
+        ny = math.ceil(height / step) + 2 * _PAD
+        self.xs: NDArray[np.float64] = (np.arange(nx, dtype=np.float64) - _PAD + 0.5) * step - 0.5
+        self.ys: NDArray[np.float64] = (np.arange(ny, dtype=np.float64) - _PAD + 0.5) * step - 0.5
+        gx, gy = np.meshgrid(self.xs, self.ys)
+        #: (ny, nx, 2) output px of the coarse points
+        self.positions = np.stack([gx, gy], axis=2)
+
+    def identity(self) -> CoarseMap:
+        """The map of an output that reads the source at the same pixel."""
+        return self.positions.copy()
+
+    def from_mesh(self, samples: NDArray[np.float64], vertices: NDArray[np.float64]) -> CoarseMap:
+        """Bilinear interpolation of a mesh's vertex samples at the coarse points.
+
+        samples: (R+1, C+1, 2) source px of the output vertices ``vertices`` (R+1, C+1, 2),
+        a regular grid (see ``geometry.mesh_vertices``). Cells beyond the mesh extrapolate
+        the outer cells linearly.
+        """
+        wx = _linear_weights(self.xs, np.asarray(vertices[0, :, 0], dtype=np.float64))
+        wy = _linear_weights(self.ys, np.asarray(vertices[:, 0, 1], dtype=np.float64))
+        out = np.einsum("ya,abk,xb->yxk", wy, samples, wx)
+        return np.asarray(out, dtype=np.float64)
+
+    def upsample(self, coarse: CoarseMap) -> DenseMap:
+        """(H, W, 2) float32 map for cv2.remap, linear between the coarse points."""
+        ny, nx = coarse.shape[:2]
+        s = self.step
+        big = cv2.resize(
+            coarse.astype(np.float32), (nx * s, ny * s), interpolation=cv2.INTER_LINEAR
+        )
+        o = _PAD * s
+        return np.ascontiguousarray(big[o : o + self.height, o : o + self.width])
+
+
+def compose(h: Mat3, coarse: CoarseMap) -> CoarseMap:
+    """The map ``h o coarse``: each coarse sample moved by the homography ``h``."""
+    pts = coarse.reshape(-1, 2)
+    homo = pts @ h[:2, :2].T + h[:2, 2]
+    w = pts @ h[2, :2] + h[2, 2]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return np.asarray((homo / w[:, None]).reshape(coarse.shape), dtype=np.float64)
+
+
+def remap(image: Image, dense: DenseMap, interpolation: int = cv2.INTER_LINEAR) -> Image:
+    """The image read through ``dense``; black (0) where the map leaves the image."""
+    out = cv2.remap(image, dense, None, interpolation, borderMode=cv2.BORDER_CONSTANT)
+    return np.asarray(out, dtype=np.uint8)
+
+
+def inside(dense: DenseMap, width: int, height: int, margin: float = 0.0) -> NDArray[np.uint8]:
+    """(H, W) uint8 mask, 255 where the map reads inside a (width, height) source, at least
+    ``margin`` px from its edge (bilinear reads need 0; bicubic 1)."""
+    lo = (margin, margin)
+    hi = (width - 1 - margin, height - 1 - margin)
+    return np.asarray(cv2.inRange(dense, lo, hi), dtype=np.uint8)
+
+
+def coarse_missing(coarse: CoarseMap, width: int, height: int) -> float:
+    """Share of the frame's coarse points (padding excluded) that read outside the source."""
+    core = coarse[_PAD:-_PAD, _PAD:-_PAD]
+    x, y = core[..., 0], core[..., 1]
+    out = (x < 0) | (x > width - 1) | (y < 0) | (y > height - 1)
+    return float(out.mean())

@@ -1,0 +1,242 @@
+"""The offline stabilizer: two passes over a re-iterable frame source.
+
+    source() -> pass 1 (analyse: SIFT, MSAC, cell motion, saliency; features only)
+             -> plan (Eq. 1-5: spatial consistency, EMD, IMF ratios, feature-centric)
+    source() -> pass 2 (render: mesh warp, completion from a bounded window of neighbours)
+
+A source is a callable returning a fresh iterator of (H, W, 3) uint8 BGR frames, so a clip
+never has to be held in memory; pass 2 keeps at most ``2 * completion.max_range + 1``
+frames. ``progress(stage, fraction)`` is called as the work advances (stages "analyse",
+"plan", "render"); ``should_stop()`` is polled between frames and raises
+:class:`Cancelled`. Conventions: docs/CONVENTIONS.md, "Offline stabilizer".
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.emd.completion import Completer, CompletionSource
+from service.emd.config import EmdConfig
+from service.emd.errors import Cancelled, EmdError, FrameError, SourceError
+from service.emd.geometry import mesh_vertices
+from service.emd.motion import MotionAnalyzer
+from service.emd.planner import plan_paths
+from service.emd.render import MapGrid, coarse_missing, inside, remap
+from service.emd.results import Analysis, FrameMotion, Plan, RenderedFrame, Report
+
+Frame = NDArray[np.uint8]
+FrameSource = Callable[[], Iterable[Frame]]
+ProgressFn = Callable[[str, float], None]
+StopFn = Callable[[], bool]
+
+
+@dataclass(frozen=True, slots=True)
+class StabilizationResult:
+    """What :meth:`EmdStabilizer.stabilize` returns (the frames went to the sink)."""
+
+    analysis: Analysis
+    plan: Plan
+    report: Report
+
+
+def check_frame(frame: object, index: int, size: tuple[int, int] | None) -> Frame:
+    """``frame`` as (H, W, 3) uint8 BGR of ``size`` (W, H) if given; else FrameError."""
+    if not isinstance(frame, np.ndarray):
+        raise FrameError(index, f"not an image array but {type(frame).__name__}")
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise FrameError(index, f"expected (H, W, 3) uint8 BGR, got {frame.shape} {frame.dtype}")
+    if frame.shape[0] < 16 or frame.shape[1] < 16:
+        raise FrameError(index, f"frame of {frame.shape[1]}x{frame.shape[0]} px is too small")
+    if size is not None and (frame.shape[1], frame.shape[0]) != size:
+        raise FrameError(
+            index, f"size {frame.shape[1]}x{frame.shape[0]} differs from {size[0]}x{size[1]}"
+        )
+    return frame
+
+
+def _frames(source: FrameSource, stage: str) -> Iterator[Frame]:
+    """Iterate a fresh pass of ``source``, turning its failures into SourceError."""
+    try:
+        it = iter(source())
+    except EmdError:
+        raise
+    except Exception as exc:
+        raise SourceError(f"{stage}: the frame source failed to start: {exc}") from exc
+    while True:
+        try:
+            frame = next(it)
+        except StopIteration:
+            return
+        except EmdError:
+            raise
+        except Exception as exc:
+            raise SourceError(f"{stage}: the frame source failed: {exc}") from exc
+        yield frame
+
+
+class EmdStabilizer:
+    """Offline stabilizer of the EMD joint-optimisation paper, configured once."""
+
+    def __init__(self, config: EmdConfig | None = None) -> None:
+        self.config = config or EmdConfig()
+
+    # -- pass 1 ----------------------------------------------------------------------------
+    def analyse(
+        self,
+        source: FrameSource,
+        progress: ProgressFn | None = None,
+        should_stop: StopFn | None = None,
+        n_frames: int | None = None,
+    ) -> Analysis:
+        """Pass 1: the motion of every frame. ``n_frames``: a hint for progress only."""
+        t0 = time.perf_counter()
+        analyzer: MotionAnalyzer | None = None
+        size: tuple[int, int] | None = None
+        motions: list[FrameMotion] = []
+        for i, raw in enumerate(_frames(source, "analyse")):
+            if should_stop is not None and should_stop():
+                raise Cancelled("analyse")
+            frame = check_frame(raw, i, size)
+            if analyzer is None:
+                size = (frame.shape[1], frame.shape[0])
+                analyzer = MotionAnalyzer(self.config, *size)
+            motions.append(analyzer.add(frame))
+            if progress is not None and n_frames:
+                progress("analyse", min(1.0, (i + 1) / n_frames))
+        if analyzer is None or size is None:
+            raise SourceError("analyse: the frame source yielded no frames")
+        if progress is not None:
+            progress("analyse", 1.0)
+        return Analysis(size[0], size[1], analyzer.proc, tuple(motions), time.perf_counter() - t0)
+
+    # -- path optimisation -----------------------------------------------------------------
+    def plan(self, analysis: Analysis, progress: ProgressFn | None = None) -> Plan:
+        """The smoothed paths and every frame's warp (Eq. 1-5)."""
+        cb = None if progress is None else (lambda f: progress("plan", f))
+        return plan_paths(analysis, self.config, cb)
+
+    # -- pass 2 ----------------------------------------------------------------------------
+    def render(
+        self,
+        source: FrameSource,
+        analysis: Analysis,
+        plan: Plan,
+        progress: ProgressFn | None = None,
+        should_stop: StopFn | None = None,
+    ) -> Iterator[RenderedFrame]:
+        """Pass 2: yields every stabilized frame in order (a generator: lazy)."""
+        cfg = self.config
+        w, h, n = analysis.width, analysis.height, analysis.n_frames
+        grid = MapGrid(w, h, cfg.render.map_step)
+        verts = mesh_vertices(w, h, cfg.mesh.rows, cfg.mesh.cols)
+        complete = cfg.completion.enabled
+        completer = Completer(cfg.completion, grid)
+        reach = cfg.completion.max_range if complete else 0
+        window: dict[int, Frame] = {}
+        frames = _frames(source, "render")
+        read = 0
+
+        def fill_to(last: int) -> None:
+            nonlocal read
+            while read <= last:
+                raw = next(frames, None)
+                if raw is None:
+                    raise SourceError(
+                        f"render: the source yielded {read} frames, pass 1 saw {n} "
+                        "(the source must be re-iterable)"
+                    )
+                window[read] = check_frame(raw, read, (w, h))
+                read += 1
+
+        for t in range(n):
+            if should_stop is not None and should_stop():
+                raise Cancelled("render")
+            fill_to(min(n - 1, t + reach))
+            for old in [k for k in window if k < t - reach]:
+                del window[old]
+            coarse = grid.from_mesh(plan.vertices[t], verts)
+            dense = grid.upsample(coarse)
+            image = remap(window[t], dense)
+            missing = coarse_missing(coarse, w, h)
+            if complete and missing > 0.0:
+                valid = inside(dense, w, h)
+                sources = _neighbour_sources(analysis, t, window)
+                done = completer.complete(image, valid, coarse, sources)
+                yield RenderedFrame(
+                    t, done.image, missing, done.filled, done.extrapolated, done.used
+                )
+            else:
+                yield RenderedFrame(t, image, missing)
+            if progress is not None:
+                progress("render", (t + 1) / n)
+        if next(frames, None) is not None:
+            raise SourceError(
+                f"render: the source yielded more frames than the {n} pass 1 saw "
+                "(the source must be re-iterable)"
+            )
+
+    # -- everything --------------------------------------------------------------------------
+    def stabilize(
+        self,
+        source: FrameSource,
+        sink: Callable[[RenderedFrame], None] | None = None,
+        progress: ProgressFn | None = None,
+        should_stop: StopFn | None = None,
+        n_frames: int | None = None,
+    ) -> StabilizationResult:
+        """Both passes and the plan; every rendered frame goes to ``sink`` (if given)."""
+        analysis = self.analyse(source, progress, should_stop, n_frames)
+        if should_stop is not None and should_stop():
+            raise Cancelled("plan")
+        plan = self.plan(analysis, progress)
+        t0 = time.perf_counter()
+        missing = filled = extra = 0.0
+        for out in self.render(source, analysis, plan, progress, should_stop):
+            missing += out.missing
+            filled += out.filled
+            extra += out.extrapolated
+            if sink is not None:
+                sink(out)
+        render_s = time.perf_counter() - t0
+        n = analysis.n_frames
+        report = Report(
+            frames=n,
+            failed_frames=analysis.failed_frames,
+            mean_missing=missing / n,
+            mean_filled=filled / n,
+            mean_extrapolated=extra / n,
+            analysis_seconds=analysis.seconds,
+            plan_seconds=plan.seconds,
+            render_seconds=render_s,
+            completion=self.config.completion.enabled,
+        )
+        return StabilizationResult(analysis, plan, report)
+
+
+def _neighbour_sources(
+    analysis: Analysis, t: int, window: dict[int, Frame]
+) -> list[CompletionSource]:
+    """The adaptive temporal range of frame t, nearest first (earlier before later at the
+    same distance): frame t-k through the link found at t, frame t+k through the inverse of
+    the link found at t+k. Each range stops at its first missing link."""
+    back = {-link.offset: link.homography for link in analysis.motions[t].back_links}
+    fwd: dict[int, NDArray[np.float64]] = {}
+    k = 1
+    while t + k < analysis.n_frames:
+        links = {lk.offset: lk.homography for lk in analysis.motions[t + k].back_links}
+        if -k not in links:
+            break
+        fwd[k] = np.asarray(np.linalg.inv(links[-k]), dtype=np.float64)
+        k += 1
+    out: list[CompletionSource] = []
+    for d in range(1, max([0, *back, *fwd]) + 1):
+        for sign, table in ((-1, back), (1, fwd)):
+            hom = table.get(d)
+            if hom is not None and t + sign * d in window:
+                out.append(CompletionSource(window[t + sign * d], hom))
+    return out
