@@ -1,21 +1,24 @@
 """Video completion: fill what the stabilized view lost from other images (Section V.C).
 
-The target is an output frame with a validity mask (where its own input covers it) and its
-coarse sampling map ``base`` (output px -> *base* px). Every :class:`CompletionSource` is
-an image with an optional validity mask and a homography from base px to its own px; the
-sources are tried in the caller's priority order (for the offline stabilizer: the frames of
-the adaptive temporal range, nearest first) until the hole is covered:
+The target is an output frame rendered from its own source (``own``) through a dense
+sampling map ``base`` (output px -> base px; the own source and every other
+:class:`CompletionSource` carry a homography base px -> their px and an optional validity
+mask). Only the *work set* is touched: the output pixels that read outside the own source
+or within ``seam_px`` of its edge (a few per cent of the frame), gathered into one flat
+array, so every step costs in proportion to the hole, not the frame:
 
-1. each source is read through ``to_source o base`` with bicubic interpolation (Eq. 6-10:
-   16 neighbours; OpenCV's kernel has a = -0.75 where Eq. 10 has a = -1);
+1. the sources are tried in the caller's priority order (for the offline stabilizer: the
+   frames of the adaptive temporal range, nearest first) until the hole is covered; each
+   is read with bicubic interpolation (Eq. 6-10: the 16 neighbours of the sample;
+   OpenCV's kernel has a = -0.75 where Eq. 10 has a = -1);
 2. what no source covers is extrapolated smoothly (push-pull normalised convolution at a
    quarter of the resolution) when enabled, else left black;
 3. the layers are composited back to front, each with an alpha that ramps up smoothly
-   (cubic smoothstep) over ``seam_px`` inside its own coverage, so every seam, including
-   the one along the frame's own border, is a blend rather than a cut.
+   (cubic smoothstep) over ``seam_px`` from the edge of its source, so every seam,
+   the one along the frame's own border included, is a blend rather than a cut.
 
-For the live service the same function completes a frame from "a registered background
-image + its validity mask": one source with ``to_source`` the background's registration.
+For the live service the same call completes a frame from "a registered background image +
+its validity mask": one source whose ``to_source`` is the background's registration.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from numpy.typing import NDArray
 
 from service.emd.config import CompletionConfig
 from service.emd.geometry import Mat3
-from service.emd.render import CoarseMap, Image, MapGrid, compose, inside, remap
+from service.emd.render import DenseMap, Image
 
 Mask = NDArray[np.uint8]  # (H, W) uint8, 255 = valid
 
@@ -37,6 +40,8 @@ Mask = NDArray[np.uint8]  # (H, W) uint8, 255 = valid
 _CUBIC_MARGIN = 1.5
 #: push-pull runs at 1 / _PP_SCALE of the resolution (the fill is smooth anyway)
 _PP_SCALE = 4
+#: row width of the flat work set when it is read through cv2.remap
+_ROW = 4096
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,66 +100,141 @@ def push_pull(image: Image, known: Mask) -> Image:
     return out
 
 
+def edge_distance(pos: NDArray[np.float32], width: int, height: int) -> NDArray[np.float32]:
+    """Distance (px) of positions (N, 2) from the edge of a (width, height) image, negative
+    outside (0 on the outermost pixel centres)."""
+    x, y = pos[:, 0], pos[:, 1]
+    d = np.minimum(np.minimum(x, width - 1 - x), np.minimum(y, height - 1 - y))
+    return np.asarray(d, dtype=np.float32)
+
+
+def _project(h: Mat3, pos: NDArray[np.float32]) -> NDArray[np.float32]:
+    if np.array_equal(h, np.eye(3)):
+        return pos
+    p = pos.astype(np.float64)
+    homo = p @ h[:2, :2].T + h[:2, 2]
+    w = p @ h[2, :2] + h[2, 2]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return np.asarray(homo / w[:, None], dtype=np.float32)
+
+
+def _read(image: NDArray[np.uint8], pos: NDArray[np.float32], interpolation: int) -> NDArray[
+    np.uint8
+]:  # fmt: skip
+    """Values of ``image`` at positions (N, 2): (N, C) uint8 (0 outside). cv2.remap needs
+    maps narrower than 32767 px, so the positions are laid out in rows of _ROW."""
+    n = pos.shape[0]
+    rows = -(-n // _ROW)
+    grid = np.full((rows * _ROW, 2), -10.0, np.float32)
+    grid[:n] = pos
+    out = cv2.remap(
+        image, grid.reshape(rows, _ROW, 2), None, interpolation, borderMode=cv2.BORDER_CONSTANT
+    )
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    return np.asarray(out, dtype=np.uint8).reshape(-1, channels)[:n]
+
+
+@dataclass(frozen=True, slots=True)
+class _Layer:
+    values: NDArray[np.uint8]  # (N, 3)
+    alpha: NDArray[np.float32]  # (N,)
+    cover: NDArray[np.bool_]  # (N,)
+
+
 class Completer:
-    """Fills holes of output frames of one size (the grid's)."""
+    """Fills the holes of output frames (any size; ``cfg``: seam width, extrapolation)."""
 
-    def __init__(self, cfg: CompletionConfig, grid: MapGrid) -> None:
+    def __init__(self, cfg: CompletionConfig) -> None:
         self.cfg = cfg
-        self.grid = grid
 
-    def _alpha(self, mask: Mask) -> NDArray[np.float32]:
-        if self.cfg.seam_px == 0:
-            return (mask > 0).astype(np.float32)
-        dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
-        return smoothstep(dist / np.float32(self.cfg.seam_px))
+    def _layer(
+        self,
+        src: CompletionSource,
+        base_pos: NDArray[np.float32],
+        interpolation: int,
+        margin: float,
+    ) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float32]]:
+        """(positions in src, coverage, alpha) of the work set in one source."""
+        pos = _project(src.to_source, base_pos)
+        h, w = src.image.shape[:2]
+        ed = edge_distance(pos, w, h) - np.float32(margin)
+        cover = ed >= 0
+        if src.valid is not None:
+            cover &= _read(src.valid, pos, cv2.INTER_NEAREST)[:, 0] > 0
+        if self.cfg.seam_px > 0:
+            alpha = smoothstep(ed / np.float32(self.cfg.seam_px)) * cover
+        else:
+            alpha = cover.astype(np.float32)
+        return pos, cover, np.asarray(alpha, dtype=np.float32)
 
     def complete(
-        self, image: Image, valid: Mask, base: CoarseMap, sources: Sequence[CompletionSource]
+        self,
+        rendered: Image,
+        base: DenseMap,
+        own: CompletionSource,
+        sources: Sequence[CompletionSource],
     ) -> Completion:
-        """Complete ``image`` ((H, W, 3) uint8, ``valid`` its (H, W) uint8 mask) from
-        ``sources`` in priority order; ``base``: the output's coarse map (output px ->
-        base px) on this completer's grid."""
-        hole = valid == 0
-        n_px = hole.size
+        """Complete ``rendered`` ((H, W, 3) uint8, read from ``own`` through ``base``, black
+        outside) from ``sources`` in priority order. base: (H, W, 2) float32 output px ->
+        base px."""
+        h, w = rendered.shape[:2]
+        oh, ow = own.image.shape[:2]
+        m = float(self.cfg.seam_px)
+        deep = cv2.inRange(base, (m, m), (ow - 1 - m, oh - 1 - m)) if np.array_equal(
+            own.to_source, np.eye(3)
+        ) else np.zeros((h, w), np.uint8)  # fmt: skip
+        idx = np.flatnonzero(deep.ravel() == 0)
+        if idx.size == 0:
+            return Completion(rendered, 0.0, 0.0, 0)
+        base_pos = base.reshape(-1, 2)[idx]
+        _, own_cover, own_alpha = self._layer(own, base_pos, cv2.INTER_LINEAR, 0.0)
+        hole = ~own_cover
         n_hole = int(hole.sum())
         if n_hole == 0:
-            return Completion(image, 0.0, 0.0, 0)
+            return Completion(rendered, 0.0, 0.0, 0)
+        own_vals = rendered.reshape(-1, rendered.shape[2])[idx]
         remaining = hole.copy()
-        layers: list[tuple[Image, Mask]] = []
+        layers: list[_Layer] = []
         for src in sources:
-            dense = self.grid.upsample(compose(src.to_source, base))
-            sh, sw = src.image.shape[:2]
-            cov = inside(dense, sw, sh, _CUBIC_MARGIN)
-            if src.valid is not None:
-                got = remap(src.valid, dense, cv2.INTER_NEAREST)
-                cov = np.asarray(cv2.bitwise_and(cov, got), dtype=np.uint8)
-            take = remaining & (cov > 0)
-            if not take.any():
+            pos, cover, alpha = self._layer(src, base_pos, cv2.INTER_CUBIC, _CUBIC_MARGIN)
+            if not (remaining & cover).any():
                 continue
-            layers.append((remap(src.image, dense, cv2.INTER_CUBIC), cov))
-            remaining &= cov == 0
+            layers.append(_Layer(_read(src.image, pos, cv2.INTER_CUBIC), alpha, cover))
+            remaining &= ~cover
             if not remaining.any():
                 break
+        n_px = h * w
         n_left = int(remaining.sum())
         filled = (n_hole - n_left) / n_px
 
         # the hard composite (priority order) feeds the extrapolation of what is left
-        hard = image.copy()
-        known = valid.copy()
-        for img, cov in layers:
-            new = (cov > 0) & (known == 0)
-            hard[new] = img[new]
-            known[new] = 255
+        hard = own_vals.copy()
+        known = own_cover.copy()
+        for layer in layers:
+            new = layer.cover & ~known
+            hard[new] = layer.values[new]
+            known |= layer.cover
         extrapolated = 0.0
         if n_left and self.cfg.extrapolate:
-            hard = push_pull(hard, known)
+            full = rendered.copy()
+            flat = full.reshape(-1, full.shape[2])
+            flat[idx] = hard
+            mask = np.full(n_px, 255, np.uint8)
+            mask[idx[~known]] = 0
+            filled_img = push_pull(full, mask.reshape(h, w))
+            hard[~known] = filled_img.reshape(-1, full.shape[2])[idx[~known]]
             extrapolated = n_left / n_px
         if not layers and not extrapolated:
-            return Completion(image, 0.0, 0.0, 0)
+            return Completion(rendered, 0.0, 0.0, 0)
 
         # back to front: extrapolation, farthest source ... nearest source, the frame itself
-        out = hard
-        for img, cov in [*reversed(layers), (image, valid)]:
-            a = self._alpha(cov)
-            out = np.asarray(cv2.blendLinear(img, out, a, 1.0 - a), dtype=np.uint8)
-        return Completion(out, filled, extrapolated, len(layers))
+        out = hard.astype(np.float32)
+        for vals, alpha in [
+            *((ly.values, ly.alpha) for ly in reversed(layers)),
+            (own_vals, own_alpha),
+        ]:
+            a = alpha[:, None]
+            out = a * vals.astype(np.float32) + (1.0 - a) * out
+        result = rendered.copy()
+        result.reshape(-1, result.shape[2])[idx] = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        return Completion(result, filled, extrapolated, len(layers))

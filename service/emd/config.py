@@ -71,6 +71,19 @@ class MeshConfig(_Frozen):
         "against the data term",
     )
     jacobi_iters: int = Field(30, ge=0, le=1000, description="Jacobi iterations of Eq. 2")
+    max_modes: int = Field(
+        8,
+        ge=1,
+        le=2048,
+        description="the cells' offset paths are smoothed through at most this many "
+        "principal temporal modes (SVD over the cells), not one EMD per cell",
+    )
+    mode_energy: float = Field(
+        0.995,
+        gt=0.0,
+        le=1.0,
+        description="fewer modes when these already carry this share of the offsets' energy",
+    )
     saliency_size: int = Field(
         64, ge=16, le=512, description="side of the square image spectral-residual saliency uses"
     )
@@ -105,6 +118,12 @@ class SmoothingConfig(_Frozen):
     weight: float = Field(
         0.4, ge=0.0, le=1.0, description="W~ of Eq. 5: share of the second term (paper: 0.4)"
     )
+    literal: bool = Field(
+        False,
+        description="the first Gaussian of Eq. 5 compares the original signal S as printed; "
+        "false (default): it compares the optimised T^ like the second one (the printed form "
+        "copies the jitter back into the path, see service/emd/smoothing.py)",
+    )
 
 
 class CompletionConfig(_Frozen):
@@ -122,7 +141,14 @@ class CompletionConfig(_Frozen):
         20, ge=4, le=5000, description="a neighbour with fewer MSAC inliers never qualifies"
     )
     max_range: int = Field(
-        10, ge=1, le=200, description="E at most: neighbours considered on each side, frames"
+        8, ge=1, le=200, description="E at most: neighbours considered on each side, frames"
+    )
+    range_features: int = Field(
+        200,
+        ge=16,
+        le=5000,
+        description="the strongest SIFT keypoints of a frame matched against neighbours "
+        "beyond the previous frame (match ratio and homography; the cost of the range)",
     )
     seam_px: int = Field(6, ge=0, le=64, description="width of the blended band at every seam, px")
     extrapolate: bool = Field(

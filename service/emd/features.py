@@ -35,13 +35,18 @@ def to_proc_gray(frame: Frame, size: tuple[int, int]) -> Gray:
 
 @dataclass(frozen=True, slots=True)
 class Features:
-    """SIFT keypoints of one image. points: (N, 2) float32 proc px; descriptors (N, 128)."""
+    """SIFT keypoints of one image, strongest first. points: (N, 2) float32 proc px;
+    descriptors: (N, 128) float32."""
 
     points: NDArray[np.float32]
     descriptors: NDArray[np.float32]
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+    def strongest(self, n: int) -> Features:
+        """The n strongest keypoints (detect() sorts them by SIFT response)."""
+        return Features(self.points[:n], self.descriptors[:n])
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,8 +96,9 @@ class SiftMatcher:
         kps, desc = self._sift.detectAndCompute(gray, mask)
         if desc is None or not kps:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
-        pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
-        return Features(pts, np.asarray(desc, dtype=np.float32))
+        order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
+        pts = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)[order]
+        return Features(pts, np.asarray(desc, dtype=np.float32)[order])
 
     def match(self, a: Features, b: Features) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
         """Indices (ia, ib) of the matches a -> b passing Lowe's ratio test."""

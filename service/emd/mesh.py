@@ -11,8 +11,6 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from service.emd.geometry import Mat3
-
 Offsets = NDArray[np.float64]  # (N, rows, cols, 2) px
 
 #: the 8-neighbourhood Omega(i) of Eq. 1 as (drow, dcol)
@@ -129,13 +127,3 @@ def mesh_samples(
     lin_inv = np.linalg.inv(path[:, :2, :2])
     local = np.einsum("tab,tijb->tija", lin_inv, delta)
     return np.asarray(global_part + local, dtype=np.float64)
-
-
-def identity_vertices(n: int, vertices: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(N, rows+1, cols+1, 2) copies of ``vertices``: every frame samples itself."""
-    return np.repeat(vertices[None], n, axis=0)
-
-
-def as_mat3(m: NDArray[np.float64]) -> Mat3:
-    """(3, 3) float64 normalised to m[2, 2] = 1."""
-    return np.asarray(m / m[2, 2], dtype=np.float64)

@@ -136,7 +136,8 @@ class MotionAnalyzer:
         history = list(self._history)
         for k in range(1, len(history) + 1):
             last = self._last_fit if k == 1 else None
-            fit = last if last is not None else self._matcher.fit(feats, history[-k])
+            strong = feats.strongest(comp.range_features)
+            fit = last if last is not None else self._matcher.fit(strong, history[-k])
             if fit.homography is None or fit.inliers < comp.min_matches:
                 break
             if fit.ratio < comp.match_ratio:

@@ -4,8 +4,14 @@
    (scale, angle, x, y), x and y the displacement of the frame centre.
 2. The bundled cell paths' offsets e_i(t), made spatially consistent by Eq. 1-2.
 3. Temporal smoothing of every signal: EMD, IMF ratios (Eq. 4), feature-centric Eq. 5.
-   The global path's four components are smoothed once; each cell's offset (x, y) on its
-   own, so neighbouring cells can differ by no more than their (small) offsets do.
+   The global path's four components are smoothed once. The cells' offsets (N x 2RC px,
+   spatially smooth after Eq. 1, hence nearly low-rank) are smoothed through their leading
+   principal temporal modes (SVD; ``mesh.max_modes``, ``mesh.mode_energy``): each mode is
+   a motion signal through the same EMD / Eq. 4 / Eq. 5, and every cell's smoothed offset
+   is the same combination of the smoothed modes as its offset is of the modes. This costs
+   a dozen EMDs and LPs per clip instead of 2RC + 4 = 132 (about 30 ms each), and
+   neighbouring cells are smoothed alike; the modes left out (< 0.5 % of the energy) stay
+   unsmoothed, i.e. they are followed, not removed.
 4. ``C_t`` from the smoothed signals and ``B_i(t) = S_i(t)^-1 C_i(t)`` at every vertex.
 Conventions: docs/CONVENTIONS.md, "Offline stabilizer".
 """
@@ -65,8 +71,34 @@ def _smooth(
     t_hat, fit = smooth_signal(sig, cfg.signal)
     sm = cfg.smoothing
     if sm.enabled:
-        t_hat = feature_centric(sig, t_hat, sm.window, sm.sigma / unit, sm.weight)
+        t_hat = feature_centric(sig, t_hat, sm.window, sm.sigma / unit, sm.weight, sm.literal)
     return t_hat, fit
+
+
+def offset_modes(
+    offsets: NDArray[np.float64], max_modes: int, energy: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(modes (N, r) px, basis (r, 2RC) orthonormal rows) of the cells' offsets (N, R, C, 2):
+    the leading r principal temporal modes, r <= max_modes, fewer once ``energy`` is held."""
+    x = offsets.reshape(offsets.shape[0], -1)
+    u, s, vt = np.linalg.svd(x, full_matrices=False)
+    e = s**2
+    if float(e.sum()) <= 1e-18:
+        return np.zeros((x.shape[0], 0)), np.zeros((0, x.shape[1]))
+    r = int(np.searchsorted(np.cumsum(e) / e.sum(), energy) + 1)
+    r = max(1, min(r, max_modes, s.shape[0]))
+    return u[:, :r] * s[:r], vt[:r]
+
+
+def smooth_offsets(offsets: NDArray[np.float64], cfg: EmdConfig) -> NDArray[np.float64]:
+    """The cells' offsets after temporal smoothing of their principal modes (module doc)."""
+    modes, basis = offset_modes(offsets, cfg.mesh.max_modes, cfg.mesh.mode_energy)
+    x = offsets.reshape(offsets.shape[0], -1).copy()
+    for k in range(modes.shape[1]):
+        unit = float(np.abs(basis[k]).max())  # cell px per unit of the mode
+        smoothed, _ = _smooth(modes[:, k], cfg, unit)
+        x += np.outer(smoothed - modes[:, k], basis[k])
+    return x.reshape(offsets.shape)
 
 
 def plan_paths(analysis: Analysis, cfg: EmdConfig, progress: Progress | None = None) -> Plan:
@@ -86,24 +118,16 @@ def plan_paths(analysis: Analysis, cfg: EmdConfig, progress: Progress | None = N
 
     half_diag = 0.5 * math.hypot(w, h)
     units = (half_diag, half_diag, 1.0, 1.0)  # px per unit of scale, angle, x, y
-    total = 4 + rows * cols * 2
-    done = 0
     smoothed = np.empty_like(sig)
     fits: list[SignalFit] = []
     for c in range(4):
         smoothed[:, c], fit = _smooth(sig[:, c], cfg, units[c])
         fits.append(fit)
-        done += 1
         if progress is not None:
-            progress(done / total)
-    smoothed_offsets = np.empty_like(offsets)
-    for r in range(rows):
-        for c in range(cols):
-            for k in range(2):
-                smoothed_offsets[:, r, c, k], _ = _smooth(offsets[:, r, c, k], cfg, 1.0)
-                done += 1
-            if progress is not None:
-                progress(done / total)
+            progress((c + 1) / 5)
+    smoothed_offsets = smooth_offsets(offsets, cfg)
+    if progress is not None:
+        progress(1.0)
 
     target = path_from_signal(smoothed, centre)
     base = np.linalg.inv(paths) @ target  # B_t = S_t^-1 C_t: output px -> input px

@@ -16,8 +16,6 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.emd.geometry import Mat3
-
 Image = NDArray[np.uint8]
 CoarseMap = NDArray[np.float64]  # (ny, nx, 2) source px at the grid's coarse points
 DenseMap = NDArray[np.float32]  # (H, W, 2) source px of every output px, for cv2.remap
@@ -67,7 +65,7 @@ class MapGrid:
         """
         wx = _linear_weights(self.xs, np.asarray(vertices[0, :, 0], dtype=np.float64))
         wy = _linear_weights(self.ys, np.asarray(vertices[:, 0, 1], dtype=np.float64))
-        out = np.einsum("ya,abk,xb->yxk", wy, samples, wx)
+        out = np.stack([wy @ samples[..., k] @ wx.T for k in range(2)], axis=2)
         return np.asarray(out, dtype=np.float64)
 
     def upsample(self, coarse: CoarseMap) -> DenseMap:
@@ -81,27 +79,10 @@ class MapGrid:
         return np.ascontiguousarray(big[o : o + self.height, o : o + self.width])
 
 
-def compose(h: Mat3, coarse: CoarseMap) -> CoarseMap:
-    """The map ``h o coarse``: each coarse sample moved by the homography ``h``."""
-    pts = coarse.reshape(-1, 2)
-    homo = pts @ h[:2, :2].T + h[:2, 2]
-    w = pts @ h[2, :2] + h[2, 2]
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    return np.asarray((homo / w[:, None]).reshape(coarse.shape), dtype=np.float64)
-
-
 def remap(image: Image, dense: DenseMap, interpolation: int = cv2.INTER_LINEAR) -> Image:
     """The image read through ``dense``; black (0) where the map leaves the image."""
     out = cv2.remap(image, dense, None, interpolation, borderMode=cv2.BORDER_CONSTANT)
     return np.asarray(out, dtype=np.uint8)
-
-
-def inside(dense: DenseMap, width: int, height: int, margin: float = 0.0) -> NDArray[np.uint8]:
-    """(H, W) uint8 mask, 255 where the map reads inside a (width, height) source, at least
-    ``margin`` px from its edge (bilinear reads need 0; bicubic 1)."""
-    lo = (margin, margin)
-    hi = (width - 1 - margin, height - 1 - margin)
-    return np.asarray(cv2.inRange(dense, lo, hi), dtype=np.uint8)
 
 
 def coarse_missing(coarse: CoarseMap, width: int, height: int) -> float:

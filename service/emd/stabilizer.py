@@ -26,7 +26,7 @@ from service.emd.errors import Cancelled, EmdError, FrameError, SourceError
 from service.emd.geometry import mesh_vertices
 from service.emd.motion import MotionAnalyzer
 from service.emd.planner import plan_paths
-from service.emd.render import MapGrid, coarse_missing, inside, remap
+from service.emd.render import MapGrid, coarse_missing, remap
 from service.emd.results import Analysis, FrameMotion, Plan, RenderedFrame, Report
 
 Frame = NDArray[np.uint8]
@@ -135,7 +135,7 @@ class EmdStabilizer:
         grid = MapGrid(w, h, cfg.render.map_step)
         verts = mesh_vertices(w, h, cfg.mesh.rows, cfg.mesh.cols)
         complete = cfg.completion.enabled
-        completer = Completer(cfg.completion, grid)
+        completer = Completer(cfg.completion)
         reach = cfg.completion.max_range if complete else 0
         window: dict[int, Frame] = {}
         frames = _frames(source, "render")
@@ -164,9 +164,9 @@ class EmdStabilizer:
             image = remap(window[t], dense)
             missing = coarse_missing(coarse, w, h)
             if complete and missing > 0.0:
-                valid = inside(dense, w, h)
+                own = CompletionSource(window[t], np.eye(3))
                 sources = _neighbour_sources(analysis, t, window)
-                done = completer.complete(image, valid, coarse, sources)
+                done = completer.complete(image, dense, own, sources)
                 yield RenderedFrame(
                     t, done.image, missing, done.filled, done.extrapolated, done.used
                 )
