@@ -3,10 +3,12 @@
 The target is an output frame rendered from its own source (``own``) through a dense
 sampling map ``base`` (output px -> base px; the own source and every other
 :class:`CompletionSource` carry a homography base px -> their px and an optional validity
-mask). Only the *work set* is touched: the output pixels that read outside the own source
-or within ``seam_px`` of its edge (a few per cent of the frame), gathered into one flat
-array, so every step costs in proportion to the hole, not the frame:
+mask). Only the *work set* is touched: the output pixels that read outside the own source or
+lie within ``seam_px`` of such a pixel (a few per cent of the frame), gathered into one
+flat array, so every step costs in proportion to the hole, not the frame:
 
+0. the work set is the hole dilated by ``seam_px`` (the frame's pixels that a seam may
+   touch);
 1. the sources are tried in the caller's priority order (for the offline stabilizer: the
    frames of the adaptive temporal range, nearest first) until the hole is covered; each
    is read with bicubic interpolation (Eq. 6-10: the 16 neighbours of the sample;
@@ -36,8 +38,6 @@ from service.emd.render import DenseMap, Image
 
 Mask = NDArray[np.uint8]  # (H, W) uint8, 255 = valid
 
-#: bicubic reads 2 px on each side of the sample; stay 1.5 px inside a source
-_CUBIC_MARGIN = 1.5
 #: push-pull runs at 1 / _PP_SCALE of the resolution (the fill is smooth anyway)
 _PP_SCALE = 4
 #: row width of the flat work set when it is read through cv2.remap
@@ -121,14 +121,16 @@ def _project(h: Mat3, pos: NDArray[np.float32]) -> NDArray[np.float32]:
 def _read(image: NDArray[np.uint8], pos: NDArray[np.float32], interpolation: int) -> NDArray[
     np.uint8
 ]:  # fmt: skip
-    """Values of ``image`` at positions (N, 2): (N, C) uint8 (0 outside). cv2.remap needs
-    maps narrower than 32767 px, so the positions are laid out in rows of _ROW."""
+    """Values of ``image`` at positions (N, 2): (N, C) uint8. Reads are only made inside
+    the image; its edge is replicated for the kernel's outer taps (a bicubic read at the
+    edge would otherwise mix in black). cv2.remap needs maps narrower than 32767 px, so
+    the positions are laid out in rows of _ROW."""
     n = pos.shape[0]
     rows = -(-n // _ROW)
     grid = np.full((rows * _ROW, 2), -10.0, np.float32)
     grid[:n] = pos
     out = cv2.remap(
-        image, grid.reshape(rows, _ROW, 2), None, interpolation, borderMode=cv2.BORDER_CONSTANT
+        image, grid.reshape(rows, _ROW, 2), None, interpolation, borderMode=cv2.BORDER_REPLICATE
     )
     channels = 1 if image.ndim == 2 else image.shape[2]
     return np.asarray(out, dtype=np.uint8).reshape(-1, channels)[:n]
@@ -151,13 +153,11 @@ class Completer:
         self,
         src: CompletionSource,
         base_pos: NDArray[np.float32],
-        interpolation: int,
-        margin: float,
     ) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float32]]:
         """(positions in src, coverage, alpha) of the work set in one source."""
         pos = _project(src.to_source, base_pos)
         h, w = src.image.shape[:2]
-        ed = edge_distance(pos, w, h) - np.float32(margin)
+        ed = edge_distance(pos, w, h)
         cover = ed >= 0
         if src.valid is not None:
             cover &= _read(src.valid, pos, cv2.INTER_NEAREST)[:, 0] > 0
@@ -179,15 +179,17 @@ class Completer:
         base px."""
         h, w = rendered.shape[:2]
         oh, ow = own.image.shape[:2]
-        m = float(self.cfg.seam_px)
-        deep = cv2.inRange(base, (m, m), (ow - 1 - m, oh - 1 - m)) if np.array_equal(
-            own.to_source, np.eye(3)
-        ) else np.zeros((h, w), np.uint8)  # fmt: skip
-        idx = np.flatnonzero(deep.ravel() == 0)
+        if np.array_equal(own.to_source, np.eye(3)):
+            inside = cv2.inRange(base, (0.0, 0.0), (ow - 1.0, oh - 1.0))
+            size = 2 * self.cfg.seam_px + 1
+            near = cv2.dilate(255 - inside, np.ones((size, size), np.uint8))
+        else:
+            near = np.full((h, w), 255, np.uint8)  # no shortcut: every pixel is examined
+        idx = np.flatnonzero(near.ravel())
         if idx.size == 0:
             return Completion(rendered, 0.0, 0.0, 0)
         base_pos = base.reshape(-1, 2)[idx]
-        _, own_cover, own_alpha = self._layer(own, base_pos, cv2.INTER_LINEAR, 0.0)
+        _, own_cover, own_alpha = self._layer(own, base_pos)
         hole = ~own_cover
         n_hole = int(hole.sum())
         if n_hole == 0:
@@ -196,7 +198,7 @@ class Completer:
         remaining = hole.copy()
         layers: list[_Layer] = []
         for src in sources:
-            pos, cover, alpha = self._layer(src, base_pos, cv2.INTER_CUBIC, _CUBIC_MARGIN)
+            pos, cover, alpha = self._layer(src, base_pos)
             if not (remaining & cover).any():
                 continue
             layers.append(_Layer(_read(src.image, pos, cv2.INTER_CUBIC), alpha, cover))

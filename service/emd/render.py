@@ -85,6 +85,18 @@ def remap(image: Image, dense: DenseMap, interpolation: int = cv2.INTER_LINEAR) 
     return np.asarray(out, dtype=np.uint8)
 
 
+def border_reads_outside(dense: DenseMap, width: int, height: int) -> bool:
+    """Whether any pixel on the output's border reads outside a (width, height) source.
+
+    For the near-similarity maps of a stabilizer the region that reads outside is
+    connected to the output's border, so this decides whether there is a hole at all
+    (the coarse estimate can miss a strip narrower than the grid step).
+    """
+    edges = np.concatenate([dense[0], dense[-1], dense[:, 0], dense[:, -1]])
+    x, y = edges[:, 0], edges[:, 1]
+    return bool(((x < 0) | (x > width - 1) | (y < 0) | (y > height - 1)).any())
+
+
 def coarse_missing(coarse: CoarseMap, width: int, height: int) -> float:
     """Share of the frame's coarse points (padding excluded) that read outside the source."""
     core = coarse[_PAD:-_PAD, _PAD:-_PAD]

@@ -5,7 +5,7 @@ Directions, units and coordinate spaces: docs/CONVENTIONS.md, "Offline stabilize
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -124,6 +124,7 @@ class RenderedFrame:
     image: (H, W, 3) uint8 BGR. missing: share of the output the input frame does not
     cover. filled: share filled from neighbours; extrapolated: share filled by
     extrapolation (both 0 without completion). neighbours_used: frames that contributed.
+    completion_seconds: wall-clock time spent completing this frame.
     """
 
     index: int
@@ -132,11 +133,14 @@ class RenderedFrame:
     filled: float = 0.0
     extrapolated: float = 0.0
     neighbours_used: int = 0
+    completion_seconds: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
 class Report:
-    """A whole run: frame counts, shares averaged over frames, seconds per stage."""
+    """A whole run: frame counts, shares averaged over frames, wall-clock seconds per stage
+    (render_seconds includes completion_seconds; both passes include the source's own
+    decoding time)."""
 
     frames: int
     failed_frames: int
@@ -147,7 +151,7 @@ class Report:
     plan_seconds: float
     render_seconds: float
     completion: bool
-    stage_seconds: dict[str, float] = field(default_factory=dict)
+    completion_seconds: float = 0.0
 
     @property
     def seconds(self) -> float:

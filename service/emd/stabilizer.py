@@ -26,7 +26,7 @@ from service.emd.errors import Cancelled, EmdError, FrameError, SourceError
 from service.emd.geometry import mesh_vertices
 from service.emd.motion import MotionAnalyzer
 from service.emd.planner import plan_paths
-from service.emd.render import MapGrid, coarse_missing, remap
+from service.emd.render import MapGrid, border_reads_outside, coarse_missing, remap
 from service.emd.results import Analysis, FrameMotion, Plan, RenderedFrame, Report
 
 Frame = NDArray[np.uint8]
@@ -163,12 +163,14 @@ class EmdStabilizer:
             dense = grid.upsample(coarse)
             image = remap(window[t], dense)
             missing = coarse_missing(coarse, w, h)
-            if complete and missing > 0.0:
+            if complete and border_reads_outside(dense, w, h):
                 own = CompletionSource(window[t], np.eye(3))
+                c0 = time.perf_counter()
                 sources = _neighbour_sources(analysis, t, window)
                 done = completer.complete(image, dense, own, sources)
+                spent = time.perf_counter() - c0
                 yield RenderedFrame(
-                    t, done.image, missing, done.filled, done.extrapolated, done.used
+                    t, done.image, missing, done.filled, done.extrapolated, done.used, spent
                 )
             else:
                 yield RenderedFrame(t, image, missing)
@@ -195,11 +197,12 @@ class EmdStabilizer:
             raise Cancelled("plan")
         plan = self.plan(analysis, progress)
         t0 = time.perf_counter()
-        missing = filled = extra = 0.0
+        missing = filled = extra = comp_s = 0.0
         for out in self.render(source, analysis, plan, progress, should_stop):
             missing += out.missing
             filled += out.filled
             extra += out.extrapolated
+            comp_s += out.completion_seconds
             if sink is not None:
                 sink(out)
         render_s = time.perf_counter() - t0
@@ -214,6 +217,7 @@ class EmdStabilizer:
             plan_seconds=plan.seconds,
             render_seconds=render_s,
             completion=self.config.completion.enabled,
+            completion_seconds=comp_s,
         )
         return StabilizationResult(analysis, plan, report)
 
