@@ -106,18 +106,24 @@ def run_emd(clip: Clip, completion: bool) -> tuple[Run, EmdStabilizer]:
     cfg = EmdConfig(completion=CompletionConfig(enabled=completion))
     stab = EmdStabilizer(cfg)
     outs: list[Frame] = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = stab.stabilize(lambda: iter(clip.frames), sink=lambda r: outs.append(r.image))
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     r = res.report
     extra = (
         f"pass1 {r.analysis_seconds:.1f}s plan {r.plan_seconds:.1f}s render "
-        f"{r.render_seconds:.1f}s; lost {100 * r.mean_missing:.1f}%"
+        f"{r.render_seconds:.1f}s, {len(clip.frames) / dc:.1f} frames per CPU-second; "
+        f"view lost {100 * r.mean_missing:.2f}%"
     )
     if completion:
+        back = [m.back_links for m in res.analysis.motions[1:]]
+        ratios = [links[0].ratio for links in back if links]
         extra += (
-            f", from neighbours {100 * r.mean_filled:.1f}%, "
-            f"extrapolated {100 * r.mean_extrapolated:.1f}%"
+            f", from neighbours {100 * r.mean_filled:.2f}%, "
+            f"extrapolated {100 * r.mean_extrapolated:.2f}%; completion {r.completion_seconds:.1f}s"
+            f"; backward range mean {np.mean([len(b) for b in back]):.1f} frames, "
+            f"empty on {sum(1 for b in back if not b)} frames; "
+            f"match ratio to t-1 median {np.median(ratios) if ratios else float('nan'):.2f}"
         )
     return Run(outs, dt, extra), stab
 
@@ -125,11 +131,12 @@ def run_emd(clip: Clip, completion: bool) -> tuple[Run, EmdStabilizer]:
 def run_combi(clip: Clip) -> Run:
     stab = Stabilizer(EngineConfig(method=Method.COMBI_PER))
     outs: list[Frame] = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in clip.frames:
         res = stab.process(f, render=True)
         outs.append(res.output if res.output is not None else np.zeros_like(f))
-    return Run(outs, time.perf_counter() - t0)
+    dc = time.process_time() - c0
+    return Run(outs, time.perf_counter() - t0, f"{len(clip.frames) / dc:.1f} frames per CPU-second")
 
 
 def write_lossless(path: Path, frames: list[Frame], fps: float) -> None:
@@ -158,7 +165,8 @@ def run_peer(peer: VidStabTwoPass | PyVidStab, clip: Clip, work: Path) -> Run | 
     out.unlink(missing_ok=True)
     if len(frames) != len(clip.frames) or frames[0].shape != clip.frames[0].shape:
         return f"wrote {len(frames)} frames of {frames[0].shape if frames else None}"
-    return Run(frames, run.cost.wall, f"cpu {run.cost.cpu:.1f}s")
+    cpu = len(clip.frames) / run.cost.cpu if run.cost.cpu > 0 else float("nan")
+    return Run(frames, run.cost.wall, f"{cpu:.1f} frames per CPU-second (whole process)")
 
 
 def baseline_fps(clip: Clip) -> float:

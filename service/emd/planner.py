@@ -2,7 +2,8 @@
 
 1. The global path ``S_t = S_{t-1} T_t`` (T_t: frame t -> t-1) as the 4D signal
    (scale, angle, x, y), x and y the displacement of the frame centre.
-2. The bundled cell paths' offsets e_i(t), made spatially consistent by Eq. 1-2.
+2. The bundled cell paths' offsets e_i(t), made spatially consistent by Eq. 1-2 (solved on
+   the per-frame local motions, see ``plan_paths``).
 3. Temporal smoothing of every signal: EMD, IMF ratios (Eq. 4), feature-centric Eq. 5.
    The global path's four components are smoothed once. The cells' offsets (N x 2RC px,
    spatially smooth after Eq. 1, hence nearly low-rank) are smoothed through their leading
@@ -27,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.emd.config import EmdConfig
+from service.emd.errors import EmdError
 from service.emd.geometry import mesh_vertices, scale_angle, similarity
 from service.emd.mesh import accumulate_offsets, mesh_samples, spatial_consistency
 from service.emd.results import Analysis, Plan, SignalFit
@@ -112,9 +114,19 @@ def plan_paths(analysis: Analysis, cfg: EmdConfig, progress: Progress | None = N
     to_prev = np.stack([m.to_previous for m in motions])
     paths, sig = global_path(to_prev, centre)
     residual = np.stack([m.cell_residual for m in motions])
+    if residual.shape[1:3] != (rows, cols):
+        raise EmdError(
+            f"the analysis has a {residual.shape[1]}x{residual.shape[2]} mesh, the "
+            f"configuration {rows}x{cols}: plan with the configuration that analysed"
+        )
     saliency = np.stack([m.saliency for m in motions])
+    # Eq. 1-2 on the per-frame local motions, then chained: with a saliency map that
+    # changes from frame to frame, solving on the chained paths (hundreds of px apart
+    # after a few seconds of parallax) turns every change of the weights into a jump of
+    # the paths; on the increments the same change moves them by a fraction of a pixel.
+    # With constant weights both are the same (Eq. 1's solution is linear in S).
+    residual = spatial_consistency(residual, saliency, cfg.mesh.consistency, cfg.mesh.jacobi_iters)
     offsets = accumulate_offsets(paths[:, :2, :2], residual)
-    offsets = spatial_consistency(offsets, saliency, cfg.mesh.consistency, cfg.mesh.jacobi_iters)
 
     half_diag = 0.5 * math.hypot(w, h)
     units = (half_diag, half_diag, 1.0, 1.0)  # px per unit of scale, angle, x, y

@@ -171,3 +171,11 @@ def test_real_phone_clip_end_to_end() -> None:
     assert res.report.frames == len(out) >= 30
     assert res.report.failed_frames == 0
     assert all(abs(f.gap) < 1e-6 * max(1.0, f.objective) for f in res.plan.fits)
+
+
+def test_plan_needs_the_mesh_that_analysed(shaky: Analysed) -> None:
+    from service.emd import EmdError, MeshConfig
+
+    other = EmdStabilizer(EmdConfig(mesh=MeshConfig(rows=4, cols=4)))
+    with pytest.raises(EmdError, match="8x8 mesh"):
+        other.plan(shaky.analysis)
