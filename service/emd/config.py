@@ -43,11 +43,13 @@ class MotionConfig(_Frozen):
         12, ge=4, le=1000, description="fewer MSAC inliers: the pair's motion is unknown (Id)"
     )
     cell_threshold: float = Field(
-        4.0,
+        1.5,
         gt=0.0,
         le=50.0,
         description="matches within this distance of the homography (proc px) feed the "
-        "per-cell residual motion (parallax, rolling shutter); beyond it they are outliers",
+        "per-cell residual motion (parallax, rolling shutter), which is also bounded by it; "
+        "beyond it they are outliers (4 px let the occluding bird of the real cockatoo clip "
+        "bend the mesh: Liu stability 0.44 vs 0.67, distortion 0.86 vs 0.93)",
     )
     cell_prior: float = Field(
         3.0,
@@ -64,11 +66,12 @@ class MeshConfig(_Frozen):
     rows: int = Field(8, ge=1, le=32, description="mesh cells vertically (paper: 8)")
     cols: int = Field(8, ge=1, le=32, description="mesh cells horizontally (paper: 8)")
     consistency: float = Field(
-        1.0,
+        4.0,
         ge=0.0,
         le=100.0,
         description="lambda of Eq. 1: weight of the saliency-weighted neighbour consistency "
-        "against the data term",
+        "against the data term (the paper gives no value; 4 averages the cells' estimation "
+        "noise over their neighbours: real phone clip Liu stability 0.50 at 1, 0.58 at 4)",
     )
     jacobi_iters: int = Field(30, ge=0, le=1000, description="Jacobi iterations of Eq. 2")
     max_modes: int = Field(

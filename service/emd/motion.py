@@ -122,12 +122,17 @@ class MotionAnalyzer:
         count = np.bincount(cells, minlength=n_cells).astype(np.float64)
         sx = np.bincount(cells, weights=res[:, 0], minlength=n_cells)
         sy = np.bincount(cells, weights=res[:, 1], minlength=n_cells)
-        prior = apply(h_full, self._centres) - apply(sim, self._centres)
+        # the homography's local deviation is a prior only where it is plausible: a cell's
+        # residual is bounded like its matches' (cell_threshold, in full px); a degenerate
+        # homography (an occluded or blurred frame) can put a cell centre anywhere
+        bound = cfg.cell_threshold / self._a[0, 0]
+        prior = _clip_norm(apply(h_full, self._centres) - apply(sim, self._centres), bound)
         k = cfg.cell_prior
         denom = np.maximum(count + k, 1e-9)
         rx = np.where(count + k > 0, (sx + k * prior[:, 0]) / denom, prior[:, 0])
         ry = np.where(count + k > 0, (sy + k * prior[:, 1]) / denom, prior[:, 1])
-        return np.stack([rx, ry], axis=1).reshape(mesh.rows, mesh.cols, 2)
+        out = _clip_norm(np.stack([rx, ry], axis=1), bound)
+        return out.reshape(mesh.rows, mesh.cols, 2)
 
     def _links(self, feats: Features, motion: FrameMotion) -> tuple[NeighbourLink, ...]:
         """Neighbours t-1, t-2, ... while the match ratio holds (adaptive temporal range)."""
@@ -144,6 +149,12 @@ class MotionAnalyzer:
                 break
             links.append(NeighbourLink(-k, fit.ratio, conjugate(fit.homography, self._a)))
         return tuple(links)
+
+
+def _clip_norm(v: NDArray[np.float64], bound: float) -> NDArray[np.float64]:
+    """Rows of v (N, 2) scaled down to at most ``bound`` in length."""
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.asarray(v * np.minimum(1.0, bound / np.maximum(n, 1e-12)), dtype=np.float64)
 
 
 def _with_links(m: FrameMotion, links: tuple[NeighbourLink, ...]) -> FrameMotion:
