@@ -254,11 +254,13 @@ def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
     log(head)
     log("|" + "---|" * (head.count("|") - 1))
     notes = []
+    scores: dict[str, dict[str, float]] = {}
     for name, run in rows:
         if isinstance(run, str):
             log(f"| {name} | skipped: {run} |")
             continue
         m = measure(clip, run, input_path)
+        scores[name] = m
         fps = m["fps"] if math.isfinite(run.seconds) else float("nan")
         line = (
             f"| {name} | {fmt(m['liu_stab'])} | {fmt(m['liu_crop'])} | {fmt(m['liu_dist'])} | "
@@ -272,6 +274,17 @@ def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
             notes.append(f"- {name}: {run.extra}")
         run.outputs = []
     log(f"\nbaseline cv2.warpPerspective: {base:.1f} frames/s")
+    ref = scores.get("vidstab (2-pass)")
+    if ref is not None and clip.truth is None:
+        for name in ("emd", "emd+completion"):
+            m = scores[name]
+            ok_s = m["liu_stab"] >= ref["liu_stab"]
+            ok_c = m["liu_crop"] >= ref["liu_crop"] - 1e-3
+            log(
+                f"- target vs vid.stab, {name}: stability {m['liu_stab']:.3f} vs "
+                f"{ref['liu_stab']:.3f} ({'met' if ok_s else 'NOT met'}), cropping "
+                f"{m['liu_crop']:.3f} vs {ref['liu_crop']:.3f} ({'met' if ok_c else 'NOT met'})"
+            )
     for n in notes:
         log(n)
     if gt:

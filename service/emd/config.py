@@ -150,7 +150,7 @@ class CompletionConfig(_Frozen):
         200,
         ge=16,
         le=5000,
-        description="the strongest SIFT keypoints of a frame matched against neighbours "
+        description="the strongest SIFT keypoints of two frames matched for neighbours "
         "beyond the previous frame (match ratio and homography; the cost of the range)",
     )
     seam_px: int = Field(6, ge=0, le=64, description="width of the blended band at every seam, px")

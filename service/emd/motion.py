@@ -141,8 +141,12 @@ class MotionAnalyzer:
         history = list(self._history)
         for k in range(1, len(history) + 1):
             last = self._last_fit if k == 1 else None
-            strong = feats.strongest(comp.range_features)
-            fit = last if last is not None else self._matcher.fit(strong, history[-k])
+            n = comp.range_features
+            fit = (
+                last
+                if last is not None
+                else self._matcher.fit(feats.strongest(n), history[-k].strongest(n))
+            )
             if fit.homography is None or fit.inliers < comp.min_matches:
                 break
             if fit.ratio < comp.match_ratio:
