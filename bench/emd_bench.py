@@ -279,7 +279,7 @@ def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
         for name in ("emd", "emd+completion"):
             m = scores[name]
             ok_s = m["liu_stab"] >= ref["liu_stab"]
-            ok_c = m["liu_crop"] >= ref["liu_crop"] - 1e-3
+            ok_c = m["liu_crop"] >= ref["liu_crop"]
             log(
                 f"- target vs vid.stab, {name}: stability {m['liu_stab']:.3f} vs "
                 f"{ref['liu_stab']:.3f} ({'met' if ok_s else 'NOT met'}), cropping "
