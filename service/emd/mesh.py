@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 Offsets = NDArray[np.float64]  # (N, rows, cols, 2) px
 
 #: the 8-neighbourhood Omega(i) of Eq. 1 as (drow, dcol)
-_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
 def accumulate_offsets(linear: NDArray[np.float64], residuals: Offsets) -> Offsets:
@@ -35,12 +35,12 @@ def accumulate_offsets(linear: NDArray[np.float64], residuals: Offsets) -> Offse
 def consistency_weights(saliency: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
     """Pair weights w_ij = lam (Psi_i + Psi_j) of each cell's 8 neighbours, 0 where absent.
 
-    saliency: (N, rows, cols). Returns (N, rows, cols, 8) in the order of ``_NEIGHBOURS``.
+    saliency: (N, rows, cols). Returns (N, rows, cols, 8) in the order of ``NEIGHBOURS``.
     Each unordered pair appears in both cells' sums of Eq. 1, hence Psi_i + Psi_j.
     """
     n, rows, cols = saliency.shape
     w = np.zeros((n, rows, cols, 8))
-    for k, (dr, dc) in enumerate(_NEIGHBOURS):
+    for k, (dr, dc) in enumerate(NEIGHBOURS):
         r0, r1 = max(0, -dr), rows - max(0, dr)
         c0, c1 = max(0, -dc), cols - max(0, dc)
         own = saliency[:, r0:r1, c0:c1]
@@ -58,7 +58,8 @@ def spatial_consistency(
     the gradient to zero gives ``D_i = (S_i + sum_j w_ij D_j) / (1 + sum_j w_ij)`` with
     ``w_ij = lam (Psi_i + Psi_j)``; a missing neighbour contributes nothing (the paper's
     ``D_j = D_i``). Jacobi starts at ``D^(0) = S`` and converges (the system is strictly
-    diagonally dominant). offsets: (N, rows, cols, 2); saliency: (N, rows, cols).
+    diagonally dominant). offsets: (N, rows, cols, 2), one 2-vector per cell and frame
+    (the planner passes the per-frame local motions r_i(t)); saliency: (N, rows, cols).
     """
     if iters == 0 or lam == 0.0:
         return offsets.copy()
@@ -68,7 +69,7 @@ def spatial_consistency(
     d = offsets.copy()
     for _ in range(iters):
         acc = offsets.copy()
-        for k, (dr, dc) in enumerate(_NEIGHBOURS):
+        for k, (dr, dc) in enumerate(NEIGHBOURS):
             r0, r1 = max(0, -dr), rows - max(0, dr)
             c0, c1 = max(0, -dc), cols - max(0, dc)
             nb = d[:, r0 + dr : r1 + dr, c0 + dc : c1 + dc]
@@ -84,7 +85,7 @@ def consistency_energy(
     _, rows, cols, _ = d.shape
     data = float(((d - offsets) ** 2).sum())
     smooth = 0.0
-    for dr, dc in _NEIGHBOURS:
+    for dr, dc in NEIGHBOURS:
         r0, r1 = max(0, -dr), rows - max(0, dr)
         c0, c1 = max(0, -dc), cols - max(0, dc)
         diff = d[:, r0:r1, c0:c1] - d[:, r0 + dr : r1 + dr, c0 + dc : c1 + dc]

@@ -9,7 +9,7 @@ import pytest
 
 from service.emd.geometry import mesh_vertices, similarity
 from service.emd.mesh import (
-    _NEIGHBOURS,
+    NEIGHBOURS,
     accumulate_offsets,
     consistency_energy,
     mesh_samples,
@@ -25,7 +25,7 @@ def _exact(offsets: np.ndarray, sal: np.ndarray, lam: float) -> np.ndarray:
     for r in range(rows):
         for c in range(cols):
             i = r * cols + c
-            for dr, dc in _NEIGHBOURS:
+            for dr, dc in NEIGHBOURS:
                 rr, cc = r + dr, c + dc
                 if 0 <= rr < rows and 0 <= cc < cols:
                     j = rr * cols + cc
