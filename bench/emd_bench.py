@@ -281,9 +281,9 @@ def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
             ok_s = m["liu_stab"] >= ref["liu_stab"]
             ok_c = m["liu_crop"] >= ref["liu_crop"]
             log(
-                f"- target vs vid.stab, {name}: stability {m['liu_stab']:.3f} vs "
-                f"{ref['liu_stab']:.3f} ({'met' if ok_s else 'NOT met'}), cropping "
-                f"{m['liu_crop']:.3f} vs {ref['liu_crop']:.3f} ({'met' if ok_c else 'NOT met'})"
+                f"- target vs vid.stab, {name}: stability {m['liu_stab']:.4f} vs "
+                f"{ref['liu_stab']:.4f} ({'met' if ok_s else 'NOT met'}), cropping "
+                f"{m['liu_crop']:.4f} vs {ref['liu_crop']:.4f} ({'met' if ok_c else 'NOT met'})"
             )
     for n in notes:
         log(n)

@@ -74,29 +74,39 @@ def smoothstep(x: NDArray[np.float32]) -> NDArray[np.float32]:
     return np.asarray(c * c * (3.0 - 2.0 * c), dtype=np.float32)
 
 
-def push_pull(image: Image, known: Mask) -> Image:
-    """``image`` with its unknown pixels (``known == 0``) filled by push-pull interpolation
-    (normalised convolution over a Gaussian pyramid). Known pixels are returned unchanged."""
+def push_pull_field(image: Image, known: Mask) -> NDArray[np.float32]:
+    """Push-pull interpolation (normalised convolution over a Gaussian pyramid) of the known
+    pixels (``known > 0``) of ``image``, at 1 / _PP_SCALE of its resolution: an
+    (h / 4, w / 4, C) float32 field, defined everywhere."""
     h, w = known.shape
     small = (max(1, w // _PP_SCALE), max(1, h // _PP_SCALE))
-    m = known.astype(np.float32) / 255.0
-    c = image.astype(np.float32) * m[..., None]
-    cs = [cv2.resize(c, small, interpolation=cv2.INTER_AREA)]
-    ws = [cv2.resize(m, small, interpolation=cv2.INTER_AREA)]
+    pre = cv2.bitwise_and(image, image, mask=known)  # premultiplied by the 0/1 weight
+    f32 = NDArray[np.float32]
+    cs: list[f32] = [cv2.resize(pre, small, interpolation=cv2.INTER_AREA).astype(np.float32)]
+    w0 = cv2.resize(known, small, interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    ws: list[f32] = [np.asarray(w0, dtype=np.float32)]
     while min(cs[-1].shape[:2]) > 2 and float(ws[-1].min()) <= 1e-3:
-        cs.append(cv2.pyrDown(cs[-1]))
-        ws.append(cv2.pyrDown(ws[-1]))
+        cs.append(np.asarray(cv2.pyrDown(cs[-1]), dtype=np.float32))
+        ws.append(np.asarray(cv2.pyrDown(ws[-1]), dtype=np.float32))
     est = cs[-1] / np.maximum(ws[-1], 1e-6)[..., None]
     for lvl in range(len(cs) - 2, -1, -1):
         size = (cs[lvl].shape[1], cs[lvl].shape[0])
-        up = cv2.pyrUp(est, dstsize=size)
+        up = cv2.pyrUp(est, dstsize=size).reshape(cs[lvl].shape)
         a = np.clip(ws[lvl] * 4.0, 0.0, 1.0)[..., None]  # trust a level once it is 1/4 known
         own = cs[lvl] / np.maximum(ws[lvl], 1e-6)[..., None]
         est = a * own + (1.0 - a) * up
-    full = cv2.resize(est, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.asarray(est, dtype=np.float32)
+
+
+def push_pull(image: Image, known: Mask) -> Image:
+    """``image`` with its unknown pixels (``known == 0``) filled by push-pull interpolation.
+    Known pixels are returned unchanged."""
+    h, w = known.shape
+    field = np.clip(push_pull_field(image, known), 0, 255).astype(np.uint8)
+    full = cv2.resize(field, (w, h), interpolation=cv2.INTER_LINEAR).reshape(image.shape)
     out = image.copy()
     hole = known == 0
-    out[hole] = np.clip(full[hole], 0, 255).astype(np.uint8)
+    out[hole] = full[hole]
     return out
 
 
@@ -111,11 +121,8 @@ def edge_distance(pos: NDArray[np.float32], width: int, height: int) -> NDArray[
 def _project(h: Mat3, pos: NDArray[np.float32]) -> NDArray[np.float32]:
     if np.array_equal(h, np.eye(3)):
         return pos
-    p = pos.astype(np.float64)
-    homo = p @ h[:2, :2].T + h[:2, 2]
-    w = p @ h[2, :2] + h[2, 2]
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    return np.asarray(homo / w[:, None], dtype=np.float32)
+    out = cv2.perspectiveTransform(pos.reshape(-1, 1, 2), h)
+    return np.asarray(out, dtype=np.float32).reshape(-1, 2)
 
 
 def _read(image: NDArray[np.uint8], pos: NDArray[np.float32], interpolation: int) -> NDArray[
@@ -223,8 +230,12 @@ class Completer:
             flat[idx] = hard
             mask = np.full(n_px, 255, np.uint8)
             mask[idx[~known]] = 0
-            filled_img = push_pull(full, mask.reshape(h, w))
-            hard[~known] = filled_img.reshape(-1, full.shape[2])[idx[~known]]
+            field = np.clip(push_pull_field(full, mask.reshape(h, w)), 0, 255).astype(np.uint8)
+            lost = idx[~known]
+            # full px -> field px, the same pixel-centre map as cv2.resize samples
+            at = np.stack([lost % w, lost // w], axis=1).astype(np.float32)
+            at = (at + 0.5) / np.float32(_PP_SCALE) - 0.5
+            hard[~known] = _read(field, at, cv2.INTER_LINEAR)
             extrapolated = n_left / n_px
         if not layers and not extrapolated:
             return Completion(rendered, 0.0, 0.0, 0)
