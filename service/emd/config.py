@@ -104,6 +104,20 @@ class SignalConfig(_Frozen):
     max_sifting: int = Field(
         200, ge=5, le=10000, description="sifting iterations per IMF at most (PyEMD)"
     )
+    lp_segment: int = Field(
+        2000,
+        ge=100,
+        le=10**7,
+        description="longer signals get their IMF ratios per segment of this many frames "
+        "(the simplex time grows faster than linearly: 1.2 s at 5000 frames, 25 s at 15000 "
+        "on the shared 2-core machine); EMD itself always runs on the whole signal",
+    )
+    lp_overlap: int = Field(
+        200,
+        ge=10,
+        le=10**6,
+        description="frames over which the ratios of neighbouring segments are cross-faded",
+    )
 
 
 class SmoothingConfig(_Frozen):

@@ -80,13 +80,17 @@ class Analysis:
 class SignalFit:
     """The IMF-ratio optimisation of one 1-D signal (Eq. 3-4).
 
-    alphas: (K,) the ratios, residue last. objective: Eq. 4 at ``alphas``. gap: dual
-    objective minus primal (about 0 at the optimum; the LP's certificate).
+    alphas: (K,) the ratios, residue last (for a segmented signal, their mean over the
+    segments). objective: Eq. 4 at ``alphas`` (summed over segments). gap: primal minus
+    dual objective (about 0 at the optimum: the LP's certificate; the largest over
+    segments). segments: how many LPs were solved (1 unless the signal is longer than
+    ``SignalConfig.lp_segment``).
     """
 
     alphas: NDArray[np.float64]
     objective: float
     gap: float
+    segments: int = 1
 
     @property
     def n_imfs(self) -> int:

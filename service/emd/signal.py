@@ -87,8 +87,63 @@ def optimise_ratios(imfs: NDArray[np.float64], signal: Signal, fidelity: float) 
     return SignalFit(cands[best], objs[best], objs[best] - dual)
 
 
+def segment_bounds(n: int, length: int, overlap: int) -> list[tuple[int, int]]:
+    """[start, end) of the LP segments of an n-frame signal: ``length`` frames each,
+    consecutive ones sharing ``overlap`` frames; one segment when n <= length."""
+    if n <= length:
+        return [(0, n)]
+    step = max(1, length - overlap)
+    out: list[tuple[int, int]] = []
+    start = 0
+    while True:
+        end = min(n, start + length)
+        out.append((start, end))
+        if end == n:
+            return out
+        start += step
+
+
+def _ramp(n: int, start: int, end: int, fade_in: int, fade_out: int) -> NDArray[np.float64]:
+    """Weight of one segment over the whole signal: linear fades, 0 outside."""
+    w = np.zeros(n)
+    w[start:end] = 1.0
+    if fade_in:
+        w[start : start + fade_in] = (np.arange(fade_in) + 0.5) / fade_in
+    if fade_out:
+        w[end - fade_out : end] = np.minimum(
+            w[end - fade_out : end], (np.arange(fade_out)[::-1] + 0.5) / fade_out
+        )
+    return w
+
+
 def smooth_signal(signal: Signal, cfg: SignalConfig) -> tuple[Signal, SignalFit]:
-    """T^ = sum_k alpha_k f_k with the alphas of Eq. 4; returns (T^ (N,), the fit)."""
+    """T^ = sum_k alpha_k f_k with the alphas of Eq. 4; returns (T^ (N,), the fit).
+
+    A signal longer than ``cfg.lp_segment`` is decomposed whole, but its ratios are
+    optimised per segment and cross-faded over the overlaps: ``T^_t = sum_k alpha_k(t)
+    f_k(t)``, alpha(t) piecewise constant with linear transitions.
+    """
     imfs = decompose(signal, cfg)
-    fit = optimise_ratios(imfs, signal, cfg.fidelity)
-    return np.asarray(fit.alphas @ imfs, dtype=np.float64), fit
+    n = signal.shape[0]
+    bounds = segment_bounds(n, cfg.lp_segment, cfg.lp_overlap)
+    if len(bounds) == 1:
+        fit = optimise_ratios(imfs, signal, cfg.fidelity)
+        return np.asarray(fit.alphas @ imfs, dtype=np.float64), fit
+    k = imfs.shape[0]
+    acc = np.zeros((n, k))
+    wsum = np.zeros(n)
+    objective, gap, mean = 0.0, 0.0, np.zeros(k)
+    for i, (s, e) in enumerate(bounds):
+        fit = optimise_ratios(imfs[:, s:e], signal[s:e], cfg.fidelity)
+        fade_in = 0 if i == 0 else bounds[i - 1][1] - s
+        fade_out = 0 if i == len(bounds) - 1 else e - bounds[i + 1][0]
+        w = _ramp(n, s, e, fade_in, fade_out)
+        acc += w[:, None] * fit.alphas[None, :]
+        wsum += w
+        objective += fit.objective
+        gap = max(gap, fit.gap)
+        mean += fit.alphas * (e - s)
+    alpha_t = acc / wsum[:, None]
+    out = np.einsum("tk,kt->t", alpha_t, imfs)
+    total = sum(e - s for s, e in bounds)
+    return np.asarray(out, dtype=np.float64), SignalFit(mean / total, objective, gap, len(bounds))

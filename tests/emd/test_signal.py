@@ -99,3 +99,27 @@ def test_optimised_signal_drops_the_jitter_keeps_the_trend() -> None:
     jitter_out = np.sqrt(np.mean(np.diff(smooth, 2) ** 2))
     assert jitter_out < 0.05 * jitter_in
     assert np.abs(smooth - trend).mean() < 6.0
+
+
+def test_long_signals_are_optimised_per_segment_without_seams() -> None:
+    from service.emd.signal import segment_bounds
+
+    assert segment_bounds(500, 2000, 200) == [(0, 500)]
+    b = segment_bounds(4500, 2000, 200)
+    assert b[0] == (0, 2000) and b[-1][1] == 4500
+    assert all(b[i + 1][0] == b[i][1] - 200 for i in range(len(b) - 1))
+    n = 2600
+    t = np.arange(n, dtype=np.float64)
+    rng = np.random.default_rng(7)
+    s = (
+        30.0 * np.sin(2 * np.pi * t / 900.0)
+        + 2.0 * np.sin(2 * np.pi * t / 5.0)
+        + rng.normal(0, 1, n)
+    )
+    cfg = SignalConfig(lp_segment=1000, lp_overlap=200)
+    smooth, fit = smooth_signal(s, cfg)
+    assert fit.segments == 3 and abs(fit.gap) < 1e-6 * fit.objective
+    # no seam: the smoothed path's second difference stays far below the input's everywhere
+    assert np.abs(np.diff(smooth, 2)).max() < 0.2 * np.abs(np.diff(s, 2)).mean()
+    whole, _ = smooth_signal(s, SignalConfig(lp_segment=10_000))
+    assert np.abs(smooth - whole).mean() < 1.5
