@@ -41,9 +41,9 @@ from service.emd.planner import path_from_signal
 from service.emd.synthetic import ShakeSpec, ShakyClip, procedural_texture
 from service.engine import Stabilizer
 from service.engine.config import EngineConfig, Method
-from service.evaluation.clips import find_shared_dir
 from service.evaluation.liu import cropping_ratio, distortion, stability_score
 from service.evaluation.peers import PeerError, PyVidStab, VidStabTwoPass
+from service.media.shared import find_shared_dir
 
 Frame = NDArray[np.uint8]
 

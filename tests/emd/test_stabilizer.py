@@ -20,7 +20,7 @@ from service.emd import (
     RenderedFrame,
     SourceError,
 )
-from service.evaluation.clips import find_shared_dir
+from service.media.shared import find_shared_dir
 
 from .conftest import Analysed
 
