@@ -217,6 +217,25 @@ class LossConfig(_Frozen):
     )
 
 
+class DirectConfig(_Frozen):
+    """Direct (ECC) registration: the fallback when KLT finds no registration (texture-poor
+    ground, most corners covered)."""
+
+    enabled: bool = Field(True, description="try ECC when no KLT registration is found")
+    width: int = Field(576, ge=64, le=1920, description="ECC finest level width, px")
+    iterations: int = Field(40, ge=5, le=500, description="ECC iterations on the finest level")
+    min_cc: float = Field(
+        0.8, gt=0.0, le=1.0, description="correlation coefficient a direct registration needs"
+    )
+    strong_cc: float = Field(
+        0.97,
+        gt=0.0,
+        le=1.0,
+        description="correlation coefficient at which a direct registration is strong "
+        "(trusted over the trajectory, like a strong KLT registration)",
+    )
+
+
 class CameraConfig(_Frozen):
     """The feed's camera: pinhole intrinsics and OpenCV lens distortion, at the feed's
     full resolution (docs/CONVENTIONS.md, "Camera model"). With a lens (any non-zero
@@ -258,4 +277,5 @@ class EngineConfig(_Frozen):
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     filter: FilterConfig = Field(default_factory=FilterConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
+    direct: DirectConfig = Field(default_factory=DirectConfig)
     camera: CameraConfig = Field(default_factory=CameraConfig)

@@ -61,6 +61,7 @@ class FrameResult:
     reg_inliers: int = 0
     registration_ok: bool = False
     reference_reset: bool = False
+    estimator: str = "none"  # the registration's estimator: "klt", "direct" (ECC) or "none"
     timings: StageTimings = field(default_factory=StageTimings)
     output: NDArray[np.uint8] | None = None
     lens: Lens | None = field(default=None, repr=False, compare=False)
@@ -79,6 +80,7 @@ class FrameResult:
             "lock": self.lock.value,
             "registration_ok": self.registration_ok,
             "reference_reset": self.reference_reset,
+            "estimator": self.estimator,
             "short_tracked": self.short_tracked,
             "short_inliers": self.short_inliers,
             "reg_tracked": self.reg_tracked,
@@ -100,3 +102,5 @@ class Counters:
     rejected_registrations: int = 0
     rejected_warps: int = 0
     rejected_motions: int = 0  # short-term estimates rejected as implausible jumps
+    direct_attempts: int = 0  # frames where KLT found no registration and ECC was tried
+    direct_registrations: int = 0  # registrations accepted from the direct (ECC) estimator

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from service.arrays import U8, Matrix
 from service.engine.config import EngineConfig
+from service.engine.direct import DirectRegistration
 from service.engine.estimators import Estimate, RegistrationEstimator, ShortTermEstimator
 from service.engine.fitting import fitters_for
 from service.engine.geometry import (
@@ -46,6 +47,9 @@ Frame = U8
 
 # Below this processing size the estimators cannot work (LK window, pyramid): coast.
 _MIN_PROC_SIDE = 32
+# A reference flatter than this (grey-level standard deviation) holds nothing to register
+# to, not even for ECC: it is replaced by the next frame that does.
+MIN_DIRECT_STD = 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +95,8 @@ class Stabilizer:
         self._streak = 0
         self._last_warp: Matrix = np.eye(3)
         self._lens: Lens | None = None
+        self._direct: DirectRegistration | None = None
+        self._direct_used = False
         self._warper: Warper = make_warper(self._config.border)
         # frame indices whose rendering must start afresh (render may run on another thread)
         self._fresh_at: set[int] = set()
@@ -204,6 +210,7 @@ class Stabilizer:
         fitters = fitters_for(self._space, cfg.tracker.ransac_threshold, cfg.tracker.refine_iters)
         self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short, self._lens)
         self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration, self._lens)
+        self._direct = DirectRegistration(cfg.direct) if cfg.direct.enabled else None
         self._combiner: Combiner = make_combiner(self._identity, full, cfg)
         self._needs_build = False
         self._reseed_min = cfg.tracker.reseed_min
@@ -223,15 +230,18 @@ class Stabilizer:
         if self._usable:
             self._reg.set_reference(prep.features)
             self._short.reset(prep.features)
+            if self._direct is not None:
+                self._direct.set_reference(prep.gray)
         self._combiner.reset(self._identity)
         self._last_warp = np.eye(3)
         self._last_short: Matrix = np.eye(3)
         self._last_raw_short: Matrix | None = None
         self._streak = 0
         needs_reg = self._combiner.uses_registration
-        weak = needs_reg and (
-            not self._usable or self._reg.reference_corners < self._config.loss.min_inliers
-        )
+        few = self._reg.reference_corners < self._config.loss.min_inliers
+        # a texture-poor reference is usable when the direct fallback can register to it
+        blank = self._direct is None or float(prep.gray.std()) < MIN_DIRECT_STD
+        weak = needs_reg and (not self._usable or (few and blank))
         if weak_retry and not weak:
             counted = True  # a featureless reference was replaced by a usable frame
         self._weak_reference = weak
@@ -318,8 +328,38 @@ class Stabilizer:
             if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
                 return best[1], best[2], True
         if best is None:
-            return reported, None, False
+            return self._register_direct(prep, starts, reported)
         return best[1], best[2], False
+
+    def _register_direct(
+        self, prep: Prepared, starts: list[Matrix], reported: Estimate
+    ) -> tuple[Estimate, Warp | None, bool]:
+        """No KLT registration: the direct (ECC) fallback, on the raw grey processing image
+        (ECC is invariant to gain and offset), from each of ``starts`` (frame -> reference,
+        full res: prediction, last accepted, reference pose) until one reaches the strong
+        correlation; the best correlation wins."""
+        if self._direct is None:
+            return reported, None, False
+        cfg = self._config.direct
+        self.counters.direct_attempts += 1
+        best: tuple[float, Matrix] | None = None
+        for start in starts:
+            est = self._direct.estimate(prep.gray, self._scaling.to_proc(start))
+            if (
+                est.matrix is not None
+                and est.cc >= cfg.min_cc
+                and (best is None or est.cc > best[0])
+            ):
+                best = (est.cc, est.matrix)
+            if best is not None and best[0] >= cfg.strong_cc:
+                break
+        if best is None:
+            return reported, None, False
+        warp = self._to_warp(best[1])
+        if warp is None:
+            return reported, None, False
+        self._direct_used = True
+        return Estimate(best[1], reported.tracked, reported.inliers), warp, best[0] >= cfg.strong_cc
 
     def _corroborated(
         self,
@@ -354,6 +394,7 @@ class Stabilizer:
         try:
             self._combiner.advance(s_warp)
             strong = False
+            self._direct_used = False
             if self._combiner.uses_registration and self._usable:
                 attempted = True
                 reg, r_warp, strong = self._register(
@@ -375,6 +416,8 @@ class Stabilizer:
             self.counters.rejected_warps += 1
         if attempted and not accepted:
             self.counters.rejected_registrations += 1
+        if accepted and self._direct_used:
+            self.counters.direct_registrations += 1
         if not self._sane(warp):
             warp = self._last_warp
             self._resync(warp)
@@ -393,6 +436,7 @@ class Stabilizer:
             reg_tracked=reg.tracked,
             reg_inliers=reg.inliers,
             registration_ok=accepted,
+            estimator=("direct" if self._direct_used else "klt") if attempted else "none",
             timings=StageTimings(
                 prepare_ms=prep.ms,
                 track_ms=(t1 - t0) * 1e3,

@@ -32,6 +32,7 @@ class FrameMeta(BaseModel):
     lock: str
     registration_ok: bool
     reference_reset: bool
+    estimator: str = Field("none", description="registration estimator: klt, direct, none")
     reference_index: int | None = None
     short_tracked: int = 0
     short_inliers: int = 0

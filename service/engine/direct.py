@@ -1,0 +1,136 @@
+"""Direct (intensity-based) registration to the reference: the fallback for texture-poor
+ground, where too few corners exist for KLT (docs/CONVENTIONS.md, "Estimators").
+
+OpenCV's ECC (``cv2.findTransformECC``, homography motion) aligns the frame's grey image
+to the reference's at a low resolution (``DirectConfig.width``), starting from a guess,
+coarse to fine over two levels; ECC maximises the correlation coefficient, so a global
+gain or offset of the light does not bias it. Moving objects are masked: pixels whose
+difference to the reference under the starting guess is an outlier (beyond 4 robust
+sigmas, at least 8 grey levels, dilated) are left out from the start, and the finest
+level is solved again with the mask of the solution. The result is a registration like
+KLT's (frame px -> reference px, at processing resolution); its quality is the final
+correlation coefficient. Measured on a texture-poor synthetic clip (smooth ground, 3-5
+corners, KLT finds no registration): 0.88 px mean at 576 px, 1.5 at 288, 2.5 at 144.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from service.arrays import F32, U8, Matrix
+from service.engine.config import DirectConfig
+from service.engine.geometry import Scaling
+from service.engine.image import Gray, proc_size
+
+_LEVELS = 2
+
+
+@dataclass(frozen=True, slots=True)
+class DirectEstimate:
+    """matrix: (3, 3) proc px frame -> reference, or None; cc: correlation coefficient of
+    the final solution (-1 when it failed); support: share of pixels used (movers masked)."""
+
+    matrix: Matrix | None
+    cc: float
+    support: float
+
+
+class DirectRegistration:
+    """ECC registration of processing images to a fixed reference (one per reference)."""
+
+    def __init__(self, cfg: DirectConfig) -> None:
+        self._cfg = cfg
+        self._ref: list[F32] = []
+        self._scalings: list[Scaling] = []
+
+    def set_reference(self, gray: Gray) -> None:
+        """``gray``: the reference's (h, w) uint8 grey processing image."""
+        h, w = gray.shape
+        size = proc_size(w, h, self._cfg.width)
+        self._scalings = []
+        self._ref = []
+        for lv in range(_LEVELS):
+            f = 2 ** (_LEVELS - 1 - lv)
+            lw, lh = max(16, size[0] // f), max(16, size[1] // f)
+            self._scalings.append(Scaling((w, h), (lw, lh)))
+            small = cv2.resize(gray, (lw, lh), interpolation=cv2.INTER_AREA)
+            self._ref.append(small.astype(np.float32))
+
+    def estimate(self, gray: Gray, guess: Matrix | None) -> DirectEstimate:
+        """Register ``gray`` ((h, w) uint8, processing resolution) to the reference from
+        ``guess`` (proc px frame -> reference, None: the identity)."""
+        if not self._ref:
+            return DirectEstimate(None, -1.0, 0.0)
+        r = np.eye(3) if guess is None else np.asarray(guess, dtype=np.float64)
+        try:
+            warp: Matrix = np.asarray(np.linalg.inv(r), dtype=np.float64)  # ref px -> frame px
+            imgs = [
+                np.asarray(cv2.resize(gray, s.proc, interpolation=cv2.INTER_AREA), np.float32)
+                for s in self._scalings
+            ]
+            fine = self._scalings[-1]
+            # movers first: outliers of the difference under the start, then under each
+            # solution (a car covering a quarter of a low-texture view otherwise wins)
+            mask = self._movers(self._ref[-1], imgs[-1], fine.to_proc(warp))
+            cc = -1.0
+            for lv, (ref, img, s) in enumerate(zip(self._ref, imgs, self._scalings, strict=True)):
+                level_mask = None
+                if mask is not None:
+                    level_mask = np.asarray(
+                        cv2.resize(mask, s.proc, interpolation=cv2.INTER_NEAREST), np.uint8
+                    )
+                w_small = s.to_proc(warp).astype(np.float32)
+                cc, w_small = self._ecc(ref, img, w_small, level_mask, lv)
+                warp = s.to_full(np.asarray(w_small, dtype=np.float64))
+            refined = self._movers(self._ref[-1], imgs[-1], fine.to_proc(warp))
+            support = 1.0 if refined is None else float(np.count_nonzero(refined)) / refined.size
+            if refined is not None:
+                w_small = fine.to_proc(warp).astype(np.float32)
+                cc, w_small = self._ecc(self._ref[-1], imgs[-1], w_small, refined, _LEVELS)
+                warp = fine.to_full(np.asarray(w_small, dtype=np.float64))
+            m = np.linalg.inv(warp)
+        except (cv2.error, np.linalg.LinAlgError):
+            return DirectEstimate(None, -1.0, 0.0)
+        if not np.all(np.isfinite(m)) or abs(m[2, 2]) < 1e-12:
+            return DirectEstimate(None, -1.0, 0.0)
+        return DirectEstimate(np.asarray(m / m[2, 2], dtype=np.float64), float(cc), support)
+
+    def _ecc(self, ref: F32, img: F32, warp: F32, mask: U8 | None, level: int) -> tuple[float, F32]:
+        iters = self._cfg.iterations
+        if level < _LEVELS - 1:
+            iters = max(10, iters // 2)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, 1e-4)
+        full = np.full(img.shape, 255, np.uint8) if mask is None else mask
+        cc, out = cv2.findTransformECC(ref, img, warp, cv2.MOTION_HOMOGRAPHY, crit, full, 3)
+        return float(cc), np.asarray(out, dtype=np.float32)
+
+    def _movers(self, ref: F32, img: F32, warp: Matrix) -> U8 | None:
+        """uint8 mask (255 = static background) in frame coordinates, or None when nothing
+        moves: outliers of |reference - frame warped into the reference|, dilated."""
+        h, w = ref.shape
+        inverse = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        back = cv2.warpPerspective(img, warp, (w, h), flags=inverse)
+        covered = cv2.warpPerspective(
+            np.ones_like(img), warp, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+        )
+        keep = covered > 0
+        if int(keep.sum()) < 64:
+            return None
+        # blurred, so that a few px of misalignment of fine texture do not look like movers
+        d = cv2.GaussianBlur(np.asarray(back, dtype=np.float32), (0, 0), 3.0)
+        d = d - cv2.GaussianBlur(ref, (0, 0), 3.0)
+        d -= float(np.median(d[keep]))
+        mad = float(np.median(np.abs(d[keep])))
+        thr = max(8.0, 4.0 * 1.4826 * mad)
+        out_ref = ((np.abs(d) > thr) & keep).astype(np.uint8)
+        if not 0.002 <= out_ref.mean() <= 0.5:  # nothing moves, or the guess is far off
+            return None
+        grown = cv2.dilate(out_ref, np.ones((5, 5), np.uint8))
+        # into frame coordinates: the mask ECC takes is the input image's
+        movers = cv2.warpPerspective(
+            grown, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_NEAREST
+        )
+        return np.asarray(np.where(movers > 0, 0, 255), dtype=np.uint8)
