@@ -4,7 +4,8 @@ exact ground truth of each (rolling shutter and lens included).
 Errors are measured per frame on the registration error grid
 (``service.quality.grid_points``): ``|W_i(p) - G_i(p)|`` in full-res px, ``G_i`` the
 clip's exact map of sensor px to the reference view (``SyntheticClip.true_points``),
-``W_i`` the applied warp. Frames on which the ground cannot be registered by anyone (a
+``W_i`` the engine's map of sensor px to output px (``FrameResult.map_points``: the lens
+and the applied warp). Frames on which the ground cannot be registered by anyone (a
 blank frame, or less than ``min_ground`` of the image showing ground) are *unobservable*:
 they are counted and reported, and left out of mean, p95, max, drift and jitter.
 """
@@ -18,7 +19,6 @@ import numpy as np
 
 from service.arrays import F64, U8
 from service.engine import EngineConfig, FrameResult, Method, Stabilizer
-from service.engine.warps import apply_matrix
 from service.evaluation.clips import Source
 from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep
@@ -65,15 +65,20 @@ def sweep_source(item: SweepClip, texture: U8 | None = None) -> Source:
 
 
 def score_clip(
-    source: Source, methods: Sequence[Method], min_ground: float = MIN_GROUND
+    source: Source,
+    methods: Sequence[Method],
+    min_ground: float = MIN_GROUND,
+    engine: EngineConfig | None = None,
 ) -> list[ClipScore]:
-    """Run ``methods`` in lockstep on a synthetic ``source`` and score each."""
+    """Run ``methods`` in lockstep on a synthetic ``source`` and score each; ``engine``:
+    the configuration they share (each with its own method; default: the defaults)."""
     clip = source.clip
     assert clip is not None, "the stress sweep needs a synthetic clip"
     pts = grid_points(source.width, source.height)
-    stabs = {m.value: Stabilizer(EngineConfig(method=m)) for m in methods}
+    base = engine or EngineConfig()
+    stabs = {m.value: Stabilizer(base.model_copy(update={"method": m})) for m in methods}
     timings = {m.value: Timing() for m in methods}
-    warps: dict[str, list[F64]] = {m.value: [] for m in methods}
+    mapped: dict[str, list[F64]] = {m.value: [] for m in methods}
     locks: dict[str, list[bool]] = {m.value: [] for m in methods}
     truth: list[F64] = []
     visible: list[bool] = []
@@ -84,7 +89,7 @@ def score_clip(
         visible.append(not masks.blank and float(masks.ground.mean()) >= min_ground)
 
     def observe(name: str, i: int, frame: U8, res: FrameResult) -> None:
-        warps[name].append(np.asarray(res.warp, dtype=np.float64))
+        mapped[name].append(res.map_points(pts))
         locks[name].append(res.lock.value == "locked")
 
     lockstep(source.frames(), stabs, observe, timings, before=before)
@@ -92,7 +97,7 @@ def score_clip(
     t = np.asarray(truth)
     out = []
     for name in stabs:
-        vectors = apply_matrix(np.asarray(warps[name]), pts) - t  # (n, g, 2)
+        vectors = np.asarray(mapped[name]) - t  # (n, g, 2)
         per_frame = np.linalg.norm(vectors, axis=2).mean(axis=1)
         seen = vectors[keep] if keep.any() else vectors
         summary = summarize_registration(seen, source.fps)
