@@ -7,7 +7,7 @@ EXTRAS ?= dev
 comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: install demo test check lint typecheck bench bench-engine bench-e2e evaluate evaluate-full clean
+.PHONY: install demo test check lint typecheck bench bench-engine bench-stress bench-e2e evaluate evaluate-full clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,10 +32,13 @@ lint: $(STAMP)  ## ruff lint and format check
 typecheck: $(STAMP)  ## mypy --strict over service, clients, bench and tests
 	$(BIN)/mypy
 
-bench: bench-engine bench-e2e
+bench: bench-engine bench-stress bench-e2e
 
 bench-engine: $(STAMP)  ## engine accuracy tables + throughput (synthetic 1080p and real clip)
 	$(BIN)/python -m bench.engine_bench
+
+bench-stress: $(STAMP)  ## the seeded stress sweep (50 sky-hard 720p clips) + the real parking-lot lock share
+	$(BIN)/python -m bench.stress_bench
 
 bench-e2e: $(STAMP)  ## end-to-end over zenoh on loopback
 	$(BIN)/python -m bench.e2e_bench
