@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Container, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +32,8 @@ from numpy.typing import NDArray
 
 from service.api import create_app
 from service.engine import Counters, EngineConfig, FrameResult, Stabilizer
+from service.engine.config import CameraConfig
+from service.engine.estimators import Estimate, ShortTermEstimator
 from service.feeds import FeedManager, MemoryStore
 from service.feeds.models import FeedSpec
 from service.settings import Settings
@@ -217,6 +219,41 @@ class WrappedEngine:
     @property
     def reference_index(self) -> int:
         return self._inner.reference_index
+
+
+class CapturedTracker:
+    """Fault injection around the engine's real short-term estimator: on the frames in
+    ``bad`` (counted from the first estimate) its estimate is shifted by ``shift_px``
+    processing px, what KLT produces when it follows a passing car instead of the ground."""
+
+    def __init__(self, inner: ShortTermEstimator, bad: Container[int], shift_px: float) -> None:
+        self._inner, self._bad, self._shift, self._n = inner, bad, shift_px, 0
+
+    def reset(self, img: NDArray[np.uint8]) -> None:
+        self._inner.reset(img)
+
+    def reseed(self, pts: NDArray[np.float32]) -> None:
+        self._inner.reseed(pts)
+
+    def estimate(self, img: NDArray[np.uint8]) -> Estimate:
+        self._n += 1
+        est = self._inner.estimate(img)
+        if self._n in self._bad and est.matrix is not None:
+            m = est.matrix.copy()
+            m[0, 2] += self._shift
+            return Estimate(m, est.tracked, est.inliers)
+        return est
+
+
+def camera_of(clip: SyntheticClip) -> CameraConfig:
+    """The engine's camera model of a synthetic clip, as an operator would enter it."""
+    cal = clip.calibration
+    return CameraConfig(
+        focal_px=float(cal.k[0, 0]),
+        cx=float(cal.k[0, 2]),
+        cy=float(cal.k[1, 2]),
+        distortion=cal.distortion,
+    )
 
 
 @dataclass

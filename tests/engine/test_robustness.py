@@ -15,12 +15,11 @@ import numpy as np
 import pytest
 
 from service.engine import EngineConfig, Method, Stabilizer
-from service.engine.config import CameraConfig
-from service.engine.estimators import Estimate, ShortTermEstimator
 from service.evaluation.clips import Source
 from service.evaluation.stress import ClipScore, score_clip
 from service.quality.registration import grid_points
 from service.sim import SceneConfig, SyntheticClip
+from tests.fixtures import CapturedTracker, camera_of
 
 COMBI, REGLPOS = Method.COMBI_PER, Method.REGLPOS_PER
 
@@ -50,37 +49,13 @@ def test_a_strong_gust_never_loses_the_reference() -> None:
     assert combi.lock_share >= 0.9 * combi.observable / combi.frames, combi
 
 
-class _Captured:
-    """Fault injection around the real short-term estimator: on ``bad`` frames its
-    estimate is a 150 px shift (a tracker captured by a big mover), so the trajectory and
-    the filter's prior end up far from the truth."""
-
-    def __init__(self, inner: ShortTermEstimator, bad: range) -> None:
-        self._inner, self._bad, self._n = inner, bad, 0
-
-    def reset(self, img: np.ndarray) -> None:
-        self._inner.reset(img)
-
-    def reseed(self, pts: np.ndarray) -> None:
-        self._inner.reseed(pts)
-
-    def estimate(self, img: np.ndarray) -> Estimate:
-        self._n += 1
-        est = self._inner.estimate(img)
-        if self._n in self._bad and est.matrix is not None:
-            m = est.matrix.copy()
-            m[0, 2] += 70.0  # proc px
-            return Estimate(m, est.tracked, est.inliers)
-        return est
-
-
 def test_relocks_within_a_few_frames_whatever_the_trajectory_state() -> None:
     w, h = 640, 360
     clip = SyntheticClip(SceneConfig.windy(width=w, height=h, n_frames=90, seed=5, n_cars=20))
     pts = grid_points(w, h)
     stab = Stabilizer(EngineConfig(method=COMBI))
     stab.process(clip.frame(0), render=False)
-    stab._short = _Captured(stab._short, range(30, 40))  # type: ignore[assignment]
+    stab._short = CapturedTracker(stab._short, range(30, 40), 70.0)  # type: ignore[assignment]
     errors = []
     rejected = []
     for i in range(1, len(clip)):
@@ -131,13 +106,7 @@ def test_registration_holds_through_illumination_swings_shadows_and_exposure_ste
 def test_lens_distortion_with_the_camera_model_given() -> None:
     cfg = SceneConfig.barrel(width=640, height=360, n_frames=80, seed=4)
     clip = SyntheticClip(cfg)
-    cal = clip.calibration
-    camera = CameraConfig(
-        focal_px=float(cal.k[0, 0]),
-        cx=float(cal.k[0, 2]),
-        cy=float(cal.k[1, 2]),
-        distortion=cal.distortion,
-    )
+    camera = camera_of(clip)
     with_model = _scores(cfg, (COMBI,), camera=camera.model_dump())["combi-per"]
     assert with_model.mean_px <= 0.3, with_model  # the target
     without = _scores(cfg, (COMBI,))["combi-per"]
@@ -147,13 +116,7 @@ def test_lens_distortion_with_the_camera_model_given() -> None:
 def test_the_rendered_output_is_the_undistorted_reference_view() -> None:
     cfg = SceneConfig.barrel(width=640, height=360, n_frames=30, seed=4, n_cars=0, noise=0.0)
     clip = SyntheticClip(cfg)
-    cal = clip.calibration
-    camera = CameraConfig(
-        focal_px=float(cal.k[0, 0]),
-        cx=float(cal.k[0, 2]),
-        cy=float(cal.k[1, 2]),
-        distortion=cal.distortion,
-    )
+    camera = camera_of(clip)
     stab = Stabilizer(EngineConfig(camera=camera))
     for i in range(len(clip)):
         res = stab.process(clip.frame(i))
@@ -240,15 +203,7 @@ def test_stress_sweep_subset() -> None:
         cfg = item.config
         engine = None
         if "distortion" in item.disturbances:  # an operator gives the camera model
-            cal = SyntheticClip(cfg).calibration
-            engine = EngineConfig(
-                camera=CameraConfig(
-                    focal_px=float(cal.k[0, 0]),
-                    cx=float(cal.k[0, 2]),
-                    cy=float(cal.k[1, 2]),
-                    distortion=cal.distortion,
-                )
-            )
+            engine = EngineConfig(camera=camera_of(SyntheticClip(cfg)))
         s = {x.method: x for x in score_clip(sweep_source(item), (COMBI, REGLPOS), engine=engine)}
         combi, reg = s["combi-per"], s["reglpos-per"]
         assert combi.max_px <= 2.0, (item.name, combi)

@@ -11,11 +11,11 @@ from __future__ import annotations
 import numpy as np
 
 from service.engine import EngineConfig, LossConfig, Method, Stabilizer
-from service.engine.estimators import Estimate, ShortTermEstimator
 from service.engine.modes import Gate, Verdict
 from service.engine.warps import CornerHomography
 from service.quality import registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
+from tests.fixtures import CapturedTracker
 
 W, H = 640, 360
 
@@ -43,37 +43,11 @@ def test_gate_verdicts() -> None:
         assert gate.check(ident, z, z) is Verdict.REJECT
 
 
-class CapturedTracker:
-    """Fault injection around the real short-term estimator: on the given frames its
-    estimate is replaced by a 60 px shift, what KLT produces when it follows a passing
-    car instead of the ground."""
-
-    def __init__(self, inner: ShortTermEstimator, bad: set[int]) -> None:
-        self._inner = inner
-        self._bad = bad
-        self._n = 0
-
-    def reset(self, img: np.ndarray) -> None:
-        self._inner.reset(img)
-
-    def reseed(self, pts: np.ndarray) -> None:
-        self._inner.reseed(pts)
-
-    def estimate(self, img: np.ndarray) -> Estimate:
-        self._n += 1
-        est = self._inner.estimate(img)
-        if self._n in self._bad and est.matrix is not None:
-            m = est.matrix.copy()
-            m[0, 2] += 60.0
-            return Estimate(m, est.tracked, est.inliers)
-        return est
-
-
 def test_short_term_jump_is_rejected_and_registration_carries() -> None:
     clip = SyntheticClip(SceneConfig.windy(width=W, height=H, n_frames=80, seed=5, n_cars=20))
     stab = Stabilizer(EngineConfig(method=Method.COMBI_PER))
     warps = [stab.process(clip.frame(0), render=False).warp]
-    stab._short = CapturedTracker(stab._short, bad={30, 31, 32, 50})  # type: ignore[assignment]
+    stab._short = CapturedTracker(stab._short, {30, 31, 32, 50}, 60.0)  # type: ignore[assignment]
     before = stab.counters.rejected_motions
     for i in range(1, len(clip)):
         res = stab.process(clip.frame(i), render=False)
