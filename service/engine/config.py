@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import math
 from enum import StrEnum
+from typing import Self
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+NOMINAL_FOV_DEG = 60.0
+"""The one default horizontal field of view of a camera whose focal length is not set."""
 
 
 class Space(StrEnum):
@@ -32,6 +36,16 @@ class Mode(StrEnum):
     REG_LPOS = "reglpos"  # Eq. (1): registration, initialised at the last position
     REG_KAL = "regkal"  # registration, Kalman-filtered and Kalman-initialised
     COMBI = "combi"  # Eq. (13): the hybrid registration + stabilization
+    SLERP = "slerp"  # gyro only: IIR-SLERP smoothing of the 3D rotation
+    UKF = "ukf"  # gyro only: constant-velocity UKF on the 3D rotation
+    REGRESSION = "regression"  # gyro only, offline: constrained manifold regression
+
+
+class Motion(StrEnum):
+    """Where the short-term motion ``S_i`` comes from."""
+
+    KLT = "klt"  # KLT tracks between consecutive frames + a robust fit
+    GYRO = "gyro"  # the rotation-induced homography K R K^-1 of the integrated gyro
 
 
 class Method(StrEnum):
@@ -46,14 +60,34 @@ class Method(StrEnum):
     REGKAL_PER = "regkal-per"
     COMBI_RIG = "combi-rig"
     COMBI_PER = "combi-per"
+    # with an IMU (docs/CONVENTIONS.md, "Gyro in the engine")
+    COMBI_PER_GYRO = "combi-per-gyro"  # Combi with the gyro's S_i
+    REGKAL_PER_GYRO = "regkal-per-gyro"  # RegKal coasting on the gyro's S_i
+    GYRO_SLERP = "gyro-slerp"
+    GYRO_UKF = "gyro-ukf"
+    GYRO_REGRESSION = "gyro-regression"  # offline only (stillpoint stabilize --imu)
 
     @property
     def mode(self) -> Mode:
-        return Mode(self.value.split("-")[0])
+        return Mode(
+            self.value.split("-")[-1]
+            if self.value.startswith("gyro-")
+            else self.value.split("-")[0]
+        )
 
     @property
     def space(self) -> Space:
         return Space.RIGID if self.value.endswith("-rig") else Space.PERSPECTIVE
+
+    @property
+    def motion(self) -> Motion:
+        """The short-term motion source (the gyro-only modes use no ``S_i``)."""
+        return Motion.GYRO if self.value.endswith("-gyro") else Motion.KLT
+
+    @property
+    def needs_imu(self) -> bool:
+        """Whether the setting needs the feed's IMU (without samples it coasts on none)."""
+        return self.motion is Motion.GYRO or self.value.startswith("gyro-")
 
 
 class BorderMode(StrEnum):
@@ -197,17 +231,27 @@ class LossConfig(_Frozen):
 
 
 class CameraConfig(_Frozen):
-    """The feed's camera: pinhole intrinsics and OpenCV lens distortion, at the feed's
-    full resolution (docs/CONVENTIONS.md, "Camera model"). With a lens (any non-zero
-    distortion coefficient) the estimators and filters work in undistorted (ideal)
-    coordinates and the output is the undistorted, stabilized view, rendered in one remap.
+    """The feed's camera, the one camera model of the engine and the gyro system, at the
+    feed's full resolution (docs/CONVENTIONS.md, "Camera model"): pinhole intrinsics,
+    OpenCV lens distortion, the rolling-shutter readout and the camera-gyro calibration.
+    The frame size is learned from the first frame; ``service.gyro.CameraModel`` is this
+    model at a size.
+
+    With a lens (any non-zero distortion coefficient) the estimators and filters work in
+    undistorted (ideal) coordinates and the output is the undistorted, stabilized view,
+    rendered in one remap. With ``readout_s`` > 0 every row is corrected to the frame's
+    middle-row pose in the same remap: from the gyro when the feed has an IMU, else from
+    the image (``EngineConfig.rolling_shutter``). Units: px, s, rad/s.
     """
 
     focal_px: float | None = Field(
         None, gt=0.0, le=1e6, description="focal length in full-res px; None: from fov_deg"
     )
     fov_deg: float = Field(
-        60.0, gt=1.0, lt=179.0, description="nominal horizontal field of view (no focal_px)"
+        NOMINAL_FOV_DEG,
+        gt=1.0,
+        lt=179.0,
+        description="nominal horizontal field of view, degrees (used only without focal_px)",
     )
     cx: float | None = Field(None, description="principal point x, px; None: image centre")
     cy: float | None = Field(None, description="principal point y, px; None: image centre")
@@ -215,18 +259,166 @@ class CameraConfig(_Frozen):
         (0.0, 0.0, 0.0, 0.0, 0.0),
         description="OpenCV distortion coefficients (k1, k2, p1, p2, k3); zeros: no lens",
     )
+    readout_s: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.2,
+        description="rolling-shutter readout time t_r, s: row 0 to row h; 0 = global shutter",
+    )
+    gyro_delay_s: float = Field(
+        0.0,
+        ge=-2.0,
+        le=2.0,
+        description="t_d, s: gyro-clock time of row 0 minus the frame's timestamp",
+    )
+    gyro_bias: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="gyro bias b_g, rad/s, gyro axes (subtracted from readings)"
+    )
+    cam_from_gyro: tuple[float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 1.0),
+        description="rotation q_c, v_cam = R_cg v_gyro, unit quaternion (x, y, z, w)",
+    )
+
+    @field_validator("distortion", "gyro_bias")
+    @classmethod
+    def _finite(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("non-finite value")
+        return v
+
+    @field_validator("cam_from_gyro")
+    @classmethod
+    def _unit_quaternion(
+        cls, q: tuple[float, float, float, float]
+    ) -> tuple[float, float, float, float]:
+        a = np.asarray(q, dtype=np.float64)
+        n = float(np.linalg.norm(a))
+        if not math.isfinite(n) or n < 1e-6:
+            raise ValueError("cam_from_gyro must be a non-zero finite quaternion")
+        a = a / n
+        if a[3] < 0.0:  # canonical sign: w >= 0
+            a = -a
+        return (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
+
+    @model_validator(mode="after")
+    def _principal_point_finite(self) -> Self:
+        for v in (self.cx, self.cy):
+            if v is not None and not math.isfinite(v):
+                raise ValueError("principal point must be finite")
+        return self
 
     @property
     def has_lens(self) -> bool:
         return any(c != 0.0 for c in self.distortion)
 
+    @property
+    def rolling(self) -> bool:
+        """Whether the sensor has a rolling shutter (``readout_s`` > 0)."""
+        return self.readout_s > 0.0
+
+    def focal(self, width: int) -> float:
+        """Focal length, px: ``focal_px``, else from ``fov_deg`` over ``width`` px."""
+        if self.focal_px is not None:
+            return self.focal_px
+        return (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
+
     def matrix(self, width: int, height: int) -> NDArray[np.float64]:
         """(3, 3) K for a (width, height) frame: focal (or from fov_deg), principal point
         (or the image centre ``((W - 1) / 2, (H - 1) / 2)``)."""
-        f = self.focal_px or (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
+        f = self.focal(width)
         cx = (width - 1) / 2.0 if self.cx is None else self.cx
         cy = (height - 1) / 2.0 if self.cy is None else self.cy
         return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+class RollingShutterSource(StrEnum):
+    """Where the per-row correction of a rolling-shutter camera comes from."""
+
+    AUTO = "auto"  # the gyro on frames its samples cover, else the image
+    GYRO = "gyro"  # the gyro only (frames it does not cover: no correction)
+    IMAGE = "image"  # the image only (a mixture of homographies over row bands)
+    OFF = "off"  # no correction (a global-shutter model of a rolling-shutter camera)
+
+
+class RollingShutterConfig(_Frozen):
+    """Per-row correction of a rolling-shutter camera (``camera.readout_s`` > 0), folded
+    into the one render remap (docs/CONVENTIONS.md, "The applied map")."""
+
+    source: RollingShutterSource = Field(
+        RollingShutterSource.AUTO, description="gyro, image, auto (gyro when it covers the frame)"
+    )
+    bands: int = Field(10, ge=2, le=64, description="image: row bands of the homography mixture")
+    points: int = Field(
+        400, ge=24, le=4000, description="image: reference corners tracked for the mixture"
+    )
+    lk_window: int = Field(15, ge=5, le=63, description="image: LK window of those tracks, proc px")
+    track_sigma_px: float = Field(
+        0.3, gt=0.0, le=10.0, description="image: track noise per coordinate, full-res px"
+    )
+    shift_px: float = Field(
+        8.0, gt=0.0, le=1e3, description="image: prior scale of a band's shift, full-res px"
+    )
+    linear_px: float = Field(
+        1.0,
+        gt=0.0,
+        le=1e3,
+        description="image: prior scale of a band's linear and projective terms (px they move "
+        "the frame's edge)",
+    )
+    curvature_px: float = Field(
+        1.5,
+        gt=0.0,
+        le=1e3,
+        description="image: prior scale of the second difference of neighbouring bands, px "
+        "(the wobble is smooth in time)",
+    )
+    min_sigma_px: float = Field(
+        0.1, gt=0.0, le=10.0, description="image: floor of the robust sigma of the outlier cut"
+    )
+
+
+class GyroConfig(_Frozen):
+    """The gyro in the engine (docs/CONVENTIONS.md, "Gyro in the engine"): the online
+    calibration of the camera model and the gyro-only settings' smoothing and crop."""
+
+    calibrate: bool = Field(
+        True,
+        description="estimate f, cx, cy, t_r, t_d, b_g and q_c online (the EKF) from tracks and "
+        "the gyro, starting at the camera model",
+    )
+    freeze: bool = Field(
+        False, description="keep the calibration's current estimate (stop updating it)"
+    )
+    calibrate_every: int = Field(
+        3, ge=1, le=1000, description="one calibration update every N frame pairs"
+    )
+    calibration_tracks: int = Field(
+        120, ge=8, le=2000, description="corners tracked per calibration pair"
+    )
+    track_sigma_px: float = Field(
+        0.5, gt=0.0, le=20.0, description="calibration track noise per coordinate, full-res px"
+    )
+    zoom: float = Field(
+        1.1, ge=1.0, le=4.0, description="gyro-only: output focal / input focal (the crop)"
+    )
+    margin_px: float = Field(
+        4.0, ge=0.0, le=500.0, description="gyro-only: black-border margin of the crop, px"
+    )
+    slerp_alpha: float = Field(
+        0.95, ge=0.0, lt=1.0, description="gyro-slerp: weight of the previous estimate"
+    )
+    ukf_accel_std: float = Field(
+        0.5, gt=0.0, le=1e3, description="gyro-ukf: angular acceleration noise, rad/s^2"
+    )
+    ukf_meas_std_deg: float = Field(
+        1.0, gt=0.0, le=90.0, description="gyro-ukf: orientation measurement noise, deg"
+    )
+    regression_alpha: float = Field(
+        50.0, gt=0.0, le=1e7, description="gyro-regression: weight of the first differences"
+    )
+    fps: float = Field(
+        25.0, gt=0.0, le=1e4, description="frame rate when frames carry no timestamps"
+    )
 
 
 class EngineConfig(_Frozen):
@@ -238,3 +430,5 @@ class EngineConfig(_Frozen):
     filter: FilterConfig = Field(default_factory=FilterConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
     camera: CameraConfig = Field(default_factory=CameraConfig)
+    rolling_shutter: RollingShutterConfig = Field(default_factory=RollingShutterConfig)
+    gyro: GyroConfig = Field(default_factory=GyroConfig)

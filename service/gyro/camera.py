@@ -1,10 +1,11 @@
-"""The per-feed camera model: intrinsics, lens distortion, rolling shutter, gyro calibration.
+"""The camera model at a frame size: the engine's per-feed :class:`CameraConfig` (the one
+camera model: intrinsics, lens distortion, rolling shutter, gyro calibration; persisted with
+the feed) plus the full-resolution frame size the engine learns from the first frame.
 
-One frozen pydantic model, JSON round-trippable, meant to be persisted with the feed. Every
-length is in full-resolution pixels, every time in seconds, every angle in radians unless
-the field name says otherwise. Axes, clocks, the direction of ``cam_from_gyro`` and the
-sign of ``gyro_delay_s`` are in docs/CONVENTIONS.md ("Gyro, rolling shutter and 3D
-rotation"):
+Every length is in full-resolution pixels, every time in seconds, every angle in radians
+unless the field name says otherwise. Axes, clocks, the direction of ``cam_from_gyro`` and
+the sign of ``gyro_delay_s`` are in docs/CONVENTIONS.md ("Camera model"; "Gyro, rolling
+shutter and 3D rotation"):
 
 - camera axes: x right, y down, z along the optical axis (OpenCV);
 - the pinhole ``K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]`` (square pixels, one focal);
@@ -19,15 +20,15 @@ rotation"):
 from __future__ import annotations
 
 import math
-from typing import Self
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from service.arrays import Matrix
+from service.engine.config import NOMINAL_FOV_DEG, CameraConfig
 
 
 def focal_from_hfov(width: int, hfov_deg: float) -> float:
@@ -35,91 +36,29 @@ def focal_from_hfov(width: int, hfov_deg: float) -> float:
     return 0.5 * width / math.tan(0.5 * math.radians(hfov_deg))
 
 
-class CameraModel(BaseModel):
-    """Intrinsics, lens distortion, rolling shutter and camera-gyro calibration of one feed."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class CameraModel(CameraConfig):
+    """A :class:`CameraConfig` at a frame size (every field is the config's; only the size
+    is added)."""
 
     width: int = Field(..., ge=16, le=16384, description="full-resolution frame width, px")
     height: int = Field(..., ge=16, le=16384, description="full-resolution frame height, px")
-    focal_px: float | None = Field(
-        None,
-        gt=1.0,
-        le=1e6,
-        description="focal length, full-res px (square pixels); null = from nominal_hfov_deg",
-    )
-    nominal_hfov_deg: float = Field(
-        70.0,
-        gt=1.0,
-        lt=179.0,
-        description="nominal horizontal field of view, degrees; used only while focal_px is null",
-    )
-    cx: float | None = Field(
-        None, description="principal point x, full-res px; null = the image centre (W - 1) / 2"
-    )
-    cy: float | None = Field(
-        None, description="principal point y, full-res px; null = the image centre (H - 1) / 2"
-    )
-    distortion: tuple[float, float, float, float, float] = Field(
-        (0.0, 0.0, 0.0, 0.0, 0.0),
-        description="OpenCV lens distortion (k1, k2, p1, p2, k3) on normalised coordinates",
-    )
-    readout_s: float = Field(
-        0.0,
-        ge=0.0,
-        le=0.2,
-        description="rolling-shutter readout time t_r, s: first to last row; 0 = global shutter",
-    )
-    gyro_delay_s: float = Field(
-        0.0,
-        ge=-2.0,
-        le=2.0,
-        description="t_d, s: gyro-clock time of row 0 minus the frame's timestamp",
-    )
-    gyro_bias: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.0), description="gyro bias b_g, rad/s, gyro axes (subtracted from readings)"
-    )
-    cam_from_gyro: tuple[float, float, float, float] = Field(
-        (0.0, 0.0, 0.0, 1.0),
-        description="rotation q_c, v_cam = R_cg v_gyro, unit quaternion (x, y, z, w)",
-    )
 
-    @field_validator("distortion", "gyro_bias")
     @classmethod
-    def _finite(cls, v: tuple[float, ...]) -> tuple[float, ...]:
-        if not all(math.isfinite(x) for x in v):
-            raise ValueError("non-finite value")
-        return v
+    def of(cls, camera: CameraConfig, width: int, height: int) -> CameraModel:
+        """The feed's camera at a (width, height) frame size."""
+        return cls.model_validate({**camera.model_dump(), "width": width, "height": height})
 
-    @field_validator("cam_from_gyro")
-    @classmethod
-    def _unit_quaternion(
-        cls, q: tuple[float, float, float, float]
-    ) -> tuple[float, float, float, float]:
-        a = np.asarray(q, dtype=np.float64)
-        n = float(np.linalg.norm(a))
-        if not math.isfinite(n) or n < 1e-6:
-            raise ValueError("cam_from_gyro must be a non-zero finite quaternion")
-        a = a / n
-        if a[3] < 0.0:  # canonical sign: w >= 0
-            a = -a
-        return (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
-
-    @model_validator(mode="after")
-    def _principal_point_finite(self) -> Self:
-        for v in (self.cx, self.cy):
-            if v is not None and not math.isfinite(v):
-                raise ValueError("principal point must be finite")
-        return self
+    @property
+    def config(self) -> CameraConfig:
+        """The size-free camera model (what the feed persists)."""
+        return CameraConfig.model_validate(self.model_dump(exclude={"width", "height"}))
 
     # -- resolved values -------------------------------------------------------------
 
     @property
     def f(self) -> float:
-        """Focal length, px (``focal_px``, else from ``nominal_hfov_deg``)."""
-        if self.focal_px is not None:
-            return self.focal_px
-        return focal_from_hfov(self.width, self.nominal_hfov_deg)
+        """Focal length, px (``focal_px``, else from ``fov_deg``)."""
+        return self.focal(self.width)
 
     @property
     def principal_point(self) -> tuple[float, float]:
@@ -131,8 +70,7 @@ class CameraModel(BaseModel):
     @property
     def K(self) -> Matrix:
         """(3, 3) float64 pinhole matrix: camera-frame direction -> homogeneous pixel."""
-        cx, cy = self.principal_point
-        return np.array([[self.f, 0.0, cx], [0.0, self.f, cy], [0.0, 0.0, 1.0]])
+        return self.matrix(self.width, self.height)
 
     @property
     def dist(self) -> NDArray[np.float64]:
@@ -141,7 +79,7 @@ class CameraModel(BaseModel):
 
     @property
     def has_distortion(self) -> bool:
-        return any(c != 0.0 for c in self.distortion)
+        return self.has_lens
 
     @property
     def bias(self) -> NDArray[np.float64]:
@@ -192,10 +130,10 @@ class CameraModel(BaseModel):
     # -- construction ----------------------------------------------------------------
 
     @classmethod
-    def nominal(cls, width: int, height: int, hfov_deg: float = 70.0) -> CameraModel:
+    def nominal(cls, width: int, height: int, hfov_deg: float = NOMINAL_FOV_DEG) -> CameraModel:
         """A rough start: focal from a nominal field of view, centred principal point,
         no distortion, global shutter, no delay, no bias, camera and gyro axes aligned."""
-        return cls(width=width, height=height, nominal_hfov_deg=hfov_deg)
+        return cls(width=width, height=height, fov_deg=hfov_deg)
 
     def with_calibration(
         self,
