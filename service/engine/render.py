@@ -21,17 +21,22 @@ from numpy.typing import NDArray
 from service.arrays import U8 as Image
 from service.engine.config import BorderMode
 from service.engine.lens import Lens
+from service.engine.sensor import Geometry
 
 _FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
 
 
-class Warper(Protocol):
-    """Renders ``frame`` under ``warp`` (input px -> output px; with a ``lens``, ideal input
-    px -> ideal output px: the output is the undistorted view, in one remap)."""
+Sensor = Lens | Geometry | None
+"""What the warp acts after: nothing (sensor px), a lens (ideal px), or the frame's whole
+sensor geometry (``sensor.Geometry``: lens, rolling-shutter rows, post)."""
 
-    def render(
-        self, frame: Image, warp: NDArray[np.float64], lens: Lens | None = None
-    ) -> Image: ...
+
+class Warper(Protocol):
+    """Renders ``frame`` under ``warp`` (input px -> output px; with a lens or a geometry,
+    ideal px of the frame's pose -> output px: the output is the undistorted, rolling-
+    shutter corrected view, in one remap)."""
+
+    def render(self, frame: Image, warp: NDArray[np.float64], sensor: Sensor = None) -> Image: ...
 
     def reset(self) -> None:
         """Forget any state carried between frames (new reference, new size)."""
@@ -39,8 +44,13 @@ class Warper(Protocol):
 
 
 def _warp(
-    frame: Image, warp: NDArray[np.float64], border: int, dst: Image | None, lens: Lens | None
+    frame: Image, warp: NDArray[np.float64], border: int, dst: Image | None, sensor: Sensor
 ) -> Image:
+    if isinstance(sensor, Geometry):
+        if not sensor.plain:
+            return sensor.render(frame, warp, border, dst)
+        sensor = sensor.lens
+    lens = sensor
     h, w = frame.shape[:2]
     inv = np.linalg.inv(warp)  # output px -> input px, the map warpPerspective samples
     src = frame[:, :, 0] if frame.ndim == 3 and frame.shape[2] == 1 else frame
@@ -60,8 +70,8 @@ class BorderWarper:
     def __init__(self, border: int) -> None:
         self._border = border
 
-    def render(self, frame: Image, warp: NDArray[np.float64], lens: Lens | None = None) -> Image:
-        return _warp(frame, warp, self._border, None, lens)
+    def render(self, frame: Image, warp: NDArray[np.float64], sensor: Sensor = None) -> Image:
+        return _warp(frame, warp, self._border, None, sensor)
 
     def reset(self) -> None:
         return None
@@ -73,12 +83,12 @@ class KeepWarper:
     def __init__(self) -> None:
         self._prev: Image | None = None
 
-    def render(self, frame: Image, warp: NDArray[np.float64], lens: Lens | None = None) -> Image:
+    def render(self, frame: Image, warp: NDArray[np.float64], sensor: Sensor = None) -> Image:
         prev = self._prev
         # a copy: the array returned for the previous frame must not change under the caller
         fresh = prev is None or prev.shape != frame.shape
         dst = np.zeros_like(frame) if fresh or prev is None else prev.copy()
-        out = _warp(frame, warp, cv2.BORDER_TRANSPARENT, dst, lens)
+        out = _warp(frame, warp, cv2.BORDER_TRANSPARENT, dst, sensor)
         self._prev = out
         return out
 

@@ -4,12 +4,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from service.engine.lens import Lens
+from service.engine.sensor import Geometry
 from service.engine.warps import apply_matrix
+
+if TYPE_CHECKING:
+    from service.gyro.calibration import CalibrationEstimate
 
 
 class LockState(StrEnum):
@@ -34,10 +39,18 @@ class StageTimings:
     register_ms: float = 0.0  # registration KLT + RANSAC
     filter_ms: float = 0.0  # Kalman + composition
     render_ms: float = 0.0  # full-resolution warp
+    sensor_ms: float = 0.0  # gyro rows, rectified processing image, RS fits, calibration
 
     @property
     def total_ms(self) -> float:
-        return self.prepare_ms + self.track_ms + self.register_ms + self.filter_ms + self.render_ms
+        return (
+            self.prepare_ms
+            + self.track_ms
+            + self.register_ms
+            + self.filter_ms
+            + self.render_ms
+            + self.sensor_ms
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +62,11 @@ class FrameResult:
     corners: (4, 2) float64, displacement of the input corners (TL, TR, BR, BL) under ``warp``.
     output: (H, W, C) uint8 rendered frame, or None when rendering was not requested.
     lens: the feed's lens when it has one (docs/CONVENTIONS.md, "Camera model").
+    geometry: the frame's sensor geometry (lens, rolling-shutter rows, the reference's own
+    rolling shutter): with ``warp`` it is the applied map (docs/CONVENTIONS.md, "The
+    applied map"); None on results made outside the engine (then the lens alone).
+    calibration: the online camera-gyro calibration's estimate and uncertainties (feeds
+    with an IMU and ``gyro.calibrate``).
     """
 
     index: int
@@ -64,10 +82,14 @@ class FrameResult:
     timings: StageTimings = field(default_factory=StageTimings)
     output: NDArray[np.uint8] | None = None
     lens: Lens | None = field(default=None, repr=False, compare=False)
+    geometry: Geometry | None = field(default=None, repr=False, compare=False)
+    calibration: CalibrationEstimate | None = field(default=None, repr=False, compare=False)
 
     def map_points(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
         """(N, 2) input sensor px (full res) -> output px: what the rendered frame shows
-        where (the lens first, then ``warp``)."""
+        where (the applied map: lens, rows, ``warp``, post)."""
+        if self.geometry is not None:
+            return self.geometry.map_points(self.warp, np.asarray(pts, dtype=np.float64))
         ideal = pts if self.lens is None else self.lens.ideal(pts)
         return apply_matrix(self.warp, ideal)
 
@@ -100,3 +122,7 @@ class Counters:
     rejected_registrations: int = 0
     rejected_warps: int = 0
     rejected_motions: int = 0  # short-term estimates rejected as implausible jumps
+    imu_frames: int = 0  # frames whose exposure the IMU covered
+    imu_uncovered: int = 0  # frames of an IMU feed it did not cover (no gyro rows / step)
+    calibration_updates: int = 0  # accepted online calibration updates
+    rolling_fits: int = 0  # image-only rolling-shutter fits (row-band mixtures)

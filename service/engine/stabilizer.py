@@ -1,7 +1,13 @@
 """The engine: one :class:`Stabilizer` per feed, composing the stages.
 
-    frame -> prepare (gray, resize) -> short-term estimate S_i -> combiner.advance
-          -> registration R_i (registration modes) -> combiner.update -> sanity -> render
+    frame -> prepare (gray, resize) -> sensor (gyro rows, rectified image; with an IMU)
+          -> short-term estimate S_i (KLT, or the gyro's) -> combiner.advance
+          -> registration R_i (registration modes) -> combiner.update -> sanity
+          -> rows from the image (rolling shutter without IMU) -> render
+
+A feed without IMU samples (``add_imu`` never called) and without a rolling-shutter
+camera model runs exactly the 2D engine; the sensor stages are in ``inertial.py``,
+``rowbands.py``, ``sensor.py`` and ``rotation_modes.py``.
 
 Which parts are used is decided once from the :class:`EngineConfig` through the
 registries (``fitting.FITTERS``, ``geometry.SPACES``, ``modes.COMBINERS``,
@@ -21,9 +27,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from service.arrays import U8, Matrix
-from service.engine.config import EngineConfig
+from service.engine.config import EngineConfig, Motion, RollingShutterSource
 from service.engine.estimators import Estimate, RegistrationEstimator, ShortTermEstimator
 from service.engine.fitting import fitters_for
 from service.engine.geometry import (
@@ -34,12 +41,17 @@ from service.engine.geometry import (
     max_corner_distance,
 )
 from service.engine.image import Gray, prepare, proc_size
+from service.engine.inertial import GyroFrame, Inertial
 from service.engine.lens import Lens
 from service.engine.modes import Combiner, make_combiner
 from service.engine.render import Warper, make_warper
 from service.engine.result import Counters, FrameResult, LockState, StageTimings
+from service.engine.rotation_modes import ROTATION_COMBINERS, PlanCombiner, RotationCombiner
+from service.engine.rowbands import ImageShutter
+from service.engine.sensor import Geometry, RowMaps, rectify_proc
 from service.engine.tracking import LKTracker
 from service.engine.warps import Warp, image_corners, quad_is_degenerate
+from service.gyro.imu import ImuBatch, ImuBuffer, PushReport
 
 Frame = U8
 """(H, W, 3) uint8 BGR, (H, W, 4) BGRA or (H, W) uint8 gray."""
@@ -89,12 +101,48 @@ class Stabilizer:
         self._last_warp: Matrix = np.eye(3)
         self._lens: Lens | None = None
         self._warper: Warper = make_warper(self._config.border)
+        # sensor stages (inertial.py, rowbands.py): None on a plain 2D feed
+        self._imu: ImuBuffer | None = None
+        self._inertial: Inertial | None = None
+        self._shutter: ImageShutter | None = None
+        self._rotation: RotationCombiner | None = None
+        self._gyro_rows = False
+        self._gyro: GyroFrame | None = None
+        self._accepted_reg: Matrix | None = None
+        self._plan: Rotation | None = None
         # frame indices whose rendering must start afresh (render may run on another thread)
         self._fresh_at: set[int] = set()
 
     @property
     def config(self) -> EngineConfig:
         return self._config
+
+    @property
+    def imu(self) -> ImuBuffer | None:
+        """The feed's IMU buffer (None until the first :meth:`add_imu`)."""
+        return self._imu
+
+    # -- sensor input -------------------------------------------------------------------
+    def add_imu(self, batch: ImuBatch) -> PushReport:
+        """IMU samples of the feed: gyro clock (s), rad/s in gyro axes (docs/CONVENTIONS.md,
+        "Gyro, rolling shutter and 3D rotation"). Never raises; refused samples are counted
+        in the report and ``imu.counters``. The first batch makes this an IMU feed: gyro
+        rows, the gyro settings and the online calibration from the next frame on (a feed
+        that already ran restarts its reference there, as :meth:`reconfigure` does)."""
+        if self._imu is None:
+            self._imu = ImuBuffer()
+            if self._size is not None:
+                self._needs_build = True
+                self._pending_reset = True
+        return self._imu.push(batch)
+
+    def set_plan(self, orientations: Rotation) -> None:
+        """gyro-regression: the virtual camera orientations by frame index (a scipy
+        ``Rotation`` of N, in the engine's gyro world: the first frame's camera), made
+        offline from this clip (``service.offline``)."""
+        self._plan = orientations
+        if isinstance(self._rotation, PlanCombiner):
+            self._rotation.plan = orientations
 
     # -- control ------------------------------------------------------------------------
     def reset_reference(self) -> None:
@@ -118,16 +166,19 @@ class Stabilizer:
         self._config = config
         if config.border != old.border:
             self._warper = make_warper(config.border)
+        live_gyro = config.gyro.model_copy(update={"freeze": old.gyro.freeze}) == old.gyro
         if (config.method, config.tracker, config.filter, config.camera) != (
             old.method,
             old.tracker,
             old.filter,
             old.camera,
-        ):
+        ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
             self._needs_build = True
             self._pending_reset = True
         elif self._size is not None:
             self._set_bounds(self._size)
+            if self._inertial is not None:
+                self._inertial.reconfigure(config.gyro)
 
     # -- stages -------------------------------------------------------------------------
     def prepare(self, frame: Frame) -> Prepared:
@@ -137,9 +188,10 @@ class Stabilizer:
         gray = prepare(frame, proc_size(*full, self._config.tracker.proc_width))
         return Prepared(gray, full, (time.perf_counter() - t0) * 1e3)
 
-    def process(self, frame: Frame, render: bool = True) -> FrameResult:
-        """Estimate (and by default render) one frame; see the module docstring."""
-        res = self.estimate(frame)
+    def process(self, frame: Frame, render: bool = True, ts: float | None = None) -> FrameResult:
+        """Estimate (and by default render) one frame; see the module docstring. ``ts``: the
+        frame's timestamp (camera clock, s; default index / ``gyro.fps``), used with an IMU."""
+        res = self.estimate(frame, ts=ts)
         return self.render(frame, res) if render else res
 
     def render(self, frame: Frame, res: FrameResult) -> FrameResult:
@@ -148,12 +200,16 @@ class Stabilizer:
         if res.index in self._fresh_at:  # a new reference: KEEP starts from black
             self._fresh_at.discard(res.index)
             self._warper.reset()
-        out = self._warper.render(frame, res.warp, self._lens)
+        sensor = res.geometry if res.geometry is not None else res.lens
+        out = self._warper.render(frame, res.warp, sensor)
         ms = (time.perf_counter() - t0) * 1e3
         return replace(res, output=out, timings=replace(res.timings, render_ms=ms))
 
-    def estimate(self, frame: Frame, prepared: Prepared | None = None) -> FrameResult:
-        """Everything but rendering. ``prepared``: this frame's :meth:`prepare` if done."""
+    def estimate(
+        self, frame: Frame, prepared: Prepared | None = None, ts: float | None = None
+    ) -> FrameResult:
+        """Everything but rendering. ``prepared``: this frame's :meth:`prepare` if done;
+        ``ts``: its timestamp (see :meth:`process`)."""
         full = check_frame(frame)
         if (
             prepared is None
@@ -168,13 +224,16 @@ class Stabilizer:
             self._build(full)
             self._fresh_at.add(self._index)
             first = self.reference_index < 0
-            return self._start_reference(prepared, counted=self._pending_reset and not first)
-        if self._pending_reset:
+            seen = self._sense(prepared, ts)
+            res = self._start_reference(seen, counted=self._pending_reset and not first)
+        elif self._pending_reset:
             self._fresh_at.add(self._index)
-            return self._start_reference(prepared, counted=True)
-        if self._weak_reference:
-            return self._start_reference(prepared, counted=False, weak_retry=True)
-        return self._track(prepared)
+            res = self._start_reference(self._sense(prepared, ts), counted=True)
+        elif self._weak_reference:
+            res = self._start_reference(self._sense(prepared, ts), counted=False, weak_retry=True)
+        else:
+            res = self._track(self._sense(prepared, ts))
+        return self._finish(res, prepared)
 
     # -- internals ----------------------------------------------------------------------
     def _proc_shape(self, full: tuple[int, int]) -> tuple[int, int]:
@@ -191,14 +250,105 @@ class Stabilizer:
         self._space = cfg.method.space
         self._identity: Warp = identity_warp(self._space, w, h)
         self._lens = Lens.of(cfg.camera, self._scaling)
+        est_lens = self._build_sensor(cfg)
         tracker = LKTracker(cfg.tracker)
         fitters = fitters_for(self._space, cfg.tracker.ransac_threshold, cfg.tracker.refine_iters)
-        self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short, self._lens)
-        self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration, self._lens)
-        self._combiner: Combiner = make_combiner(self._identity, full, cfg)
+        self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short, est_lens)
+        self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration, est_lens)
+        rotation = ROTATION_COMBINERS.get(cfg.method.mode)
+        self._rotation = None if rotation is None else rotation(self._identity, full, cfg)
+        if isinstance(self._rotation, PlanCombiner):
+            self._rotation.plan = self._plan
+        self._combiner: Combiner = (
+            make_combiner(self._identity, full, cfg) if self._rotation is None else self._rotation
+        )
         self._needs_build = False
         self._reseed_min = cfg.tracker.reseed_min
         self._set_bounds(full)
+
+    def _build_sensor(self, cfg: EngineConfig) -> Lens | None:
+        """The sensor stages of this feed (module docstring); returns the lens the estimators
+        must map their points through (None when they see rectified, ideal images)."""
+        source = cfg.rolling_shutter.source
+        self._gyro = None
+        self._accepted_reg = None
+        self._inertial = None
+        self._shutter = None
+        if self._imu is not None:
+            self._inertial = Inertial(cfg, self._scaling, self._imu)
+        self._gyro_rows = self._inertial is not None and source in (
+            RollingShutterSource.AUTO,
+            RollingShutterSource.GYRO,
+        )
+        self._gyro_motion = cfg.method.motion is Motion.GYRO and self._inertial is not None
+        image_rows = source is RollingShutterSource.IMAGE or (
+            source is RollingShutterSource.AUTO and self._inertial is None
+        )
+        if image_rows and cfg.camera.rolling and self._usable:
+            self._shutter = ImageShutter(cfg.rolling_shutter, self._scaling, self._lens)
+        return None if self._inertial is not None else self._lens
+
+    def _sense(self, prep: Prepared, ts: float | None) -> Prepared:
+        """The gyro's view of this frame and the image the estimators see: the raw
+        processing image, or with an IMU that image rectified (lens, gyro rows)."""
+        inertial = self._inertial
+        if inertial is None:
+            return prep
+        t0 = time.perf_counter()
+        t = float(ts) if ts is not None else self._index / self._config.gyro.fps
+        self._gyro = gf = inertial.advance(t, prep.gray)
+        if self._rotation is not None:
+            self._rotation.observe(gf, self._index - max(self.reference_index, 0))
+        rows = gf.rows if self._gyro_rows else None
+        geom = Geometry(self._scaling.full, self._lens, rows)
+        gray = prep.gray
+        if not (geom.plain and self._lens is None) and self._usable:
+            gray = rectify_proc(prep.gray, geom, self._scaling.a)
+        self._sensor_ms = (time.perf_counter() - t0) * 1e3
+        return Prepared(gray, prep.full, prep.ms)
+
+    def _finish(self, res: FrameResult, raw: Prepared) -> FrameResult:
+        """The frame's applied map (geometry), calibration and sensor counters."""
+        t0 = time.perf_counter()
+        ms = getattr(self, "_sensor_ms", 0.0)
+        self._sensor_ms = 0.0
+        size = self._size_or_fail()
+        rows: RowMaps | None = None
+        post: RowMaps | None = None
+        c = self.counters
+        gf = self._gyro
+        if gf is not None:
+            c.imu_frames += gf.ok
+            c.imu_uncovered += not gf.ok
+            if self._gyro_rows:
+                rows = gf.rows
+        shutter = self._shutter
+        if shutter is not None:
+            if res.reference_reset or self.reference_index == self._index:
+                shutter.set_reference(raw.gray)
+            elif self._accepted_reg is not None:
+                rows = shutter.frame_rows(raw.gray, self._accepted_reg)
+                c.rolling_fits += rows is not None
+            post = shutter.post()
+        self._accepted_reg = None
+        calibration = None
+        if self._inertial is not None:
+            c.calibration_updates = self._inertial.updates
+            calibration = self._inertial.estimate
+        warp, corners = res.warp, res.corners
+        if self._rotation is not None and self.reference_index == self._index:
+            warp = self._rotation.update(None).warp.to_matrix()  # the crop from frame 0 on
+            corners = corner_offsets(warp, *size)
+            self._last_warp = warp
+        ms += (time.perf_counter() - t0) * 1e3
+        return replace(
+            res,
+            warp=warp,
+            corners=corners,
+            geometry=Geometry(size, self._lens, rows, post),
+            calibration=calibration,
+            timings=replace(res.timings, sensor_ms=ms),
+        )
 
     def _set_bounds(self, full: tuple[int, int]) -> None:
         w, h = full
@@ -335,7 +485,11 @@ class Stabilizer:
         t0 = time.perf_counter()
         short = Estimate(None, 0, 0)
         s_warp: Warp | None = None
-        if self._usable and self._combiner.uses_trajectory:
+        if self._usable and self._combiner.uses_trajectory and self._gyro_motion:
+            gyro_step = None if self._gyro is None else self._gyro.step
+            if gyro_step is not None:
+                s_warp = self._to_warp(self._scaling.to_proc(gyro_step))
+        elif self._usable and self._combiner.uses_trajectory:
             short = self._short.estimate(prep.gray)
             s_warp = self._plausible(self._to_warp(short.matrix))
         t1 = time.perf_counter()
@@ -353,6 +507,8 @@ class Stabilizer:
             t2 = time.perf_counter()
             step = self._combiner.update(r_warp, strong)
             warp, accepted = step.warp.to_matrix(), step.accepted
+            if accepted and r_warp is not None:
+                self._accepted_reg = r_warp.to_matrix()  # the image rows' base (rowbands.py)
             pts = reg.inlier_pts
             if accepted and pts is not None and 0 < self._reseed_min <= pts.shape[0]:
                 self._short.reseed(pts)
