@@ -8,7 +8,9 @@ procedural texture), scored against the clips' exact ground truth
 (``service.evaluation.stress``). Prints per clip and setting the mean, p95, max, drift,
 jitter and lock share, then the sweep's aggregates: mean over clips, the worst clip max,
 the share of clips where combi-per is worse than reglpos-per by more than 0.05 px, and
-the lock share on the real top-down parking-lot clip. All figures are from SYNTHETIC
+the lock share on the real top-down parking-lot clip. Each engine gets the clip's camera
+model (intrinsics, lens, readout time; ``--no-camera``: the default model), as an operator
+would configure it; the gyro settings also get the clip's IMU. All figures are from SYNTHETIC
 clips except the parking-lot line. Numbers are printed, never asserted.
 """
 
@@ -84,6 +86,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--procedural", action="store_true", help="no orthophoto textures")
     p.add_argument("--quick", action="store_true", help="13 clips, 640x360, 3 s")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument(
+        "--no-camera",
+        action="store_true",
+        help="engines with the default camera model, not the clip's (intrinsics, lens, readout)",
+    )
+    p.add_argument(
+        "--only",
+        default="",
+        help="comma-separated disturbances: only the clips that carry one of them",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.n, args.width, args.height, args.seconds = 13, 640, 360, 3.0
@@ -91,6 +103,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     shared = find_shared_dir()
     textures = [] if args.procedural else _textures(shared)
     sweep = stress_sweep(args.n, args.seed, args.width, args.height, args.seconds)
+    only = {d.strip() for d in args.only.split(",") if d.strip()}
+    if only:
+        sweep = [item for item in sweep if only & set(item.disturbances)]
     print(
         f"== stress sweep: {len(sweep)} SYNTHETIC clips {args.width}x{args.height}, "
         f"{args.seconds:g} s each, textures: "
@@ -107,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     for k, item in enumerate(sweep):
         tex = textures[k % len(textures)] if textures else None
-        for s in score_clip(sweep_source(item, tex), methods):
+        for s in score_clip(sweep_source(item, tex), methods, camera=not args.no_camera):
             scores.append(s)
             print(_row(s), flush=True)
     by = {(s.clip, s.method): s for s in scores}

@@ -1,5 +1,13 @@
 """``stillpoint stabilize IN OUT``: stabilize / register a video file offline.
 
+With ``--imu LOG`` (a recorded gyro log, ``service.media.imu_log``) the gyro settings are
+available (``combi-per-gyro``, ``regkal-per-gyro``, ``gyro-slerp``, ``gyro-ukf`` and the
+offline ``gyro-regression``: the constrained manifold regression over the whole clip's
+orientations, run as a first pass, then rendered), every setting gets the gyro's
+rolling-shutter rows, and the camera model (``--camera``, a ``CameraConfig`` JSON; or the
+``camera`` of ``--config``) is calibrated online. Frame times: ``--timestamps`` or
+index / fps.
+
 Reads any video OpenCV can open, runs the engine (stages overlapped on threads, results
 identical to sequential processing), writes the rendered video and, with ``--report``, a
 per-frame report: CSV or JSON by the file's extension. Columns / keys per frame:
@@ -8,7 +16,9 @@ per-frame report: CSV or JSON by the file's extension. Columns / keys per frame:
   ``short_tracked``, ``short_inliers``, ``reg_tracked``, ``reg_inliers``;
 - ``h00`` .. ``h22``: the applied warp (input px -> output px, docs/CONVENTIONS.md);
 - ``c0x, c0y`` .. ``c3x, c3y``: displacement of the corners TL, TR, BR, BL under it (px);
-- ``prepare_ms`` .. ``render_ms``, ``total_ms``: stage timings;
+- ``prepare_ms`` .. ``render_ms``, ``sensor_ms``, ``total_ms``: stage timings;
+- with ``--imu``: ``f_px``, ``readout_ms``, ``delay_ms``, ``bias_mrad_s`` (norm) and their
+  standard deviations (``*_std``): the online calibration after the frame;
 - ``fd`` (full-res px), ``mpvd`` (gray levels), and ``fgr`` with ``--fgr``: the paper's
   quality measures of the output (``service.quality``), unless ``--no-metrics``.
 
@@ -19,6 +29,7 @@ JSON adds a header (input, method, size, fps, counters, means). Exit codes: 0 do
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -28,6 +39,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from service.engine import (
@@ -38,6 +50,12 @@ from service.engine import (
     PipelinedStabilizer,
     Stabilizer,
 )
+from service.engine.config import Mode
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBuffer, ImuBufferConfig
+from service.gyro.regression import RegressionConfig, solve
+from service.gyro.smoothing import BorderConstraint
+from service.media.imu_log import ImuLogError, read_imu_log, read_timestamps
 from service.media.tables import warp_columns, write_table
 from service.media.video import VideoFileError, VideoSink, probe, read_frames
 from service.quality import QualityMeter
@@ -65,6 +83,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-metrics", action="store_true", help="skip fd / mpvd")
     parser.add_argument("--fgr", action="store_true", help="also compute fgr (ViBe, slower)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--imu", type=Path, default=None, help="IMU log: t, gx, gy, gz[, ax, ay, az] per line"
+    )
+    parser.add_argument(
+        "--timestamps", type=Path, default=None, help="frame timestamps, one per line"
+    )
+    parser.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="unit of the IMU and timestamp clocks in s (1e-9: nanoseconds)",
+    )
+    parser.add_argument("--camera", type=Path, default=None, help="CameraConfig as JSON file")
 
 
 def _fail(msg: str) -> int:
@@ -78,6 +109,8 @@ def _engine_config(args: argparse.Namespace) -> EngineConfig:
         base = json.loads(args.config.read_text())
     base["method"] = args.method
     base["border"] = args.border
+    if getattr(args, "camera", None) is not None:
+        base["camera"] = json.loads(args.camera.read_text())
     return EngineConfig.model_validate(base)
 
 
@@ -91,9 +124,83 @@ def _row(res: FrameResult, metrics: dict[str, float]) -> dict[str, Any]:
         "register_ms": t.register_ms,
         "filter_ms": t.filter_ms,
         "render_ms": t.render_ms,
+        "sensor_ms": t.sensor_ms,
         "total_ms": t.total_ms,
+        **_calibration(res),
         **metrics,
     }
+
+
+def _calibration(res: FrameResult) -> dict[str, float]:
+    e = res.calibration
+    if e is None:
+        return {}
+    c, sd = e.camera, e.std
+    return {
+        "f_px": c.f,
+        "readout_ms": c.readout_s * 1e3,
+        "delay_ms": c.gyro_delay_s * 1e3,
+        "bias_mrad_s": float(np.linalg.norm(c.bias)) * 1e3,
+        "f_px_std": sd.f_px,
+        "readout_ms_std": sd.readout_s * 1e3,
+        "delay_ms_std": sd.delay_s * 1e3,
+    }
+
+
+class _Clock:
+    """Frame timestamps: the file's, else index / fps."""
+
+    def __init__(self, fps: float, stamps: np.ndarray | None) -> None:
+        self._fps = fps if fps > 0 else 25.0
+        self._stamps = stamps
+
+    def __call__(self, i: int) -> float:
+        s = self._stamps
+        if s is not None and i < len(s):
+            return float(s[i])
+        return i / self._fps
+
+
+def _imu_buffer(args: argparse.Namespace) -> ImuBuffer | None:
+    """The whole IMU log in one buffer (retention: the whole clip)."""
+    if args.imu is None:
+        return None
+    batch = read_imu_log(args.imu, args.time_scale)
+    buf = ImuBuffer(ImuBufferConfig(retention_s=3600.0, max_jump_s=3600.0))
+    buf.push(batch)
+    return buf
+
+
+def _stabilizer(cfg: EngineConfig, imu: ImuBuffer | None) -> Stabilizer:
+    stab = Stabilizer(cfg)
+    if imu is not None:
+        stab.attach_imu(imu)
+    return stab
+
+
+def _regression_plan(
+    args: argparse.Namespace, cfg: EngineConfig, imu: ImuBuffer, clock: _Clock
+) -> Rotation | None:
+    """First pass of gyro-regression: the measured orientation of every frame (the same
+    engine without rendering), then the constrained manifold regression over them."""
+    stab = _stabilizer(cfg, imu)
+    quats: list[tuple[float, float, float, float]] = []
+    last = (0.0, 0.0, 0.0, 1.0)
+    size: tuple[int, int] | None = None
+    for i, frame in enumerate(read_frames(args.input, args.max_frames)):
+        res = stab.estimate(frame, ts=clock(i))
+        size = (frame.shape[1], frame.shape[0])
+        last = res.orientation or last
+        quats.append(last)
+    if not quats or size is None:
+        return None
+    measured = Rotation.from_quat(np.asarray(quats))
+    camera = CameraModel.of(cfg.camera, *size)
+    if stab.last_calibration is not None:
+        camera = stab.last_calibration.camera
+    g = cfg.gyro
+    r0 = BorderConstraint(camera, g.zoom, g.margin_px).ball_radius()
+    return solve(measured, RegressionConfig(alpha=g.regression_alpha, r0=max(r0, 1e-4))).rotations
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,15 +218,40 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"cannot read video: {args.input}")
     total = min(count, args.max_frames or count) or None
     try:
-        return _process(args, cfg, fps, total)
+        imu = _imu_buffer(args)
+        stamps = (
+            read_timestamps(args.timestamps, args.time_scale)
+            if args.timestamps is not None
+            else None
+        )
+    except (OSError, ImuLogError) as exc:
+        return _fail(f"bad IMU log or timestamps: {exc}")
+    if cfg.method.needs_imu and imu is None:
+        return _fail(f"--method {cfg.method.value} needs --imu")
+    cfg = cfg.model_copy(update={"gyro": cfg.gyro.model_copy(update={"fps": fps or 25.0})})
+    clock = _Clock(fps, stamps)
+    try:
+        return _process(args, cfg, fps, total, imu, clock)
     except VideoFileError as exc:
         return _fail(str(exc))
 
 
-def _process(args: argparse.Namespace, cfg: EngineConfig, fps: float, total: int | None) -> int:
+def _process(
+    args: argparse.Namespace,
+    cfg: EngineConfig,
+    fps: float,
+    total: int | None,
+    imu: ImuBuffer | None,
+    clock: _Clock,
+) -> int:
     meter: QualityMeter | None = None
     rows: list[dict[str, Any]] = []
-    stab = Stabilizer(cfg)
+    plan = None
+    if cfg.method.mode is Mode.REGRESSION and imu is not None:
+        plan = _regression_plan(args, cfg, imu, clock)
+    stab = _stabilizer(cfg, imu)
+    if plan is not None:
+        stab.set_plan(plan)
     t0 = time.perf_counter()
     bar = tqdm(total=total, unit="frame", disable=args.no_progress, desc="stabilize")
     try:
@@ -127,7 +259,7 @@ def _process(args: argparse.Namespace, cfg: EngineConfig, fps: float, total: int
             VideoSink(args.output, fps) as sink,
             PipelinedStabilizer(stab, render=True) as pipe,
         ):
-            for frame, res in pipe.run(read_frames(args.input, args.max_frames)):
+            for frame, res in pipe.run(read_frames(args.input, args.max_frames), ts=clock):
                 assert res.output is not None
                 sink.write(res.output)
                 metrics: dict[str, float] = {}
@@ -163,6 +295,18 @@ def _process(args: argparse.Namespace, cfg: EngineConfig, fps: float, total: int
     return 0
 
 
+def _calibration_header(stab: Stabilizer) -> dict[str, Any] | None:
+    e = stab.last_calibration
+    if e is None:
+        return None
+    return {
+        "camera": e.camera.config.model_dump(mode="json"),
+        "std": dataclasses.asdict(e.std),
+        "updates": e.updates,
+        "frozen": e.frozen,
+    }
+
+
 def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
     vals = [float(r[key]) for r in rows if key in r and math.isfinite(float(r[key]))]
     return float(np.mean(vals)) if vals else None
@@ -186,5 +330,6 @@ def _header(
         "frames_processed": len(rows),
         "elapsed_s": elapsed,
         "counters": {k: getattr(c, k) for k in c.__dataclass_fields__},
+        "calibration": _calibration_header(stab),
         "means": {k: _mean(rows, k) for k in ("fd", "mpvd", "fgr", "total_ms")},
     }

@@ -349,7 +349,7 @@ class RollingShutterConfig(_Frozen):
     )
     bands: int = Field(10, ge=2, le=64, description="image: row bands of the homography mixture")
     points: int = Field(
-        400, ge=24, le=4000, description="image: reference corners tracked for the mixture"
+        800, ge=24, le=4000, description="image: reference corners tracked for the mixture"
     )
     lk_window: int = Field(15, ge=5, le=63, description="image: LK window of those tracks, proc px")
     track_sigma_px: float = Field(
@@ -374,6 +374,13 @@ class RollingShutterConfig(_Frozen):
     )
     min_sigma_px: float = Field(
         0.1, gt=0.0, le=10.0, description="image: floor of the robust sigma of the outlier cut"
+    )
+    outlier_px: float = Field(
+        6.0,
+        gt=0.0,
+        le=1e3,
+        description="image: tracks farther than this from the registration are moving objects "
+        "(px at 1280 px width, scaled with the frame)",
     )
 
 

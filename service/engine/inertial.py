@@ -30,10 +30,13 @@ from service.gyro.calibration import (
 )
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer
-from service.gyro.motion import OrientationTracker
+from service.gyro.motion import camera_rotations
 
 ROW_BANDS = 16
 """Rows sampled per frame for the gyro's per-row rotations (then linear in between)."""
+MAX_EXTRAPOLATION_S = 0.005
+"""Rows up to this far beyond the samples held take the orientation at the nearest sample
+(the first rows of a log's first frame): at 0.5 rad/s, 2.5 mrad at most."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,13 +72,15 @@ class Inertial:
         self._configured = CameraModel.of(cfg.camera, w, h)
         self.camera = self._configured
         self._calibrator: OnlineCalibrator | None = None
+        self._estimate: CalibrationEstimate | None = None
         if cfg.gyro.calibrate:
             self._calibrator = OnlineCalibrator(
                 self._configured, CalibrationConfig(sigma_px=cfg.gyro.track_sigma_px)
             )
             if cfg.gyro.freeze:
                 self._calibrator.freeze()
-        self._tracker = OrientationTracker()
+        self._r = Rotation.identity()
+        self._t_mid: float | None = None
         self._prev_orientation: Rotation | None = None
         self._prev_gray: Gray | None = None
         self._prev_t: float | None = None
@@ -96,34 +101,55 @@ class Inertial:
 
     def restart(self) -> None:
         """A new reference: the orientation chain restarts there (calibration kept)."""
-        self._tracker.reset()
         self._prev_orientation = None
 
     @property
     def estimate(self) -> CalibrationEstimate | None:
-        """The calibration's estimate and uncertainties (None without calibration)."""
-        return None if self._calibrator is None else self._calibrator.estimate()
+        """The calibration's estimate and uncertainties (None without calibration), as of
+        its last update."""
+        cal = self._calibrator
+        if cal is None:
+            return None
+        if self._estimate is None or self._estimate.frozen != cal.frozen:
+            self._estimate = cal.estimate()
+        return self._estimate
 
     def advance(self, t: float, raw: Gray) -> GyroFrame:
         """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""
         cam = self.camera
-        fm = self._tracker.advance(self.imu, cam, t, ROW_BANDS)
+        ys = np.linspace(0.0, cam.height - 1.0, ROW_BANDS + 1)
+        t_mid = cam.mid_time(t)
+        times = cam.row_time(t, ys)
+        prev_mid = self._t_mid
+        query = times if prev_mid is None else np.concatenate([times, [prev_mid]])
+        c = camera_rotations(self.imu, cam, self._clamp(query), float(self._clamp(t_mid)))
+        self._t_mid = t_mid
         rows: RowMaps | None = None
         step: Matrix | None = None
         k = cam.K
-        if fm.rows is not None:
-            rows = RowMaps(fm.rows.ys, homography_rows(k, fm.rows.mats))
-            prev = self._prev_orientation
-            if prev is not None:
-                rel = (fm.orientation.inv() * prev).as_matrix()  # cam i-1 -> cam i
-                step = homography_rows(k, rel[None])[0]
-            self._prev_orientation = fm.orientation
+        if c is not None:
+            rows = RowMaps(ys, homography_rows(k, c[: ys.shape[0]].as_matrix()))
+            if prev_mid is not None:  # c[-1]: previous middle row -> this middle row
+                self._r = self._r * c[-1].inv()
+                if self._prev_orientation is not None:
+                    step = homography_rows(k, c[-1].as_matrix()[None])[0]
+            self._prev_orientation = self._r
             self.covered += 1
         else:
             self._prev_orientation = None
             self.uncovered += 1
         self._calibrate(t, raw)
-        return GyroFrame(fm.orientation, rows, step, cam)
+        return GyroFrame(self._r, rows, step, cam)
+
+    def _clamp(self, times: F64 | float) -> F64:
+        """Times within :data:`MAX_EXTRAPOLATION_S` beyond the samples, moved onto them."""
+        arr = np.asarray(times, dtype=np.float64)
+        span = self.imu.span
+        if span is None:
+            return arr
+        lo, hi = span
+        near = (arr >= lo - MAX_EXTRAPOLATION_S) & (arr <= hi + MAX_EXTRAPOLATION_S)
+        return np.asarray(np.where(near, np.clip(arr, lo, hi), arr), dtype=np.float64)
 
     # -- calibration -----------------------------------------------------------------
     def _calibrate(self, t: float, raw: Gray) -> None:
@@ -140,6 +166,7 @@ class Inertial:
         if pair is not None and cal.update(pair, self.imu).ok:
             self.updates += 1
             self.camera = cal.camera
+            self._estimate = None
         self.calibration_ms += (cv2.getTickCount() - t_start) / cv2.getTickFrequency() * 1e3
 
     def _track(self, a: Gray, b: Gray, ta: float, tb: float) -> TrackPair | None:

@@ -11,7 +11,7 @@ runs on a single worker in order (the KEEP border policy depends on that order).
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 
 from service.engine.result import FrameResult
@@ -42,8 +42,11 @@ class PipelinedStabilizer:
         self._prep_pool.shutdown(wait=True)
         self._render_pool.shutdown(wait=True)
 
-    def run(self, frames: Iterable[Frame]) -> Iterator[tuple[Frame, FrameResult]]:
-        """Yield ``(frame, result)`` for every input frame, in order.
+    def run(
+        self, frames: Iterable[Frame], ts: Callable[[int], float] | None = None
+    ) -> Iterator[tuple[Frame, FrameResult]]:
+        """Yield ``(frame, result)`` for every input frame, in order. ``ts(i)``: frame i's
+        timestamp (camera clock, s; IMU feeds), default the engine's index / fps.
 
         A frame that is not an image (``ValueError`` from ``Stabilizer.prepare``) raises
         here, at its position in the stream, as ``Stabilizer.process`` would.
@@ -62,11 +65,13 @@ class PipelinedStabilizer:
                 preps.append((frame, self._prep_pool.submit(stab.prepare, frame)))
 
         fill()
+        i = 0
         while preps:
             frame, fut = preps.popleft()
             prepared = fut.result()
             fill()
-            res = stab.estimate(frame, prepared)
+            res = stab.estimate(frame, prepared, ts=None if ts is None else ts(i))
+            i += 1
             if not self._render:
                 yield frame, res
                 continue

@@ -67,6 +67,8 @@ class FrameResult:
     applied map"); None on results made outside the engine (then the lens alone).
     calibration: the online camera-gyro calibration's estimate and uncertainties (feeds
     with an IMU and ``gyro.calibrate``).
+    orientation: with an IMU, the middle-row camera's orientation (camera -> world, the
+    first frame's camera; quaternion x, y, z, w) chained from the gyro.
     """
 
     index: int
@@ -84,6 +86,7 @@ class FrameResult:
     lens: Lens | None = field(default=None, repr=False, compare=False)
     geometry: Geometry | None = field(default=None, repr=False, compare=False)
     calibration: CalibrationEstimate | None = field(default=None, repr=False, compare=False)
+    orientation: tuple[float, float, float, float] | None = None  # gyro: mid-row camera -> world
 
     def map_points(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
         """(N, 2) input sensor px (full res) -> output px: what the rendered frame shows

@@ -14,8 +14,8 @@ linear least-squares problem on the point correspondences (the residuals ``r - R
 linearised in ``delta``), regularised by the second differences of neighbouring bands
 (the wobble is smooth in time), by a weak pull to zero, and by a gauge that makes the
 row-average of ``delta`` zero (``R`` keeps the frame's pose: the filters stay untouched).
-Robust: the points farther than 3 robust sigmas from the first fit are dropped and the
-problem solved again.
+Robust: points farther than ``outlier_px`` from ``R`` (moving objects) are left out, then
+those farther than 3 robust sigmas from the fit, twice.
 
 The reference frame has its own rolling-shutter distortion, and the reference view is the
 ideal global-shutter camera at its middle row. A frame's fitted ``delta_i(y)`` measures its
@@ -132,9 +132,10 @@ def fit_bands(
     src, dst, rows = src[ok], dst[ok], rows[ok]
     if src.shape[0] < _MIN_POINTS:
         return None
-    keep = np.ones(src.shape[0], dtype=bool)
+    # a moving object is far from the single homography; the wobble is a few px at most
+    keep = np.linalg.norm(dst - apply_matrix(base, src), axis=1) <= cfg.outlier_px * w / 1280.0
     delta = np.zeros((cfg.bands, N_PARAMS))
-    for _ in range(2):
+    for _ in range(3):
         if keep.sum() < _MIN_POINTS:
             return None
         delta = _solve(src[keep], dst[keep], rows[keep], base, centres, centre, scale, cfg)
@@ -160,7 +161,7 @@ def _solve(
     wts = band_weights(rows, centres)  # (N, K)
     a = np.einsum("nk,nip->nikp", wts, jb).reshape(-1, k * N_PARAMS)  # (2N, 8K)
     sig = cfg.track_sigma_px
-    ata = a.T @ a / sig**2
+    ata = _gram(a) / sig**2
     atb = a.T @ e.reshape(-1) / sig**2
     # prior scale of each parameter as the displacement (px) it makes at the frame's edge
     lin, shift = cfg.linear_px, cfg.shift_px
@@ -180,6 +181,16 @@ def _solve(
     reg += 1e6 * g.T @ np.diag(lam) @ g
     sol = np.linalg.solve(ata + reg, atb)
     return np.asarray(sol.reshape(k, N_PARAMS), dtype=np.float64)
+
+
+def _gram(a: F64, chunk: int = 48) -> F64:
+    """``a^T a`` summed over row chunks: small products stay on one BLAS thread (a threaded
+    800 x 80 product took 50 ms instead of 0.4 on a loaded 2-core machine)."""
+    out = np.zeros((a.shape[1], a.shape[1]))
+    for j in range(0, a.shape[0], chunk):
+        b = a[j : j + chunk]
+        out += b.T @ b
+    return out
 
 
 def _residuals(
@@ -240,25 +251,31 @@ class ReferenceShape:
     def frames(self) -> int:
         return self._n
 
-    def add(self, fit: BandFit, reg: Matrix) -> None:
-        self._sum = fit.delta.copy() if self._sum is None else self._sum + fit.delta
+    def add(self, fit: BandFit | None, reg: Matrix) -> None:
+        """One accepted frame: its mixture (None: the linear part only, e.g. rows already
+        corrected by the gyro) and its registration (frame -> reference, ideal px)."""
+        if fit is not None:
+            self._sum = fit.delta.copy() if self._sum is None else self._sum + fit.delta
+            self._fit = fit
         self._lin = self._lin + np.asarray(anisotropy(reg, self._size))
         self._n += 1
-        self._fit = fit
 
     def post(self, samples: int = 33) -> RowMaps | None:
         """``post(y)`` (reference rows -> ideal reference view), None before any frame."""
-        if self._sum is None or self._fit is None:
+        if self._n == 0:
             return None
-        f = self._fit
         h = self._size[1]
-        mean = self._sum / self._n
-        ys = np.linspace(0.0, h - 1.0, samples)
         ym = (h - 1) / 2.0
-        d = band_weights(ys, f.centres) @ mean - band_weights(np.array([ym]), f.centres) @ mean
+        ys = np.linspace(0.0, h - 1.0, samples)
         k, e = self._lin / self._n
         lin = np.array([[1.0, k, -k * ym], [0.0, 1.0 + e, -e * ym], [0.0, 0.0, 1.0]])
-        mats = np.linalg.inv(lin)[None] @ to_pixels(perturbation(-d), f.centre, f.scale)
+        mats = np.repeat(np.linalg.inv(lin)[None], samples, axis=0)
+        f = self._fit
+        if self._sum is not None and f is not None:
+            mean = self._sum / self._n
+            d = band_weights(ys, f.centres) @ mean
+            d = d - band_weights(np.array([ym]), f.centres) @ mean
+            mats = mats @ to_pixels(perturbation(-d), f.centre, f.scale)
         return RowMaps(ys, np.asarray(mats / mats[:, 2:3, 2:3], dtype=np.float64))
 
 
@@ -267,20 +284,31 @@ class ImageShutter:
     mixture around the engine's registration (the frame's rows), and the reference's own
     shape (the output's ``post``)."""
 
-    def __init__(self, cfg: RollingShutterConfig, scaling: Scaling, lens: Lens | None) -> None:
+    def __init__(
+        self,
+        cfg: RollingShutterConfig,
+        scaling: Scaling,
+        lens: Lens | None,
+        rows: bool = True,
+    ) -> None:
         self._cfg = cfg
         self._size = scaling.full
-        self._tracker = BandTracker(cfg, scaling, lens)
+        self._tracker = BandTracker(cfg, scaling, lens) if rows else None
         self._shape = ReferenceShape(self._size)
         self.fits = 0
 
     def set_reference(self, raw: Gray) -> None:
-        self._tracker.set_reference(raw)
+        if self._tracker is not None:
+            self._tracker.set_reference(raw)
         self._shape = ReferenceShape(self._size)
 
     def frame_rows(self, raw: Gray, reg: Matrix) -> RowMaps | None:
         """The rows of the frame ``raw`` (proc) whose registration (full-res ideal px, frame
-        -> reference) ``reg`` was accepted; None when too few tracks."""
+        -> reference) ``reg`` was accepted; None when too few tracks. Without the band
+        tracker (rows corrected otherwise) only the reference's linear shape is updated."""
+        if self._tracker is None:
+            self._shape.add(None, reg)
+            return None
         corr = self._tracker.correspondences(raw, reg)
         if corr is None:
             return None

@@ -51,6 +51,7 @@ from service.engine.rowbands import ImageShutter
 from service.engine.sensor import Geometry, RowMaps, rectify_proc
 from service.engine.tracking import LKTracker
 from service.engine.warps import Warp, image_corners, quad_is_degenerate
+from service.gyro.calibration import CalibrationEstimate
 from service.gyro.imu import ImuBatch, ImuBuffer, PushReport
 
 Frame = U8
@@ -67,6 +68,11 @@ class Prepared:
     gray: Gray
     full: tuple[int, int]
     ms: float
+
+
+def _quat(r: Rotation) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(v) for v in r.as_quat())
+    return (x, y, z, w)
 
 
 def check_frame(frame: Frame) -> tuple[int, int]:
@@ -118,6 +124,11 @@ class Stabilizer:
         return self._config
 
     @property
+    def last_calibration(self) -> CalibrationEstimate | None:
+        """The online calibration's current estimate (None without IMU or calibration)."""
+        return None if self._inertial is None else self._inertial.estimate
+
+    @property
     def imu(self) -> ImuBuffer | None:
         """The feed's IMU buffer (None until the first :meth:`add_imu`)."""
         return self._imu
@@ -135,6 +146,14 @@ class Stabilizer:
                 self._needs_build = True
                 self._pending_reset = True
         return self._imu.push(batch)
+
+    def attach_imu(self, buffer: ImuBuffer) -> None:
+        """Use ``buffer`` as the feed's IMU (e.g. one holding a recorded clip's whole log,
+        ``service.offline``); otherwise as the first :meth:`add_imu`."""
+        if self._imu is None and self._size is not None:
+            self._needs_build = True
+            self._pending_reset = True
+        self._imu = buffer
 
     def set_plan(self, orientations: Rotation) -> None:
         """gyro-regression: the virtual camera orientations by frame index (a scipy
@@ -286,6 +305,9 @@ class Stabilizer:
         )
         if image_rows and cfg.camera.rolling and self._usable:
             self._shutter = ImageShutter(cfg.rolling_shutter, self._scaling, self._lens)
+        elif self._gyro_rows and cfg.camera.rolling and self._usable:
+            # gyro rows: only the reference's linear shape (its translation) from the image
+            self._shutter = ImageShutter(cfg.rolling_shutter, self._scaling, None, rows=False)
         return None if self._inertial is not None else self._lens
 
     def _sense(self, prep: Prepared, ts: float | None) -> Prepared:
@@ -327,8 +349,9 @@ class Stabilizer:
             if res.reference_reset or self.reference_index == self._index:
                 shutter.set_reference(raw.gray)
             elif self._accepted_reg is not None:
-                rows = shutter.frame_rows(raw.gray, self._accepted_reg)
-                c.rolling_fits += rows is not None
+                fitted = shutter.frame_rows(raw.gray, self._accepted_reg)
+                c.rolling_fits += fitted is not None
+                rows = fitted if fitted is not None else rows
             post = shutter.post()
         self._accepted_reg = None
         calibration = None
@@ -347,6 +370,7 @@ class Stabilizer:
             corners=corners,
             geometry=Geometry(size, self._lens, rows, post),
             calibration=calibration,
+            orientation=None if gf is None else _quat(gf.orientation),
             timings=replace(res.timings, sensor_ms=ms),
         )
 

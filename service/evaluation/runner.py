@@ -71,8 +71,10 @@ def lockstep(
     *,
     before: Callable[[int, U8], None] | None = None,
     progress: Callable[[int], None] | None = None,
+    ts: Callable[[int], float] | None = None,
 ) -> int:
     """Feed every frame to every stabilizer (``process(frame, render=True)``), in order.
+    ``ts(i)``: frame i's timestamp (camera clock, s) for IMU feeds.
 
     Only ``process`` is timed (wall and CPU, into ``timings[name]``); ``before(i, frame)``
     runs first for each frame (e.g. writing the peers' input), ``observe`` after each step,
@@ -84,7 +86,7 @@ def lockstep(
             before(i, frame)
         for name, stab in stabilizers.items():
             c0, t0 = time.process_time(), time.perf_counter()
-            res = stab.process(frame, render=True)
+            res = stab.process(frame, render=True, ts=None if ts is None else ts(i))
             timing = timings[name]
             timing.seconds += time.perf_counter() - t0
             timing.cpu_seconds += time.process_time() - c0

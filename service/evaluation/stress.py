@@ -2,11 +2,15 @@
 exact ground truth of each (rolling shutter and lens included).
 
 Errors are measured per frame on the registration error grid
-(``service.quality.grid_points``): ``|W_i(p) - G_i(p)|`` in full-res px, ``G_i`` the
+(``service.quality.grid_points``): ``|M_i(p) - G_i(p)|`` in full-res px, ``G_i`` the
 clip's exact map of sensor px to the reference view (``SyntheticClip.true_points``),
-``W_i`` the applied warp. Frames on which the ground cannot be registered by anyone (a
-blank frame, or less than ``min_ground`` of the image showing ground) are *unobservable*:
-they are counted and reported, and left out of mean, p95, max, drift and jitter.
+``M_i`` the applied map (``FrameResult.map_points``: lens, rolling-shutter rows, warp).
+Each engine is configured with the clip's camera model, as an operator would enter it:
+intrinsics, lens distortion and readout time (``camera_config``); the gyro settings also
+get the clip's IMU log and its gyro calibration. Frames on which the ground cannot be
+registered by anyone (a blank frame, or less than ``min_ground`` of the image showing
+ground) are *unobservable*: they are counted and reported, and left out of mean, p95, max,
+drift and jitter.
 """
 
 from __future__ import annotations
@@ -18,12 +22,14 @@ import numpy as np
 
 from service.arrays import F64, U8
 from service.engine import EngineConfig, FrameResult, Method, Stabilizer
-from service.engine.warps import apply_matrix
+from service.engine.config import CameraConfig
 from service.evaluation.clips import Source
 from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep
+from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
 from service.quality.registration import grid_points, summarize_registration
 from service.sim import SyntheticClip
+from service.sim.imu import Calibration
 from service.sim.sweep import SweepClip
 
 MIN_GROUND = 0.5
@@ -64,16 +70,54 @@ def sweep_source(item: SweepClip, texture: U8 | None = None) -> Source:
     )
 
 
+def camera_config(cal: Calibration, gyro: bool = False) -> CameraConfig:
+    """The camera model of a clip as an operator enters it: focal, principal point, lens,
+    readout time; with ``gyro`` also the gyro delay and the camera-gyro rotation."""
+    k = cal.k
+    extra: dict[str, object] = {}
+    if gyro:
+        w, x, y, z = cal.cam_from_gyro_wxyz
+        extra = {"gyro_delay_s": cal.gyro_delay_s, "cam_from_gyro": (x, y, z, w)}
+    return CameraConfig.model_validate(
+        {
+            "focal_px": float(k[0, 0]),
+            "cx": float(k[0, 2]),
+            "cy": float(k[1, 2]),
+            "distortion": tuple(float(c) for c in cal.distortion),
+            "readout_s": cal.readout_s,
+            **extra,
+        }
+    )
+
+
+def _engine(clip: SyntheticClip, method: Method, camera: bool) -> Stabilizer:
+    if not camera:
+        return Stabilizer(EngineConfig(method=method))
+    gyro = method.needs_imu
+    stab = Stabilizer(EngineConfig(method=method, camera=camera_config(clip.calibration, gyro)))
+    if gyro:
+        log = clip.imu()
+        buf = ImuBuffer(ImuBufferConfig(retention_s=3600.0))  # the whole log at once
+        buf.push(ImuBatch(log.t, log.gyro, log.accel))
+        stab.attach_imu(buf)
+    return stab
+
+
 def score_clip(
-    source: Source, methods: Sequence[Method], min_ground: float = MIN_GROUND
+    source: Source,
+    methods: Sequence[Method],
+    min_ground: float = MIN_GROUND,
+    camera: bool = True,
 ) -> list[ClipScore]:
-    """Run ``methods`` in lockstep on a synthetic ``source`` and score each."""
+    """Run ``methods`` in lockstep on a synthetic ``source`` and score each. ``camera``:
+    configure each engine with the clip's camera model (``camera_config``); False: the
+    engine's default model (a pinhole of nominal field of view, global shutter)."""
     clip = source.clip
     assert clip is not None, "the stress sweep needs a synthetic clip"
     pts = grid_points(source.width, source.height)
-    stabs = {m.value: Stabilizer(EngineConfig(method=m)) for m in methods}
+    stabs = {m.value: _engine(clip, m, camera) for m in methods}
     timings = {m.value: Timing() for m in methods}
-    warps: dict[str, list[F64]] = {m.value: [] for m in methods}
+    mapped: dict[str, list[F64]] = {m.value: [] for m in methods}
     locks: dict[str, list[bool]] = {m.value: [] for m in methods}
     truth: list[F64] = []
     visible: list[bool] = []
@@ -84,15 +128,15 @@ def score_clip(
         visible.append(not masks.blank and float(masks.ground.mean()) >= min_ground)
 
     def observe(name: str, i: int, frame: U8, res: FrameResult) -> None:
-        warps[name].append(np.asarray(res.warp, dtype=np.float64))
+        mapped[name].append(res.map_points(pts))
         locks[name].append(res.lock.value == "locked")
 
-    lockstep(source.frames(), stabs, observe, timings, before=before)
+    lockstep(source.frames(), stabs, observe, timings, before=before, ts=clip.frame_time)
     keep = np.asarray(visible, dtype=bool)
     t = np.asarray(truth)
     out = []
     for name in stabs:
-        vectors = apply_matrix(np.asarray(warps[name]), pts) - t  # (n, g, 2)
+        vectors = np.asarray(mapped[name]) - t  # (n, g, 2)
         per_frame = np.linalg.norm(vectors, axis=2).mean(axis=1)
         seen = vectors[keep] if keep.any() else vectors
         summary = summarize_registration(seen, source.fps)
