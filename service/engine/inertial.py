@@ -30,6 +30,7 @@ from service.gyro.calibration import (
 )
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer
+from service.gyro.measurement import Constraint
 from service.gyro.motion import camera_rotations
 
 ROW_BANDS = 16
@@ -74,8 +75,10 @@ class Inertial:
         self._calibrator: OnlineCalibrator | None = None
         self._estimate: CalibrationEstimate | None = None
         if cfg.gyro.calibrate:
+            form = Constraint(cfg.gyro.calibration_form)
             self._calibrator = OnlineCalibrator(
-                self._configured, CalibrationConfig(sigma_px=cfg.gyro.track_sigma_px)
+                self._configured,
+                CalibrationConfig(sigma_px=cfg.gyro.track_sigma_px, constraint=form),
             )
             if cfg.gyro.freeze:
                 self._calibrator.freeze()

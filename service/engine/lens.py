@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from service.arrays import F32, F64, Matrix
-from service.engine.config import CameraConfig
+from service.camera_model import CameraConfig
 from service.engine.geometry import Scaling
 from service.engine.warps import apply_matrix
 

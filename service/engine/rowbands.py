@@ -95,6 +95,11 @@ class BandFit:
     scale: float
     inliers: int
 
+    @property
+    def shape(self) -> F64:
+        """(K, 8) the parameters with their row-average removed: the wobble alone."""
+        return np.asarray(self.delta - _row_mean(self.centres) @ self.delta, np.float64)
+
     def params(self, y: F64) -> F64:
         """(N, 8) delta at rows y."""
         return np.asarray(band_weights(y, self.centres) @ self.delta, dtype=np.float64)
@@ -120,10 +125,13 @@ def fit_bands(
     base: Matrix,
     size: tuple[int, int],
     cfg: RollingShutterConfig,
+    gauge: bool = True,
 ) -> BandFit | None:
     """Fit the mixture around ``base`` to correspondences: ``src`` (N, 2) frame ideal px
     exposed at sensor rows ``rows`` (N,), ``dst`` (N, 2) reference ideal px; None with too
-    few points. Full-res px throughout."""
+    few points. Full-res px throughout. ``gauge``: the row-average of the perturbation is
+    zero (the base keeps the frame's pose); False: the bands also correct the base (only
+    the prior holds them)."""
     w, h = size
     centres = np.linspace(0.0, h - 1.0, cfg.bands)
     centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
@@ -138,7 +146,7 @@ def fit_bands(
     for _ in range(3):
         if keep.sum() < _MIN_POINTS:
             return None
-        delta = _solve(src[keep], dst[keep], rows[keep], base, centres, centre, scale, cfg)
+        delta = _solve(src[keep], dst[keep], rows[keep], base, centres, centre, scale, cfg, gauge)
         res = _residuals(src, dst, rows, base, centres, centre, scale, delta)
         sigma = max(1.4826 * float(np.median(res[keep])), cfg.min_sigma_px)
         keep = res <= 3.0 * sigma
@@ -154,6 +162,7 @@ def _solve(
     centre: F64,
     scale: float,
     cfg: RollingShutterConfig,
+    gauge: bool,
 ) -> F64:
     k = centres.shape[0]
     e = dst - apply_matrix(base, src)  # (N, 2) residual of the single homography
@@ -175,12 +184,18 @@ def _solve(
         smooth = (scale / cfg.curvature_px) ** 2
         reg += np.kron(d2.T @ d2, np.diag(np.full(N_PARAMS, smooth)))
     reg += np.kron(np.eye(k), np.diag(lam))
-    # gauge: the row-average of delta is zero (R keeps the frame's pose)
-    mean_w = band_weights(np.linspace(centres[0], centres[-1], 64), centres).mean(axis=0)
-    g = np.kron(mean_w.reshape(1, -1), np.eye(N_PARAMS))  # (8, 8K)
-    reg += 1e6 * g.T @ np.diag(lam) @ g
+    if gauge:  # the row-average of delta is zero (the base keeps the frame's pose)
+        g = np.kron(_row_mean(centres).reshape(1, -1), np.eye(N_PARAMS))  # (8, 8K)
+        reg += 1e6 * g.T @ np.diag(lam) @ g
     sol = np.linalg.solve(ata + reg, atb)
     return np.asarray(sol.reshape(k, N_PARAMS), dtype=np.float64)
+
+
+def _row_mean(centres: F64) -> F64:
+    """(K,) the bands' weights averaged over the rows (delta's row-average = this @ delta)."""
+    return np.asarray(
+        band_weights(np.linspace(centres[0], centres[-1], 64), centres).mean(axis=0), np.float64
+    )
 
 
 def _gram(a: F64, chunk: int = 48) -> F64:
@@ -255,7 +270,7 @@ class ReferenceShape:
         """One accepted frame: its mixture (None: the linear part only, e.g. rows already
         corrected by the gyro) and its registration (frame -> reference, ideal px)."""
         if fit is not None:
-            self._sum = fit.delta.copy() if self._sum is None else self._sum + fit.delta
+            self._sum = fit.shape if self._sum is None else self._sum + fit.shape
             self._fit = fit
         self._lin = self._lin + np.asarray(anisotropy(reg, self._size))
         self._n += 1
@@ -302,10 +317,13 @@ class ImageShutter:
             self._tracker.set_reference(raw)
         self._shape = ReferenceShape(self._size)
 
-    def frame_rows(self, raw: Gray, reg: Matrix) -> RowMaps | None:
+    def frame_rows(self, raw: Gray, reg: Matrix, applied: Matrix | None = None) -> RowMaps | None:
         """The rows of the frame ``raw`` (proc) whose registration (full-res ideal px, frame
-        -> reference) ``reg`` was accepted; None when too few tracks. Without the band
-        tracker (rows corrected otherwise) only the reference's linear shape is updated."""
+        -> reference) ``reg`` was accepted, relative to the ``applied`` warp (default
+        ``reg``): the bands also correct the applied warp's own error, with the reference's
+        800 dense tracks (a registration per row band); None when too few tracks. Without
+        the band tracker (rows corrected otherwise) only the reference's linear shape is
+        updated."""
         if self._tracker is None:
             self._shape.add(None, reg)
             return None
@@ -313,7 +331,8 @@ class ImageShutter:
         if corr is None:
             return None
         src, rows, dst = corr
-        fit = fit_bands(src, dst, rows, reg, self._size, self._cfg)
+        base = reg if applied is None else applied
+        fit = fit_bands(src, dst, rows, base, self._size, self._cfg, gauge=False)
         if fit is None:
             return None
         self._shape.add(fit, reg)

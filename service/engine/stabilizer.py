@@ -349,7 +349,7 @@ class Stabilizer:
             if res.reference_reset or self.reference_index == self._index:
                 shutter.set_reference(raw.gray)
             elif self._accepted_reg is not None:
-                fitted = shutter.frame_rows(raw.gray, self._accepted_reg)
+                fitted = shutter.frame_rows(raw.gray, self._accepted_reg, res.warp)
                 c.rolling_fits += fitted is not None
                 rows = fitted if fitted is not None else rows
             post = shutter.post()

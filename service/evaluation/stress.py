@@ -21,8 +21,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from service.arrays import F64, U8
+from service.camera_model import CameraConfig
 from service.engine import EngineConfig, FrameResult, Method, Stabilizer
-from service.engine.config import CameraConfig
 from service.evaluation.clips import Source
 from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep

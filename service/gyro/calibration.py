@@ -382,10 +382,9 @@ class OnlineCalibrator:
                 nis = float(np.mean(h * h / s))
                 n_meas = int(h.shape[0])
             if h.shape[0] > DIM:
-                # lossless compression (R = I): [H | h] = Q [R_H | Q^T h] keeps H^T H and
-                # H^T h, hence the update, with at most DIM rows instead of K
-                q, H = np.linalg.qr(H)
-                h = q.T @ h
+                # lossless compression (R = I): any (H', h') with H'^T H' = H^T H and
+                # H'^T h' = H^T h gives the same update, with DIM rows instead of K
+                H, h = _compress(H, h)
             self._ekf.x, self._ekf.P = x_prior.copy(), p_prior.copy()
             try:  # z = 0 (the constraint), prediction h, whitened noise R = I
                 with warnings.catch_warnings():
@@ -493,3 +492,22 @@ class OnlineCalibrator:
             r, hr = rotation_rows(nm)
             return r[keep].reshape(-1), hr[keep].reshape(-1, DIM)
         return common_projected(nm, keep)
+
+
+def _compress(H: F64, h: F64, chunk: int = 48) -> tuple[F64, F64]:
+    """DIM rows equivalent to (H, h) for a unit-noise update: ``L^T`` and ``L^-1 H^T h``
+    with ``L L^T = H^T H`` (Cholesky; the Gram matrix summed over row chunks keeps every
+    product on one BLAS thread: a threaded QR of 200 x 11 took 3-50 ms on a loaded 2-core
+    machine). Falls back to QR when H^T H is singular."""
+    g = np.zeros((H.shape[1], H.shape[1]))
+    b = np.zeros(H.shape[1])
+    for j in range(0, H.shape[0], chunk):
+        part = H[j : j + chunk]
+        g += part.T @ part
+        b += part.T @ h[j : j + chunk]
+    try:
+        low = np.linalg.cholesky(g)
+    except np.linalg.LinAlgError:
+        q, r = np.linalg.qr(H)
+        return np.asarray(r, dtype=np.float64), np.asarray(q.T @ h, dtype=np.float64)
+    return np.asarray(low.T, dtype=np.float64), np.asarray(np.linalg.solve(low, b), np.float64)

@@ -28,7 +28,7 @@ from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from service.arrays import Matrix
-from service.engine.config import NOMINAL_FOV_DEG, CameraConfig
+from service.camera_model import NOMINAL_FOV_DEG, CameraConfig
 
 
 def focal_from_hfov(width: int, hfov_deg: float) -> float:

@@ -1,0 +1,120 @@
+"""The per-feed camera model (docs/CONVENTIONS.md, "Camera model"): one model for the
+engine (``service.engine.config`` re-exports it as ``EngineConfig.camera``) and the gyro
+system (``service.gyro.camera.CameraModel`` is it at a frame size). It lives outside both
+packages so that either can import it without the other.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Self
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+NOMINAL_FOV_DEG = 60.0
+"""The one default horizontal field of view of a camera whose focal length is not set."""
+
+
+class CameraConfig(BaseModel):
+    """The feed's camera, the one camera model of the engine and the gyro system, at the
+    feed's full resolution (docs/CONVENTIONS.md, "Camera model"): pinhole intrinsics,
+    OpenCV lens distortion, the rolling-shutter readout and the camera-gyro calibration.
+    The frame size is learned from the first frame; ``service.gyro.CameraModel`` is this
+    model at a size.
+
+    With a lens (any non-zero distortion coefficient) the estimators and filters work in
+    undistorted (ideal) coordinates and the output is the undistorted, stabilized view,
+    rendered in one remap. With ``readout_s`` > 0 every row is corrected to the frame's
+    middle-row pose in the same remap: from the gyro when the feed has an IMU, else from
+    the image (``EngineConfig.rolling_shutter``). Units: px, s, rad/s.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    focal_px: float | None = Field(
+        None, gt=0.0, le=1e6, description="focal length in full-res px; None: from fov_deg"
+    )
+    fov_deg: float = Field(
+        NOMINAL_FOV_DEG,
+        gt=1.0,
+        lt=179.0,
+        description="nominal horizontal field of view, degrees (used only without focal_px)",
+    )
+    cx: float | None = Field(None, description="principal point x, px; None: image centre")
+    cy: float | None = Field(None, description="principal point y, px; None: image centre")
+    distortion: tuple[float, float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 0.0, 0.0),
+        description="OpenCV distortion coefficients (k1, k2, p1, p2, k3); zeros: no lens",
+    )
+    readout_s: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.2,
+        description="rolling-shutter readout time t_r, s: row 0 to row h; 0 = global shutter",
+    )
+    gyro_delay_s: float = Field(
+        0.0,
+        ge=-2.0,
+        le=2.0,
+        description="t_d, s: gyro-clock time of row 0 minus the frame's timestamp",
+    )
+    gyro_bias: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="gyro bias b_g, rad/s, gyro axes (subtracted from readings)"
+    )
+    cam_from_gyro: tuple[float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 1.0),
+        description="rotation q_c, v_cam = R_cg v_gyro, unit quaternion (x, y, z, w)",
+    )
+
+    @field_validator("distortion", "gyro_bias")
+    @classmethod
+    def _finite(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("non-finite value")
+        return v
+
+    @field_validator("cam_from_gyro")
+    @classmethod
+    def _unit_quaternion(
+        cls, q: tuple[float, float, float, float]
+    ) -> tuple[float, float, float, float]:
+        a = np.asarray(q, dtype=np.float64)
+        n = float(np.linalg.norm(a))
+        if not math.isfinite(n) or n < 1e-6:
+            raise ValueError("cam_from_gyro must be a non-zero finite quaternion")
+        a = a / n
+        if a[3] < 0.0:  # canonical sign: w >= 0
+            a = -a
+        return (float(a[0]), float(a[1]), float(a[2]), float(a[3]))
+
+    @model_validator(mode="after")
+    def _principal_point_finite(self) -> Self:
+        for v in (self.cx, self.cy):
+            if v is not None and not math.isfinite(v):
+                raise ValueError("principal point must be finite")
+        return self
+
+    @property
+    def has_lens(self) -> bool:
+        return any(c != 0.0 for c in self.distortion)
+
+    @property
+    def rolling(self) -> bool:
+        """Whether the sensor has a rolling shutter (``readout_s`` > 0)."""
+        return self.readout_s > 0.0
+
+    def focal(self, width: int) -> float:
+        """Focal length, px: ``focal_px``, else from ``fov_deg`` over ``width`` px."""
+        if self.focal_px is not None:
+            return self.focal_px
+        return (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
+
+    def matrix(self, width: int, height: int) -> NDArray[np.float64]:
+        """(3, 3) K for a (width, height) frame: focal (or from fov_deg), principal point
+        (or the image centre ``((W - 1) / 2, (H - 1) / 2)``)."""
+        f = self.focal(width)
+        cx = (width - 1) / 2.0 if self.cx is None else self.cx
+        cy = (height - 1) / 2.0 if self.cy is None else self.cy
+        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])

@@ -1,0 +1,102 @@
+"""Rolling shutter without an IMU (service/engine/rowbands.py): the row-band mixture
+recovers a known wobble from correspondences, moving objects do not bias it, and on the
+simulator's rolling-shutter clip the engine with the camera's readout given lands well
+below the single-homography error."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from service.arrays import F64
+from service.engine import EngineConfig, Method, Stabilizer
+from service.engine.config import RollingShutterConfig
+from service.engine.rowbands import fit_bands, perturbation, to_pixels
+from service.engine.warps import apply_matrix
+from service.evaluation.stress import camera_config
+from service.quality.registration import grid_points
+from service.sim.synthetic import SceneConfig, SyntheticClip
+
+W, H = 1280, 720
+BASE = np.array([[1.0, 0.002, 4.0], [-0.002, 1.0, -3.0], [0.0, 0.0, 1.0]])
+
+
+def wobble(y: F64) -> F64:
+    """(N, 8) a smooth per-row perturbation: shifts of ~2 px varying along the rows."""
+    t = (np.asarray(y) - (H - 1) / 2.0) / H
+    d = np.zeros((len(t), 8))
+    scale = W / 2.0
+    d[:, 2] = 2.0 * (np.sin(5.0 * t) - np.sin(5.0 * t).mean()) / scale
+    d[:, 5] = 1.5 * (np.cos(4.0 * t) - np.cos(4.0 * t).mean()) / scale
+    return d
+
+
+def correspondences(n: int, seed: int, noise: float) -> tuple[F64, F64]:
+    rng = np.random.default_rng(seed)
+    src = np.column_stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)])
+    m = to_pixels(perturbation(wobble(src[:, 1])), np.array([(W - 1) / 2, (H - 1) / 2]), W / 2)
+    hom = np.einsum("ij,njk,nk->ni", BASE, m, np.column_stack([src, np.ones(n)]))
+    dst = hom[:, :2] / hom[:, 2:3] + rng.normal(0.0, noise, (n, 2))
+    return src, dst
+
+
+def test_mixture_recovers_a_known_wobble() -> None:
+    src, dst = correspondences(800, 0, 0.2)
+    # a fifth of the tracks on moving objects, 10-40 px off
+    rng = np.random.default_rng(1)
+    bad = rng.random(len(src)) < 0.2
+    dst[bad] += rng.uniform(10, 40, (int(bad.sum()), 2)) * rng.choice([-1, 1], (int(bad.sum()), 2))
+    fit = fit_bands(src, dst, src[:, 1], BASE, (W, H), RollingShutterConfig())
+    assert fit is not None
+    probe = grid_points(W, H)
+    m_true = to_pixels(perturbation(wobble(probe[:, 1])), fit.centre, fit.scale)
+    m_fit = fit.row_maps(H).at(probe[:, 1])
+    ones = np.column_stack([probe, np.ones(len(probe))])
+    p_true = np.einsum("nij,nj->ni", m_true, ones)
+    p_fit = np.einsum("nij,nj->ni", m_fit, ones)
+    err = np.linalg.norm(p_true[:, :2] / p_true[:, 2:] - p_fit[:, :2] / p_fit[:, 2:], axis=1)
+    single = np.linalg.norm(p_true[:, :2] / p_true[:, 2:] - probe, axis=1)
+    # the wobble is ~2 px; noise 0.2 px over 800 tracks: the fit is within a tenth of it
+    assert single.mean() > 1.0
+    assert err.mean() < 0.1 * single.mean()
+    assert fit.inliers < len(src) - 0.9 * bad.sum()  # the moving objects were cut
+
+
+def single_homography_bound(clip: SyntheticClip, frames: range) -> float:
+    """Mean over frames of the best single homography's error against the truth."""
+    gx, gy = np.meshgrid(np.linspace(0, clip.config.width - 1, 33), np.linspace(0, H - 1, 19))
+    dense = np.column_stack([gx.ravel(), gy.ravel()])
+    out = []
+    for i in frames:
+        truth = clip.true_points(i, dense)
+        m, _ = cv2.findHomography(dense, truth, 0)
+        out.append(float(np.linalg.norm(apply_matrix(m, dense) - truth, axis=1).mean()))
+    return float(np.mean(out))
+
+
+@pytest.mark.slow
+def test_image_only_rolling_shutter_beats_one_homography_per_frame() -> None:
+    """The simulator's rolling-shutter preset (30 ms readout, 2-4 px vibration at 8-20 Hz,
+    720p), 120 frames: reglpos-per with the readout given vs the best single homography
+    per frame (a bound no per-frame homography can beat) and vs the engine without it."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter())
+    pts = grid_points(W, H)
+    cam = camera_config(clip.calibration)
+    stabs = {
+        "image": Stabilizer(EngineConfig(method=Method.REGLPOS_PER, camera=cam)),
+        "plain": Stabilizer(EngineConfig(method=Method.REGLPOS_PER)),
+    }
+    err: dict[str, list[float]] = {k: [] for k in stabs}
+    n = 120
+    for i in range(n):
+        frame = clip.frame(i)
+        truth = clip.true_points(i, pts)
+        for k, stab in stabs.items():
+            res = stab.process(frame, render=False)
+            err[k].append(float(np.linalg.norm(res.map_points(pts) - truth, axis=1).mean()))
+    bound = single_homography_bound(clip, range(1, n, 4))
+    image, plain = np.mean(err["image"][1:]), np.mean(err["plain"][1:])
+    assert stabs["image"].counters.rolling_fits >= n - 5
+    assert plain > bound  # the plain engine registers to the reference's own wobble
+    assert image < 0.8 * bound < plain
