@@ -13,7 +13,7 @@ from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.camera_model import CameraConfig
+from service.camera_model import NOMINAL_FOV_DEG, CameraConfig
 
 
 class Space(StrEnum):
@@ -339,3 +339,21 @@ class EngineConfig(_Frozen):
     camera: CameraConfig = Field(default_factory=CameraConfig)
     rolling_shutter: RollingShutterConfig = Field(default_factory=RollingShutterConfig)
     gyro: GyroConfig = Field(default_factory=GyroConfig)
+
+
+__all__ = [
+    "NOMINAL_FOV_DEG",
+    "BorderMode",
+    "CameraConfig",
+    "EngineConfig",
+    "FilterConfig",
+    "GyroConfig",
+    "LossConfig",
+    "Method",
+    "Mode",
+    "Motion",
+    "RollingShutterConfig",
+    "RollingShutterSource",
+    "Space",
+    "TrackerConfig",
+]

@@ -127,7 +127,9 @@ def test_rectified_processing_image_undoes_the_rows() -> None:
     # sensor pixel s shows the scene at ideal(s) (the middle-row view)
     gx, gy = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     ideal = geom.ideal(np.column_stack([gx.ravel(), gy.ravel()])).reshape(H, W, 2)
-    wobbled = cv2.remap(scene, ideal.astype(np.float32), None, cv2.INTER_LINEAR)
+    wobbled: U8 = np.asarray(
+        cv2.remap(scene, ideal.astype(np.float32), None, cv2.INTER_LINEAR), np.uint8
+    )
     back = rectify_proc(wobbled, geom, np.eye(3))
     inner = (slice(20, H - 20), slice(20, W - 20))
     before = np.abs(wobbled.astype(int) - scene)[inner].mean()

@@ -1,0 +1,218 @@
+"""The gyro in the engine (service/engine/inertial.py, rotation_modes.py): the gyro's rows
+straighten a rolling-shutter frame, the gyro-only settings keep their crop inside the
+frame, combi-per-gyro registers, the online calibration converges from a rough start,
+and the camera model is one validated config."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from service.arrays import F64
+from service.engine import EngineConfig, Method, Stabilizer
+from service.engine.config import CameraConfig, GyroConfig, Mode, Motion
+from service.evaluation.stress import camera_config
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
+from service.quality.registration import grid_points
+from service.sim.synthetic import SceneConfig, SyntheticClip
+
+QUIET: dict[str, Any] = {"gyro_noise": 0.0, "gyro_bias_std": 0.0, "gyro_bias_walk": 0.0}
+STILL: dict[str, Any] = {
+    "drift_m": 0.0,
+    "altitude_std_m": 0.0,
+}  # rotation only: the gyro sees everything
+
+
+def rs_clip(n: int, *, width: int = 640, height: int = 360, **extra: Any) -> SyntheticClip:
+    return SyntheticClip(
+        SceneConfig.rolling_shutter(n_frames=n, width=width, height=height, **extra)
+    )
+
+
+def engine(clip: SyntheticClip, method: Method, calibrate: bool = False) -> Stabilizer:
+    cam = camera_config(clip.calibration, gyro=True)
+    stab = Stabilizer(EngineConfig(method=method, camera=cam, gyro=GyroConfig(calibrate=calibrate)))
+    log = clip.imu()
+    buf = ImuBuffer(ImuBufferConfig(retention_s=3600.0))
+    buf.push(ImuBatch(log.t, log.gyro))
+    stab.attach_imu(buf)
+    return stab
+
+
+def sensor_points_of_ground_line(clip: SyntheticClip, i: int, x_ref: float) -> F64:
+    """Sensor px of frame i that show the reference view's column ``x_ref`` (a straight
+    ground line across the rows): the fixed point of ``true_points(i, s) = target``."""
+    h = clip.config.height
+    target = np.column_stack([np.full(40, x_ref), np.linspace(0.05 * h, 0.95 * h, 40)])
+    s = target.copy()
+    for _ in range(30):
+        s = s + (target - clip.true_points(i, s))
+    return s
+
+
+def straightness(p: F64) -> float:
+    """Largest distance (px) of points (N, 2) from their least-squares line."""
+    c = p - p.mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    return float(np.abs(c @ vt[1]).max())
+
+
+def test_gyro_rows_straighten_ground_lines() -> None:
+    """A straight ground line is a wobbling curve in a rolling-shutter frame; through the
+    gyro's rows (the frame's middle-row pose, a homography of the ground) it is straight."""
+    clip = rs_clip(8, **QUIET, **STILL)
+    stab = engine(clip, Method.COMBI_PER)
+    worst_raw, worst_fixed = 0.0, 0.0
+    for i in range(8):
+        res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        assert res.geometry is not None and res.geometry.rows is not None
+        for x_ref in (100.0, 320.0, 540.0):
+            s = sensor_points_of_ground_line(clip, i, x_ref)
+            worst_raw = max(worst_raw, straightness(s))
+            worst_fixed = max(worst_fixed, straightness(res.geometry.ideal(s)))
+    assert worst_raw > 0.3  # 30 ms readout, 2-4 px vibration: visibly bent
+    assert worst_fixed < 0.05 < 0.1 * worst_raw
+    assert stab.counters.imu_frames == 8
+
+
+@pytest.mark.parametrize("method", [Method.GYRO_SLERP, Method.GYRO_UKF])
+def test_gyro_smoothers_keep_the_crop_inside(method: Method) -> None:
+    """The output's boundary, mapped back through the applied map (crop, stabilising
+    rotation, rows), stays inside the input frame on every frame (the black-border
+    projection), while the output does move against the input (it smooths)."""
+    clip = rs_clip(50, sway_deg=1.0, jitter_deg=0.1)
+    stab = engine(clip, method)
+    w, h = clip.config.width, clip.config.height
+    edge = np.linspace(0.0, 1.0, 9)
+    boundary = np.concatenate(
+        [
+            np.column_stack([edge * (w - 1), 0 * edge]),
+            np.column_stack([edge * (w - 1), 0 * edge + h - 1]),
+            np.column_stack([0 * edge, edge * (h - 1)]),
+            np.column_stack([0 * edge + w - 1, edge * (h - 1)]),
+        ]
+    )
+    moved = 0.0
+    slack = 2.0  # px: the rows move the boundary around the middle-row pose (margin 4 px)
+    for i in range(50):
+        res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        assert res.geometry is not None
+        src = res.geometry.source_points(res.warp, boundary)
+        assert np.isfinite(src).all()
+        assert src[:, 0].min() >= -0.5 - slack and src[:, 0].max() <= w - 0.5 + slack
+        assert src[:, 1].min() >= -0.5 - slack and src[:, 1].max() <= h - 0.5 + slack
+        moved = max(moved, float(np.abs(res.corners).max()))
+    assert moved > 1.0
+
+
+def test_combi_gyro_registers_a_rolling_shutter_clip() -> None:
+    """combi-per-gyro (the gyro's S_i, rows from the gyro) against the clip's exact truth:
+    every frame locked, well under the plain 2D engine's error (the reference's own
+    rolling shutter, which the plain engine cannot see)."""
+    clip = rs_clip(40, **STILL)
+    pts = grid_points(clip.config.width, clip.config.height)
+    stabs = {"gyro": engine(clip, Method.COMBI_PER_GYRO), "plain": Stabilizer(EngineConfig())}
+    err: dict[str, list[float]] = {k: [] for k in stabs}
+    for i in range(40):
+        frame, truth = clip.frame(i), clip.true_points(i, pts)
+        for k, stab in stabs.items():
+            res = stab.process(frame, render=False, ts=clip.frame_time(i))
+            err[k].append(float(np.linalg.norm(res.map_points(pts) - truth, axis=1).mean()))
+    assert stabs["gyro"].counters.locked == 40
+    assert np.mean(err["gyro"]) < 0.5 * np.mean(err["plain"])
+
+
+@pytest.mark.slow
+def test_online_calibration_converges_from_a_rough_start() -> None:
+    """720p rolling-shutter clip (30 ms readout, 4 ms delay, 5 deg mounting, a consumer
+    MEMS gyro: 2.4e-4 rad/s/sqrt(Hz), bias 0.01 rad/s), 15 s, from t_r = t_d = 0, a
+    nominal 70 deg field of view (true 60 deg: f 19 % off), no bias, q_c = identity.
+
+    Tolerances from what moves the image by half a pixel at this clip's rotation rate
+    (vibration ~0.25 rad/s, f ~1100 px): a time error dt moves rows by ~|w| f dt, so
+    0.5 px / (0.25 * 1100) = 1.8 ms for t_d and t_r; f within 1.5 % (three times the
+    target of 0.5 %: the estimate still wanders by about 1 % over seconds on this clip)."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter(n_frames=400, gyro_noise=2.4e-4))
+    cal = clip.calibration
+    rough = CameraConfig(fov_deg=70.0)
+    stab = Stabilizer(EngineConfig(method=Method.COMBI_PER_GYRO, camera=rough))
+    log = clip.imu()
+    buf = ImuBuffer(ImuBufferConfig(retention_s=3600.0))
+    buf.push(ImuBatch(log.t, log.gyro))
+    stab.attach_imu(buf)
+    res = None
+    for i in range(375):
+        res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    assert res is not None and res.calibration is not None
+    est = res.calibration.camera
+    tol_t = 0.5 / (0.25 * cal.k[0, 0])
+    assert abs(est.gyro_delay_s - cal.gyro_delay_s) < tol_t
+    assert abs(est.readout_s - cal.readout_s) < tol_t
+    assert abs(est.f / cal.k[0, 0] - 1.0) < 0.015
+    w, x, y, z = cal.cam_from_gyro_wxyz
+    q_err = (est.r_cg * Rotation.from_quat([x, y, z, w]).inv()).magnitude()
+    assert math.degrees(q_err) < 5.0  # started 5 deg off: it moved towards the truth
+    assert res.calibration.updates > 50
+    assert stab.counters.calibration_updates == res.calibration.updates
+
+
+def test_calibration_freezes_live() -> None:
+    clip = rs_clip(12)
+    stab = engine(clip, Method.COMBI_PER_GYRO, calibrate=True)
+    for i in range(6):
+        stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    frozen = stab.config.model_copy(
+        update={"gyro": stab.config.gyro.model_copy(update={"freeze": True})}
+    )
+    stab.reconfigure(frozen)
+    before = stab.counters.calibration_updates
+    for i in range(6, 12):
+        res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        assert not res.reference_reset  # a live switch: no restart
+    assert stab.counters.calibration_updates == before
+    assert res.calibration is not None and res.calibration.frozen
+
+
+def test_camera_model_is_one_validated_config() -> None:
+    cam = CameraConfig(
+        focal_px=900.0, readout_s=0.03, gyro_delay_s=-0.01, cam_from_gyro=(0.0, 0.0, -0.5, -0.5)
+    )
+    q = cam.cam_from_gyro
+    assert q[3] > 0 and math.isclose(float(np.linalg.norm(q)), 1.0)  # unit, w >= 0
+    again = CameraConfig.model_validate_json(cam.model_dump_json())  # persisted, PATCHed
+    view = CameraModel.of(cam, 1280, 720)
+    for other in (again, view.config):  # equal up to the quaternion's renormalisation
+        assert np.allclose(other.cam_from_gyro, q, rtol=0.0, atol=1e-15)
+        assert other.model_dump(exclude={"cam_from_gyro"}) == cam.model_dump(
+            exclude={"cam_from_gyro"}
+        )
+    assert view.f == 900.0 and view.readout_s == 0.03
+    assert np.allclose(view.K, cam.matrix(1280, 720))
+    with pytest.raises(ValueError):
+        CameraConfig(gyro_bias=(math.nan, 0.0, 0.0))
+    cfg = EngineConfig.model_validate({"camera": {"readout_s": 0.02, "gyro_delay_s": 0.004}})
+    assert cfg.camera.rolling and not CameraConfig().rolling
+
+
+def test_methods_name_their_parts() -> None:
+    assert Method.COMBI_PER_GYRO.mode is Mode.COMBI
+    assert Method.COMBI_PER_GYRO.motion is Motion.GYRO
+    assert Method.GYRO_SLERP.mode is Mode.SLERP and Method.GYRO_UKF.mode is Mode.UKF
+    assert Method.GYRO_REGRESSION.mode is Mode.REGRESSION
+    assert all(m.needs_imu for m in Method if m.value.startswith("gyro-") or "gyro" in m.value)
+    assert not any(m.needs_imu for m in Method if "gyro" not in m.value)
+
+
+def test_gyro_methods_without_imu_never_raise() -> None:
+    """A gyro setting on a feed without IMU samples coasts (identity rows, no S_i)."""
+    clip = rs_clip(5)
+    for method in (Method.COMBI_PER_GYRO, Method.GYRO_SLERP):
+        stab = Stabilizer(EngineConfig(method=method))
+        for i in range(5):
+            res = stab.process(clip.frame(i))
+            assert np.isfinite(res.warp).all() and res.output is not None
