@@ -70,6 +70,14 @@ class Prepared:
     ms: float
 
 
+def _then(second: RowMaps | None, first: RowMaps | None) -> RowMaps | None:
+    """Rows ``second`` after ``first`` (both indexed by the sensor row; the second's rows
+    are those of the first's output, within a pixel of it)."""
+    if second is None or first is None:
+        return second if first is None else first
+    return RowMaps(first.ys, second.at(first.ys) @ first.mats)
+
+
 def _quat(r: Rotation) -> tuple[float, float, float, float]:
     x, y, z, w = (float(v) for v in r.as_quat())
     return (x, y, z, w)
@@ -115,6 +123,8 @@ class Stabilizer:
         self._gyro_rows = False
         self._gyro: GyroFrame | None = None
         self._accepted_reg: Matrix | None = None
+        self._refine = False
+        self._seen: Prepared | None = None
         self._plan: Rotation | None = None
         # frame indices whose rendering must start afresh (render may run on another thread)
         self._fresh_at: set[int] = set()
@@ -303,11 +313,16 @@ class Stabilizer:
         image_rows = source is RollingShutterSource.IMAGE or (
             source is RollingShutterSource.AUTO and self._inertial is None
         )
+        self._refine = False
         if image_rows and cfg.camera.rolling and self._usable:
             self._shutter = ImageShutter(cfg.rolling_shutter, self._scaling, self._lens)
         elif self._gyro_rows and cfg.camera.rolling and self._usable:
-            # gyro rows: only the reference's linear shape (its translation) from the image
-            self._shutter = ImageShutter(cfg.rolling_shutter, self._scaling, None, rows=False)
+            # gyro rows, refined by the image's bands on the rectified images (AUTO: what
+            # the gyro cannot see, the translation) or (GYRO) the reference's linear shape
+            self._refine = source is RollingShutterSource.AUTO
+            self._shutter = ImageShutter(
+                cfg.rolling_shutter, self._scaling, None, rows=self._refine
+            )
         return None if self._inertial is not None else self._lens
 
     def _sense(self, prep: Prepared, ts: float | None) -> Prepared:
@@ -327,7 +342,8 @@ class Stabilizer:
         if not (geom.plain and self._lens is None) and self._usable:
             gray = rectify_proc(prep.gray, geom, self._scaling.a)
         self._sensor_ms = (time.perf_counter() - t0) * 1e3
-        return Prepared(gray, prep.full, prep.ms)
+        self._seen = Prepared(gray, prep.full, prep.ms)
+        return self._seen
 
     def _finish(self, res: FrameResult, raw: Prepared) -> FrameResult:
         """The frame's applied map (geometry), calibration and sensor counters."""
@@ -346,12 +362,14 @@ class Stabilizer:
                 rows = gf.rows
         shutter = self._shutter
         if shutter is not None:
+            seen = self._seen if self._refine else None  # rectified by the gyro
+            img = raw.gray if seen is None else seen.gray
             if res.reference_reset or self.reference_index == self._index:
-                shutter.set_reference(raw.gray)
+                shutter.set_reference(img)
             elif self._accepted_reg is not None:
-                fitted = shutter.frame_rows(raw.gray, self._accepted_reg, res.warp)
+                fitted = shutter.frame_rows(img, self._accepted_reg, res.warp)
                 c.rolling_fits += fitted is not None
-                rows = fitted if fitted is not None else rows
+                rows = _then(fitted, rows)
             post = shutter.post()
         self._accepted_reg = None
         calibration = None
