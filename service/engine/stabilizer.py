@@ -139,6 +139,11 @@ class Stabilizer:
         return None if self._inertial is None else self._inertial.estimate
 
     @property
+    def calibration_ms(self) -> float:
+        """Wall time spent in the online calibration so far (tracks + EKF), ms."""
+        return 0.0 if self._inertial is None else self._inertial.calibration_ms
+
+    @property
     def imu(self) -> ImuBuffer | None:
         """The feed's IMU buffer (None until the first :meth:`add_imu`)."""
         return self._imu
@@ -339,7 +344,8 @@ class Stabilizer:
         rows = gf.rows if self._gyro_rows else None
         geom = Geometry(self._scaling.full, self._lens, rows)
         gray = prep.gray
-        if not (geom.plain and self._lens is None) and self._usable:
+        estimates = self._combiner.uses_trajectory or self._combiner.uses_registration
+        if estimates and not (geom.plain and self._lens is None) and self._usable:
             gray = rectify_proc(prep.gray, geom, self._scaling.a)
         self._sensor_ms = (time.perf_counter() - t0) * 1e3
         self._seen = Prepared(gray, prep.full, prep.ms)
