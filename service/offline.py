@@ -268,7 +268,7 @@ def _process(
                         meter = QualityMeter((frame.shape[1], frame.shape[0]), fgr=args.fgr)
                     elif res.reference_reset:
                         meter.reset_reference()
-                    meter.update(frame, res.warp)
+                    meter.update(frame, res.warp, res.geometry)
                     metrics["fd"] = meter.fd_values[-1]
                     metrics["mpvd"] = meter.mpvd_values[-1]
                     if args.fgr:

@@ -165,6 +165,19 @@ class Geometry:
         )
         return np.asarray(big[step : step + h, step : step + w], dtype=np.float32)
 
+    def proc_map(self, warp: Matrix, a: Matrix, size: tuple[int, int], step: int = 8) -> F32:
+        """(h, w, 2) float32 remap map of the output at processing resolution (``size``
+        (w, h), ``a``: full -> proc px) into the downsized input: the measures' view of the
+        applied map (``service.quality.view``)."""
+        w, h = size
+        grid, shape = node_grid(size, step)
+        a_inv = np.linalg.inv(a)
+        src = apply_matrix(a, self.source_points(warp, apply_matrix(a_inv, grid)))
+        src = np.where(np.isfinite(src), src, -1e4)
+        coarse = np.asarray(src.reshape(shape[0], shape[1], 2), dtype=np.float32)
+        big = cv2.resize(coarse, (shape[1] * step, shape[0] * step), interpolation=cv2.INTER_LINEAR)
+        return np.asarray(big[step : step + h, step : step + w], dtype=np.float32)
+
     def coarse_map(self, warp: Matrix, step: int) -> F32:
         """(rows, cols, 2) float32 source px at the nodes of a grid every ``step`` px with
         one node beyond each edge (``node_grid``); far outside where undefined."""

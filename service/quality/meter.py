@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 from service.arrays import F64, U8
+from service.engine.sensor import Geometry
 from service.quality.measures import (
     FdParams,
     ForegroundRatio,
@@ -60,9 +61,11 @@ class QualityMeter:
         mpvd and fgr carry on."""
         self._fd = None
 
-    def update(self, frame: U8, warp: F64 | None) -> WarpedFrame:
-        """Add one frame: (H, W[, 3]) uint8 input and its applied (3, 3) warp (None = id)."""
-        view = self.warper(frame, warp)
+    def update(self, frame: U8, warp: F64 | None, geometry: Geometry | None = None) -> WarpedFrame:
+        """Add one frame: (H, W[, 3]) uint8 input and its applied (3, 3) warp (None = id);
+        ``geometry``: the frame's sensor geometry (``FrameResult.geometry``), so the view is
+        the applied map."""
+        view = self.warper(frame, warp, geometry)
         self.update_warped(view)
         return view
 

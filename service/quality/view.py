@@ -9,7 +9,9 @@ downsizes the input (INTER_AREA) and warps it with the conjugated warp ``A W_i A
 (INTER_LINEAR, black border), together with the validity mask (pixels whose four bilinear
 taps all come from inside the input). Downsizing before warping instead of after changes
 the result only by interpolation order, and it is independent of the border policy of
-the renderer.
+the renderer. With a frame's sensor geometry (``FrameResult.geometry``: lens, rolling-
+shutter rows; docs/CONVENTIONS.md, "The applied map") the view is that whole map, by one
+remap of the downsized input; without one (or a plain one without lens) it is the warp.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from service.arrays import F64, U8, BoolMask
 from service.engine.geometry import Scaling
 from service.engine.image import downsize, proc_size
+from service.engine.sensor import Geometry
 
 PROC_WIDTH = 576
 """Default processing width of the measures, px (the engine's default too)."""
@@ -65,9 +68,21 @@ class MetricWarper:
             raise ValueError(f"frame size {frame.shape[1::-1]} != {self.full_size}")
         return downsize(frame, self.proc_size)
 
-    def warp_small(self, small: U8, warp: F64 | None) -> WarpedFrame:
+    def warp_small(
+        self, small: U8, warp: F64 | None, geometry: Geometry | None = None
+    ) -> WarpedFrame:
         """Warp a :meth:`downsize` d input by the full-res warp ``warp`` ((3, 3), input px ->
-        output px; None = identity), conjugated to processing resolution."""
+        output px; None = identity), conjugated to processing resolution; with a non-plain
+        (or lens) ``geometry`` by the whole applied map."""
+        if geometry is not None and not (geometry.plain and geometry.lens is None):
+            rmap = geometry.proc_map(
+                np.eye(3) if warp is None else np.asarray(warp, np.float64),
+                self.scaling.a,
+                self.proc_size,
+            )
+            out = cv2.remap(small, rmap, None, cv2.INTER_LINEAR)
+            mask = cv2.remap(self._ones, rmap, None, cv2.INTER_LINEAR)
+            return WarpedFrame(np.asarray(out, dtype=np.uint8), np.asarray(mask >= 255))
         if warp is None or np.allclose(warp, np.eye(3), atol=1e-12):
             return WarpedFrame(small, np.ones(small.shape, dtype=bool))
         m = self.to_proc(warp)
@@ -75,7 +90,10 @@ class MetricWarper:
         mask = cv2.warpPerspective(self._ones, m, self.proc_size, flags=cv2.INTER_LINEAR)
         return WarpedFrame(np.asarray(out, dtype=np.uint8), np.asarray(mask >= 255))
 
-    def __call__(self, frame: U8, warp: F64 | None) -> WarpedFrame:
+    def __call__(
+        self, frame: U8, warp: F64 | None, geometry: Geometry | None = None
+    ) -> WarpedFrame:
         """frame: (H, W[, 3]) uint8 input at full resolution; warp: (3, 3) input -> output px
-        (None = identity). Returns the warped gray view and its valid mask."""
-        return self.warp_small(self.downsize(frame), warp)
+        (None = identity); geometry: the frame's sensor geometry (see :meth:`warp_small`).
+        Returns the warped gray view and its valid mask."""
+        return self.warp_small(self.downsize(frame), warp, geometry)

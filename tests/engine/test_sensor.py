@@ -135,3 +135,25 @@ def test_rectified_processing_image_undoes_the_rows() -> None:
     before = np.abs(wobbled.astype(int) - scene)[inner].mean()
     after = np.abs(back.astype(int) - scene)[inner].mean()
     assert after < 0.25 * before
+
+
+def test_quality_view_is_the_applied_map() -> None:
+    """The measures' processing-resolution view (service.quality.view) follows the whole
+    applied map: with a plain geometry it is the warp's view bit for bit; with rows it is
+    the rows' correction of the downsized frame."""
+    from service.quality.view import MetricWarper
+
+    rng = np.random.default_rng(5)
+    noise = rng.integers(0, 256, (H // 8, W // 8, 3), dtype=np.uint8)
+    frame: U8 = np.asarray(cv2.resize(noise, (W, H), interpolation=cv2.INTER_CUBIC), np.uint8)
+    mw = MetricWarper((W, H), proc_width=320)
+    plain = mw(frame, WARP, Geometry((W, H)))
+    ref = mw(frame, WARP)
+    assert np.array_equal(plain.gray, ref.gray) and np.array_equal(plain.valid, ref.valid)
+    geom = Geometry((W, H), None, wobble_rows())
+    view = mw(frame, np.eye(3), geom)
+    small = mw.downsize(frame)
+    expect = rectify_proc(small, geom, mw.scaling.a)
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.abs(view.gray.astype(int) - expect)[inner].mean() < 1.0
+    assert view.valid[inner].all()
