@@ -250,10 +250,12 @@ def throughput(clip: SyntheticClip, n: int) -> None:
             t0 = time.perf_counter()
             bare(frame)
             t1 = time.perf_counter()
-            stab.process(
-                frame, ts=clip.frame_time(i % len(frames) + (i // len(frames)) * len(frames))
-            )
+            res = stab.process(frame, ts=i / clip.config.fps)
             tg.append(time.perf_counter() - t1)
+            t = res.timings
+            stages.append(
+                (t.prepare_ms, t.track_ms, t.register_ms, t.filter_ms, t.sensor_ms, t.render_ms)
+            )
             tb.append(t1 - t0)
         mb, mg = float(np.median(tb)), float(np.median(tg))
         print(

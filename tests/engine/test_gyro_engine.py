@@ -14,7 +14,14 @@ from scipy.spatial.transform import Rotation
 
 from service.arrays import F64
 from service.engine import EngineConfig, Method, Stabilizer
-from service.engine.config import CameraConfig, GyroConfig, Mode, Motion
+from service.engine.config import (
+    CameraConfig,
+    GyroConfig,
+    Mode,
+    Motion,
+    RollingShutterConfig,
+    RollingShutterSource,
+)
 from service.evaluation.stress import camera_config
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
@@ -34,9 +41,20 @@ def rs_clip(n: int, *, width: int = 640, height: int = 360, **extra: Any) -> Syn
     )
 
 
-def engine(clip: SyntheticClip, method: Method, calibrate: bool = False) -> Stabilizer:
+def engine(
+    clip: SyntheticClip,
+    method: Method,
+    calibrate: bool = False,
+    rows: RollingShutterSource = RollingShutterSource.AUTO,
+) -> Stabilizer:
     cam = camera_config(clip.calibration, gyro=True)
-    stab = Stabilizer(EngineConfig(method=method, camera=cam, gyro=GyroConfig(calibrate=calibrate)))
+    cfg = EngineConfig(
+        method=method,
+        camera=cam,
+        gyro=GyroConfig(calibrate=calibrate),
+        rolling_shutter=RollingShutterConfig(source=rows),
+    )
+    stab = Stabilizer(cfg)
     log = clip.imu()
     buf = ImuBuffer(ImuBufferConfig(retention_s=3600.0))
     buf.push(ImuBatch(log.t, log.gyro))
@@ -66,7 +84,7 @@ def test_gyro_rows_straighten_ground_lines() -> None:
     """A straight ground line is a wobbling curve in a rolling-shutter frame; through the
     gyro's rows (the frame's middle-row pose, a homography of the ground) it is straight."""
     clip = rs_clip(8, **QUIET, **STILL)
-    stab = engine(clip, Method.COMBI_PER)
+    stab = engine(clip, Method.COMBI_PER, rows=RollingShutterSource.GYRO)  # the gyro's alone
     worst_raw, worst_fixed = 0.0, 0.0
     for i in range(8):
         res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
