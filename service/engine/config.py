@@ -9,12 +9,11 @@ engine itself only reads it.
 
 from __future__ import annotations
 
-import math
 from enum import StrEnum
 
-import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
+
+from service.camera_model import NOMINAL_FOV_DEG, CameraConfig
 
 
 class Space(StrEnum):
@@ -32,6 +31,16 @@ class Mode(StrEnum):
     REG_LPOS = "reglpos"  # Eq. (1): registration, initialised at the last position
     REG_KAL = "regkal"  # registration, Kalman-filtered and Kalman-initialised
     COMBI = "combi"  # Eq. (13): the hybrid registration + stabilization
+    SLERP = "slerp"  # gyro only: IIR-SLERP smoothing of the 3D rotation
+    UKF = "ukf"  # gyro only: constant-velocity UKF on the 3D rotation
+    REGRESSION = "regression"  # gyro only, offline: constrained manifold regression
+
+
+class Motion(StrEnum):
+    """Where the short-term motion ``S_i`` comes from."""
+
+    KLT = "klt"  # KLT tracks between consecutive frames + a robust fit
+    GYRO = "gyro"  # the rotation-induced homography K R K^-1 of the integrated gyro
 
 
 class Method(StrEnum):
@@ -46,14 +55,34 @@ class Method(StrEnum):
     REGKAL_PER = "regkal-per"
     COMBI_RIG = "combi-rig"
     COMBI_PER = "combi-per"
+    # with an IMU (docs/CONVENTIONS.md, "Gyro in the engine")
+    COMBI_PER_GYRO = "combi-per-gyro"  # Combi with the gyro's S_i
+    REGKAL_PER_GYRO = "regkal-per-gyro"  # RegKal coasting on the gyro's S_i
+    GYRO_SLERP = "gyro-slerp"
+    GYRO_UKF = "gyro-ukf"
+    GYRO_REGRESSION = "gyro-regression"  # offline only (stillpoint stabilize --imu)
 
     @property
     def mode(self) -> Mode:
-        return Mode(self.value.split("-")[0])
+        return Mode(
+            self.value.split("-")[-1]
+            if self.value.startswith("gyro-")
+            else self.value.split("-")[0]
+        )
 
     @property
     def space(self) -> Space:
         return Space.RIGID if self.value.endswith("-rig") else Space.PERSPECTIVE
+
+    @property
+    def motion(self) -> Motion:
+        """The short-term motion source (the gyro-only modes use no ``S_i``)."""
+        return Motion.GYRO if self.value.endswith("-gyro") else Motion.KLT
+
+    @property
+    def needs_imu(self) -> bool:
+        """Whether the setting needs the feed's IMU (without samples it coasts on none)."""
+        return self.motion is Motion.GYRO or self.value.startswith("gyro-")
 
 
 class BorderMode(StrEnum):
@@ -236,37 +265,107 @@ class DirectConfig(_Frozen):
     )
 
 
-class CameraConfig(_Frozen):
-    """The feed's camera: pinhole intrinsics and OpenCV lens distortion, at the feed's
-    full resolution (docs/CONVENTIONS.md, "Camera model"). With a lens (any non-zero
-    distortion coefficient) the estimators and filters work in undistorted (ideal)
-    coordinates and the output is the undistorted, stabilized view, rendered in one remap.
-    """
+class RollingShutterSource(StrEnum):
+    """Where the per-row correction of a rolling-shutter camera comes from."""
 
-    focal_px: float | None = Field(
-        None, gt=0.0, le=1e6, description="focal length in full-res px; None: from fov_deg"
+    AUTO = "auto"  # the gyro on frames its samples cover, else the image
+    GYRO = "gyro"  # the gyro only (frames it does not cover: no correction)
+    IMAGE = "image"  # the image only (a mixture of homographies over row bands)
+    OFF = "off"  # no correction (a global-shutter model of a rolling-shutter camera)
+
+
+class RollingShutterConfig(_Frozen):
+    """Per-row correction of a rolling-shutter camera (``camera.readout_s`` > 0), folded
+    into the one render remap (docs/CONVENTIONS.md, "The applied map")."""
+
+    source: RollingShutterSource = Field(
+        RollingShutterSource.AUTO, description="gyro, image, auto (gyro when it covers the frame)"
     )
-    fov_deg: float = Field(
-        60.0, gt=1.0, lt=179.0, description="nominal horizontal field of view (no focal_px)"
+    bands: int = Field(10, ge=2, le=64, description="image: row bands of the homography mixture")
+    points: int = Field(
+        800, ge=24, le=4000, description="image: reference corners tracked for the mixture"
     )
-    cx: float | None = Field(None, description="principal point x, px; None: image centre")
-    cy: float | None = Field(None, description="principal point y, px; None: image centre")
-    distortion: tuple[float, float, float, float, float] = Field(
-        (0.0, 0.0, 0.0, 0.0, 0.0),
-        description="OpenCV distortion coefficients (k1, k2, p1, p2, k3); zeros: no lens",
+    lk_window: int = Field(15, ge=5, le=63, description="image: LK window of those tracks, proc px")
+    track_sigma_px: float = Field(
+        0.3, gt=0.0, le=10.0, description="image: track noise per coordinate, full-res px"
+    )
+    shift_px: float = Field(
+        8.0, gt=0.0, le=1e3, description="image: prior scale of a band's shift, full-res px"
+    )
+    linear_px: float = Field(
+        1.0,
+        gt=0.0,
+        le=1e3,
+        description="image: prior scale of a band's linear and projective terms (px they move "
+        "the frame's edge)",
+    )
+    curvature_px: float = Field(
+        1.5,
+        gt=0.0,
+        le=1e3,
+        description="image: prior scale of the second difference of neighbouring bands, px "
+        "(the wobble is smooth in time)",
+    )
+    min_sigma_px: float = Field(
+        0.1, gt=0.0, le=10.0, description="image: floor of the robust sigma of the outlier cut"
+    )
+    outlier_px: float = Field(
+        6.0,
+        gt=0.0,
+        le=1e3,
+        description="image: tracks farther than this from the registration are moving objects "
+        "(px at 1280 px width, scaled with the frame)",
     )
 
-    @property
-    def has_lens(self) -> bool:
-        return any(c != 0.0 for c in self.distortion)
 
-    def matrix(self, width: int, height: int) -> NDArray[np.float64]:
-        """(3, 3) K for a (width, height) frame: focal (or from fov_deg), principal point
-        (or the image centre ``((W - 1) / 2, (H - 1) / 2)``)."""
-        f = self.focal_px or (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
-        cx = (width - 1) / 2.0 if self.cx is None else self.cx
-        cy = (height - 1) / 2.0 if self.cy is None else self.cy
-        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+class GyroConfig(_Frozen):
+    """The gyro in the engine (docs/CONVENTIONS.md, "Gyro in the engine"): the online
+    calibration of the camera model and the gyro-only settings' smoothing and crop."""
+
+    calibrate: bool = Field(
+        True,
+        description="estimate f, cx, cy, t_r, t_d, b_g and q_c online (the EKF) from tracks and "
+        "the gyro, starting at the camera model",
+    )
+    freeze: bool = Field(
+        False, description="keep the calibration's current estimate (stop updating it)"
+    )
+    calibrate_every: int = Field(
+        3, ge=1, le=1000, description="one calibration update every N frame pairs"
+    )
+    calibration_tracks: int = Field(
+        120, ge=8, le=2000, description="corners tracked per calibration pair"
+    )
+    track_sigma_px: float = Field(
+        0.5, gt=0.0, le=20.0, description="calibration track noise per coordinate, full-res px"
+    )
+    calibration_form: str = Field(
+        "auto",
+        pattern="^(auto|common|rotation|triplets)$",
+        description="the calibration's measurement form (service.gyro.measurement.Constraint): "
+        "auto, common (coplanarity, any translation), rotation (no parallax), triplets",
+    )
+    zoom: float = Field(
+        1.1, ge=1.0, le=4.0, description="gyro-only: output focal / input focal (the crop)"
+    )
+    margin_px: float = Field(
+        4.0, ge=0.0, le=500.0, description="gyro-only: black-border margin of the crop, px"
+    )
+    slerp_alpha: float = Field(
+        0.95, ge=0.0, lt=1.0, description="gyro-slerp: weight of the previous estimate"
+    )
+    ukf_accel_std: float = Field(
+        0.5, gt=0.0, le=1e3, description="gyro-ukf: angular acceleration noise, rad/s^2"
+    )
+    ukf_meas_std_deg: float = Field(
+        1.0, gt=0.0, le=90.0, description="gyro-ukf: orientation measurement noise, deg"
+    )
+    regression_alpha: float = Field(
+        50.0, gt=0.0, le=1e7, description="gyro-regression: weight of the first differences"
+    )
+    fps: float = Field(
+        25.0, gt=0.0, le=1e4, description="frame rate when frames carry no timestamps"
+    )
 
 
 class EngineConfig(_Frozen):
@@ -279,3 +378,24 @@ class EngineConfig(_Frozen):
     loss: LossConfig = Field(default_factory=LossConfig)
     direct: DirectConfig = Field(default_factory=DirectConfig)
     camera: CameraConfig = Field(default_factory=CameraConfig)
+    rolling_shutter: RollingShutterConfig = Field(default_factory=RollingShutterConfig)
+    gyro: GyroConfig = Field(default_factory=GyroConfig)
+
+
+__all__ = [
+    "NOMINAL_FOV_DEG",
+    "BorderMode",
+    "CameraConfig",
+    "DirectConfig",
+    "EngineConfig",
+    "FilterConfig",
+    "GyroConfig",
+    "LossConfig",
+    "Method",
+    "Mode",
+    "Motion",
+    "RollingShutterConfig",
+    "RollingShutterSource",
+    "Space",
+    "TrackerConfig",
+]

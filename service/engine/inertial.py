@@ -1,0 +1,196 @@
+"""The gyro in the engine (docs/CONVENTIONS.md, "Gyro in the engine"): per frame, the
+camera's orientation, the per-row rolling-shutter homographies and the rotation-induced
+short-term motion, from the feed's IMU samples; alongside, at a bounded rate, the online
+calibration of the camera model (the EKF of ``service.gyro.calibration``).
+
+The engine stays pure: samples arrive through ``Stabilizer.add_imu`` into an
+:class:`~service.gyro.imu.ImuBuffer`; nothing here does I/O. Rotations use the current
+calibration estimate (``t_r``, ``t_d``, ``b_g``, ``q_c`` and the intrinsics); the lens that
+defines the ideal coordinates stays the configured one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from service.arrays import F64, Matrix
+from service.engine.config import EngineConfig, GyroConfig
+from service.engine.geometry import Scaling
+from service.engine.image import Gray
+from service.engine.sensor import RowMaps, homography_rows
+from service.gyro.calibration import (
+    CalibrationConfig,
+    CalibrationEstimate,
+    OnlineCalibrator,
+    TrackPair,
+)
+from service.gyro.camera import CameraModel
+from service.gyro.imu import ImuBuffer
+from service.gyro.measurement import Constraint
+from service.gyro.motion import camera_rotations
+
+ROW_BANDS = 16
+"""Rows sampled per frame for the gyro's per-row rotations (then linear in between)."""
+MAX_EXTRAPOLATION_S = 0.005
+"""Rows up to this far beyond the samples held take the orientation at the nearest sample
+(the first rows of a log's first frame): at 0.5 rad/s, 2.5 mrad at most."""
+
+
+@dataclass(frozen=True, slots=True)
+class GyroFrame:
+    """The gyro's view of one frame.
+
+    orientation: the middle-row camera -> world (the first frame's camera);
+    rows: per-row ideal-px homographies, row y -> middle row (None: not covered);
+    step: ``S_i`` (3, 3), previous frame's middle-row ideal px -> this frame's (None: the
+    IMU did not cover both); camera: the camera model the rotations used.
+    """
+
+    orientation: Rotation
+    rows: RowMaps | None
+    step: Matrix | None
+    camera: CameraModel
+
+    @property
+    def ok(self) -> bool:
+        return self.rows is not None
+
+
+class Inertial:
+    """Orientation chain, row rotations and online calibration of one feed at one size."""
+
+    def __init__(
+        self, cfg: EngineConfig, scaling: Scaling, imu: ImuBuffer, fps: float | None = None
+    ) -> None:
+        self._cfg = cfg.gyro
+        self._scaling = scaling
+        self.imu = imu
+        w, h = scaling.full
+        self._configured = CameraModel.of(cfg.camera, w, h)
+        self.camera = self._configured
+        self._calibrator: OnlineCalibrator | None = None
+        self._estimate: CalibrationEstimate | None = None
+        if cfg.gyro.calibrate:
+            form = Constraint(cfg.gyro.calibration_form)
+            self._calibrator = OnlineCalibrator(
+                self._configured,
+                CalibrationConfig(sigma_px=cfg.gyro.track_sigma_px, constraint=form),
+            )
+            if cfg.gyro.freeze:
+                self._calibrator.freeze()
+        self._r = Rotation.identity()
+        self._t_mid: float | None = None
+        self._prev_orientation: Rotation | None = None
+        self._prev_gray: Gray | None = None
+        self._prev_t: float | None = None
+        self._pairs = 0
+        self.updates = 0
+        self.covered = 0
+        self.uncovered = 0
+        self.calibration_ms = 0.0
+
+    def reconfigure(self, cfg: GyroConfig) -> None:
+        """The live switches: ``freeze`` (the rest needs a rebuild)."""
+        self._cfg = cfg
+        if self._calibrator is not None:
+            if cfg.freeze:
+                self._calibrator.freeze()
+            else:
+                self._calibrator.unfreeze()
+
+    def restart(self) -> None:
+        """A new reference: the orientation chain restarts there (calibration kept)."""
+        self._prev_orientation = None
+
+    @property
+    def estimate(self) -> CalibrationEstimate | None:
+        """The calibration's estimate and uncertainties (None without calibration), as of
+        its last update."""
+        cal = self._calibrator
+        if cal is None:
+            return None
+        if self._estimate is None or self._estimate.frozen != cal.frozen:
+            self._estimate = cal.estimate()
+        return self._estimate
+
+    def advance(self, t: float, raw: Gray) -> GyroFrame:
+        """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""
+        cam = self.camera
+        ys = np.linspace(0.0, cam.height - 1.0, ROW_BANDS + 1)
+        t_mid = cam.mid_time(t)
+        times = cam.row_time(t, ys)
+        prev_mid = self._t_mid
+        query = times if prev_mid is None else np.concatenate([times, [prev_mid]])
+        c = camera_rotations(self.imu, cam, self._clamp(query), float(self._clamp(t_mid)))
+        self._t_mid = t_mid
+        rows: RowMaps | None = None
+        step: Matrix | None = None
+        k = cam.K
+        if c is not None:
+            rows = RowMaps(ys, homography_rows(k, c[: ys.shape[0]].as_matrix()))
+            if prev_mid is not None:  # c[-1]: previous middle row -> this middle row
+                self._r = self._r * c[-1].inv()
+                if self._prev_orientation is not None:
+                    step = homography_rows(k, c[-1].as_matrix()[None])[0]
+            self._prev_orientation = self._r
+            self.covered += 1
+        else:
+            self._prev_orientation = None
+            self.uncovered += 1
+        self._calibrate(t, raw)
+        return GyroFrame(self._r, rows, step, cam)
+
+    def _clamp(self, times: F64 | float) -> F64:
+        """Times within :data:`MAX_EXTRAPOLATION_S` beyond the samples, moved onto them."""
+        arr = np.asarray(times, dtype=np.float64)
+        span = self.imu.span
+        if span is None:
+            return arr
+        lo, hi = span
+        near = (arr >= lo - MAX_EXTRAPOLATION_S) & (arr <= hi + MAX_EXTRAPOLATION_S)
+        return np.asarray(np.where(near, np.clip(arr, lo, hi), arr), dtype=np.float64)
+
+    # -- calibration -----------------------------------------------------------------
+    def _calibrate(self, t: float, raw: Gray) -> None:
+        cal = self._calibrator
+        prev, t0 = self._prev_gray, self._prev_t
+        self._prev_gray, self._prev_t = raw, t
+        if cal is None or cal.frozen or prev is None or t0 is None or prev.shape != raw.shape:
+            return
+        self._pairs += 1
+        if self._pairs % self._cfg.calibrate_every:
+            return
+        t_start = cv2.getTickCount()
+        pair = self._track(prev, raw, t0, t)
+        if pair is not None and cal.update(pair, self.imu).ok:
+            self.updates += 1
+            self.camera = cal.camera
+            self._estimate = None
+        self.calibration_ms += (cv2.getTickCount() - t_start) / cv2.getTickFrequency() * 1e3
+
+    def _track(self, a: Gray, b: Gray, ta: float, tb: float) -> TrackPair | None:
+        """KLT tracks a -> b (forward-backward checked) as full-res sensor px."""
+        n = self._cfg.calibration_tracks
+        p0 = cv2.goodFeaturesToTrack(a, n, 0.01, max(4.0, a.shape[1] / 40.0), blockSize=7)
+        if p0 is None or len(p0) < 8:
+            return None
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, winSize=(21, 21), criteria=crit)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, winSize=(21, 21), criteria=crit)
+        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < 0.3)
+        if ok.sum() < 8:
+            return None
+        s = self._scaling
+        full0 = _to_full(s, p0.reshape(-1, 2)[ok])
+        full1 = _to_full(s, p1.reshape(-1, 2)[ok])
+        return TrackPair(ta, tb, full0, full1)
+
+
+def _to_full(s: Scaling, pts: np.ndarray) -> F64:
+    p = np.asarray(pts, dtype=np.float64)
+    return np.asarray(p @ s.a_inv[:2, :2].T + s.a_inv[:2, 2], dtype=np.float64)
