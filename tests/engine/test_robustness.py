@@ -30,10 +30,15 @@ def _source(cfg: SceneConfig, name: str = "clip") -> Source:
 
 
 def _scores(
-    cfg: SceneConfig, methods: tuple[Method, ...] = (COMBI, REGLPOS), **engine: object
+    cfg: SceneConfig,
+    methods: tuple[Method, ...] = (COMBI, REGLPOS),
+    camera: bool = True,
+    **engine: object,
 ) -> dict[str, ClipScore]:
+    """Scores on the clip's ground truth; ``camera``: the engines get the clip's camera
+    model (as an operator enters it), False: the default pinhole."""
     config = EngineConfig.model_validate(engine) if engine else None
-    return {s.method: s for s in score_clip(_source(cfg), methods, engine=config)}
+    return {s.method: s for s in score_clip(_source(cfg), methods, camera=camera, engine=config)}
 
 
 def test_a_strong_gust_never_loses_the_reference() -> None:
@@ -105,11 +110,9 @@ def test_registration_holds_through_illumination_swings_shadows_and_exposure_ste
 
 def test_lens_distortion_with_the_camera_model_given() -> None:
     cfg = SceneConfig.barrel(width=640, height=360, n_frames=80, seed=4)
-    clip = SyntheticClip(cfg)
-    camera = camera_of(clip)
-    with_model = _scores(cfg, (COMBI,), camera=camera.model_dump())["combi-per"]
+    with_model = _scores(cfg, (COMBI,))["combi-per"]  # the clip's own camera model
     assert with_model.mean_px <= 0.3, with_model  # the target
-    without = _scores(cfg, (COMBI,))["combi-per"]
+    without = _scores(cfg, (COMBI,), camera=False)["combi-per"]
     assert without.mean_px > 1.0, without  # the undistorted view is not a homography of it
 
 
@@ -200,11 +203,8 @@ def test_stress_sweep_subset() -> None:
     ]
     means = []
     for item in sweep:
-        cfg = item.config
-        engine = None
-        if "distortion" in item.disturbances:  # an operator gives the camera model
-            engine = EngineConfig(camera=camera_of(SyntheticClip(cfg)))
-        s = {x.method: x for x in score_clip(sweep_source(item), (COMBI, REGLPOS), engine=engine)}
+        # the engines get the clip's camera model, as an operator enters it
+        s = {x.method: x for x in score_clip(sweep_source(item), (COMBI, REGLPOS))}
         combi, reg = s["combi-per"], s["reglpos-per"]
         assert combi.max_px <= 2.0, (item.name, combi)
         assert combi.mean_px <= reg.mean_px + 0.05, (item.name, combi, reg)
