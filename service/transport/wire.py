@@ -31,9 +31,22 @@ class FrameEncoding(StrEnum):
 
 MAX_DIMENSION = 8192
 """Largest accepted width or height, px (both sides; 8K UHD fits)."""
+MIN_DIMENSION = 16
+"""Smallest accepted width or height, px (the engine needs a few tracking windows)."""
+DEFAULT_MAX_PIXELS = 4096 * 2160
+"""Default pixel budget of a frame (DCI 4K fits; per feed: ``FeedSpec.input.max_pixels``)."""
 MAX_PAYLOAD_BYTES = 256 * 1024 * 1024
 """Largest accepted payload, bytes (a BGR8 8192 x 8192 frame is 192 MiB)."""
 MAX_ATTACHMENT_BYTES = 4096
+MAX_ATTACHMENT_DEPTH = 8
+"""Deepest nesting of arrays/objects accepted in an attachment."""
+MAX_INT_DIGITS = 19
+"""Longest integer literal accepted in an attachment (|n| < 2**63 is also checked)."""
+MAX_FLOAT_CHARS = 64
+"""Longest number literal with a fraction or exponent accepted in an attachment."""
+JPEG_MIN_BITS_PER_BLOCK = 1
+"""Plausibility: every 8x8 luma block of a Huffman-coded JPEG costs at least one bit (its
+DC code), so a payload under ``pixels / 64 / 8`` bytes cannot hold the claimed image."""
 
 JPEG_ENCODINGS = frozenset({"image/jpeg", "zenoh/bytes", "application/octet-stream", ""})
 """Encodings decoded as JPEG. Plain-JPEG camera publishers that set no encoding send
@@ -55,7 +68,10 @@ class RejectReason(StrEnum):
     TRUNCATED_JPEG = "truncated_jpeg"
     UNDECODABLE = "undecodable"
     BAD_DIMENSIONS = "bad_dimensions"
+    OVER_BUDGET = "over_budget"
+    IMPLAUSIBLE_SIZE = "implausible_size"
     SIZE_MISMATCH = "size_mismatch"
+    SIZE_CHANGE = "size_change"  # not a wire rule: the feed's size-change policy (feeds.worker)
 
 
 class WireError(ValueError):
@@ -64,6 +80,20 @@ class WireError(ValueError):
     def __init__(self, reason: RejectReason, message: str) -> None:
         super().__init__(f"{reason.value}: {message}")
         self.reason = reason
+
+
+@dataclass(frozen=True, slots=True)
+class DecodeLimits:
+    """What one frame may cost, checked before any pixel buffer is allocated.
+
+    max_pixels: width * height budget (px); min_side: smallest width or height (px).
+    """
+
+    max_pixels: int = DEFAULT_MAX_PIXELS
+    min_side: int = MIN_DIMENSION
+
+
+DEFAULT_LIMITS = DecodeLimits()
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,22 +165,89 @@ def _int_field(data: dict[str, Any], key: str) -> int | None:
     return value
 
 
+def _json_depth_ok(text: str, limit: int) -> bool:
+    """True when the arrays/objects of ``text`` nest at most ``limit`` deep (brackets
+    inside strings do not count). Linear, no recursion: runs before ``json.loads``."""
+    depth = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > limit:
+                return False
+        elif ch in "]}":
+            depth -= 1
+    return True
+
+
+def _parse_int(literal: str) -> int:
+    if len(literal.lstrip("-")) > MAX_INT_DIGITS:
+        raise WireError(
+            RejectReason.BAD_ATTACHMENT, f"attachment integer over {MAX_INT_DIGITS} digits"
+        )
+    value = int(literal)
+    if not -(2**63) <= value < 2**63:
+        raise WireError(RejectReason.BAD_ATTACHMENT, "attachment integer outside 64 bits")
+    return value
+
+
+def _parse_float(literal: str) -> float:
+    if len(literal) > MAX_FLOAT_CHARS:
+        raise WireError(
+            RejectReason.BAD_ATTACHMENT, f"attachment number over {MAX_FLOAT_CHARS} characters"
+        )
+    value = float(literal)
+    if not math.isfinite(value):
+        raise WireError(RejectReason.BAD_ATTACHMENT, "attachment number is not finite")
+    return value
+
+
+def _parse_constant(literal: str) -> float:
+    raise WireError(RejectReason.BAD_ATTACHMENT, f"attachment has {literal}, not JSON")
+
+
 def parse_header(attachment: bytes | None) -> FrameHeader:
-    """Parse the JSON attachment; None or empty gives an empty header."""
+    """Parse the JSON attachment; None or empty gives an empty header.
+
+    Bounded: at most ``MAX_ATTACHMENT_BYTES`` of UTF-8, nesting at most
+    ``MAX_ATTACHMENT_DEPTH``, integers of at most ``MAX_INT_DIGITS`` digits (64 bits),
+    finite numbers only. Raises WireError(BAD_ATTACHMENT) for anything else."""
     if not attachment:
         return FrameHeader()
     if len(attachment) > MAX_ATTACHMENT_BYTES:
         raise WireError(RejectReason.BAD_ATTACHMENT, f"attachment over {MAX_ATTACHMENT_BYTES} B")
     try:
-        data = json.loads(attachment)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        text = bytes(attachment).decode("utf-8")
+    except UnicodeDecodeError:
+        raise WireError(RejectReason.BAD_ATTACHMENT, "attachment is not UTF-8") from None
+    if not _json_depth_ok(text, MAX_ATTACHMENT_DEPTH):
+        raise WireError(
+            RejectReason.BAD_ATTACHMENT, f"attachment nests deeper than {MAX_ATTACHMENT_DEPTH}"
+        )
+    try:
+        data = json.loads(
+            text,
+            parse_int=_parse_int,
+            parse_float=_parse_float,
+            parse_constant=_parse_constant,
+        )
+    except (json.JSONDecodeError, ValueError, RecursionError) as exc:
+        if isinstance(exc, WireError):
+            raise
         raise WireError(RejectReason.BAD_ATTACHMENT, f"attachment is not JSON: {exc}") from None
     if not isinstance(data, dict):
         raise WireError(RejectReason.BAD_ATTACHMENT, "attachment must be a JSON object")
     ts = data.get("ts")
-    if ts is not None and (
-        isinstance(ts, bool) or not isinstance(ts, int | float) or not math.isfinite(ts)
-    ):
+    if ts is not None and (isinstance(ts, bool) or not isinstance(ts, int | float)):
         raise WireError(RejectReason.BAD_ATTACHMENT, "attachment 'ts' must be a finite number")
     return FrameHeader(
         index=_int_field(data, "index"),
@@ -161,11 +258,18 @@ def parse_header(attachment: bytes | None) -> FrameHeader:
     )
 
 
-def _check_dims(width: int, height: int) -> None:
-    if not (0 < width <= MAX_DIMENSION and 0 < height <= MAX_DIMENSION):
+def _check_dims(width: int, height: int, limits: DecodeLimits | None = None) -> None:
+    """Sides within MAX_DIMENSION (and, with ``limits``, min side and pixel budget)."""
+    low = 1 if limits is None else limits.min_side
+    if not (low <= width <= MAX_DIMENSION and low <= height <= MAX_DIMENSION):
         raise WireError(
             RejectReason.BAD_DIMENSIONS,
-            f"{width}x{height} outside 1..{MAX_DIMENSION} px per side",
+            f"{width}x{height} outside {low}..{MAX_DIMENSION} px per side",
+        )
+    if limits is not None and width * height > limits.max_pixels:
+        raise WireError(
+            RejectReason.OVER_BUDGET,
+            f"{width}x{height} is over the feed's budget of {limits.max_pixels} px",
         )
 
 
@@ -209,9 +313,17 @@ def jpeg_dimensions(data: bytes | memoryview) -> tuple[int, int]:
     raise WireError(RejectReason.TRUNCATED_JPEG, "JPEG ends inside its header")
 
 
-def _decode_jpeg(payload: bytes | memoryview, header: FrameHeader) -> DecodedFrame:
+def _decode_jpeg(
+    payload: bytes | memoryview, header: FrameHeader, limits: DecodeLimits
+) -> DecodedFrame:
     width, height = jpeg_dimensions(payload)
-    _check_dims(width, height)
+    _check_dims(width, height, limits)
+    min_bytes = width * height * JPEG_MIN_BITS_PER_BLOCK // (64 * 8)
+    if len(payload) < min_bytes:
+        raise WireError(
+            RejectReason.IMPLAUSIBLE_SIZE,
+            f"{len(payload)} B cannot hold a {width}x{height} JPEG (at least {min_bytes} B)",
+        )
     tail = bytes(payload[-64:]).rstrip(b"\x00")
     if not tail.endswith(b"\xff\xd9"):
         raise WireError(RejectReason.TRUNCATED_JPEG, "JPEG has no end-of-image marker")
@@ -232,14 +344,14 @@ def raw_frame_bytes(encoding: FrameEncoding, height: int, stride: int) -> int:
 
 
 def _decode_raw(
-    payload: bytes | memoryview, encoding: FrameEncoding, header: FrameHeader
+    payload: bytes | memoryview, encoding: FrameEncoding, header: FrameHeader, limits: DecodeLimits
 ) -> DecodedFrame:
     if header.width is None or header.height is None:
         raise WireError(
             RejectReason.BAD_ATTACHMENT, f"{encoding.value} needs width and height attached"
         )
     width, height = header.width, header.height
-    _check_dims(width, height)
+    _check_dims(width, height, limits)
     channels = 3 if encoding is FrameEncoding.BGR8 else 1
     stride = header.stride if header.stride is not None else width * channels
     if stride < width * channels or stride > MAX_DIMENSION * 3:
@@ -283,13 +395,17 @@ def _i420_planes(flat: NDArray[np.uint8], width: int, height: int, stride: int) 
 
 
 def decode_frame(
-    payload: bytes | memoryview, encoding: str, attachment: bytes | None = None
+    payload: bytes | memoryview,
+    encoding: str,
+    attachment: bytes | None = None,
+    limits: DecodeLimits = DEFAULT_LIMITS,
 ) -> DecodedFrame:
     """Validate and decode one frame message.
 
     payload: the sample's bytes; encoding: its zenoh encoding string; attachment: its
-    attachment bytes or None. Raises :class:`WireError` for any bad content, never
-    anything else.
+    attachment bytes or None; limits: the feed's cost limits, checked before decoding.
+    Raises :class:`WireError` for any bad content, never anything else (total: see
+    ``tests/transport/test_wire_fuzz.py``).
     """
     if len(payload) == 0:
         raise WireError(RejectReason.EMPTY, "empty payload")
@@ -299,10 +415,14 @@ def decode_frame(
     header = parse_header(attachment)
     try:
         if fmt is FrameEncoding.JPEG:
-            return _decode_jpeg(payload, header)
-        return _decode_raw(payload, fmt, header)
+            return _decode_jpeg(payload, header, limits)
+        return _decode_raw(payload, fmt, header, limits)
     except cv2.error as exc:  # defensive: OpenCV refusing an input is bad content too
         raise WireError(RejectReason.UNDECODABLE, f"OpenCV: {exc.msg}") from None
+    except (ValueError, OverflowError, MemoryError) as exc:  # total: no other escape
+        if isinstance(exc, WireError):
+            raise
+        raise WireError(RejectReason.UNDECODABLE, f"{type(exc).__name__}: {exc}") from None
 
 
 @dataclass(frozen=True, slots=True)
