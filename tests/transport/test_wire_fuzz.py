@@ -75,7 +75,7 @@ def _decode_or_reject(payload: bytes, encoding: str, attachment: bytes | None) -
         assert isinstance(exc.reason, RejectReason)
         return
     assert frame.image.dtype == np.uint8
-    assert MIN_DIMENSION <= frame.width and MIN_DIMENSION <= frame.height
+    assert min(frame.width, frame.height) >= MIN_DIMENSION
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
