@@ -119,8 +119,14 @@ class StillpointClient:
     def get_feed(self, feed_id: str) -> FeedOut:
         return FeedOut.model_validate(self._request("GET", f"/feeds/{feed_id}").json())
 
-    def update_feed(self, feed_id: str, patch: FeedPatch) -> FeedOut:
-        body = patch.model_dump(mode="json", exclude_unset=True)
+    def update_feed(self, feed_id: str, patch: FeedPatch | dict[str, Any]) -> FeedOut:
+        """PATCH a feed; ``patch`` is a FeedPatch or its JSON as a dict (sent as is, so the
+        server validates it)."""
+        body = (
+            patch.model_dump(mode="json", exclude_unset=True)
+            if isinstance(patch, FeedPatch)
+            else patch
+        )
         return FeedOut.model_validate(self._request("PATCH", f"/feeds/{feed_id}", json=body).json())
 
     def delete_feed(self, feed_id: str) -> None:
@@ -133,7 +139,7 @@ class StillpointClient:
         return FeedStats.model_validate(self._request("GET", f"/feeds/{feed_id}/stats").json())
 
     def snapshot(self, feed_id: str, which: Which = "stabilized") -> bytes:
-        """The latest frame as JPEG bytes; ApiError(503) when none has arrived yet."""
+        """The latest frame as JPEG bytes; ApiError(409) when none has arrived yet."""
         response = self._request("GET", f"/feeds/{feed_id}/snapshot.jpg", params={"which": which})
         return response.content
 

@@ -21,9 +21,28 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from service.transport.config import DEFAULT_ENDPOINT, ZenohMode, ZenohOptions
 
 MIN_API_KEY_LENGTH = 16
+MIN_KEY_GUESSES_LOG10 = 12.0
+"""A key must need at least 10^12 guesses by zxcvbn's estimate (about 40 bits): long
+repetitions, keyboard walks, dictionary words with digits are refused."""
 INSECURE_API_KEYS = frozenset(
     {"changeme", "change-me", "changethis", "secret", "password", "apikey", "api-key", "admin"}
 )
+LOOPBACK_HOSTS = frozenset({"127.0.0.1", "::1", "localhost"})
+
+
+def key_weakness(key: str) -> str | None:
+    """Why ``key`` is too weak for an API key, or None when it is strong enough."""
+    import zxcvbn  # imported here: only the service's start needs it
+
+    if len(key) < MIN_API_KEY_LENGTH:
+        return f"shorter than {MIN_API_KEY_LENGTH} characters"
+    if key.lower() in INSECURE_API_KEYS:
+        return "a well-known word"
+    guesses = float(zxcvbn.zxcvbn(key[:100])["guesses_log10"])
+    if guesses < MIN_KEY_GUESSES_LOG10:
+        return f"guessable (about 10^{guesses:.0f} guesses; at least 10^12 needed)"
+    return None
+
 
 Endpoints = Annotated[tuple[str, ...], NoDecode]
 
@@ -59,8 +78,30 @@ class Settings(BaseSettings):
     # API
     api_host: str = Field("127.0.0.1", description="REST bind address")
     api_port: int = Field(8000, ge=1, le=65535, description="REST port")
-    api_key: SecretStr | None = Field(None, description="X-API-Key for mutating calls")
+    api_key: SecretStr | None = Field(None, description="operator key: every call")
+    viewer_key: SecretStr | None = Field(
+        None, description="viewer key: reads only (feeds, stats, snapshots, streams, metrics)"
+    )
+    reads_open: bool | None = Field(
+        None,
+        description="reads without a key; default (null): only when the API is bound to "
+        "loopback. True on another address is refused.",
+    )
+    auth_max_failures: int = Field(
+        10, ge=1, le=10_000, description="failed key attempts per client within the window"
+    )
+    auth_window_s: float = Field(
+        60.0, gt=0.0, le=86_400.0, description="window of the failed-attempt throttle, s"
+    )
     dev_mode: bool = Field(False, description="development/demo: allow a missing API key")
+    # capacity
+    max_feeds: int = Field(32, ge=1, le=1024, description="feeds this service runs at most")
+    frames_in_flight: int = Field(
+        0, ge=0, le=256, description="frames processed at once (0: one per CPU)"
+    )
+    feed_nice: int = Field(
+        10, ge=0, le=19, description="OS priority increment of the feed threads (API: 0)"
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")
@@ -85,19 +126,39 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _refuse_insecure_key(self) -> Self:
+        if self.reads_open and not self.api_on_loopback and not self.dev_mode:
+            raise InsecureSettingsError(
+                f"STILLPOINT_READS_OPEN=true needs the API on loopback, not {self.api_host!r}: "
+                "video and stats of surveillance feeds would be open to the network"
+            )
+        operator = self.api_key.get_secret_value() if self.api_key is not None else ""
+        viewer = self.viewer_key.get_secret_value() if self.viewer_key is not None else ""
+        if viewer and viewer == operator:
+            raise InsecureSettingsError("STILLPOINT_VIEWER_KEY must differ from the operator key")
         if self.dev_mode:
             return self
-        key = self.api_key.get_secret_value() if self.api_key is not None else ""
-        if not key.strip():
+        if not operator.strip():
             raise InsecureSettingsError(
                 "STILLPOINT_API_KEY is required (or set STILLPOINT_DEV_MODE=1 for development)"
             )
-        if len(key) < MIN_API_KEY_LENGTH or key.lower() in INSECURE_API_KEYS:
-            raise InsecureSettingsError(
-                f"STILLPOINT_API_KEY is insecure: use at least {MIN_API_KEY_LENGTH} random "
-                "characters (e.g. `python -c 'import secrets; print(secrets.token_urlsafe(24))'`)"
-            )
+        for name, key in (("STILLPOINT_API_KEY", operator), ("STILLPOINT_VIEWER_KEY", viewer)):
+            weakness = key_weakness(key) if key else None
+            if weakness is not None:
+                raise InsecureSettingsError(
+                    f"{name} is too weak: {weakness}; generate one with `stillpoint keygen`"
+                )
         return self
+
+    @property
+    def api_on_loopback(self) -> bool:
+        return self.api_host in LOOPBACK_HOSTS or self.api_host.startswith("127.")
+
+    @property
+    def reads_need_key(self) -> bool:
+        """Reads need the viewer or operator key (always, unless bound to loopback)."""
+        if self.reads_open is None:
+            return not self.api_on_loopback
+        return not self.reads_open
 
     @property
     def api_key_value(self) -> str | None:
@@ -105,6 +166,12 @@ class Settings(BaseSettings):
         if self.api_key is None or not self.api_key.get_secret_value():
             return None
         return self.api_key.get_secret_value()
+
+    @property
+    def viewer_key_value(self) -> str | None:
+        if self.viewer_key is None or not self.viewer_key.get_secret_value():
+            return None
+        return self.viewer_key.get_secret_value()
 
     def zenoh_options(self) -> ZenohOptions:
         """The transport options these settings describe."""

@@ -237,6 +237,7 @@ def app_service() -> Iterator[AppService]:
         feeds_file=None,
         zenoh_listen=(f"tcp/127.0.0.1:{port}",),
         zenoh_connect=(),
+        auth_max_failures=10_000,  # the module's tests send many wrong keys on purpose
     )
     transport = Transport(loopback_options(port, listen=True))
     with FeedManager(transport, MemoryStore()) as manager:

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import importlib
 import logging
+from typing import Any
 
 from fastapi import APIRouter, FastAPI
 
 from service import __version__
+from service.api.auth import FailureThrottle, KeyRing
 from service.api.deps import ApiContext
 from service.api.errors import install_error_handlers
 from service.api.limits import BodyLimitMiddleware
+from service.api.methods import AllowedMethodsMiddleware
 from service.api.metrics import build_registry
 from service.api.protocols import FeedService
 from service.api.routes import feeds, health, metrics
@@ -25,7 +28,8 @@ DASHBOARD_MODULE = "service.api.dashboard"
 DESCRIPTION = """
 Control plane of the Stillpoint stabilization service. Frames travel over zenoh; this API
 creates, reconfigures and inspects feeds. Calls that change state (POST, PATCH, DELETE)
-need the `X-API-Key` header. Errors are JSON `{"detail": "<message>"}`.
+need the operator key in the `X-API-Key` header; reads need the viewer (or operator) key
+unless the API is bound to loopback. Errors are JSON `{"detail": "<message>"}`.
 """
 
 
@@ -74,22 +78,48 @@ def create_app(
         version=__version__,
         description=DESCRIPTION,
     )
-    key = settings.api_key_value
+    operator, viewer = settings.api_key_value, settings.viewer_key_value
     ctx = ApiContext(
         manager=manager,
         settings=settings,
-        api_key=key.encode("utf-8") if key else None,
+        keys=KeyRing(
+            operator=operator.encode("utf-8") if operator else None,
+            viewer=viewer.encode("utf-8") if viewer else None,
+            reads_open=not settings.reads_need_key,
+        ),
+        throttle=FailureThrottle(settings.auth_max_failures, settings.auth_window_s),
         transport=transport,
     )
-    if ctx.api_key is None:
+    if operator is None:
         log.warning("no API key configured: every mutating REST call will be refused (401)")
     app.state.ctx = ctx
     app.state.metrics_registry = build_registry(manager)
     install_error_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=MAX_BODY_BYTES)
+    app.add_middleware(AllowedMethodsMiddleware)
     app.include_router(health.router)
     app.include_router(feeds.router)
     app.include_router(metrics.router)
     dashboard = _dashboard_router()
     app.include_router(dashboard if dashboard is not None else _index_router())
+    if ctx.keys.reads_open:
+        _open_reads_schema(app)
     return app
+
+
+def _open_reads_schema(app: FastAPI) -> None:
+    """Where reads need no key (API on loopback), the schema says so: GET operations do
+    not declare the key (``/dashboard/auth`` still does: it checks one)."""
+    original = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = original()
+            for path, operations in schema.get("paths", {}).items():
+                get = operations.get("get")
+                if get is not None and path != "/dashboard/auth":
+                    get.pop("security", None)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

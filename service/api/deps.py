@@ -6,23 +6,25 @@ The application keeps one :class:`ApiContext` on ``app.state.ctx`` (set by
 
 from __future__ import annotations
 
-import hmac
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, Security, status
+from fastapi import Depends, Request, Security
 from fastapi.security import APIKeyHeader
 
+from service.api.auth import API_KEY_HEADER, FailureThrottle, KeyRing, Role, authorize
 from service.api.protocols import FeedService
 from service.settings import Settings
 from service.transport import Transport
 
-API_KEY_HEADER = "X-API-Key"
+__all__ = ["API_KEY_HEADER", "ApiContext", "ContextDep", "ManagerDep", "RequireApiKey"]
 
 _api_key_header = APIKeyHeader(
     name=API_KEY_HEADER,
     auto_error=False,
-    description="required on every call that changes state (POST, PATCH, DELETE)",
+    description="the operator key (STILLPOINT_API_KEY) for calls that change state; the "
+    "viewer key (STILLPOINT_VIEWER_KEY) or the operator key for reads, unless the API is "
+    "bound to loopback. Also accepted as `Authorization: Bearer <key>`.",
 )
 
 
@@ -30,14 +32,15 @@ _api_key_header = APIKeyHeader(
 class ApiContext:
     """Everything the routes share.
 
-    api_key: the configured key as UTF-8 bytes, or None when the service runs without
-        one (every mutating call is then refused).
+    keys: the configured operator and viewer keys and whether reads are open.
+    throttle: failed key attempts per client (429 past the limit).
     transport: the service's zenoh transport (for /health), or None.
     """
 
     manager: FeedService
     settings: Settings
-    api_key: bytes | None
+    keys: KeyRing
+    throttle: FailureThrottle = field(default_factory=FailureThrottle)
     transport: Transport | None = None
 
 
@@ -51,33 +54,28 @@ def get_manager(ctx: Annotated[ApiContext, Depends(get_context)]) -> FeedService
     return ctx.manager
 
 
-def require_api_key(
+def require_operator(
+    request: Request,
     ctx: Annotated[ApiContext, Depends(get_context)],
-    key: Annotated[str | None, Security(_api_key_header)],
-) -> None:
-    """Refuse the call with 401 unless the ``X-API-Key`` header matches (constant time)."""
-    if ctx.api_key is None:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "no API key is configured on the server (set STILLPOINT_API_KEY); "
-            "mutating calls are disabled",
-            headers={"WWW-Authenticate": API_KEY_HEADER},
-        )
-    if not key:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            f"missing API key: send it in the {API_KEY_HEADER} header",
-            headers={"WWW-Authenticate": API_KEY_HEADER},
-        )
-    if not hmac.compare_digest(key.encode("utf-8"), ctx.api_key):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            f"wrong API key in the {API_KEY_HEADER} header",
-            headers={"WWW-Authenticate": API_KEY_HEADER},
-        )
+    _key: Annotated[str | None, Security(_api_key_header)],
+) -> Role:
+    """401 without the operator key, 403 with the viewer key, 429 while throttled."""
+    return authorize(request, ctx.keys, ctx.throttle, Role.OPERATOR)
+
+
+def require_viewer(
+    request: Request,
+    ctx: Annotated[ApiContext, Depends(get_context)],
+    _key: Annotated[str | None, Security(_api_key_header)],
+) -> Role:
+    """Reads: open when the API is bound to loopback, else the viewer or operator key."""
+    return authorize(request, ctx.keys, ctx.throttle, Role.VIEWER)
 
 
 ContextDep = Annotated[ApiContext, Depends(get_context)]
 ManagerDep = Annotated[FeedService, Depends(get_manager)]
-# Use as a route dependency: ``dependencies=[RequireApiKey]``.
-RequireApiKey = Depends(require_api_key)
+RoleDep = Annotated[Role, Depends(require_viewer)]
+# Use as a route dependency: ``dependencies=[RequireApiKey]`` (operator) or
+# ``dependencies=[RequireViewer]`` (reads).
+RequireApiKey = Depends(require_operator)
+RequireViewer = Depends(require_viewer)

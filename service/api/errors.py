@@ -1,8 +1,13 @@
-"""Map domain and validation errors to JSON answers ``{"detail": "<message>"}``.
+"""Map domain and validation errors to JSON answers ``{"detail": "<message>"}``
+(:class:`~service.api.models.ErrorOut`, the one error schema of the API).
 
 FeedNotFoundError -> 404, FeedExistsError -> 409, request or value validation -> 422
-(with the field errors under ``errors``), anything unexpected -> 500 (logged, no trace
+(with the field errors under ``errors``), FeedUnavailableError (a failed feed) and
+TransportError (zenoh unavailable) -> 503, anything unexpected -> 500 (logged, no trace
 leaked). A failing request never touches a feed: the manager validates before it changes.
+
+:func:`responses` documents these answers on a route, so that every status a route can
+return is in the OpenAPI schema with this body.
 """
 
 from __future__ import annotations
@@ -16,7 +21,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from service.feeds.models import FeedExistsError, FeedNotFoundError
+from service.api.models import ErrorOut
+from service.feeds.models import FeedExistsError, FeedNotFoundError, FeedUnavailableError
+from service.transport import TransportError
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +75,10 @@ async def _value_invalid(_: Request, exc: Exception) -> JSONResponse:
     return _error(422, detail, errors=errors)
 
 
+async def _unavailable(_: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse(status_code=503, content={"detail": str(exc)}, headers={"Retry-After": "5"})
+
+
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return _error(500, f"internal error: {type(exc).__name__}")
@@ -79,4 +90,29 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(FeedExistsError, _exists)
     app.add_exception_handler(RequestValidationError, _request_invalid)
     app.add_exception_handler(ValidationError, _value_invalid)
+    app.add_exception_handler(FeedUnavailableError, _unavailable)
+    app.add_exception_handler(TransportError, _unavailable)
     app.add_exception_handler(Exception, _unexpected)
+
+
+STATUS_DESCRIPTIONS: dict[int, str] = {
+    401: "missing or wrong API key (X-API-Key or Authorization: Bearer)",
+    403: "the viewer key cannot do this: use the operator key",
+    404: "no feed with this id",
+    409: "conflict with the current state (see detail)",
+    413: "request body over 64 KiB",
+    422: "invalid body, parameter or value; `errors` lists each field",
+    429: "too many failed API key attempts from this client: see Retry-After",
+    501: "this feed manager offers no frame versions or history",
+    503: "unavailable: the feed has failed, or zenoh is not reachable (see detail)",
+}
+
+
+def responses(*codes: int, **described: str) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for a route: each code with the ErrorOut body and its standard
+    description (``described`` overrides one, as ``_409="..."``)."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for code in codes:
+        text = described.get(f"_{code}", STATUS_DESCRIPTIONS[code])
+        out[code] = {"model": ErrorOut, "description": text}
+    return out

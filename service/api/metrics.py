@@ -20,9 +20,9 @@ from prometheus_client.core import (
 from prometheus_client.registry import Collector
 
 from service import __version__
-from service.api.protocols import FeedService
+from service.api.protocols import CapacitySource, FeedService
 from service.engine.result import LockState
-from service.feeds.models import FeedNotFoundError, FeedStats
+from service.feeds.models import FeedNotFoundError, FeedState, FeedStats
 
 PREFIX = "stillpoint"
 
@@ -68,6 +68,9 @@ class FeedStatsCollector(Collector):
             "latency_seconds", "Processing latency quantile (receive to publish)", ("quantile",)
         )
         lock = gauge("lock_state", "1 for the feed's current lock state", ("state",))
+        up = gauge("up", "1 while the feed's stage threads run, 0 when it has failed")
+        feed_state = gauge("state", "1 for the feed's current state", ("state",))
+        since = gauge("seconds_since_last_frame", "Seconds since the last processed frame")
         correction = gauge("mean_correction_pixels", "Mean corner displacement of the warp, px")
         mpvd = gauge("mpvd", "Running mean pixel value difference of the output")
         fd = gauge("frame_displacement_pixels", "Frame displacement to the reference, px")
@@ -86,13 +89,38 @@ class FeedStatsCollector(Collector):
                 if ms is not None:
                     latency.add_metric([s.id, q], ms / 1000.0)
             if s.lock is not None:
-                for state in LockState:
-                    lock.add_metric([s.id, state.value], 1.0 if s.lock == state else 0.0)
+                for state in (*(x.value for x in LockState), "stalled"):
+                    lock.add_metric([s.id, state], 1.0 if s.lock == state else 0.0)
+            up.add_metric(f, 1.0 if s.alive and s.state is not FeedState.FAILED else 0.0)
+            for fs in FeedState:
+                feed_state.add_metric([s.id, fs.value], 1.0 if s.state is fs else 0.0)
+            if s.seconds_since_last_frame is not None:
+                since.add_metric(f, s.seconds_since_last_frame)
             for family, val in ((correction, s.mean_correction_px), (mpvd, s.mpvd), (fd, s.fd)):
                 if val is not None:
                     family.add_metric(f, val)
         yield from (received, processed, dropped, rejected, resets, engine)
-        yield from (fps, latency, lock, correction, mpvd, fd)
+        yield from (fps, latency, lock, up, feed_state, since, correction, mpvd, fd)
+        yield from self._capacity()
+
+    def _capacity(self) -> Iterator[Metric]:
+        source = self._manager
+        if not isinstance(source, CapacitySource):
+            return
+        cap = source.capacity()
+        values = {
+            "slots": ("Frames processed at once at most (frame governor)", cap.slots),
+            "busy_ratio": ("Share of the frame slots in use, last 5 s", cap.busy),
+            "fps": ("Frames/s the slots sustain at the measured cost", cap.capacity_fps),
+            "granted_fps": ("Frames/s granted a slot, last 5 s", cap.granted_fps),
+            "waiting_feeds": ("Feeds waiting for a frame slot now", cap.waiting),
+            "saturated": ("1 when every slot is busy and feeds wait", float(cap.saturated)),
+        }
+        for name, (doc, value) in values.items():
+            if value is not None:
+                family = GaugeMetricFamily(f"{PREFIX}_capacity_{name}", doc)
+                family.add_metric([], float(value))
+                yield family
 
     def describe(self) -> Iterator[Metric]:
         return iter(())  # families depend on the feeds present at scrape time

@@ -10,7 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.feeds.models import FeedSpec
+from service.feeds.models import FeedSpec, FeedState
 
 
 class _Out(BaseModel):
@@ -63,21 +63,46 @@ class FeedWorkerHealth(_Out):
     alive: bool | None = Field(
         None, description="the worker threads run (null: the manager does not report it)"
     )
+    state: FeedState | None = Field(None, description="waiting, running, stalled, failed")
+    seconds_since_last_frame: float | None = None
     frames_processed: int = Field(0, ge=0)
     last_error: str | None = None
 
 
+class CapacityOut(_Out):
+    """What the frame governor measured over the last 5 s (``service.feeds.governor``)."""
+
+    slots: int = Field(..., description="frames processed at once at most")
+    busy: float = Field(..., description="share of slot-time in use, 0..1")
+    frame_ms: float | None = Field(None, description="mean cost of one frame, ms")
+    capacity_fps: float | None = Field(None, description="frames/s the slots sustain")
+    granted_fps: float = Field(..., description="frames/s processed (granted a slot)")
+    waiting: int = Field(..., description="feeds waiting for a slot now")
+    saturated: bool = Field(..., description="every slot busy and feeds waiting")
+
+
 class Health(_Out):
-    """Answer to ``GET /health``: ``ok`` when zenoh is open and every feed worker runs."""
+    """Answer to ``GET /health``: ``ok`` when zenoh is open (in client mode: with a router
+    reachable) and no feed has failed; else ``degraded`` with the reasons."""
 
     status: Literal["ok", "degraded"]
     version: str
+    reasons: list[str] = Field(default_factory=list, description="why degraded (or warnings)")
     zenoh: ZenohHealth
     feeds: list[FeedWorkerHealth]
+    capacity: CapacityOut | None = None
+
+
+class FieldError(_Out):
+    """One invalid field of a 422 answer."""
+
+    loc: str = Field(..., description="dotted location, e.g. engine.method or query.which")
+    msg: str
+    type: str
 
 
 class ErrorOut(_Out):
     """Every error answer: ``{"detail": "<message>"}`` (422 adds the field errors)."""
 
-    detail: str
-    errors: list[dict[str, object]] | None = None
+    detail: str = Field(..., description="what went wrong, one readable line")
+    errors: list[FieldError] | None = Field(None, description="422 only: each invalid field")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+from service.feeds.governor import Capacity
 from service.feeds.models import FeedPatch, FeedSpec, FeedStats, Which
 
 
@@ -37,3 +38,13 @@ class WorkerHealthSource(Protocol):
     """Optional: a manager that can tell whether each feed's worker threads still run."""
 
     def workers_alive(self) -> dict[str, bool]: ...
+
+
+@runtime_checkable
+class CapacitySource(Protocol):
+    """Optional: a manager that measures its frame capacity and knows feeds it could not
+    start (``problems``)."""
+
+    def capacity(self) -> Capacity: ...
+
+    def problems(self) -> list[str]: ...

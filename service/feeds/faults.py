@@ -25,6 +25,9 @@ class ErrorCounters:
     engine_errors: int = 0  # the engine (or its render) raised
     publish_errors: int = 0  # a zenoh put failed
     encode_errors: int = 0  # the output could not be encoded in the feed's format
+    ingest_errors: int = 0  # the ingest stage raised on a frame (a bug: never expected)
+    stage_crashes: int = 0  # an exception escaped a stage loop; the stage was restarted
+    stage_restarts: int = 0  # a stage thread had died; the watchdog started a new one
 
     def as_dict(self) -> dict[str, int]:
         return {k: int(v) for k, v in asdict(self).items()}
@@ -56,6 +59,32 @@ class FeedFaults:
         ok, suppressed = self._reject_log.allow()
         if ok:
             log.warning("feed %s: rejected a frame: %s%s", self.feed_id, message, _more(suppressed))
+
+    def stage_crashed(self, stage: str, exc: BaseException) -> None:
+        """An exception escaped stage ``stage`` (it restarts): count and log, with trace."""
+        with self._lock:
+            self.counters.stage_crashes += 1
+            self.last_error = f"{stage} stage crashed: {exc!r}"
+        ok, suppressed = self._error_log.allow()
+        if ok:
+            log.error(
+                "feed %s: %s stage crashed, restarting it%s",
+                self.feed_id,
+                stage,
+                _more(suppressed),
+                exc_info=exc,
+            )
+
+    def stage_restarted(self, stage: str) -> None:
+        with self._lock:
+            self.counters.stage_restarts += 1
+            self.last_error = f"{stage} stage thread died; restarted"
+        log.error("feed %s: the %s stage thread died; restarted it", self.feed_id, stage)
+
+    def failed(self, reason: str) -> None:
+        with self._lock:
+            self.last_error = reason
+        log.critical("feed %s has FAILED: %s", self.feed_id, reason)
 
     def size_changed(self, old: tuple[int, int] | None, new: tuple[int, int]) -> None:
         with self._lock:

@@ -16,6 +16,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any, Self
 
+from service.feeds.governor import Capacity, FrameGovernor
 from service.feeds.models import (
     FeedExistsError,
     FeedNotFoundError,
@@ -27,7 +28,8 @@ from service.feeds.models import (
 )
 from service.feeds.stats import HISTORY_S, STATS_WINDOW_S, StatsCollector
 from service.feeds.store import FeedStore, MemoryStore
-from service.feeds.worker import EngineFactory, FeedWorker, default_engine_factory
+from service.feeds.worker import FEED_NICE, EngineFactory, FeedWorker, default_engine_factory
+from service.transport.keys import intersects
 from service.transport.session import Transport
 
 log = logging.getLogger(__name__)
@@ -51,6 +53,10 @@ class FeedManager:
         engine_factory: EngineFactory = default_engine_factory,
         history_s: float = HISTORY_S,
         stats_window_s: float = STATS_WINDOW_S,
+        governor: FrameGovernor | None = None,
+        max_feeds: int = 64,
+        feed_nice: int = FEED_NICE,
+        watchdog_s: float = 1.0,
     ) -> None:
         self._transport = transport
         self._store: FeedStore = store if store is not None else MemoryStore()
@@ -58,8 +64,15 @@ class FeedManager:
         self._engine_factory = engine_factory
         self._history_s = history_s
         self._stats_window_s = stats_window_s
+        self._governor = governor if governor is not None else FrameGovernor()
+        self._max_feeds = max_feeds
+        self._feed_nice = feed_nice
+        self._watchdog_s = watchdog_s
+        self._watchdog: threading.Thread | None = None
+        self._watchdog_stop = threading.Event()
         self._lock = threading.RLock()
         self._workers: dict[str, FeedWorker] = {}
+        self._invalid: builtins.list[str] = []
         self._started = False
 
     # ---- lifecycle -------------------------------------------------------------------
@@ -70,6 +83,7 @@ class FeedManager:
                 return
             self._transport.open()
             specs: dict[str, FeedSpec] = {s.id: s for s in self._store.load()}
+            self._invalid = list(getattr(self._store, "invalid", []))
             overridden = False
             for spec in self._predefined:
                 old = specs.get(spec.id)
@@ -81,7 +95,12 @@ class FeedManager:
                 specs[spec.id] = spec
             try:
                 for spec in specs.values():
-                    self._check_outputs(spec)
+                    try:
+                        self._check_conflicts(spec)
+                    except FeedExistsError as exc:  # one bad feed never keeps the others down
+                        self._invalid.append(f"feed {spec.id!r} not started: {exc}")
+                        log.error("feed %s not started: %s", spec.id, exc)
+                        continue
                     self._workers[spec.id] = self._start_worker(spec)
             except BaseException:
                 self._stop_all()
@@ -89,10 +108,28 @@ class FeedManager:
             self._started = True
             if overridden:
                 self._persist()
+            self._watchdog_stop.clear()
+            self._watchdog = threading.Thread(target=self._watch, name="feed-watchdog", daemon=True)
+            self._watchdog.start()
             log.info("feed manager started with %d feed(s)", len(self._workers))
+
+    def _watch(self) -> None:
+        """The supervisor: restarts dead stage threads, fails stuck feeds."""
+        while not self._watchdog_stop.wait(self._watchdog_s):
+            with self._lock:
+                workers = list(self._workers.values())
+            for worker in workers:
+                try:
+                    worker.supervise()
+                except Exception:  # the watchdog itself must survive anything
+                    log.exception("watchdog: supervising feed %s failed", worker.spec.id)
 
     def close(self) -> None:
         """Stop every feed (definitions stay persisted). Idempotent."""
+        self._watchdog_stop.set()
+        watchdog, self._watchdog = self._watchdog, None
+        if watchdog is not None and watchdog is not threading.current_thread():
+            watchdog.join(5.0)
         with self._lock:
             self._stop_all()
             self._started = False
@@ -115,6 +152,8 @@ class FeedManager:
             self._transport,
             self._engine_factory,
             stats=StatsCollector(window_s=self._stats_window_s, history_s=self._history_s),
+            governor=self._governor,
+            nice=self._feed_nice,
         )
         worker.start()
         return worker
@@ -129,15 +168,27 @@ class FeedManager:
             raise FeedNotFoundError(f"no feed {feed_id!r}")
         return worker
 
-    def _check_outputs(self, spec: FeedSpec, *, ignore: str | None = None) -> None:
-        for other in self._workers.values():
-            if other.spec.id not in (spec.id, ignore) and (
-                other.spec.resolved_output_prefix == spec.resolved_output_prefix
-            ):
+    def _check_conflicts(self, spec: FeedSpec, *, ignore: str | None = None) -> None:
+        """FeedExistsError (409) when ``spec`` would share an output prefix with another
+        feed, or when any feed's input key (its own included) overlaps any feed's output
+        keys: a feed must never consume stabilized frames or meta (its own: a loop)."""
+        others = [w.spec for w in self._workers.values() if w.spec.id not in (spec.id, ignore)]
+        for other in others:
+            if other.resolved_output_prefix == spec.resolved_output_prefix:
                 raise FeedExistsError(
-                    f"output prefix {spec.resolved_output_prefix!r} is used by feed "
-                    f"{other.spec.id!r}"
+                    f"output prefix {spec.resolved_output_prefix!r} is used by feed {other.id!r}"
                 )
+        for reader in [spec, *others]:
+            for writer in [spec, *others]:
+                if reader is not spec and writer is not spec:
+                    continue  # pairs of existing feeds were checked when they came
+                for out in (writer.stabilized_key, writer.meta_key):
+                    if intersects(reader.resolved_input_key, out):
+                        who = "its own" if reader is writer else f"feed {writer.id!r}'s"
+                        raise FeedExistsError(
+                            f"feed {reader.id!r}: input key {reader.resolved_input_key!r} "
+                            f"overlaps {who} output {out!r}"
+                        )
 
     # ---- CRUD ------------------------------------------------------------------------
     def list(self) -> builtins.list[FeedSpec]:
@@ -152,7 +203,11 @@ class FeedManager:
         with self._lock:
             if spec.id in self._workers:
                 raise FeedExistsError(f"feed {spec.id!r} exists already")
-            self._check_outputs(spec)
+            if len(self._workers) >= self._max_feeds:
+                raise FeedExistsError(
+                    f"this service runs at most {self._max_feeds} feeds (STILLPOINT_MAX_FEEDS)"
+                )
+            self._check_conflicts(spec)
             worker = self._start_worker(spec)
             self._workers[spec.id] = worker
             try:
@@ -170,7 +225,7 @@ class FeedManager:
             worker = self._worker(feed_id)
             old = worker.spec
             new = apply_patch(old, patch)
-            self._check_outputs(new, ignore=feed_id)
+            self._check_conflicts(new, ignore=feed_id)
             worker.update(new)
             try:
                 self._persist()
@@ -201,6 +256,15 @@ class FeedManager:
         with self._lock:
             workers = list(self._workers.values())
         return [w.stats() for w in workers]
+
+    def capacity(self) -> Capacity:
+        """What the frame governor measured (slots, busy share, capacity fps)."""
+        return self._governor.capacity()
+
+    def problems(self) -> builtins.list[str]:
+        """Feeds that could not be started at all (invalid definitions, conflicts)."""
+        with self._lock:
+            return list(self._invalid)
 
     def workers_alive(self) -> dict[str, bool]:
         """Per feed id: are its worker threads running (for /health)."""

@@ -6,18 +6,24 @@ and an output prefix under which stabilized frames and per-frame meta are publis
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from enum import StrEnum
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
 from service.engine.config import EngineConfig
 from service.engine.result import LockState
-from service.transport.wire import FrameEncoding
+from service.transport.keys import KEY_EXPR_PATTERN, KEY_PATTERN, check_key_expr
+from service.transport.wire import (
+    DEFAULT_MAX_PIXELS,
+    MAX_DIMENSION,
+    MIN_DIMENSION,
+    DecodeLimits,
+    FrameEncoding,
+)
 
 FEED_ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,62}$"
-# zenoh key expressions: '/'-separated chunks, no empty chunk; we refuse the
-# characters zenoh reserves ('#', '?', '$' outside wildcards) and whitespace.
-KEY_PATTERN = r"^[A-Za-z0-9_\-.*@]+(/[A-Za-z0-9_\-.*@]+)*$"
+MAX_KEY_LENGTH = 256
 
 
 Which = Literal["stabilized", "raw"]
@@ -25,7 +31,12 @@ Which = Literal["stabilized", "raw"]
 
 
 class FeedExistsError(Exception):
-    """A feed with this id exists already."""
+    """A feed with this id exists already, or the definition conflicts with another feed
+    (output prefix taken, input key overlapping an output, too many feeds)."""
+
+
+class FeedUnavailableError(Exception):
+    """The feed exists but cannot run (failed): control calls on it are refused (503)."""
 
 
 class FeedNotFoundError(Exception):
@@ -42,33 +53,76 @@ class OutputConfig(BaseModel):
     publish_frames: bool = Field(True, description="publish stabilized frames (meta always)")
 
 
+class InputPolicy(BaseModel):
+    """What a feed accepts on its input: cost limits and the size-change rule."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_pixels: int = Field(
+        DEFAULT_MAX_PIXELS,
+        ge=MIN_DIMENSION * MIN_DIMENSION,
+        le=MAX_DIMENSION * MAX_DIMENSION,
+        description="pixel budget of one frame (width * height), checked before decoding; "
+        "larger frames are rejected as over_budget (default: DCI 4K, 4096 x 2160)",
+    )
+    size_change_frames: int = Field(
+        25,
+        ge=1,
+        le=10_000,
+        description="a frame of another size is rejected (size_change) until this many "
+        "consecutive frames have the new size; that frame becomes the new reference",
+    )
+    stall_after_s: float = Field(
+        5.0,
+        ge=0.5,
+        le=3600.0,
+        description="a feed that processed frames and then none for this long is 'stalled'",
+    )
+
+    @property
+    def limits(self) -> DecodeLimits:
+        return DecodeLimits(max_pixels=self.max_pixels, min_side=MIN_DIMENSION)
+
+
+InputKey = Annotated[
+    str,
+    Field(
+        pattern=KEY_EXPR_PATTERN,
+        max_length=MAX_KEY_LENGTH,
+        description="raw frames key expression (canonical zenoh form; wildcards * and ** "
+        "allowed, no '@' or '$'); default stillpoint/<id>/raw. It may not overlap any "
+        "feed's output keys (409).",
+    ),
+]
+OutputPrefix = Annotated[
+    str,
+    Field(
+        pattern=KEY_PATTERN,
+        max_length=MAX_KEY_LENGTH - len("/stabilized"),
+        description="publishes <prefix>/stabilized and <prefix>/meta (no wildcards, no '@'); "
+        "default stillpoint/<id>",
+    ),
+]
+
+
 class FeedSpec(BaseModel):
     """A feed's persistent definition."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     id: str = Field(..., pattern=FEED_ID_PATTERN, description="feed id, used in key expressions")
-    input_key: str | None = Field(
-        None,
-        pattern=KEY_PATTERN,
-        max_length=256,
-        description="raw frames key expression; default stillpoint/<id>/raw",
-    )
-    output_prefix: str | None = Field(
-        None,
-        pattern=KEY_PATTERN,
-        max_length=256,
-        description="publishes <prefix>/stabilized and <prefix>/meta; default stillpoint/<id>",
-    )
+    input_key: InputKey | None = None
+    output_prefix: OutputPrefix | None = None
     engine: EngineConfig = Field(default_factory=EngineConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    input: InputPolicy = Field(default_factory=InputPolicy)
 
-    @field_validator("output_prefix")
+    @field_validator("input_key", "output_prefix")
     @classmethod
-    def _no_wildcards(cls, v: str | None) -> str | None:
-        if v is not None and "*" in v:
-            raise ValueError("output_prefix must not contain wildcards")
-        return v
+    def _zenoh_accepts(cls, v: str | None) -> str | None:
+        # the patterns match exactly what zenoh accepts (tests/transport/test_keys.py);
+        # this is the defence in depth that keeps a TransportError (500) impossible
+        return None if v is None else check_key_expr(v)
 
     @property
     def resolved_input_key(self) -> str:
@@ -87,15 +141,50 @@ class FeedSpec(BaseModel):
         return f"{self.resolved_output_prefix}/meta"
 
 
+def partial_model(model: type[BaseModel], name: str) -> type[BaseModel]:
+    """``model`` with every field optional (absent = unchanged), nested models partial
+    too, the same bounds, unknown fields refused, null refused where ``model`` refuses it:
+    the schema of a deep-merged PATCH says exactly what applying it accepts."""
+    fields: dict[str, Any] = {}
+    for field_name, info in model.model_fields.items():
+        annotation: Any = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            annotation = partial_model(annotation, f"{name}{annotation.__name__}")
+        elif info.metadata:
+            annotation = Annotated.__class_getitem__(  # type: ignore[attr-defined]
+                (annotation, *info.metadata)
+            )
+        fields[field_name] = (annotation, Field(None, description=info.description))
+    return create_model(name, __config__=ConfigDict(extra="forbid", frozen=True), **fields)
+
+
+if TYPE_CHECKING:
+    EnginePatch = BaseModel
+    OutputPatch = BaseModel
+    InputPatch = BaseModel
+else:
+    EnginePatch = partial_model(EngineConfig, "EnginePatch")
+    OutputPatch = partial_model(OutputConfig, "OutputPatch")
+    InputPatch = partial_model(InputPolicy, "InputPatch")
+
+
 class FeedPatch(BaseModel):
-    """A partial update. ``engine`` and ``output`` are deep-merged into the current values."""
+    """A partial update. ``engine``, ``output`` and ``input`` are deep-merged into the
+    current values (a field left out keeps its value); ``input_key`` or ``output_prefix``
+    null goes back to the default."""
 
     model_config = ConfigDict(extra="forbid")
 
-    input_key: str | None = Field(None, pattern=KEY_PATTERN, max_length=256)
-    output_prefix: str | None = Field(None, pattern=KEY_PATTERN, max_length=256)
-    engine: dict[str, Any] | None = Field(None, description="partial EngineConfig")
-    output: dict[str, Any] | None = Field(None, description="partial OutputConfig")
+    input_key: InputKey | None = None
+    output_prefix: OutputPrefix | None = None
+    engine: EnginePatch | None = Field(None, description="partial EngineConfig")
+    output: OutputPatch | None = Field(None, description="partial OutputConfig")
+    input: InputPatch | None = Field(None, description="partial InputPolicy")
+
+    @field_validator("input_key", "output_prefix")
+    @classmethod
+    def _zenoh_accepts(cls, v: str | None) -> str | None:
+        return None if v is None else check_key_expr(v)
 
 
 def deep_merge(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
@@ -117,11 +206,37 @@ def apply_patch(spec: FeedSpec, patch: FeedPatch) -> FeedSpec:
     )
 
 
+class FeedState(StrEnum):
+    """Whether a feed runs: ``waiting`` (no frame processed yet), ``running``,
+    ``stalled`` (processed frames, then none for ``input.stall_after_s``), ``failed``
+    (cannot run: see ``failure``), ``stopped``."""
+
+    WAITING = "waiting"
+    RUNNING = "running"
+    STALLED = "stalled"
+    FAILED = "failed"
+    STOPPED = "stopped"
+
+
+FeedLock = Literal["locked", "coasting", "lost", "stalled"]
+
+
 class FeedStats(BaseModel):
     """Rolling statistics of a running feed (GET /feeds/{id}/stats)."""
 
     id: str
-    lock: LockState | None = Field(None, description="None until the first frame")
+    state: FeedState = Field(FeedState.WAITING, description="whether the feed runs")
+    alive: bool = Field(True, description="the feed's stage threads run (false: failed)")
+    failure: str | None = Field(None, description="why the feed cannot run (state failed)")
+    seconds_since_last_frame: float | None = Field(
+        None, description="since the last processed frame, s (null before the first)"
+    )
+    lock: FeedLock | None = Field(
+        None,
+        description="the engine's lock state of the last frame, or 'stalled' while the "
+        "feed is stalled; null until the first frame",
+    )
+    engine_lock: LockState | None = Field(None, description="the engine's last lock state")
     frames_received: int = 0
     frames_processed: int = 0
     frames_dropped: int = Field(0, description="stale frames replaced by newer ones (latest wins)")
@@ -146,7 +261,10 @@ __all__ = [
     "FeedNotFoundError",
     "FeedPatch",
     "FeedSpec",
+    "FeedState",
     "FeedStats",
+    "FeedUnavailableError",
+    "InputPolicy",
     "OutputConfig",
     "ValidationError",
     "Which",

@@ -79,6 +79,7 @@ class RollingSummary:
     processed: int
     rejected: int
     rejections: dict[str, int]
+    last_t: float | None = None  # wall clock of the newest processed frame
 
 
 class StatsCollector:
@@ -115,6 +116,7 @@ class StatsCollector:
             recent = [r for r in reversed(self._history) if r.t >= now - self.window_s]
             processed, lock, fd = self._processed, self._last_lock, self._last_fd
             rejections = dict(self._rejections)
+            last_t = self._history[-1].t if self._history else None
         fps = 0.0
         p50 = p99 = corr = mpvd = None
         if recent:
@@ -136,6 +138,7 @@ class StatsCollector:
             processed=processed,
             rejected=sum(rejections.values()),
             rejections=rejections,
+            last_t=last_t,
         )
 
     def history(self, since: float | None = None) -> list[dict[str, Any]]:

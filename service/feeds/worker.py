@@ -17,18 +17,38 @@ them (:class:`StagedEngine`), else ``process`` runs whole in the engine thread.
 A slow stage makes the stages before it wait, so latency never accumulates. Bad
 payloads are rejected in ingest (counted by reason, logged rate-limited); engine or
 publish failures are counted too (:mod:`service.feeds.faults`); nothing stops the feed
-except ``stop()``. The newest frames for snapshots live in :mod:`service.feeds.snapshot`,
-the meta is :func:`service.feeds.meta.build_meta`.
+except ``stop()``.
+
+Supervision: each stage runs under :meth:`FeedWorker._run_stage`, which catches whatever
+escapes the stage's own handlers, counts it (``stage_crashes``), and restarts the stage
+after a short back-off; a stage thread that dies anyway is restarted by
+:meth:`FeedWorker.supervise` (called by the manager's watchdog; ``stage_restarts``). A feed
+whose stages crash more than ``CRASH_BUDGET`` times in ``CRASH_WINDOW_S``, or whose stage
+is stuck on one frame for ``STUCK_AFTER_S``, is *failed*: stats, health and metrics say
+so, with the reason, and control calls on it raise :class:`FeedUnavailableError`.
+
+CPU: every frame holds a token of the process-wide :class:`FrameGovernor` from the
+moment ingest takes it until it is published or rejected (fair FIFO sharing between
+feeds), and the stage threads run at a lower OS priority (``nice``) than the API's.
+
+Size changes: a frame of another size than the current one is rejected (``size_change``)
+until ``FeedSpec.input.size_change_frames`` consecutive frames have the new size; that
+frame becomes the new reference (``reference_reset: true`` in its meta).
+
+The newest frames for snapshots live in :mod:`service.feeds.snapshot`, the meta is
+:func:`service.feeds.meta.build_meta`.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -37,8 +57,16 @@ from numpy.typing import NDArray
 from service.engine.config import BorderMode, EngineConfig
 from service.engine.result import Counters, FrameResult, LockState
 from service.feeds.faults import FeedFaults
+from service.feeds.governor import FrameGovernor, Token
 from service.feeds.meta import build_meta, correction_px
-from service.feeds.models import FeedSpec, FeedStats, Which
+from service.feeds.models import (
+    FeedLock,
+    FeedSpec,
+    FeedState,
+    FeedStats,
+    FeedUnavailableError,
+    Which,
+)
 from service.feeds.snapshot import Snapshots
 from service.feeds.stats import FrameRecord, StatsCollector
 from service.quality import FeedQualityMeter
@@ -47,6 +75,7 @@ from service.transport.session import Channel, LatestSubscription, Message, Publ
 from service.transport.wire import (
     DecodedFrame,
     FrameEncoding,
+    RejectReason,
     WireError,
     decode_frame,
     encode_frame,
@@ -58,6 +87,16 @@ POLL_S = 0.2
 """How often idle threads check for stop, seconds."""
 MPVD_EMA = 0.05
 """Weight of the newest frame in the running mpvd of the meta (about 20 frames)."""
+CRASH_BUDGET = 5
+"""Stage crashes tolerated within ``CRASH_WINDOW_S`` before the feed is failed."""
+CRASH_WINDOW_S = 60.0
+CRASH_BACKOFF_S = (0.05, 0.2, 0.5, 1.0, 2.0)
+"""Wait before restarting a crashed stage, by consecutive crash."""
+STUCK_AFTER_S = 60.0
+"""A stage busy on one frame this long is stuck: the feed is failed."""
+STAGES = ("ingest", "engine", "emit")
+FEED_NICE = 10
+"""OS priority increment of the stage threads (the API threads keep 0)."""
 
 
 class Engine(Protocol):
@@ -106,6 +145,8 @@ class _Decoded:
     prepared: Any  # the engine's prepare() of the frame, or None
     prepare_ms: float
     small: NDArray[np.uint8]  # (h, w) uint8 grey, for the quality meter
+    token: Token | None
+    new_size: bool  # the size-change rule accepted a new frame size: new reference
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +158,25 @@ class _Processed:
     reset_quality: bool
     reference_index: int | None
     small: NDArray[np.uint8]
+    token: Token | None
+
+
+def _release(token: Token | None) -> None:
+    if token is not None:
+        token.release()
+
+
+def lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's nice value by ``increment`` (Linux: per thread; a no-op
+    where the OS has no per-thread priority or refuses)."""
+    if increment <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        current = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, current + increment))
+    except OSError:
+        log.debug("cannot lower the priority of %s", threading.current_thread().name)
 
 
 class FeedWorker:
@@ -129,8 +189,12 @@ class FeedWorker:
         engine_factory: EngineFactory = default_engine_factory,
         *,
         stats: StatsCollector | None = None,
+        governor: FrameGovernor | None = None,
+        nice: int = FEED_NICE,
     ) -> None:
         self._spec = spec
+        self._governor = governor
+        self._nice = nice
         self._transport = transport
         self._engine = engine_factory(spec.engine)
         self._staged = self._engine if isinstance(self._engine, StagedEngine) else None
@@ -150,7 +214,13 @@ class FeedWorker:
         self._room = threading.Semaphore(1)
         self._decoded: queue.Queue[_Decoded] = queue.Queue()
         self._handoff: queue.Queue[_Processed] = queue.Queue(maxsize=1)
-        self._threads: list[threading.Thread] = []
+        self._threads: dict[str, threading.Thread] = {}
+        self._busy_since: dict[str, float | None] = dict.fromkeys(STAGES)
+        self._crashes: deque[float] = deque()
+        self._failed: str | None = None
+        self._candidate: tuple[int, int] | None = None  # size-change rule: the new size
+        self._candidate_count = 0
+        self._accepted: tuple[int, int] | None = None  # the size ingest accepts
         self._snapshots = Snapshots(self._staged.render if self._staged is not None else None)
         self._faults = FeedFaults(spec.id)
         self._processed = 0
@@ -172,16 +242,73 @@ class FeedWorker:
         except BaseException:
             self.stop()
             raise
-        for name, target in (
-            ("ingest", self._ingest_loop),
-            ("engine", self._engine_loop),
-            ("emit", self._emit_loop),
-        ):
-            thread = threading.Thread(
-                target=target, name=f"feed-{self._spec.id}-{name}", daemon=True
-            )
-            thread.start()
-            self._threads.append(thread)
+        for name in STAGES:
+            self._start_stage(name)
+
+    def _loop(self, name: str) -> Callable[[], None]:
+        loops = {"ingest": self._ingest_loop, "engine": self._engine_loop, "emit": self._emit_loop}
+        return loops[name]
+
+    def _start_stage(self, name: str) -> None:
+        thread = threading.Thread(
+            target=self._run_stage, args=(name,), name=f"feed-{self._spec.id}-{name}", daemon=True
+        )
+        self._threads[name] = thread
+        thread.start()
+
+    def _run_stage(self, name: str) -> None:
+        """Run stage ``name`` until stop; restart it after whatever escapes it."""
+        lower_thread_priority(self._nice)
+        loop = self._loop(name)
+        consecutive = 0
+        while not self._stop.is_set() and self._failed is None:
+            try:
+                loop()
+                return  # the loops return only once stop is set
+            except Exception as exc:
+                self._busy_since[name] = None
+                self._faults.stage_crashed(name, exc)
+                if self._over_crash_budget():
+                    self._fail(f"{name} stage crashed {CRASH_BUDGET + 1} times: {exc!r}")
+                    return
+                self._stop.wait(CRASH_BACKOFF_S[min(consecutive, len(CRASH_BACKOFF_S) - 1)])
+                consecutive += 1
+
+    def _over_crash_budget(self) -> bool:
+        now = time.monotonic()
+        with self._ctl:
+            self._crashes.append(now)
+            while self._crashes and self._crashes[0] < now - CRASH_WINDOW_S:
+                self._crashes.popleft()
+            return len(self._crashes) > CRASH_BUDGET
+
+    def _fail(self, reason: str) -> None:
+        """Mark the feed failed (it stays listed, reports the reason, refuses control)."""
+        with self._ctl:
+            if self._failed is not None:
+                return
+            self._failed = reason
+        self._faults.failed(reason)
+
+    def supervise(self, now: float | None = None) -> None:
+        """Restart stage threads that died, fail a feed whose stage is stuck (the
+        manager's watchdog calls this about once a second)."""
+        if self._stop.is_set() or self._failed is not None or not self._threads:
+            return
+        now = time.monotonic() if now is None else now
+        for name in STAGES:
+            busy = self._busy_since[name]
+            if busy is not None and now - busy > STUCK_AFTER_S:
+                self._fail(f"{name} stage stuck on one frame for {now - busy:.0f} s")
+                return
+            thread = self._threads.get(name)
+            if thread is not None and not thread.is_alive() and not self._stop.is_set():
+                self._busy_since[name] = None
+                self._faults.stage_restarted(name)
+                if self._over_crash_budget():
+                    self._fail(f"{name} stage thread died {CRASH_BUDGET + 1} times")
+                    return
+                self._start_stage(name)
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the threads and undeclare everything (idempotent)."""
@@ -190,8 +317,10 @@ class FeedWorker:
             sub, self._sub = self._sub, None
         if sub is not None:
             sub.close()
-        for thread in self._threads:
-            thread.join(timeout)
+        for thread in list(self._threads.values()):
+            if thread is not threading.current_thread():
+                thread.join(timeout)
+        self._release_queued()
         with self._ctl:
             pubs, self._frame_pub, self._meta_pub = (self._frame_pub, self._meta_pub), None, None
         for pub in pubs:
@@ -199,15 +328,40 @@ class FeedWorker:
                 pub.close()
         self._snapshots.close()
 
+    def _release_queued(self) -> None:
+        """Give back the tokens of frames still queued between stages (at stop)."""
+        for q in (self._decoded, self._handoff):
+            while True:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                _release(item.token)
+
     @property
     def alive(self) -> bool:
-        """All three threads run (False before ``start`` and after ``stop``)."""
-        return len(self._threads) == 3 and all(t.is_alive() for t in self._threads)
+        """Not failed and all three threads run (False before ``start``, after ``stop``)."""
+        return (
+            self._failed is None
+            and len(self._threads) == 3
+            and all(t.is_alive() for t in self._threads.values())
+        )
+
+    @property
+    def failed(self) -> str | None:
+        """Why the feed cannot run, or None."""
+        return self._failed
+
+    def _check_available(self) -> None:
+        if self._failed is not None:
+            raise FeedUnavailableError(f"feed {self._spec.id!r} has failed: {self._failed}")
 
     # ---- control (any thread) --------------------------------------------------------
     def update(self, spec: FeedSpec) -> None:
         """Apply a new definition without a restart: engine config at the next frame,
-        a new input key by re-subscribing, a new output prefix by re-declaring."""
+        a new input key by re-subscribing, a new output prefix by re-declaring.
+        Raises FeedUnavailableError when the feed has failed."""
+        self._check_available()
         with self._ctl:
             old, self._spec = self._spec, spec
             if spec.engine != old.engine:
@@ -225,7 +379,9 @@ class FeedWorker:
             self._declare_outputs(spec)
 
     def reset_reference(self) -> None:
-        """The next processed frame becomes the new reference."""
+        """The next processed frame becomes the new reference (FeedUnavailableError when
+        the feed has failed)."""
+        self._check_available()
         with self._ctl:
             self._pending_reset = True
 
@@ -247,21 +403,46 @@ class FeedWorker:
             handed_over = False
             try:
                 handed_over = self._ingest_one()
+            except Exception as exc:  # a bug here must not stop the feed: count, go on
+                self._faults.error("ingest_errors", f"ingest error: {exc!r}")
             finally:
+                self._busy_since["ingest"] = None
                 if not handed_over:
                     self._room.release()
 
     def _ingest_one(self) -> bool:
-        """Take the newest input, decode and prepare it; True when handed to the engine."""
+        """Take the newest input, decode and prepare it; True when handed to the engine.
+
+        A governor token is taken *before* the frame (once one waits), so the frame
+        processed is the newest even when the feed had to wait for its turn."""
         sub = self._sub
         if sub is None:
             self._stop.wait(POLL_S)
             return False
-        msg = sub.take(POLL_S)
+        if not sub.wait(POLL_S):
+            return False
+        token = None
+        if self._governor is not None:
+            token = self._governor.acquire(POLL_S)
+            if token is None:
+                return False
+        handed_over = False
+        try:
+            handed_over = self._decode_one(sub, token)
+        finally:
+            if not handed_over:
+                _release(token)
+        return handed_over
+
+    def _decode_one(self, sub: LatestSubscription, token: Token | None) -> bool:
+        msg = sub.take(0)
         if msg is None:
             return False
+        self._busy_since["ingest"] = time.monotonic()
+        policy = self._spec.input
         try:
-            frame = decode_frame(msg.payload, msg.encoding, msg.attachment)
+            frame = decode_frame(msg.payload, msg.encoding, msg.attachment, policy.limits)
+            new_size = self._size_rule((frame.width, frame.height), policy.size_change_frames)
         except WireError as exc:
             self._reject(exc)
             return False
@@ -276,7 +457,28 @@ class FeedWorker:
         # the engine's processing image is already grey and small: reuse it
         gray = getattr(prepared, "gray", None)
         small = self._quality.small_gray(gray if gray is not None else frame.image)
-        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small))
+        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small, token, new_size))
+        return True
+
+    def _size_rule(self, size: tuple[int, int], needed: int) -> bool:
+        """Accept a frame of ``size``? True when it starts a new size (new reference);
+        raises WireError(SIZE_CHANGE) while a new size has not persisted ``needed``
+        consecutive frames (ingest thread only)."""
+        if self._accepted is None or size == self._accepted:
+            self._accepted, self._candidate, self._candidate_count = size, None, 0
+            return False
+        if size != self._candidate:
+            self._candidate, self._candidate_count = size, 0
+        self._candidate_count += 1
+        if self._candidate_count < needed:
+            w, h = size
+            aw, ah = self._accepted
+            raise WireError(
+                RejectReason.SIZE_CHANGE,
+                f"{w}x{h} differs from the feed's {aw}x{ah} "
+                f"({self._candidate_count}/{needed} consecutive frames before it is accepted)",
+            )
+        self._accepted, self._candidate, self._candidate_count = size, None, 0
         return True
 
     def _reject(self, exc: WireError) -> None:
@@ -290,42 +492,57 @@ class FeedWorker:
             except queue.Empty:
                 continue
             self._room.release()  # ingest may decode the next frame meanwhile
-            with self._ctl:
-                config, self._pending_config = self._pending_config, None
-                reset, self._pending_reset = self._pending_reset, False
-            size = (item.frame.width, item.frame.height)
-            size_changed = self._size is not None and size != self._size
-            if size_changed:
-                self._faults.size_changed(self._size, size)
-            self._size = size
-            t0 = time.perf_counter()
+            self._busy_since["engine"] = time.monotonic()
+            processed = None
             try:
-                if config is not None:
-                    self._engine.reconfigure(config)
-                if reset:
-                    self._engine.reset_reference()
-                if self._staged is not None:  # rendered by the emit thread
-                    result = self._staged.estimate(item.frame.image, item.prepared)
-                else:
-                    result = self._engine.process(item.frame.image, render=True)
+                processed = self._estimate(item)
             except Exception as exc:  # the engine should never raise; a bug must not kill us
                 self._faults.error("engine_errors", f"engine error: {exc!r}")
+            finally:
+                self._busy_since["engine"] = None
+                if processed is None:
+                    _release(item.token)
+            if processed is None:
                 continue
-            processed = _Processed(
-                msg=item.msg,
-                frame=item.frame,
-                result=result,
-                engine_ms=item.prepare_ms + (time.perf_counter() - t0) * 1e3,
-                reset_quality=size_changed or reset or result.reference_reset,
-                reference_index=_ref_index(self._engine),
-                small=item.small,
-            )
             while not self._stop.is_set():
                 try:
                     self._handoff.put(processed, timeout=POLL_S)
                     break
                 except queue.Full:
                     continue
+            else:
+                _release(processed.token)
+
+    def _estimate(self, item: _Decoded) -> _Processed:
+        with self._ctl:
+            config, self._pending_config = self._pending_config, None
+            reset, self._pending_reset = self._pending_reset, False
+        size = (item.frame.width, item.frame.height)
+        size_changed = self._size is not None and size != self._size
+        if size_changed:
+            self._faults.size_changed(self._size, size)
+        self._size = size
+        t0 = time.perf_counter()
+        if config is not None:
+            self._engine.reconfigure(config)
+        if reset or item.new_size:
+            self._engine.reset_reference()
+        if self._staged is not None:  # rendered by the emit thread
+            result = self._staged.estimate(item.frame.image, item.prepared)
+        else:
+            result = self._engine.process(item.frame.image, render=True)
+        if item.new_size and not result.reference_reset:
+            result = replace(result, reference_reset=True)
+        return _Processed(
+            msg=item.msg,
+            frame=item.frame,
+            result=result,
+            engine_ms=item.prepare_ms + (time.perf_counter() - t0) * 1e3,
+            reset_quality=size_changed or reset or result.reference_reset,
+            reference_index=_ref_index(self._engine),
+            small=item.small,
+            token=item.token,
+        )
 
     def _emit_loop(self) -> None:
         while not self._stop.is_set():
@@ -333,10 +550,14 @@ class FeedWorker:
                 item = self._handoff.get(timeout=POLL_S)
             except queue.Empty:
                 continue
+            self._busy_since["emit"] = time.monotonic()
             try:
                 self._emit(item)
             except Exception as exc:  # defensive: never let one frame stop the feed
                 self._faults.error("publish_errors", f"emit error: {exc!r}")
+            finally:
+                self._busy_since["emit"] = None
+                _release(item.token)
 
     def _emit(self, item: _Processed) -> None:
         """Render (when watched), encode and publish the frame, measure, update snapshot
@@ -465,7 +686,9 @@ class FeedWorker:
         return self._snapshots.wait(after, timeout)
 
     def snapshot_jpeg(self, which: Which = "stabilized") -> bytes | None:
-        """The newest frame as JPEG, or None before the first frame."""
+        """The newest frame as JPEG, or None before the first frame; FeedUnavailableError
+        when the feed has failed (its last frame is no longer current)."""
+        self._check_available()
         try:
             return self._snapshots.jpeg(which)
         except Exception as exc:
@@ -486,10 +709,22 @@ class FeedWorker:
         counters.update(self._faults.counters.as_dict())
         counters.update({f"rejected_{k}": v for k, v in summary.rejections.items()})
         size = self._size
-        lock: LockState | None = summary.lock
+        engine_lock: LockState | None = summary.lock
+        since = None if summary.last_t is None else max(0.0, time.time() - summary.last_t)
+        state = self._state(summary.processed, since)
+        lock: FeedLock | None = (
+            "stalled"
+            if state is FeedState.STALLED
+            else (None if engine_lock is None else engine_lock.value)
+        )
         return FeedStats(
             id=self._spec.id,
+            state=state,
+            alive=self.alive,
+            failure=self._failed,
+            seconds_since_last_frame=None if since is None else round(since, 3),
             lock=lock,
+            engine_lock=engine_lock,
             frames_received=received,
             frames_processed=summary.processed,
             frames_dropped=dropped,
@@ -507,6 +742,17 @@ class FeedWorker:
             last_error=self._faults.last_error,
             counters=counters,
         )
+
+    def _state(self, processed: int, since_last: float | None) -> FeedState:
+        if self._failed is not None or (self._threads and not self.alive):
+            return FeedState.FAILED
+        if self._stop.is_set():
+            return FeedState.STOPPED
+        if processed == 0 or since_last is None:
+            return FeedState.WAITING
+        if since_last > self._spec.input.stall_after_s:
+            return FeedState.STALLED
+        return FeedState.RUNNING
 
 
 def _ref_index(engine: Engine) -> int | None:

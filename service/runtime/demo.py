@@ -77,7 +77,7 @@ def stats_line(s: FeedStats) -> str:
         f"[{time.strftime('%H:%M:%S')}] {s.id:<10} {s.fps:5.1f} fps  "
         f"latency p50 {_fmt(s.latency_ms_p50, ' ms')} p99 {_fmt(s.latency_ms_p99, ' ms')}  "
         f"frames {s.frames_processed}  dropped {s.frames_dropped}  "
-        f"rejected {s.frames_rejected}  lock {s.lock.value if s.lock else '-'}  "
+        f"rejected {s.frames_rejected}  state {s.state.value}  lock {s.lock or '-'}  "
         f"correction {_fmt(s.mean_correction_px, ' px')}  mpvd {_fmt(s.mpvd, '', 2)}"
     )
 

@@ -9,6 +9,7 @@ never accumulates.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -24,6 +25,7 @@ class LatestMailbox(Generic[T]):
         self._closed = False
         self.received = 0  # items put
         self.dropped = 0  # items replaced before anyone took them
+        self._last_put: float | None = None
 
     def put(self, item: T) -> bool:
         """Store ``item``; returns True when it replaced (dropped) an unread item."""
@@ -35,7 +37,8 @@ class LatestMailbox(Generic[T]):
             if replaced:
                 self.dropped += 1
             self._item, self._full = item, True
-            self._cond.notify()
+            self._last_put = time.monotonic()
+            self._cond.notify_all()
             return replaced
 
     def take(self, timeout: float | None = None) -> T | None:
@@ -47,6 +50,18 @@ class LatestMailbox(Generic[T]):
                 return None
             item, self._item, self._full = self._item, None, False
             return item
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until an item waits (without taking it), ``timeout`` s or close."""
+        with self._cond:
+            if not self._full and not self._closed:
+                self._cond.wait(timeout)
+            return self._full
+
+    @property
+    def last_put(self) -> float | None:
+        """``time.monotonic()`` of the newest put, None before any."""
+        return self._last_put
 
     def close(self) -> None:
         """Wake every waiting ``take``; later puts are ignored."""

@@ -170,6 +170,15 @@ class LatestSubscription(Subscription):
     def dropped(self) -> int:
         return self.mailbox.dropped
 
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until a sample waits (not taking it), ``timeout`` s or close."""
+        return self.mailbox.wait(timeout)
+
+    @property
+    def last_received(self) -> float | None:
+        """``time.monotonic()`` of the newest sample, None before any."""
+        return self.mailbox.last_put
+
     def take(self, timeout: float | None = None) -> Message | None:
         """The newest sample as a :class:`Message`, or None after ``timeout`` s / close."""
         pending = self.mailbox.take(timeout)

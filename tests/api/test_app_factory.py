@@ -9,7 +9,7 @@ from fastapi.testclient import TestClient
 from service.api import app as app_module
 from service.api import create_app
 from service.settings import Settings
-from tests.fixtures import AUTH, AppService
+from tests.fixtures import API_KEY, AUTH, AppService
 
 
 def test_dashboard_is_mounted_at_root(app_service: AppService) -> None:
@@ -22,7 +22,7 @@ def test_app_without_dashboard_serves_an_index(
     app_service: AppService, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(app_module, "DASHBOARD_MODULE", "service.api.no_such_dashboard")
-    settings = Settings(api_key="k" * 20, state_file=None)
+    settings = Settings(api_key=API_KEY, state_file=None)
     with TestClient(create_app(settings, app_service.manager)) as client:
         assert client.get("/").json()["docs"] == "/docs"
         assert client.get("/feeds").status_code == 200
@@ -41,7 +41,7 @@ def test_dev_mode_without_key_refuses_mutations(app_service: AppService) -> None
 
 
 def test_two_apps_have_separate_metric_registries(app_service: AppService) -> None:
-    settings = Settings(api_key="k" * 20, state_file=None)
+    settings = Settings(api_key=API_KEY, state_file=None)
     a = create_app(settings, app_service.manager)
     b = create_app(settings, app_service.manager)
     assert a.state.metrics_registry is not b.state.metrics_registry

@@ -97,6 +97,15 @@ def test_openapi_docs(app_service: AppService) -> None:
         assert path in schema["paths"], path
     schemes = schema["components"]["securitySchemes"]
     assert any(s.get("name") == "X-API-Key" and s.get("in") == "header" for s in schemes.values())
-    # mutating operations declare the key, reads do not
+    # mutating operations declare the key; reads do not here (the API is on loopback)
     assert schema["paths"]["/feeds"]["post"].get("security")
     assert not schema["paths"]["/feeds"]["get"].get("security")
+    for path, ops in schema["paths"].items():
+        for method, op in ops.items():
+            statuses = set(op["responses"])
+            if method in ("post", "patch", "delete"):
+                assert {"401", "403", "429"} <= statuses, (method, path)
+            if "422" in statuses:
+                assert op["responses"]["422"]["content"]["application/json"]["schema"] == {
+                    "$ref": "#/components/schemas/ErrorOut"
+                }, (method, path)

@@ -23,7 +23,7 @@ def test_snapshot_before_and_after_frames(
     c = app_service.client
     assert c.post("/feeds", json={"id": "snap"}, headers=AUTH).status_code == 201
     r = c.get("/feeds/snap/snapshot.jpg")
-    assert r.status_code == 503
+    assert r.status_code == 409
     assert "no stabilized frame yet" in r.json()["detail"]
     assert r.headers["retry-after"] == "1"
     with pump("snap"):
@@ -125,7 +125,7 @@ def test_metrics_exposition(app_service: AppService, pump: Callable[[str], Frame
         for s in families["stillpoint_feed_lock_state"].samples
         if s.labels["feed"] == "metered"
     }
-    assert set(lock) == {"locked", "coasting", "lost"}
+    assert set(lock) == {"locked", "coasting", "lost", "stalled"}
     assert sum(lock.values()) == 1.0
     assert stats["lock"] is not None and lock[stats["lock"]] == 1.0
     p50 = value("stillpoint_feed_latency_seconds", feed="metered", quantile="0.5")

@@ -43,7 +43,7 @@ def test_sdk_round_trip(sdk: StillpointClient) -> None:
     assert sdk.stats("sdk1").id == "sdk1"
     with pytest.raises(ApiError) as err:
         sdk.snapshot("sdk1")
-    assert err.value.status == 503
+    assert err.value.status == 409
     assert sdk.health().status == "ok"
     assert sdk.wait_healthy(timeout_s=5.0).zenoh.open
     assert "stillpoint_feed_frames_processed_total" in sdk.metrics()
@@ -63,7 +63,7 @@ def test_sdk_errors_carry_the_server_message(api_url: str, sdk: StillpointClient
         sdk.create_feed(FeedSpec(id="sdk2"))
     assert err.value.status == 409
     with pytest.raises(ApiError) as err:
-        sdk.update_feed("sdk2", FeedPatch(engine={"method": "bogus"}))
+        sdk.update_feed("sdk2", {"engine": {"method": "bogus"}})
     assert err.value.status == 422
     assert "engine.method" in err.value.detail
     with StillpointClient(api_url, api_key=None) as anonymous:

@@ -18,7 +18,7 @@ from packaging.utils import canonicalize_name
 from clients import publisher
 from service.feeds.store import load_feeds_file
 from service.settings import Settings
-from tests.fixtures import ROOT
+from tests.fixtures import API_KEY, ROOT
 
 DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
@@ -91,7 +91,7 @@ def test_router_config_parses_and_hides_rest_plugin(compose: dict[str, Any]) -> 
 
 
 def test_service_environment_is_valid_settings(compose: dict[str, Any]) -> None:
-    env = _service_env(compose, "stillpoint", {"STILLPOINT_API_KEY": "k" * 24})
+    env = _service_env(compose, "stillpoint", {"STILLPOINT_API_KEY": API_KEY})
     fields = {f"STILLPOINT_{name.upper()}" for name in Settings.model_fields}
     unknown = set(env) - fields
     assert not unknown, f"compose sets variables Settings does not read: {unknown}"
@@ -105,7 +105,7 @@ def test_service_environment_is_valid_settings(compose: dict[str, Any]) -> None:
     assert opts.multicast_scouting is False
     assert opts.connect_timeout_ms == -1
     assert settings.api_host == "0.0.0.0"
-    assert settings.api_key_value == "k" * 24
+    assert settings.api_key_value == API_KEY
     assert settings.dev_mode is False
 
 
@@ -118,7 +118,7 @@ def test_api_key_is_required_from_environment(compose: dict[str, Any]) -> None:
 
 def test_ports_state_volume_and_healthcheck(compose: dict[str, Any]) -> None:
     svc = compose["services"]["stillpoint"]
-    env = _service_env(compose, "stillpoint", {"STILLPOINT_API_KEY": "k" * 24})
+    env = _service_env(compose, "stillpoint", {"STILLPOINT_API_KEY": API_KEY})
     port = env["STILLPOINT_API_PORT"]
     assert f"{port}:{port}" in svc["ports"]
     state_dir = str(Path(env["STILLPOINT_STATE_FILE"]).parent)

@@ -161,19 +161,36 @@ def test_bad_frames_mid_stream_are_rejected_and_the_feed_goes_on(
 def test_frame_size_change_mid_stream(
     manager: FeedManager, client_transport: Transport, frames: list[NDArray[np.uint8]]
 ) -> None:
-    spec = manager.create(FeedSpec(id="resize"))
+    """One frame of another size is refused; a size that persists for
+    ``input.size_change_frames`` consecutive frames becomes the new reference, visibly."""
+    spec = manager.create(FeedSpec(id="resize", input={"size_change_frames": 3}))
     client = FeedClient(client_transport, spec)
     client.connect(frames[0], 0)
     client.step(frames[1], 1)
-    small = np.asarray(cv2.resize(frames[2], (160, 96)), dtype=np.uint8)
-    meta = client.step(small, 2)
+
+    def small(i: int) -> NDArray[np.uint8]:
+        return np.asarray(cv2.resize(frames[i], (160, 96)), dtype=np.uint8)
+
+    before = len(client.metas)
+    client.send(small(2), 2)  # a lone odd frame: rejected
+    assert wait_until(lambda: manager.stats("resize").frames_rejected == 1)
+    meta = client.step(frames[3], 3)  # the old size again: the streak is broken
+    assert (meta.width, meta.height) == (frames[3].shape[1], frames[3].shape[0])
+    for i, rejected in ((4, 2), (5, 3)):  # one at a time: the input is latest-wins
+        client.send(small(i), i)
+        assert wait_until(lambda n=rejected: manager.stats("resize").frames_rejected == n)  # type: ignore[misc]
+    meta = client.step(small(6), 6)  # third consecutive frame of the new size: accepted
     assert (meta.width, meta.height) == (160, 96)
-    assert meta.reference_index == meta.index  # the new size starts a new reference
-    meta = client.step(np.asarray(cv2.resize(frames[3], (160, 96)), dtype=np.uint8), 3)
-    assert (meta.width, meta.height) == (160, 96)
+    assert meta.reference_reset
+    assert meta.reference_index is not None
+    meta = client.step(small(7), 7)
+    assert (meta.width, meta.height) == (160, 96) and not meta.reference_reset
+    assert len(client.metas) == before + 3
     stats = manager.stats("resize")
+    assert stats.counters["rejected_size_change"] == 3
     assert stats.counters["input_size_changes"] == 1
     assert stats.counters["size_changes"] == 1
+    assert stats.reference_resets == 1
     assert (stats.width, stats.height) == (160, 96)
 
 

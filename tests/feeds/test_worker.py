@@ -80,7 +80,7 @@ def test_meta_is_a_pure_function_of_result_frame_and_message() -> None:
 # ------------------------------------------------------------------------- snapshots
 def test_snapshots_render_pending_output_once_and_on_request() -> None:
     calls: list[int] = []
-    out = np.full((8, 8, 3), 200, np.uint8)
+    out = np.full((16, 16, 3), 200, np.uint8)
 
     def render(image: NDArray[np.uint8], res: FrameResult) -> FrameResult:
         calls.append(res.index)
@@ -88,7 +88,7 @@ def test_snapshots_render_pending_output_once_and_on_request() -> None:
 
     snaps = Snapshots(render)
     assert snaps.jpeg() is None and snaps.jpeg("raw") is None and snaps.version == 0
-    raw = np.zeros((8, 8, 3), np.uint8)
+    raw = np.zeros((16, 16, 3), np.uint8)
     assert snaps.update(raw_image=raw, pending=(raw, _result(index=5))) == 1
     assert calls == []  # nothing rendered until somebody asks
     first = snaps.jpeg()
@@ -128,6 +128,9 @@ def test_faults_count_by_kind_and_remember_the_last() -> None:
         "engine_errors": 2,
         "publish_errors": 1,
         "encode_errors": 0,
+        "ingest_errors": 0,
+        "stage_crashes": 0,
+        "stage_restarts": 0,
     }
     assert faults.last_error == "publish failed"
     faults.rejected("empty: empty payload")

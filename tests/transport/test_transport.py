@@ -134,7 +134,7 @@ def test_client_mode_through_a_router(port: int) -> None:
         pub = camera.publisher("stillpoint/cam/raw", RELIABLE)
         warm_up(lambda: pub.put(b"probe", encoding="text/plain"), lambda: sub.received > 0)
         assert sub.take(1.0) is not None
-        enc = encode_frame(np.zeros((8, 8), np.uint8), FrameEncoding.GRAY8, index=1)
+        enc = encode_frame(np.zeros((16, 16), np.uint8), FrameEncoding.GRAY8, index=1)
         pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
         assert wait_until(lambda: sub.received >= 2)
         msg = sub.take(5.0)

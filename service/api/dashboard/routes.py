@@ -13,23 +13,28 @@ API key; the routes here only read.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Annotated, Any, Protocol, cast
 
 import anyio.to_thread
-from fastapi import APIRouter, HTTPException, Path, Query, Request, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from fastapi.responses import FileResponse, StreamingResponse
 
 from service import __version__
+from service.api.auth import KEY_COOKIE, Role, authorize, presented_key
 from service.api.dashboard.frames import FrameCache
 from service.api.dashboard.history import to_columns
 from service.api.dashboard.mjpeg import MEDIA_TYPE, mjpeg_stream
 from service.api.dashboard.static_files import static_response
-from service.api.deps import API_KEY_HEADER, ContextDep, RequireApiKey
+from service.api.deps import API_KEY_HEADER, ContextDep, RequireViewer
+from service.api.errors import responses
 from service.api.protocols import FeedService
 from service.engine.config import BorderMode, FilterConfig, Method
-from service.feeds.models import Which
+from service.feeds.models import FEED_ID_PATTERN, Which
 
-FeedId = Annotated[str, Path(min_length=1, max_length=63, description="feed id")]
+FeedId = Annotated[
+    str, Path(min_length=1, max_length=63, pattern=FEED_ID_PATTERN, description="feed id")
+]
 STATE_KEY = "dashboard_frames"
 
 
@@ -99,16 +104,26 @@ def create_router() -> APIRouter:
 
     @router.get(
         "/dashboard/auth",
-        dependencies=[RequireApiKey],
-        summary="Check an API key (200 when right, 401 otherwise); changes nothing",
+        responses=responses(401, 429),
+        summary="Check an API key (200 with its role when right, 401 otherwise); sets the "
+        "HttpOnly cookie the page's MJPEG streams use",
     )
-    def auth() -> dict[str, bool]:
-        return {"ok": True}
+    def auth(request: Request, response: Response, ctx: ContextDep) -> dict[str, Any]:
+        # always checks the key, even where reads are open: the page wants to know
+        role = authorize(request, replace(ctx.keys, reads_open=False), ctx.throttle, Role.VIEWER)
+        key = presented_key(request)
+        if key:  # for <img src=stream.mjpg>, which cannot send a header; GET only
+            response.set_cookie(KEY_COOKIE, key, httponly=True, samesite="strict", path="/feeds")
+        return {"ok": True, "role": role.name.lower()}
 
     @router.get(
         "/feeds/{feed_id}/stream.mjpg",
         response_class=StreamingResponse,
-        responses={200: {"content": {"multipart/x-mixed-replace": {}}}},
+        dependencies=[RequireViewer],
+        responses={
+            200: {"content": {"multipart/x-mixed-replace": {}}},
+            **responses(401, 404, 422, 429, 501),
+        },
         summary="Live MJPEG of a feed's raw or stabilized frames",
     )
     async def stream(
@@ -127,7 +142,12 @@ def create_router() -> APIRouter:
             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
         )
 
-    @router.get("/feeds/{feed_id}/history", summary="Last ~2 min of per-frame stats, as columns")
+    @router.get(
+        "/feeds/{feed_id}/history",
+        dependencies=[RequireViewer],
+        responses=responses(401, 404, 422, 429, 501),
+        summary="Last ~2 min of per-frame stats, as columns",
+    )
     def history(
         feed_id: FeedId,
         ctx: ContextDep,

@@ -1,30 +1,39 @@
 """``/feeds``: create, list, read, update, delete feeds; reset the reference; stats; snapshots.
 
 Routes are plain ``def`` functions: FastAPI runs them in its thread pool, so a manager call
-that waits on a feed's lock or on the state file never blocks the event loop.
+that waits on a feed's lock or on the state file never blocks the event loop. Every status
+a route can answer is documented on it (:func:`service.api.errors.responses`).
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
-from service.api.deps import ManagerDep, RequireApiKey
-from service.api.models import ErrorOut, FeedOut, ReferenceReset
-from service.feeds.models import FeedPatch, FeedSpec, FeedStats, Which
+from service.api.deps import ManagerDep, RequireApiKey, RequireViewer
+from service.api.errors import responses
+from service.api.models import FeedOut, ReferenceReset
+from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
 
 router = APIRouter(prefix="/feeds", tags=["feeds"])
 
-FeedId = Annotated[str, Path(min_length=1, max_length=63, description="feed id")]
+FeedId = Annotated[
+    str, Path(min_length=1, max_length=63, pattern=FEED_ID_PATTERN, description="feed id")
+]
 
-Responses = dict[int | str, dict[str, Any]]
-_NOT_FOUND: Responses = {404: {"model": ErrorOut, "description": "no such feed"}}
-_AUTH: Responses = {401: {"model": ErrorOut, "description": "missing or wrong X-API-Key"}}
-_INVALID: Responses = {422: {"model": ErrorOut, "description": "invalid body or parameter values"}}
+# who may call: reads need the viewer key (or none on loopback), changes the operator key
+_READ = (401, 422, 429)
+_WRITE = (401, 403, 413, 422, 429)
 
 
-@router.get("", response_model=list[FeedOut], summary="List feeds")
+@router.get(
+    "",
+    response_model=list[FeedOut],
+    dependencies=[RequireViewer],
+    responses=responses(*_READ),
+    summary="List feeds",
+)
 def list_feeds(manager: ManagerDep) -> list[FeedOut]:
     return [FeedOut.from_spec(s) for s in manager.list()]
 
@@ -34,7 +43,14 @@ def list_feeds(manager: ManagerDep) -> list[FeedOut]:
     status_code=status.HTTP_201_CREATED,
     response_model=FeedOut,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_INVALID, 409: {"model": ErrorOut, "description": "id taken"}},
+    responses=responses(
+        *_WRITE,
+        409,
+        503,
+        _409="the id or the output prefix is taken, the input key overlaps a feed's "
+        "outputs, or the feed limit is reached",
+        _503="zenoh is not reachable: the feed could not subscribe",
+    ),
     summary="Create a feed",
 )
 def create_feed(spec: FeedSpec, manager: ManagerDep, response: Response) -> FeedOut:
@@ -43,7 +59,13 @@ def create_feed(spec: FeedSpec, manager: ManagerDep, response: Response) -> Feed
     return FeedOut.from_spec(created)
 
 
-@router.get("/{feed_id}", response_model=FeedOut, responses=_NOT_FOUND, summary="Read a feed")
+@router.get(
+    "/{feed_id}",
+    response_model=FeedOut,
+    dependencies=[RequireViewer],
+    responses=responses(*_READ, 404),
+    summary="Read a feed",
+)
 def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     return FeedOut.from_spec(manager.get(feed_id))
 
@@ -52,8 +74,15 @@ def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     "/{feed_id}",
     response_model=FeedOut,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_NOT_FOUND, **_INVALID},
-    summary="Update a feed at runtime (engine and output are deep-merged)",
+    responses=responses(
+        *_WRITE,
+        404,
+        409,
+        503,
+        _409="the new output prefix is taken or the input key overlaps a feed's outputs",
+        _503="the feed has failed (detail says why), or zenoh is not reachable",
+    ),
+    summary="Update a feed at runtime (engine, output and input are deep-merged)",
 )
 def update_feed(feed_id: FeedId, patch: FeedPatch, manager: ManagerDep) -> FeedOut:
     return FeedOut.from_spec(manager.update(feed_id, patch))
@@ -63,8 +92,8 @@ def update_feed(feed_id: FeedId, patch: FeedPatch, manager: ManagerDep) -> FeedO
     "/{feed_id}",
     status_code=status.HTTP_204_NO_CONTENT,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_NOT_FOUND},
-    summary="Delete a feed",
+    responses=responses(*_WRITE, 404),
+    summary="Delete a feed (also a failed one)",
 )
 def delete_feed(feed_id: FeedId, manager: ManagerDep) -> Response:
     manager.delete(feed_id)
@@ -76,7 +105,7 @@ def delete_feed(feed_id: FeedId, manager: ManagerDep) -> Response:
     status_code=status.HTTP_202_ACCEPTED,
     response_model=ReferenceReset,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_NOT_FOUND},
+    responses=responses(*_WRITE, 404, 503, _503="the feed has failed (detail says why)"),
     summary="Reset the reference view to the current frame",
 )
 def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
@@ -85,7 +114,11 @@ def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
 
 
 @router.get(
-    "/{feed_id}/stats", response_model=FeedStats, responses=_NOT_FOUND, summary="Feed stats"
+    "/{feed_id}/stats",
+    response_model=FeedStats,
+    dependencies=[RequireViewer],
+    responses=responses(*_READ, 404),
+    summary="Feed stats (state, lock, rates, counters)",
 )
 def feed_stats(feed_id: FeedId, manager: ManagerDep) -> FeedStats:
     return manager.stats(feed_id)
@@ -94,10 +127,10 @@ def feed_stats(feed_id: FeedId, manager: ManagerDep) -> FeedStats:
 @router.get(
     "/{feed_id}/snapshot.jpg",
     response_class=Response,
+    dependencies=[RequireViewer],
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "the latest frame as JPEG"},
-        **_NOT_FOUND,
-        503: {"model": ErrorOut, "description": "no frame received yet"},
+        **responses(*_READ, 404, 409, _409="the feed has no frame yet (see Retry-After)"),
     },
     summary="Latest stabilized (or raw) frame as JPEG",
 )
@@ -109,7 +142,7 @@ def snapshot(
     jpeg = manager.snapshot_jpeg(feed_id, which)
     if jpeg is None:
         raise HTTPException(
-            status.HTTP_503_SERVICE_UNAVAILABLE,
+            status.HTTP_409_CONFLICT,
             f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?",
             headers={"Retry-After": "1"},
         )

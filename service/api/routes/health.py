@@ -1,7 +1,10 @@
 """``/health``: liveness and readiness for the compose healthcheck.
 
-200 with ``status: ok`` when the zenoh session is open and every feed worker runs;
-503 with the same body and ``status: degraded`` otherwise (so ``curl -f`` fails).
+200 with ``status: ok`` when the zenoh session is open (in client mode: connected to at
+least one router) and no feed has failed; 503 with the same body, ``status: degraded``
+and the ``reasons`` otherwise (so ``curl -f`` and the compose healthcheck fail). A
+stalled feed (no input) is reported but does not degrade: the service is fine, the
+camera is not.
 Worker liveness comes from the manager's ``workers_alive()`` when it offers one
 (:class:`~service.api.protocols.WorkerHealthSource`); otherwise ``alive`` is null and
 only zenoh decides.
@@ -14,9 +17,9 @@ from fastapi.responses import JSONResponse
 
 from service import __version__
 from service.api.deps import ApiContext, ContextDep
-from service.api.models import FeedWorkerHealth, Health, ZenohHealth
-from service.api.protocols import WorkerHealthSource
-from service.feeds.models import FeedNotFoundError
+from service.api.models import CapacityOut, FeedWorkerHealth, Health, ZenohHealth
+from service.api.protocols import CapacitySource, WorkerHealthSource
+from service.feeds.models import FeedNotFoundError, FeedState
 
 router = APIRouter(tags=["health"])
 
@@ -53,22 +56,54 @@ def _workers(ctx: ApiContext) -> list[FeedWorkerHealth]:
             FeedWorkerHealth(
                 id=spec.id,
                 alive=alive.get(spec.id),
+                state=s.state,
+                seconds_since_last_frame=s.seconds_since_last_frame,
                 frames_processed=s.frames_processed,
-                last_error=s.last_error,
+                last_error=s.failure or s.last_error,
             )
         )
     return out
 
 
+def _reasons(ctx: ApiContext, zenoh: ZenohHealth, feeds: list[FeedWorkerHealth]) -> list[str]:
+    reasons: list[str] = []
+    if not zenoh.open:
+        reasons.append("the zenoh session is closed")
+    elif ctx.settings.zenoh_mode == "client" and zenoh.routers == 0:
+        reasons.append("client mode and no zenoh router is reachable")
+    for f in feeds:
+        if f.alive is False or f.state is FeedState.FAILED:
+            reasons.append(f"feed {f.id!r} has failed: {f.last_error or 'worker threads dead'}")
+    if isinstance(ctx.manager, CapacitySource):
+        reasons.extend(ctx.manager.problems())
+    return reasons
+
+
 @router.get(
     "/health",
     response_model=Health,
-    responses={503: {"model": Health, "description": "zenoh closed or a worker died"}},
-    summary="Service health (zenoh session, feed workers)",
+    responses={
+        503: {
+            "model": Health,
+            "description": "degraded: zenoh closed, no router in client mode, a feed failed",
+        }
+    },
+    summary="Service health (zenoh session, feed workers, capacity)",
 )
 def health(ctx: ContextDep) -> JSONResponse:
     zenoh = _zenoh(ctx)
     feeds = _workers(ctx)
-    ok = zenoh.open and all(f.alive is not False for f in feeds)
-    body = Health(status="ok" if ok else "degraded", version=__version__, zenoh=zenoh, feeds=feeds)
+    reasons = _reasons(ctx, zenoh, feeds)
+    ok = not reasons
+    capacity = None
+    if isinstance(ctx.manager, CapacitySource):
+        capacity = CapacityOut.model_validate(ctx.manager.capacity(), from_attributes=True)
+    body = Health(
+        status="ok" if ok else "degraded",
+        version=__version__,
+        reasons=reasons,
+        zenoh=zenoh,
+        feeds=feeds,
+        capacity=capacity,
+    )
     return JSONResponse(status_code=200 if ok else 503, content=body.model_dump(mode="json"))

@@ -39,11 +39,12 @@ async function errorMessage(resp) {
 export async function call(method, path, { body, mutating = false } = {}) {
   const headers = { Accept: "application/json" };
   if (body !== undefined) headers["Content-Type"] = "application/json";
-  if (mutating) {
-    const key = getKey();
-    if (!key) throw new ApiError(401, "No API key: enter the service's API key at the top right first.");
-    headers["X-API-Key"] = key;
+  const key = getKey();
+  if (mutating && !key) {
+    throw new ApiError(401, "No API key: enter the service's API key at the top right first.");
   }
+  // reads carry the key too: off loopback they need the viewer or operator key
+  if (key) headers["X-API-Key"] = key;
   let resp;
   try {
     resp = await fetch(path, {

@@ -82,6 +82,8 @@ async function checkKey() {
 const fmt = (v, digits = 1, unit = "") => (v == null ? "–" : `${Number(v).toFixed(digits)}${unit}`);
 
 function lockOf(stats) {
+  // a failed feed shows "failed", a stalled one "stalled" (the API says so in stats.lock)
+  if (stats && stats.state === "failed") return "failed";
   return stats && stats.lock ? stats.lock : "waiting";
 }
 
