@@ -34,6 +34,10 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument("--multicast", action="store_true", help="enable multicast scouting")
     group.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config applied first")
+    group.add_argument("--zenoh-user", help="zenoh user/password authentication: the user")
+    group.add_argument(
+        "--zenoh-password-file", type=Path, help="file with the zenoh password (first line)"
+    )
     group.add_argument(
         "--shm",
         action=argparse.BooleanOptionalAction,
@@ -56,6 +60,8 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
         config_file=args.zenoh_config,
         shared_memory=args.shm,
         connect_timeout_ms=-1 if args.mode == "client" else None,
+        user=getattr(args, "zenoh_user", None),
+        password_file=getattr(args, "zenoh_password_file", None),
     )
 
 

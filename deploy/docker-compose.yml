@@ -1,10 +1,14 @@
 # Stillpoint behind a zenoh router.   docs/DEPLOY.md explains every setting.
 #
-#   export STILLPOINT_API_KEY=$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')
+#   stillpoint keygen --out deploy/secrets        # API keys + zenoh credentials (0600 files)
+#   set -a; . deploy/secrets/keys.env; set +a     # STILLPOINT_API_KEY, STILLPOINT_VIEWER_KEY
 #   docker compose -f deploy/docker-compose.yml up -d                   # router + service
 #   docker compose -f deploy/docker-compose.yml --profile demo up -d    # + synthetic drone feed
 #
-# Cameras and viewers connect to the router on tcp/<host>:7447; the REST API is on :8000.
+# Cameras and viewers connect to the router on tcp/<host>:7447 with their zenoh user and
+# password (the router refuses any other session, and its access control lets cameras
+# put only stillpoint/*/raw); the REST API is on :8000 and needs a key for every call
+# but /health.
 name: stillpoint
 
 services:
@@ -16,6 +20,8 @@ services:
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
       - ./zenoh-router.json5:/etc/zenoh/router.json5:ro
+    secrets:
+      - zenoh_users # user:password dictionary of transport/auth/usrpwd
     environment:
       RUST_LOG: info
     ports:
@@ -39,10 +45,13 @@ services:
       STILLPOINT_ZENOH_LISTEN: ""
       STILLPOINT_ZENOH_MULTICAST_SCOUTING: "false"
       STILLPOINT_ZENOH_CONNECT_TIMEOUT_MS: "-1"
-      # REST API
+      STILLPOINT_ZENOH_USER: stillpoint
+      STILLPOINT_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_stillpoint_password
+      # REST API: on every interface, so every read needs a key (viewer or operator)
       STILLPOINT_API_HOST: 0.0.0.0
       STILLPOINT_API_PORT: "8000"
-      STILLPOINT_API_KEY: ${STILLPOINT_API_KEY:?set STILLPOINT_API_KEY (16+ random characters)}
+      STILLPOINT_API_KEY: ${STILLPOINT_API_KEY:?run stillpoint keygen --out deploy/secrets and load keys.env}
+      STILLPOINT_VIEWER_KEY: ${STILLPOINT_VIEWER_KEY:-}
       # feeds
       STILLPOINT_STATE_FILE: /var/lib/stillpoint/state.json
       STILLPOINT_FEEDS_FILE: /etc/stillpoint/feeds.yaml
@@ -50,9 +59,12 @@ services:
     volumes:
       - state:/var/lib/stillpoint
       - ./feeds.yaml:/etc/stillpoint/feeds.yaml:ro
+    secrets:
+      - zenoh_stillpoint_password
     ports:
       - "8000:8000"
     healthcheck:
+      # /health answers 503 (urlopen raises) when no router is reachable or a feed failed
       test:
         - CMD
         - python
@@ -81,6 +93,19 @@ services:
       - --key=stillpoint/demo/raw
       - --mode=client
       - --connect=tcp/zenoh:7447
+      - --zenoh-user=camera
+      - --zenoh-password-file=/run/secrets/zenoh_camera_password
+    secrets:
+      - zenoh_camera_password
 
 volumes:
   state: {}
+
+# Written by `stillpoint keygen --out deploy/secrets` (never committed: .gitignore).
+secrets:
+  zenoh_users:
+    file: ./secrets/zenoh_users
+  zenoh_stillpoint_password:
+    file: ./secrets/zenoh_stillpoint_password
+  zenoh_camera_password:
+    file: ./secrets/zenoh_camera_password

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.runtime.serve", "run the streaming service (zenoh + REST API)"),
     "demo": ("service.runtime.demo", "run service + synthetic publisher, embedded zenoh"),
     "evaluate": ("service.evaluation.cli", "score Stillpoint against peer stabilizers"),
+    "keygen": ("service.runtime.keygen", "generate an API key, or every deployment secret"),
 }
 
 

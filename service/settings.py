@@ -70,6 +70,10 @@ class Settings(BaseSettings):
     zenoh_connect_timeout_ms: int | None = Field(
         None, ge=-1, description="-1 retries until the router is up"
     )
+    zenoh_user: str | None = Field(None, description="zenoh user/password authentication: user")
+    zenoh_password_file: Path | None = Field(
+        None, description="file with the zenoh password (a docker secret)"
+    )
     # feeds
     state_file: Path | None = Field(
         Path("stillpoint-state.json"), description="persisted feed definitions (None: memory)"
@@ -114,7 +118,9 @@ class Settings(BaseSettings):
             return tuple(part.strip() for part in text.split(",") if part.strip())
         return value
 
-    @field_validator("state_file", "feeds_file", "zenoh_config_file", mode="before")
+    @field_validator(
+        "state_file", "feeds_file", "zenoh_config_file", "zenoh_password_file", mode="before"
+    )
     @classmethod
     def _empty_is_none(cls, value: object) -> object:
         return None if isinstance(value, str) and not value.strip() else value
@@ -183,4 +189,6 @@ class Settings(BaseSettings):
             config_file=self.zenoh_config_file,
             shared_memory=self.zenoh_shared_memory,
             connect_timeout_ms=self.zenoh_connect_timeout_ms,
+            user=self.zenoh_user or None,
+            password_file=self.zenoh_password_file,
         )

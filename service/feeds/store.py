@@ -56,17 +56,33 @@ class MemoryStore:
         self._specs = list(specs)
 
 
-def _parse_specs(data: Any, source: str) -> list[FeedSpec]:
+def one_line(exc: ValidationError) -> str:
+    """A pydantic error as one line: ``loc: msg; loc: msg`` (at most 3)."""
+    parts = []
+    for err in exc.errors(include_url=False)[:3]:
+        loc = ".".join(str(p) for p in err["loc"]) or "value"
+        parts.append(f"{loc}: {err['msg']}")
+    more = exc.error_count() - len(parts)
+    return "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")
+
+
+def _items(data: Any, source: str) -> list[Any]:
     items = data.get("feeds", []) if isinstance(data, dict) else data
     if not isinstance(items, list):
         raise FeedStoreError(f"{source}: expected a list of feeds or {{'feeds': [...]}}")
+    return items
+
+
+def _parse_specs(data: Any, source: str) -> list[FeedSpec]:
+    """Every feed of a feeds file, or FeedStoreError at the first invalid one (the file is
+    the deployment's source of truth: it must be right)."""
     specs: list[FeedSpec] = []
     seen: set[str] = set()
-    for i, item in enumerate(items):
+    for i, item in enumerate(_items(data, source)):
         try:
             spec = FeedSpec.model_validate(item)
         except ValidationError as exc:
-            raise FeedStoreError(f"{source}: feed #{i} is invalid: {exc}") from exc
+            raise FeedStoreError(f"{source}: feed #{i} is invalid: {one_line(exc)}") from None
         if spec.id in seen:
             raise FeedStoreError(f"{source}: feed id {spec.id!r} defined twice")
         seen.add(spec.id)
@@ -74,32 +90,70 @@ def _parse_specs(data: Any, source: str) -> list[FeedSpec]:
     return specs
 
 
+def _item_id(item: Any) -> str | None:
+    return item.get("id") if isinstance(item, dict) and isinstance(item.get("id"), str) else None
+
+
 class JsonFileStore:
-    """Feed definitions in one JSON file, replaced atomically on each save."""
+    """Feed definitions in one JSON file, replaced atomically on each save.
+
+    One invalid feed never keeps the others down: :meth:`load` returns the valid ones,
+    reports each invalid entry in :attr:`invalid` (one line each, logged) and keeps it
+    verbatim, so :meth:`save` writes it back (until a valid feed of the same id replaces
+    it): an operator can fix the file, nothing is lost.
+    """
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
         self._lock = threading.Lock()
+        self.invalid: list[str] = []
+        self._kept: list[Any] = []
 
     def load(self) -> list[FeedSpec]:
-        """The saved definitions; [] when the file does not exist. Raises FeedStoreError."""
+        """The saved definitions; [] when the file does not exist. Raises FeedStoreError
+        (one line) when the file as a whole is unreadable."""
         try:
-            text = self.path.read_text(encoding="utf-8")
+            raw = self.path.read_bytes()
         except FileNotFoundError:
             return []
         except OSError as exc:
-            raise FeedStoreError(f"cannot read state file {self.path}: {exc}") from exc
+            raise FeedStoreError(f"cannot read state file {self.path}: {exc}") from None
         try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise FeedStoreError(f"state file {self.path} is not JSON: {exc}") from exc
+            data = json.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise FeedStoreError(
+                f"state file {self.path} is not UTF-8 text (byte {exc.start}): "
+                "not a Stillpoint state file; move it away to start without feeds"
+            ) from None
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise FeedStoreError(f"state file {self.path} is not JSON: {exc}") from None
         if isinstance(data, dict) and data.get("version", STATE_VERSION) != STATE_VERSION:
             raise FeedStoreError(f"state file {self.path}: unsupported version {data['version']}")
-        return _parse_specs(data, str(self.path))
+        specs: list[FeedSpec] = []
+        self.invalid, self._kept = [], []
+        for i, item in enumerate(_items(data, str(self.path))):
+            try:
+                spec = FeedSpec.model_validate(item)
+            except ValidationError as exc:
+                name = _item_id(item)
+                what = f"feed {name!r}" if name else f"feed #{i}"
+                message = f"state file {self.path}: {what} is invalid, not started: {one_line(exc)}"
+                log.error("%s", message)
+                self.invalid.append(message)
+                self._kept.append(item)
+                continue
+            if any(s.id == spec.id for s in specs):
+                raise FeedStoreError(f"state file {self.path}: feed id {spec.id!r} defined twice")
+            specs.append(spec)
+        return specs
 
     def save(self, specs: Sequence[FeedSpec]) -> None:
-        """Write ``specs`` atomically (tmp + fsync + os.replace + directory fsync)."""
-        doc = {"version": STATE_VERSION, "feeds": [s.model_dump(mode="json") for s in specs]}
+        """Write ``specs`` atomically (tmp + fsync + os.replace + directory fsync), with
+        the invalid entries :meth:`load` kept (those whose id no spec reuses)."""
+        ids = {s.id for s in specs}
+        kept = [item for item in self._kept if _item_id(item) not in ids]
+        feeds = [s.model_dump(mode="json") for s in specs] + kept
+        doc = {"version": STATE_VERSION, "feeds": feeds}
         payload = json.dumps(doc, indent=2, sort_keys=True).encode()
         directory = self.path.parent
         with self._lock:

@@ -27,6 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--config", type=Path, help="zenoh JSON5 config applied first")
     parser.add_argument("--multicast", action="store_true", help="enable multicast scouting")
+    parser.add_argument(
+        "--auth-dictionary",
+        type=Path,
+        help="user:password file for user/password authentication (overrides the config's)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
         listen=tuple(args.listen or (DEFAULT_ENDPOINT,)),
         config_file=args.config,
         multicast_scouting=args.multicast,
+        auth_dictionary_file=args.auth_dictionary,
     )
     with StopSignal() as stop:
         try:

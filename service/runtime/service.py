@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from service.api import create_app
 from service.feeds import FeedManager, FeedStore, JsonFileStore, MemoryStore, load_feeds_file
+from service.feeds.governor import FrameGovernor
 from service.runtime.server import ApiServer
 from service.settings import Settings
 from service.transport import Transport
@@ -49,7 +50,14 @@ def running_service(settings: Settings) -> Iterator[RunningService]:
     with ExitStack() as stack:
         transport = Transport(settings.zenoh_options())
         stack.callback(transport.close)
-        manager = FeedManager(transport, _store(settings), predefined=predefined)
+        manager = FeedManager(
+            transport,
+            _store(settings),
+            predefined=predefined,
+            governor=FrameGovernor(settings.frames_in_flight or None),
+            max_feeds=settings.max_feeds,
+            feed_nice=settings.feed_nice,
+        )
         stack.callback(manager.close)
         manager.start()  # opens the transport
         app = create_app(settings, manager, transport=transport)

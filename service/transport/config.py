@@ -45,6 +45,24 @@ class ZenohOptions(BaseModel):
     tx_queue_size: int | None = Field(
         None, ge=1, le=16, description="tx batches queued per priority (zenoh default 2)"
     )
+    user: str | None = Field(None, description="zenoh user/password authentication: user")
+    password: str | None = Field(None, repr=False, description="its password (never logged)")
+    password_file: Path | None = Field(
+        None, description="file holding the password (first line), e.g. a docker secret"
+    )
+    auth_dictionary_file: Path | None = Field(
+        None, description="router side: the user:password file that sessions must match"
+    )
+
+    def resolved_password(self) -> str | None:
+        """The password, read from ``password_file`` when given. Raises TransportError-free
+        OSError / ValueError for an unreadable or empty file (the caller reports it)."""
+        if self.password_file is not None:
+            text = self.password_file.read_text(encoding="utf-8").splitlines()
+            if not text or not text[0].strip():
+                raise ValueError(f"zenoh password file {self.password_file} is empty")
+            return text[0].strip()
+        return self.password
 
 
 def build_config(options: ZenohOptions) -> zenoh.Config:
@@ -59,6 +77,14 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
         config.insert_json5(key, json.dumps(value))
 
     put("mode", options.mode)
+    if options.user is not None:
+        password = options.resolved_password()
+        if not password:
+            raise ValueError("zenoh user set without a password (or password file)")
+        put("transport/auth/usrpwd/user", options.user)
+        put("transport/auth/usrpwd/password", password)
+    if options.auth_dictionary_file is not None:
+        put("transport/auth/usrpwd/dictionary_file", str(options.auth_dictionary_file))
     if options.listen or options.config_file is None:
         # Without a file, an empty list means "listen nowhere" (a pure client or a
         # connecting peer), not zenoh's default of every interface.

@@ -215,9 +215,19 @@ class Transport:
         with self._lock:
             if self._session is None:
                 try:
-                    self._session = zenoh.open(build_config(self.options))
+                    config = build_config(self.options)
+                except (OSError, ValueError) as exc:  # e.g. an unreadable password file
+                    raise TransportError(f"invalid zenoh options: {exc}") from exc
+                try:
+                    self._session = zenoh.open(config)
                 except zenoh.ZError as exc:
-                    raise TransportError(f"cannot open zenoh session: {exc}") from exc
+                    detail = str(exc).split(" at /")[0]
+                    hint = (
+                        " (wrong zenoh user/password, or the router is down)"
+                        if self.options.user is not None
+                        else ""
+                    )
+                    raise TransportError(f"cannot open zenoh session: {detail}{hint}") from exc
         return self
 
     @property

@@ -68,6 +68,28 @@ def test_services_and_topology(compose: dict[str, Any]) -> None:
     assert set(compose["volumes"]) == {"state"}
 
 
+def test_zenoh_is_authenticated_and_access_controlled(compose: dict[str, Any]) -> None:
+    """The router requires user/password (a docker secret written by `stillpoint keygen`)
+    and denies by default; each client has its own credentials; no secret is committed.
+    (The live behaviour is tested in tests/transport/test_zenoh_security.py.)"""
+    config = zenoh.Config.from_file(str(DEPLOY / "zenoh-router.json5"))
+    assert config.get_json("transport/auth/usrpwd/dictionary_file") == '"/run/secrets/zenoh_users"'
+    assert config.get_json("access_control/enabled") == "true"
+    assert config.get_json("access_control/default_permission") == '"deny"'
+    services = compose["services"]
+    assert services["zenoh"]["secrets"] == ["zenoh_users"]
+    for name in compose["secrets"].values():
+        assert name["file"].startswith("./secrets/"), "secrets come from keygen's directory"
+    assert "deploy/secrets/" in (ROOT / ".gitignore").read_text().splitlines()
+    env = _service_env(compose, "stillpoint", {"STILLPOINT_API_KEY": API_KEY})
+    assert env["STILLPOINT_ZENOH_USER"] == "stillpoint"
+    assert env["STILLPOINT_ZENOH_PASSWORD_FILE"] == "/run/secrets/zenoh_stillpoint_password"
+    assert "zenoh_stillpoint_password" in services["stillpoint"]["secrets"]
+    pub = services["publisher"]
+    assert "--zenoh-user=camera" in pub["command"]
+    assert "zenoh_camera_password" in pub["secrets"]
+
+
 def test_router_image_matches_python_binding(compose: dict[str, Any]) -> None:
     binding = metadata.version("eclipse-zenoh")
     assert compose["services"]["zenoh"]["image"] == f"eclipse/zenoh:{binding}"
@@ -147,6 +169,8 @@ def test_demo_publisher_command_parses(compose: dict[str, Any]) -> None:
     assert config.zenoh.connect == ("tcp/zenoh:7447",)
     assert config.zenoh.connect_timeout_ms == -1, "retries until the router is up"
     assert not config.zenoh.multicast_scouting
+    assert config.zenoh.user == "camera"
+    assert str(config.zenoh.password_file) == "/run/secrets/zenoh_camera_password"
 
 
 def test_dockerfile_slim_non_root_pinned_healthcheck() -> None:

@@ -19,6 +19,7 @@ import pytest
 
 from clients.sdk import StillpointClient
 from service.feeds.models import FeedPatch, FeedSpec, FeedStats
+from service.runtime.keygen import write_secrets
 from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import FrameMeta, Message, Transport, ZenohOptions
 from service.transport.wire import parse_header
@@ -60,8 +61,14 @@ class Received:
 
 
 def _service_env(router_port: int, api_port: int, state: Path) -> dict[str, str]:
-    """What deploy/docker-compose.yml gives the service, with loopback addresses."""
+    """What deploy/docker-compose.yml gives the service, with loopback addresses and the
+    secrets of ``stillpoint keygen`` (the router of deploy/zenoh-router.json5 refuses
+    sessions without them)."""
     return {
+        "STILLPOINT_ZENOH_USER": "stillpoint",
+        "STILLPOINT_ZENOH_PASSWORD_FILE": str(
+            state.parent / "secrets" / "zenoh_stillpoint_password"
+        ),
         "STILLPOINT_ZENOH_MODE": "client",
         "STILLPOINT_ZENOH_CONNECT": f"tcp/127.0.0.1:{router_port}",
         "STILLPOINT_ZENOH_LISTEN": "",
@@ -87,11 +94,13 @@ def _corner_error(warp: np.ndarray, ideal: np.ndarray) -> float:
 def topology(tmp_path: Path) -> Iterator[tuple[list[Proc], int, int, Path]]:
     router_port, api_port = free_port(), free_port()
     state = tmp_path / "state.json"
+    write_secrets(tmp_path / "secrets")
     with processes() as procs:
         router = Proc(
             "router",
             ["-m", "service.runtime.router", "--config", "deploy/zenoh-router.json5",
-             "--listen", f"tcp/127.0.0.1:{router_port}"],
+             "--listen", f"tcp/127.0.0.1:{router_port}",
+             "--auth-dictionary", str(tmp_path / "secrets" / "zenoh_users")],
         )  # fmt: skip
         procs.append(router)
         router.wait_for("router ready")
@@ -119,7 +128,17 @@ def test_router_service_publisher_subscriber(
         api.create_feed(FeedSpec(id="spare"))
 
         received = Received()
-        viewer = ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{router_port}",))
+        secrets = state.parent / "secrets"
+        viewer = ZenohOptions(
+            mode="client",
+            connect=(f"tcp/127.0.0.1:{router_port}",),
+            user="viewer",
+            password_file=secrets / "zenoh_viewer_password",
+        )
+        camera_auth = [
+            "--zenoh-user=camera",
+            f"--zenoh-password-file={secrets / 'zenoh_camera_password'}",
+        ]
         with Transport(viewer) as sub:
             sub.subscribe("stillpoint/demo/stabilized", received.on_frame)
             sub.subscribe("stillpoint/demo/meta", received.on_meta)
@@ -131,7 +150,7 @@ def test_router_service_publisher_subscriber(
                  f"--fps={FPS:g}", f"--clip-frames={CLIP_FRAMES}",
                  f"--max-frames={CLIP_FRAMES}", f"--seed={SEED}",
                  "--key=stillpoint/demo/raw", "--wait-subscriber=20",
-                 "--mode=client", f"--connect=tcp/127.0.0.1:{router_port}"],
+                 "--mode=client", f"--connect=tcp/127.0.0.1:{router_port}", *camera_auth],
             )  # fmt: skip
             procs.append(camera)
             assert wait_until(
@@ -152,7 +171,7 @@ def test_router_service_publisher_subscriber(
                 "publisher2",
                 ["-m", "clients.publisher", "synthetic:calm", f"--size={W}x{H}", "--loop",
                  "--clip-frames=50", "--key=stillpoint/demo/raw", "--mode=client",
-                 f"--connect=tcp/127.0.0.1:{router_port}"],
+                 f"--connect=tcp/127.0.0.1:{router_port}", *camera_auth],
             )  # fmt: skip
             procs.append(again)
             assert wait_until(lambda: received.counts()[1] >= mark + 5, timeout_s=60.0)

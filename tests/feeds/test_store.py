@@ -43,14 +43,40 @@ def test_failed_write_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.Mon
 
 
 @pytest.mark.parametrize(
-    "text",
-    ["{not json", '{"version": 9, "feeds": []}', '{"feeds": [{"id": "BAD ID"}]}', '"x"'],
+    "data",
+    [
+        b"{not json",
+        b'{"version": 9, "feeds": []}',
+        b'"x"',
+        b"[" * 100_000,
+        bytes(range(256)) * 40,  # random bytes: not even UTF-8
+        b"\xff\xfe{}",
+    ],
 )
-def test_invalid_state_file_is_a_clear_error(tmp_path: Path, text: str) -> None:
+def test_invalid_state_file_is_a_clear_one_line_error(tmp_path: Path, data: bytes) -> None:
     path = tmp_path / "state.json"
-    path.write_text(text)
-    with pytest.raises(FeedStoreError, match=str(path)):
+    path.write_bytes(data)
+    with pytest.raises(FeedStoreError, match=str(path)) as info:
         JsonFileStore(path).load()
+    assert "\n" not in str(info.value)
+
+
+def test_one_invalid_feed_keeps_the_others_and_is_kept(tmp_path: Path) -> None:
+    path = tmp_path / "state.json"
+    good = SPECS[0].model_dump(mode="json")
+    bad = {"id": "broken", "engine": {"method": "warp-drive"}}
+    path.write_text(json.dumps({"version": 1, "feeds": [good, bad, {"id": "BAD ID"}]}))
+    store = JsonFileStore(path)
+    assert store.load() == [SPECS[0]]
+    assert len(store.invalid) == 2
+    assert "'broken'" in store.invalid[0] and "engine.method" in store.invalid[0]
+    assert all("\n" not in line for line in store.invalid)
+    store.save([SPECS[0], SPECS[1]])  # the invalid entries are written back, not lost
+    saved = json.loads(path.read_text())["feeds"]
+    assert bad in saved and {"id": "BAD ID"} in saved
+    store.save([SPECS[0], FeedSpec(id="broken")])  # a valid feed of that id replaces it
+    saved = json.loads(path.read_text())["feeds"]
+    assert bad not in saved and [f["id"] for f in saved].count("broken") == 1
 
 
 def test_feeds_file_yaml_and_json(tmp_path: Path) -> None:

@@ -1,0 +1,140 @@
+"""The compose router's zenoh security, with real sessions on loopback: the router runs
+deploy/zenoh-router.json5 (user/password authentication, deny-by-default access control)
+in router mode, with the secrets ``stillpoint keygen`` writes. Wrong credentials cannot
+connect, a put the access control does not allow never reaches a subscriber, and the
+authorized flow (camera -> service -> viewer) works end to end."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.feeds import FeedManager, MemoryStore
+from service.feeds.models import FeedSpec
+from service.runtime.keygen import write_secrets
+from service.transport import Channel, Message, Transport, TransportError, ZenohOptions
+from tests.fixtures import ROOT, FeedClient, free_port, wait_until
+
+ROUTER_CONFIG = ROOT / "deploy" / "zenoh-router.json5"
+
+
+@dataclass
+class Router:
+    endpoint: str
+    secrets: Path
+
+    def client(self, user: str | None, password: str | None = None) -> ZenohOptions:
+        if user is not None and password is None:
+            password_file = self.secrets / f"zenoh_{user}_password"
+            return ZenohOptions(
+                mode="client", connect=(self.endpoint,), user=user, password_file=password_file
+            )
+        return ZenohOptions(mode="client", connect=(self.endpoint,), user=user, password=password)
+
+
+@pytest.fixture(scope="module")
+def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
+    secrets = tmp_path_factory.mktemp("secrets")
+    write_secrets(secrets, force=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    options = ZenohOptions(
+        mode="router",
+        listen=(endpoint,),
+        config_file=ROUTER_CONFIG,
+        auth_dictionary_file=secrets / "zenoh_users",
+    )
+    with Transport(options):
+        yield Router(endpoint, secrets)
+
+
+@pytest.mark.parametrize(
+    ("user", "password"),
+    [(None, None), ("camera", "wrong-password-123456"), ("intruder", "whatever-123456789")],
+)
+def test_wrong_credentials_cannot_connect(
+    router: Router, user: str | None, password: str | None
+) -> None:
+    with pytest.raises(TransportError, match="cannot open zenoh session"):
+        Transport(router.client(user, password)).open()
+
+
+class Inbox:
+    def __init__(self) -> None:
+        self.messages: list[Message] = []
+        self._lock = threading.Lock()
+
+    def add(self, msg: Message) -> None:
+        with self._lock:
+            self.messages.append(msg)
+
+    def payloads(self) -> list[bytes]:
+        with self._lock:
+            return [m.payload for m in self.messages]
+
+
+def test_access_control_refuses_unauthorized_puts(router: Router) -> None:
+    with (
+        Transport(router.client("camera")) as camera,
+        Transport(router.client("stillpoint")) as service,
+        Transport(router.client("viewer")) as viewer,
+    ):
+        raw, out = Inbox(), Inbox()
+        service.subscribe("stillpoint/cam1/raw", raw.add)
+        viewer.subscribe("stillpoint/cam1/stabilized", out.add)
+        cam_raw = camera.publisher("stillpoint/cam1/raw", Channel.CONTROL)
+        cam_forged = camera.publisher("stillpoint/cam1/stabilized", Channel.CONTROL)
+        view_forged = viewer.publisher("stillpoint/cam1/raw", Channel.CONTROL)
+        svc_out = service.publisher("stillpoint/cam1/stabilized", Channel.CONTROL)
+        svc_forged = service.publisher("stillpoint/cam2/raw", Channel.CONTROL)
+        assert wait_until(lambda: cam_raw.has_subscribers and svc_out.has_subscribers)
+        # the forgeries go out beside authorized traffic, on the same routes
+        for i in range(30):
+            cam_forged.put(b"forged by a camera", encoding="text/plain")
+            view_forged.put(b"forged by a viewer", encoding="text/plain")
+            svc_forged.put(b"forged by the service", encoding="text/plain")
+            cam_raw.put(b"frame %d" % i, encoding="text/plain")
+            svc_out.put(b"output %d" % i, encoding="text/plain")
+            time.sleep(0.01)
+        assert wait_until(lambda: len(raw.payloads()) >= 30 and len(out.payloads()) >= 30)
+        time.sleep(0.3)  # anything still in flight arrives now
+        assert all(p.startswith(b"frame") for p in raw.payloads())
+        assert all(p.startswith(b"output") for p in out.payloads())
+        # nobody but the service may subscribe to raw frames, only viewers to outputs
+        spy = Inbox()
+        camera.subscribe("stillpoint/cam1/stabilized", spy.add)
+        camera.subscribe("stillpoint/**", spy.add)
+        time.sleep(0.3)
+        for i in range(10):
+            svc_out.put(b"output %d" % i, encoding="text/plain")
+        assert wait_until(lambda: len(out.payloads()) >= 40)
+        time.sleep(0.3)
+        assert spy.payloads() == []
+
+
+def test_authorized_flow_end_to_end(router: Router) -> None:
+    """A feed of the service (user stillpoint) stabilizes a camera's frames (user camera)
+    for a viewer (user viewer), all through the secured router."""
+    with (
+        Transport(router.client("stillpoint")) as service,
+        FeedManager(service, MemoryStore()) as manager,
+        Transport(router.client("camera")) as camera,
+        Transport(router.client("viewer")) as viewer,
+    ):
+        spec = manager.create(FeedSpec(id="secure"))
+        cam = FeedClient(camera, spec)
+        watch = FeedClient(viewer, spec, input_key="stillpoint/secure/stabilized")
+        rng = np.random.default_rng(3)
+        image = np.asarray(rng.integers(0, 255, (96, 128, 3)), dtype=np.uint8)
+        deadline = time.monotonic() + 30.0
+        while not (watch.metas and watch.frames) and time.monotonic() < deadline:
+            cam.send(image, 0)
+            watch.wait_metas(1, 0.3)
+        assert watch.metas and watch.frames, "stabilized frames and meta reach the viewer"
+        assert watch.metas[0].feed == "secure"
+        assert manager.stats("secure").frames_processed >= 1
