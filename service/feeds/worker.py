@@ -331,11 +331,10 @@ class FeedWorker:
     def _release_queued(self) -> None:
         """Give back the tokens of frames still queued between stages (at stop)."""
         for q in (self._decoded, self._handoff):
-            while True:
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
-                    break
+            with q.mutex:  # not get_nowait(): stop must work whatever state the feed is in
+                items = list(q.queue)
+                q.queue.clear()
+            for item in items:
                 _release(item.token)
 
     @property
