@@ -96,6 +96,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
 
 STATUS_DESCRIPTIONS: dict[int, str] = {
+    400: "the body could not be parsed at all (not UTF-8 JSON)",
     401: "missing or wrong API key (X-API-Key or Authorization: Bearer)",
     403: "the viewer key cannot do this: use the operator key",
     404: "no feed with this id",

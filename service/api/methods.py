@@ -14,31 +14,27 @@ import json
 from starlette.routing import Match
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
 
 class AllowedMethodsMiddleware:
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
-    def _allowed(self, scope: Scope) -> set[str]:
-        methods: set[str] = set()
-        for route in scope["app"].router.routes:
-            route_methods = getattr(route, "methods", None)
-            if not route_methods:
-                continue
-            match, _ = route.matches({**scope, "method": next(iter(route_methods))})
-            if match is Match.FULL:
-                methods |= set(route_methods)
-        return methods
+    @staticmethod
+    def _matches(scope: Scope, method: str) -> bool:
+        probe = {**scope, "method": method}
+        return any(route.matches(probe)[0] is Match.FULL for route in scope["app"].router.routes)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
+        if scope["type"] != "http" or self._matches(scope, scope["method"]):
             await self.app(scope, receive, send)
             return
-        allowed = self._allowed(scope)
+        allowed = {m for m in METHODS if self._matches(scope, m)}
+        if not allowed:  # no such path: the router answers 404
+            await self.app(scope, receive, send)
+            return
         method = scope["method"]
-        if not allowed or method in allowed:
-            await self.app(scope, receive, send)
-            return
         allow = ", ".join(sorted(allowed | {"OPTIONS"}))
         if method == "OPTIONS":
             status, body = 204, b""

@@ -170,8 +170,8 @@ else:
 
 class FeedPatch(BaseModel):
     """A partial update. ``engine``, ``output`` and ``input`` are deep-merged into the
-    current values (a field left out keeps its value); ``input_key`` or ``output_prefix``
-    null goes back to the default."""
+    current values (a field left out, or a section given as null, keeps its value);
+    ``input_key`` or ``output_prefix`` null goes back to the default."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -201,9 +201,11 @@ def deep_merge(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
 def apply_patch(spec: FeedSpec, patch: FeedPatch) -> FeedSpec:
     """Return ``spec`` updated by ``patch``; raises pydantic.ValidationError on bad values."""
     data = spec.model_dump(mode="json")
-    return FeedSpec.model_validate(
-        deep_merge(data, patch.model_dump(mode="json", exclude_unset=True))
-    )
+    changes = patch.model_dump(mode="json", exclude_unset=True)
+    for section in ("engine", "output", "input"):  # null: leave the section unchanged
+        if changes.get(section, ...) is None:
+            del changes[section]
+    return FeedSpec.model_validate(deep_merge(data, changes))
 
 
 class FeedState(StrEnum):

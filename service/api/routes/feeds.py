@@ -11,7 +11,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
-from service.api.deps import ManagerDep, RequireApiKey, RequireViewer
+from service.api.deps import ManagerDep, RawBody, RequireApiKey, RequireViewer, validate_body
 from service.api.errors import responses
 from service.api.models import FeedOut, ReferenceReset
 from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
@@ -25,6 +25,7 @@ FeedId = Annotated[
 # who may call: reads need the viewer key (or none on loopback), changes the operator key
 _READ = (401, 422, 429)
 _WRITE = (401, 403, 413, 422, 429)
+_BODY = (400,)  # a body that is not UTF-8 JSON at all
 
 
 @router.get(
@@ -44,6 +45,7 @@ def list_feeds(manager: ManagerDep) -> list[FeedOut]:
     response_model=FeedOut,
     dependencies=[RequireApiKey],
     responses=responses(
+        *_BODY,
         *_WRITE,
         409,
         503,
@@ -53,7 +55,8 @@ def list_feeds(manager: ManagerDep) -> list[FeedOut]:
     ),
     summary="Create a feed",
 )
-def create_feed(spec: FeedSpec, manager: ManagerDep, response: Response) -> FeedOut:
+def create_feed(spec: FeedSpec, raw: RawBody, manager: ManagerDep, response: Response) -> FeedOut:
+    spec = validate_body(FeedSpec, raw)  # exactly what the schema allows
     created = manager.create(spec)
     response.headers["Location"] = f"/feeds/{created.id}"
     return FeedOut.from_spec(created)
@@ -75,6 +78,7 @@ def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     response_model=FeedOut,
     dependencies=[RequireApiKey],
     responses=responses(
+        *_BODY,
         *_WRITE,
         404,
         409,
@@ -84,7 +88,8 @@ def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     ),
     summary="Update a feed at runtime (engine, output and input are deep-merged)",
 )
-def update_feed(feed_id: FeedId, patch: FeedPatch, manager: ManagerDep) -> FeedOut:
+def update_feed(feed_id: FeedId, patch: FeedPatch, raw: RawBody, manager: ManagerDep) -> FeedOut:
+    patch = validate_body(FeedPatch, raw)  # exactly what the schema allows
     return FeedOut.from_spec(manager.update(feed_id, patch))
 
 
