@@ -98,6 +98,9 @@ class Settings(BaseSettings):
         60.0, gt=0.0, le=86_400.0, description="window of the failed-attempt throttle, s"
     )
     dev_mode: bool = Field(False, description="development/demo: allow a missing API key")
+    api_read_cache_ms: int = Field(
+        250, ge=0, le=10_000, description="stats and health answers are at most this old, ms"
+    )
     # capacity
     max_feeds: int = Field(32, ge=1, le=1024, description="feeds this service runs at most")
     frames_in_flight: int = Field(

@@ -16,6 +16,7 @@ from service.api.limits import BodyLimitMiddleware
 from service.api.methods import AllowedMethodsMiddleware
 from service.api.metrics import build_registry
 from service.api.protocols import FeedService
+from service.api.readcache import ReadCache
 from service.api.routes import feeds, health, metrics
 from service.settings import Settings
 from service.transport import Transport
@@ -89,6 +90,7 @@ def create_app(
         ),
         throttle=FailureThrottle(settings.auth_max_failures, settings.auth_window_s),
         transport=transport,
+        reads=ReadCache(settings.api_read_cache_ms / 1e3),
     )
     if operator is None:
         log.warning("no API key configured: every mutating REST call will be refused (401)")

@@ -17,6 +17,7 @@ from pydantic import BaseModel
 
 from service.api.auth import API_KEY_HEADER, FailureThrottle, KeyRing, Role, authorize
 from service.api.protocols import FeedService
+from service.api.readcache import ReadCache
 from service.settings import Settings
 from service.transport import Transport
 
@@ -54,19 +55,20 @@ class ApiContext:
     keys: KeyRing
     throttle: FailureThrottle = field(default_factory=FailureThrottle)
     transport: Transport | None = None
+    reads: ReadCache = field(default_factory=lambda: ReadCache(0.25))
 
 
-def get_context(request: Request) -> ApiContext:
+async def get_context(request: Request) -> ApiContext:
     ctx = request.app.state.ctx
     assert isinstance(ctx, ApiContext)
     return ctx
 
 
-def get_manager(ctx: Annotated[ApiContext, Depends(get_context)]) -> FeedService:
+async def get_manager(ctx: Annotated[ApiContext, Depends(get_context)]) -> FeedService:
     return ctx.manager
 
 
-def require_operator(
+async def require_operator(
     request: Request,
     ctx: Annotated[ApiContext, Depends(get_context)],
     _key: Annotated[str | None, Security(_api_key_header)],
@@ -75,7 +77,7 @@ def require_operator(
     return authorize(request, ctx.keys, ctx.throttle, Role.OPERATOR)
 
 
-def require_viewer(
+async def require_viewer(
     request: Request,
     ctx: Annotated[ApiContext, Depends(get_context)],
     _key: Annotated[str | None, Security(_api_key_header)],

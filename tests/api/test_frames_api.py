@@ -66,7 +66,8 @@ def test_patch_applies_at_runtime(
         assert wait_until(lambda: len(raw_frames()) >= 3)
         # the feed was not recreated: its frame index keeps counting up
         assert raw_frames()[0].index > first[-1].index
-        assert _processed(app_service, "live") > processed_at_patch
+        # REST stats are at most api_read_cache_ms old: wait for them to catch up
+        assert wait_until(lambda: _processed(app_service, "live") > processed_at_patch)
     c.delete("/feeds/live", headers=AUTH)
 
 

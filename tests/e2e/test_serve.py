@@ -33,7 +33,7 @@ def _env(tmp_path: Path, **extra: str) -> dict[str, str]:
     ("override", "needle"),
     [
         ({"STILLPOINT_API_KEY": ""}, "STILLPOINT_API_KEY is required"),
-        ({"STILLPOINT_API_KEY": "changeme"}, "STILLPOINT_API_KEY is insecure"),
+        ({"STILLPOINT_API_KEY": "changeme"}, "STILLPOINT_API_KEY is too weak"),
         ({"STILLPOINT_API_PORT": "70000"}, "STILLPOINT_API_PORT"),
         ({"STILLPOINT_ZENOH_MODE": "satellite"}, "STILLPOINT_ZENOH_MODE"),
     ],

@@ -11,9 +11,17 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
-from service.api.deps import ManagerDep, RawBody, RequireApiKey, RequireViewer, validate_body
+from service.api.deps import (
+    ContextDep,
+    ManagerDep,
+    RawBody,
+    RequireApiKey,
+    RequireViewer,
+    validate_body,
+)
 from service.api.errors import responses
 from service.api.models import FeedOut, ReferenceReset
+from service.api.readcache import Answer
 from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
 
 router = APIRouter(prefix="/feeds", tags=["feeds"])
@@ -88,9 +96,13 @@ def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     ),
     summary="Update a feed at runtime (engine, output and input are deep-merged)",
 )
-def update_feed(feed_id: FeedId, patch: FeedPatch, raw: RawBody, manager: ManagerDep) -> FeedOut:
+def update_feed(
+    feed_id: FeedId, patch: FeedPatch, raw: RawBody, manager: ManagerDep, ctx: ContextDep
+) -> FeedOut:
     patch = validate_body(FeedPatch, raw)  # exactly what the schema allows
-    return FeedOut.from_spec(manager.update(feed_id, patch))
+    updated = manager.update(feed_id, patch)
+    ctx.reads.invalidate()
+    return FeedOut.from_spec(updated)
 
 
 @router.delete(
@@ -100,8 +112,9 @@ def update_feed(feed_id: FeedId, patch: FeedPatch, raw: RawBody, manager: Manage
     responses=responses(*_WRITE, 404),
     summary="Delete a feed (also a failed one)",
 )
-def delete_feed(feed_id: FeedId, manager: ManagerDep) -> Response:
+def delete_feed(feed_id: FeedId, manager: ManagerDep, ctx: ContextDep) -> Response:
     manager.delete(feed_id)
+    ctx.reads.invalidate()  # a change is visible at once in stats and health
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -125,8 +138,13 @@ def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
     responses=responses(*_READ, 404),
     summary="Feed stats (state, lock, rates, counters)",
 )
-def feed_stats(feed_id: FeedId, manager: ManagerDep) -> FeedStats:
-    return manager.stats(feed_id)
+async def feed_stats(feed_id: FeedId, ctx: ContextDep) -> Response:
+    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    def compute() -> Answer:
+        return Answer(200, ctx.manager.stats(feed_id).model_dump_json().encode())
+
+    answer = await ctx.reads.get(("stats", feed_id), compute)
+    return Response(answer.body, status_code=answer.status, media_type="application/json")
 
 
 @router.get(
@@ -139,16 +157,21 @@ def feed_stats(feed_id: FeedId, manager: ManagerDep) -> FeedStats:
     },
     summary="Latest stabilized (or raw) frame as JPEG",
 )
-def snapshot(
+async def snapshot(
     feed_id: FeedId,
-    manager: ManagerDep,
+    ctx: ContextDep,
     which: Annotated[Which, Query(description="stabilized output or raw input")] = "stabilized",
 ) -> Response:
-    jpeg = manager.snapshot_jpeg(feed_id, which)
-    if jpeg is None:
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?",
-            headers={"Retry-After": "1"},
-        )
-    return Response(content=jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    def compute() -> Answer:
+        jpeg = ctx.manager.snapshot_jpeg(feed_id, which)
+        if jpeg is None:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?",
+                headers={"Retry-After": "1"},
+            )
+        return Answer(200, jpeg)
+
+    answer = await ctx.reads.get(("snapshot", feed_id, which), compute)
+    return Response(answer.body, media_type="image/jpeg", headers={"Cache-Control": "no-store"})

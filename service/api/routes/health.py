@@ -12,13 +12,13 @@ only zenoh decides.
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, Response
 
 from service import __version__
 from service.api.deps import ApiContext, ContextDep
 from service.api.models import CapacityOut, FeedWorkerHealth, Health, ZenohHealth
 from service.api.protocols import CapacitySource, WorkerHealthSource
+from service.api.readcache import Answer
 from service.feeds.models import FeedNotFoundError, FeedState
 
 router = APIRouter(tags=["health"])
@@ -90,7 +90,13 @@ def _reasons(ctx: ApiContext, zenoh: ZenohHealth, feeds: list[FeedWorkerHealth])
     },
     summary="Service health (zenoh session, feed workers, capacity)",
 )
-def health(ctx: ContextDep) -> JSONResponse:
+async def health(ctx: ContextDep) -> Response:
+    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    answer = await ctx.reads.get("health", lambda: _health(ctx))
+    return Response(answer.body, status_code=answer.status, media_type="application/json")
+
+
+def _health(ctx: ApiContext) -> Answer:
     zenoh = _zenoh(ctx)
     feeds = _workers(ctx)
     reasons = _reasons(ctx, zenoh, feeds)
@@ -106,4 +112,4 @@ def health(ctx: ContextDep) -> JSONResponse:
         feeds=feeds,
         capacity=capacity,
     )
-    return JSONResponse(status_code=200 if ok else 503, content=body.model_dump(mode="json"))
+    return Answer(200 if ok else 503, body.model_dump_json().encode())

@@ -1,0 +1,81 @@
+"""The OpenAPI contract, checked by schemathesis (its CLI, every check it has) against the
+real demo process: no 5xx, every status documented, responses matching their schemas,
+schema-valid requests accepted and schema-invalid ones refused, 405 with a true
+``Allow``, auth declared and enforced. Bounded here (``EXAMPLES`` per operation, about
+1500 cases in all phases); ``bench/contract_bench.py`` runs thousands."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.fixtures import ROOT, Proc, free_port, processes
+
+pytestmark = pytest.mark.e2e
+
+EXAMPLES = 25
+SEED = 20261215
+
+
+def schemathesis_command(url: str, api_key: str, examples: int, seed: int) -> list[str]:
+    """The schemathesis run of the contract test and of the benchmark."""
+    exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent))
+    assert exe is not None, "schemathesis is in the dev extra"
+    return [
+        exe, "run", f"{url}/openapi.json",
+        "--checks", "all",
+        "--max-examples", str(examples),
+        "--seed", str(seed),
+        "--header", f"X-API-Key: {api_key}",
+        "--continue-on-failure",
+        "--request-timeout", "10",
+        # an MJPEG stream never ends; tests/api/test_frames_api.py covers it
+        "--exclude-path-regex", r"stream\.mjpg$",
+        "--no-color",
+    ]  # fmt: skip
+
+
+def start_demo(procs: list[Proc]) -> tuple[str, str]:
+    """A small, slow demo on free ports; (API URL, its generated API key)."""
+    port, zport = free_port(), free_port()
+    demo = Proc(
+        "demo",
+        ["-m", "service.cli", "demo", f"--port={port}", f"--zenoh-port={zport}",
+         "--width=320", "--height=180", "--fps=5", "--stats-every=3600"],
+    )  # fmt: skip
+    procs.append(demo)
+    line = demo.wait_for("API key", timeout_s=60.0)
+    demo.wait_for("Ctrl-C to stop", timeout_s=30.0)
+    return f"http://127.0.0.1:{port}", line.split()[2]
+
+
+def parse_summary(output: str) -> tuple[int, int]:
+    """(generated, passed) from schemathesis's summary line."""
+    m = re.search(r"(\d+) generated, (\d+) passed", output)
+    if m is None:
+        m2 = re.search(r"(\d+) generated", output)
+        return (int(m2.group(1)) if m2 else 0), 0
+    return int(m.group(1)), int(m.group(2))
+
+
+def test_openapi_contract_holds() -> None:
+    with processes() as procs:
+        url, key = start_demo(procs)
+        run = subprocess.run(
+            schemathesis_command(url, key, EXAMPLES, SEED),
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    output = run.stdout + run.stderr
+    generated, passed = parse_summary(output)
+    print(f"schemathesis: {generated} generated, {passed} passed")
+    assert run.returncode == 0, output[-6000:]
+    assert "No issues found" in output
+    assert generated >= 500 and passed == generated, output[-2000:]
