@@ -7,7 +7,7 @@ EXTRAS ?= dev
 comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: install demo test check lint typecheck bench bench-engine bench-e2e evaluate evaluate-full clean
+.PHONY: install demo test check lint typecheck bench bench-engine bench-e2e bench-reliability evaluate evaluate-full clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,11 @@ bench-engine: $(STAMP)  ## engine accuracy tables + throughput (synthetic 1080p 
 
 bench-e2e: $(STAMP)  ## end-to-end over zenoh on loopback
 	$(BIN)/python -m bench.e2e_bench
+
+bench-reliability: $(STAMP)  ## overload, REST under load, schemathesis contract (soak: see README)
+	$(BIN)/python -m bench.reliability_bench overload
+	$(BIN)/python -m bench.reliability_bench rest
+	$(BIN)/python -m bench.reliability_bench contract --examples 300
 
 evaluate:  ## stillpoint evaluate --quick: Stillpoint vs vid.stab, deshake, vidstab (needs ffmpeg)
 	$(MAKE) install EXTRAS=dev,eval
