@@ -108,7 +108,9 @@ def _service_main(
 
 
 # ---- REST load process --------------------------------------------------------------------
-def _rest_main(url: str, feeds: list[str], clients: int, duration: float, conn: Connection) -> None:
+def _rest_main(
+    url: str, feeds: list[str], clients: int, duration: float, interval: float, conn: Connection
+) -> None:
     import httpx
 
     routes = {
@@ -141,6 +143,8 @@ def _rest_main(url: str, feeds: list[str], clients: int, duration: float, conn: 
                     if sum(len(v) for v in times.values()) >= max_requests:
                         return
                 i += 1
+                if interval > 0:
+                    time.sleep(interval)
 
     threads = [threading.Thread(target=client, args=(n,), daemon=True) for n in range(clients)]
     for t in threads:
@@ -309,8 +313,11 @@ class _PerFeedViewer(_Viewer):
             return dict(self.seen), {k: list(v) for k, v in self.per_feed.items()}
 
 
-def rest(governed: bool, clients: int, warmup: float, duration: float) -> dict[str, Any]:
-    """4 x 720p25 and ``clients`` concurrent REST clients; p50/p99 per route."""
+def rest(
+    governed: bool, clients: int, warmup: float, duration: float, interval: float = 0.0
+) -> dict[str, Any]:
+    """4 x 720p25 and ``clients`` concurrent REST clients (each pausing ``interval`` s
+    between requests; 0: closed loop, as fast as answers come); p50/p99 per route."""
     from service.transport import Transport
     from service.transport.config import loopback_options
 
@@ -329,7 +336,14 @@ def rest(governed: bool, clients: int, warmup: float, duration: float) -> dict[s
             conn, child = ctx.Pipe()
             load = ctx.Process(
                 target=_rest_main,
-                args=(f"http://127.0.0.1:{run.api_port}", names, clients, duration, child),
+                args=(
+                    f"http://127.0.0.1:{run.api_port}",
+                    names,
+                    clients,
+                    duration,
+                    interval,
+                    child,
+                ),
             )
             t0 = time.perf_counter()
             load.start()
@@ -469,6 +483,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("scenario", choices=("overload", "rest", "soak", "contract"))
     parser.add_argument("--feeds", type=int, default=8, help="overload: feeds of 720p25")
     parser.add_argument("--clients", type=int, default=50, help="rest: concurrent clients")
+    parser.add_argument(
+        "--interval", type=float, default=0.0, help="rest: s each client waits between requests"
+    )
     parser.add_argument("--warmup", type=float, default=5.0, help="unmeasured s first")
     parser.add_argument("--duration", type=float, default=20.0, help="measured s")
     parser.add_argument("--minutes", type=float, default=30.0, help="soak: minutes")
@@ -509,11 +526,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
     elif args.scenario == "rest":
         for governed in variants:
-            r = rest(governed, args.clients, args.warmup, args.duration)
+            r = rest(governed, args.clients, args.warmup, args.duration, args.interval)
             results.append(r)
             name = "governed" if governed else "ungoverned"
+            pace = f", {args.interval:g} s between requests" if args.interval else ", closed loop"
             print(
-                f"{name}: {args.clients} REST clients + 4 x 720p25 (feeds "
+                f"{name}: {args.clients} REST clients{pace} + 4 x 720p25 (feeds "
                 + ", ".join(f"{v:.1f}" for v in r["feed_fps"])
                 + f" fps, frame latency p50 {_fmt(r['frame_p50_ms'])} / p99 "
                 f"{_fmt(r['frame_p99_ms'])} ms)",

@@ -269,7 +269,8 @@ def test_dashboard_routes_over_http(service: Service, camera: Camera) -> None:
         assert c.get("/dashboard/auth").status_code == 401
         assert c.get("/dashboard/auth", headers={"X-API-Key": "wrong"}).status_code == 401
         assert c.get("/dashboard/auth", headers={"X-API-Key": service.api_key}).json() == {
-            "ok": True
+            "ok": True,
+            "role": "operator",
         }
         config = c.get("/dashboard/config.json").json()
         assert "combi-per" in config["methods"]
