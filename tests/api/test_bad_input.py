@@ -216,3 +216,62 @@ def test_invalid_snapshot_choice_is_422(
 
 def test_too_long_feed_id_in_path_is_422(app_service: AppService, steady: dict[str, Any]) -> None:
     _assert_error(app_service.client.get("/feeds/" + "a" * 100), 422, "feed_id")
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "needle"),
+    [
+        ({"id": "kx", "input_key": "a/**/**"}, 422, "input_key"),  # zenoh refuses it: not 500
+        ({"id": "kx", "input_key": "a*"}, 422, "input_key"),
+        ({"id": "kx", "output_prefix": "@a"}, 422, "output_prefix"),
+        ({"id": "kx", "input_key": "stillpoint/**"}, 409, "overlaps its own output"),
+        ({"id": "kx", "input_key": "stillpoint/steady/*"}, 409, "feed 'steady'"),
+        ({"id": "kx", "output_prefix": "cams/kx", "input_key": "cams/**"}, 409, "overlaps"),
+    ],
+)
+def test_key_expressions_are_checked(
+    app_service: AppService, steady: dict[str, Any], body: dict[str, Any], status: int, needle: str
+) -> None:
+    r = app_service.client.post("/feeds", json=body, headers=AUTH)
+    _assert_error(r, status, needle)
+    assert app_service.client.get("/feeds/kx").status_code == 404
+
+
+def test_options_and_405_list_every_method_of_the_path(
+    app_service: AppService, steady: dict[str, Any]
+) -> None:
+    r = app_service.client.options(f"/feeds/{FEED}")
+    assert r.status_code == 204
+    assert r.headers["allow"] == "DELETE, GET, OPTIONS, PATCH"
+    r = app_service.client.put(f"/feeds/{FEED}", json={}, headers=AUTH)
+    _assert_error(r, 405, "not allowed")
+    assert r.headers["allow"] == "DELETE, GET, OPTIONS, PATCH"
+    assert app_service.client.options("/feeds").headers["allow"] == "GET, OPTIONS, POST"
+
+
+@pytest.mark.parametrize(
+    "patch",
+    [
+        {"output": {"publish_frames": 0}},  # lax pydantic would take 0 for false
+        {"engine": {"tracker": {"max_corners": "300"}}},
+        {"engine": {"tracker": {"max_corners": None}}},
+        {"engine": {"bogus": 1}},
+    ],
+)
+def test_bodies_are_as_strict_as_their_schema(
+    app_service: AppService, steady: dict[str, Any], patch: dict[str, Any]
+) -> None:
+    _assert_error(app_service.client.patch(f"/feeds/{FEED}", json=patch, headers=AUTH), 422)
+
+
+def test_integral_numbers_are_integers_and_null_sections_unchanged(
+    app_service: AppService, steady: dict[str, Any]
+) -> None:
+    c = app_service.client
+    r = c.patch(f"/feeds/{FEED}", json={"engine": None, "input": {"size_change_frames": 30.0}},
+                headers=AUTH)  # fmt: skip
+    assert r.status_code == 200, r.text
+    assert r.json()["input"]["size_change_frames"] == 30
+    assert r.json()["engine"] == steady["engine"]
+    r = c.patch(f"/feeds/{FEED}", json={"input": {"size_change_frames": 25}}, headers=AUTH)
+    assert r.status_code == 200
