@@ -55,7 +55,10 @@ def _service_main(
     conn: Connection,
     slots: int | None = None,
     feed_nice: int = 10,
+    switch_ms: float | None = None,
 ) -> None:
+    if switch_ms is not None:
+        sys.setswitchinterval(switch_ms / 1e3)
     from service.api import create_app
     from service.feeds import FeedManager, MemoryStore
     from service.feeds.governor import FrameGovernor
@@ -176,6 +179,7 @@ class Running:
 
 SLOTS: int | None = None  # --slots: frames in flight of the governed variant (None: CPUs)
 FEED_NICE = 10  # --feed-nice: nice increment of the governed variant's feed threads
+SWITCH_MS: float | None = None  # --switch-ms: the service's GIL switch interval
 
 
 def start(loads: list[FeedLoad], governed: bool, n_frames: int = 60) -> Running:
@@ -496,10 +500,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--only", choices=("governed", "ungoverned"), help="one variant")
     parser.add_argument("--slots", type=int, help="governed: frames in flight (default: CPUs)")
     parser.add_argument("--feed-nice", type=int, default=10, help="governed: feed thread nice")
+    parser.add_argument("--switch-ms", type=float, help="the service's GIL switch interval, ms")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args(argv)
-    global SLOTS, FEED_NICE
-    SLOTS, FEED_NICE = args.slots, args.feed_nice
+    global SLOTS, FEED_NICE, SWITCH_MS
+    SLOTS, FEED_NICE, SWITCH_MS = args.slots, args.feed_nice, args.switch_ms
     print(f"reliability bench {args.scenario}: {os.cpu_count()} CPUs", flush=True)
     variants = [
         v == "governed" for v in ((args.only,) if args.only else ("governed", "ungoverned"))
