@@ -188,7 +188,8 @@ def start(loads: list[FeedLoad], governed: bool, n_frames: int = 60) -> Running:
     feeds = [load.feed for load in loads]
     svc_conn, svc_child = ctx.Pipe()
     service = ctx.Process(
-        target=_service_main, args=(zport, aport, feeds, governed, svc_child, SLOTS)
+        target=_service_main,
+        args=(zport, aport, feeds, governed, svc_child, SLOTS, FEED_NICE, SWITCH_MS),
     )
     service.start()
     if not svc_conn.poll(120) or svc_conn.recv() != "ready":
