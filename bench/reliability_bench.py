@@ -129,6 +129,8 @@ def _rest_main(
 
     def client(n: int) -> None:
         with httpx.Client(base_url=url, headers={"X-API-Key": BENCH_KEY}, timeout=30.0) as http:
+            if interval > 0:  # spread the clients over the interval: no synchronized bursts
+                time.sleep(interval * n / clients)
             i = n
             while time.monotonic() < deadline:
                 name = ("stats", "snapshot", "health")[i % 3]
