@@ -140,9 +140,11 @@ def test_router_killed_and_restarted_twice(tmp_path: Path) -> None:
 
 
 def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
-    """A camera in this process streams a hovering-drone clip at 25 fps to the service
-    process, losing 20 % of its frames at random, then goes away for 2 s and comes back:
-    the feed is ``stalled`` meanwhile and locked again within 5 frames."""
+    """A camera in this process streams a hovering-drone clip to the service process,
+    losing 20 % of its frames at random, then goes away for 2 s and comes back: the feed
+    is ``stalled`` meanwhile and locked again within 5 frames. Each frame sent waits for
+    its meta (lock-step), so no frame is dropped by latest-wins however loaded the
+    machine is and the count of frames after the return is exact."""
     port, api_port = free_port(), free_port()
     env = {
         "STILLPOINT_ZENOH_LISTEN": f"tcp/127.0.0.1:{port}",
@@ -168,29 +170,39 @@ def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
             pub = cam.publisher("stillpoint/lossy/raw", Channel.CONTROL)
             lost = 0
 
-            def stream(frames: range) -> None:
+            def stream(frames: range) -> int:
                 nonlocal lost
+                sent = 0
                 for i in frames:
                     if rng.random() < 0.2:
                         lost += 1
-                    else:
-                        enc = encode_frame(clip.frame(i), index=i, ts=time.time())
-                        pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
-                    time.sleep(0.04)
+                        continue
+                    before = metas.count()
+                    enc = encode_frame(clip.frame(i), index=i, ts=time.time())
+                    pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+                    sent += 1
+                    assert wait_until(lambda n=before: metas.count() > n, timeout_s=30.0)  # type: ignore[misc]
+                return sent
 
             assert wait_until(lambda: pub.has_subscribers, timeout_s=20.0)
-            stream(range(0, 100))
+            warm = encode_frame(clip.frame(0), index=0)
+            while metas.count() == 0:  # the first delivery (zenoh routes settle)
+                pub.put(warm.payload, encoding=warm.encoding, attachment=warm.attachment)
+                wait_until(lambda: metas.count() > 0, timeout_s=0.5)
+            stream(range(1, 100))
             assert wait_until(lambda: api.stats("lossy").lock == "locked", timeout_s=20.0)
+            gone = time.monotonic()
             time.sleep(2.0)  # the publisher is gone
-            assert api.stats("lossy").state.value == "stalled"
+            assert wait_until(lambda: api.stats("lossy").state.value == "stalled", timeout_s=20.0)
             assert api.stats("lossy").lock == "stalled"
+            assert time.monotonic() - gone >= 2.0
             back = time.monotonic()
-            stream(range(150, 200))  # 2 s of clip time passed meanwhile
-            assert wait_until(lambda: len(metas.after(back)) >= 30, timeout_s=30.0)
+            sent = stream(range(150, 200))  # 2 s of clip time passed meanwhile
             resumed = metas.after(back)
             stats = api.stats("lossy")
+    assert len(resumed) == sent, "lock-step: every frame after the return was processed"
     relock = next(i for i, m in enumerate(resumed) if m.lock == "locked")
-    print(f"lost {lost} of 150 frames; locked again at frame {relock + 1} after the gap")
+    print(f"lost {lost} of 149 frames; locked again at frame {relock + 1} after the gap")
     assert relock < 5
     assert stats.state.value == "running"
     assert sum(m.lock == "locked" for m in resumed) >= 0.8 * len(resumed)
