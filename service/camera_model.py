@@ -7,11 +7,15 @@ packages so that either can import it without the other.
 from __future__ import annotations
 
 import math
-from typing import Self
+from typing import Annotated, Self
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+QuatPart = Annotated[float, Field(ge=-1.0, le=1.0)]  # a unit quaternion's component
+LensCoef = Annotated[float, Field(ge=-10.0, le=10.0)]  # beyond any real lens of this model
+Rate = Annotated[float, Field(ge=-35.0, le=35.0)]  # rad/s: a MEMS gyro's range (2000 deg/s)
 
 NOMINAL_FOV_DEG = 60.0
 """The one default horizontal field of view of a camera whose focal length is not set."""
@@ -44,7 +48,7 @@ class CameraConfig(BaseModel):
     )
     cx: float | None = Field(None, description="principal point x, px; None: image centre")
     cy: float | None = Field(None, description="principal point y, px; None: image centre")
-    distortion: tuple[float, float, float, float, float] = Field(
+    distortion: tuple[LensCoef, LensCoef, LensCoef, LensCoef, LensCoef] = Field(
         (0.0, 0.0, 0.0, 0.0, 0.0),
         description="OpenCV distortion coefficients (k1, k2, p1, p2, k3); zeros: no lens",
     )
@@ -60,12 +64,20 @@ class CameraConfig(BaseModel):
         le=2.0,
         description="t_d, s: gyro-clock time of row 0 minus the frame's timestamp",
     )
-    gyro_bias: tuple[float, float, float] = Field(
+    gyro_bias: tuple[Rate, Rate, Rate] = Field(
         (0.0, 0.0, 0.0), description="gyro bias b_g, rad/s, gyro axes (subtracted from readings)"
     )
-    cam_from_gyro: tuple[float, float, float, float] = Field(
+    cam_from_gyro: tuple[QuatPart, QuatPart, QuatPart, QuatPart] = Field(
         (0.0, 0.0, 0.0, 1.0),
-        description="rotation q_c, v_cam = R_cg v_gyro, unit quaternion (x, y, z, w)",
+        description=(
+            "rotation q_c, v_cam = R_cg v_gyro, unit quaternion (x, y, z, w); normalised on"
+            " input, so each component lies in [-1, 1] and at least one has |q| >= 0.5"
+            " (true of every unit quaternion)"
+        ),
+        # the schema states the whole rule: not every component inside (-0.5, 0.5)
+        json_schema_extra={
+            "not": {"items": {"type": "number", "exclusiveMinimum": -0.5, "exclusiveMaximum": 0.5}}
+        },
     )
 
     @field_validator("distortion", "gyro_bias")
@@ -81,9 +93,9 @@ class CameraConfig(BaseModel):
         cls, q: tuple[float, float, float, float]
     ) -> tuple[float, float, float, float]:
         a = np.asarray(q, dtype=np.float64)
+        if float(np.max(np.abs(a))) < 0.5:
+            raise ValueError("cam_from_gyro: a unit quaternion has a component with |q| >= 0.5")
         n = float(np.linalg.norm(a))
-        if not math.isfinite(n) or n < 1e-6:
-            raise ValueError("cam_from_gyro must be a non-zero finite quaternion")
         a = a / n
         if a[3] < 0.0:  # canonical sign: w >= 0
             a = -a

@@ -6,23 +6,38 @@ The application keeps one :class:`ApiContext` on ``app.state.ctx`` (set by
 
 from __future__ import annotations
 
-import hmac
-from dataclasses import dataclass
-from typing import Annotated
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Annotated, TypeVar
 
-from fastapi import Depends, HTTPException, Request, Security, status
+from fastapi import Depends, Request, Security
 from fastapi.security import APIKeyHeader
+from pydantic import BaseModel
 
+from service.api.auth import API_KEY_HEADER, FailureThrottle, KeyRing, Role, authorize
 from service.api.protocols import FeedService
+from service.api.readcache import ReadCache
 from service.settings import Settings
 from service.transport import Transport
 
-API_KEY_HEADER = "X-API-Key"
+__all__ = [
+    "API_KEY_HEADER",
+    "ApiContext",
+    "ContextDep",
+    "ManagerDep",
+    "RawBody",
+    "RequireApiKey",
+    "RequireViewer",
+    "validate_body",
+]
 
 _api_key_header = APIKeyHeader(
     name=API_KEY_HEADER,
     auto_error=False,
-    description="required on every call that changes state (POST, PATCH, DELETE)",
+    description="the operator key (STILLPOINT_API_KEY) for calls that change state; the "
+    "viewer key (STILLPOINT_VIEWER_KEY) or the operator key for reads, unless the API is "
+    "bound to loopback. Also accepted as `Authorization: Bearer <key>`.",
 )
 
 
@@ -30,54 +45,79 @@ _api_key_header = APIKeyHeader(
 class ApiContext:
     """Everything the routes share.
 
-    api_key: the configured key as UTF-8 bytes, or None when the service runs without
-        one (every mutating call is then refused).
+    keys: the configured operator and viewer keys and whether reads are open.
+    throttle: failed key attempts per client (429 past the limit).
     transport: the service's zenoh transport (for /health), or None.
     """
 
     manager: FeedService
     settings: Settings
-    api_key: bytes | None
+    keys: KeyRing
+    throttle: FailureThrottle = field(default_factory=FailureThrottle)
     transport: Transport | None = None
+    reads: ReadCache = field(default_factory=lambda: ReadCache(0.25))
 
 
-def get_context(request: Request) -> ApiContext:
+async def get_context(request: Request) -> ApiContext:
     ctx = request.app.state.ctx
     assert isinstance(ctx, ApiContext)
     return ctx
 
 
-def get_manager(ctx: Annotated[ApiContext, Depends(get_context)]) -> FeedService:
+async def get_manager(ctx: Annotated[ApiContext, Depends(get_context)]) -> FeedService:
     return ctx.manager
 
 
-def require_api_key(
+async def require_operator(
+    request: Request,
     ctx: Annotated[ApiContext, Depends(get_context)],
-    key: Annotated[str | None, Security(_api_key_header)],
-) -> None:
-    """Refuse the call with 401 unless the ``X-API-Key`` header matches (constant time)."""
-    if ctx.api_key is None:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "no API key is configured on the server (set STILLPOINT_API_KEY); "
-            "mutating calls are disabled",
-            headers={"WWW-Authenticate": API_KEY_HEADER},
-        )
-    if not key:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            f"missing API key: send it in the {API_KEY_HEADER} header",
-            headers={"WWW-Authenticate": API_KEY_HEADER},
-        )
-    if not hmac.compare_digest(key.encode("utf-8"), ctx.api_key):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            f"wrong API key in the {API_KEY_HEADER} header",
-            headers={"WWW-Authenticate": API_KEY_HEADER},
-        )
+    _key: Annotated[str | None, Security(_api_key_header)],
+) -> Role:
+    """401 without the operator key, 403 with the viewer key, 429 while throttled."""
+    return authorize(request, ctx.keys, ctx.throttle, Role.OPERATOR)
+
+
+async def require_viewer(
+    request: Request,
+    ctx: Annotated[ApiContext, Depends(get_context)],
+    _key: Annotated[str | None, Security(_api_key_header)],
+) -> Role:
+    """Reads: open when the API is bound to loopback, else the viewer or operator key."""
+    return authorize(request, ctx.keys, ctx.throttle, Role.VIEWER)
+
+
+async def raw_body(request: Request) -> bytes:
+    """The request body as sent (routes re-validate it strictly, see :data:`RawBody`)."""
+    return await request.body()
+
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _integral_as_int(literal: str) -> float | int:
+    value = float(literal)
+    return int(value) if math.isfinite(value) and value.is_integer() else value
+
+
+def validate_body(model: type[_M], raw: bytes) -> _M:
+    """``raw`` validated as strictly as its JSON schema says: no ``0`` for a boolean, no
+    ``"5"`` for a number (pydantic's strict JSON mode), but ``2.0`` is an integer, as in
+    JSON Schema. Raises pydantic.ValidationError (422)."""
+    try:
+        data = json.loads(raw, parse_float=_integral_as_int)
+    except (ValueError, RecursionError):
+        return model.model_validate_json(raw, strict=True)  # raises the usual json_invalid
+    return model.model_validate_json(json.dumps(data), strict=True)
 
 
 ContextDep = Annotated[ApiContext, Depends(get_context)]
+RawBody = Annotated[bytes, Depends(raw_body)]
+"""The raw JSON body. FastAPI validates bodies in pydantic's lax mode (``0`` for a
+boolean, ``"5"`` for an integer); routes validate ``RawBody`` again with
+``model_validate_json(..., strict=True)``, so exactly what the schema allows is accepted."""
 ManagerDep = Annotated[FeedService, Depends(get_manager)]
-# Use as a route dependency: ``dependencies=[RequireApiKey]``.
-RequireApiKey = Depends(require_api_key)
+RoleDep = Annotated[Role, Depends(require_viewer)]
+# Use as a route dependency: ``dependencies=[RequireApiKey]`` (operator) or
+# ``dependencies=[RequireViewer]`` (reads).
+RequireApiKey = Depends(require_operator)
+RequireViewer = Depends(require_viewer)

@@ -23,7 +23,7 @@ def test_snapshot_before_and_after_frames(
     c = app_service.client
     assert c.post("/feeds", json={"id": "snap"}, headers=AUTH).status_code == 201
     r = c.get("/feeds/snap/snapshot.jpg")
-    assert r.status_code == 503
+    assert r.status_code == 409
     assert "no stabilized frame yet" in r.json()["detail"]
     assert r.headers["retry-after"] == "1"
     with pump("snap"):
@@ -66,7 +66,8 @@ def test_patch_applies_at_runtime(
         assert wait_until(lambda: len(raw_frames()) >= 3)
         # the feed was not recreated: its frame index keeps counting up
         assert raw_frames()[0].index > first[-1].index
-        assert _processed(app_service, "live") > processed_at_patch
+        # REST stats are at most api_read_cache_ms old: wait for them to catch up
+        assert wait_until(lambda: _processed(app_service, "live") > processed_at_patch)
     c.delete("/feeds/live", headers=AUTH)
 
 
@@ -125,7 +126,7 @@ def test_metrics_exposition(app_service: AppService, pump: Callable[[str], Frame
         for s in families["stillpoint_feed_lock_state"].samples
         if s.labels["feed"] == "metered"
     }
-    assert set(lock) == {"locked", "coasting", "lost"}
+    assert set(lock) == {"locked", "coasting", "lost", "stalled"}
     assert sum(lock.values()) == 1.0
     assert stats["lock"] is not None and lock[stats["lock"]] == 1.0
     p50 = value("stillpoint_feed_latency_seconds", feed="metered", quantile="0.5")

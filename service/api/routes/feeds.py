@@ -1,30 +1,48 @@
 """``/feeds``: create, list, read, update, delete feeds; reset the reference; stats; snapshots.
 
 Routes are plain ``def`` functions: FastAPI runs them in its thread pool, so a manager call
-that waits on a feed's lock or on the state file never blocks the event loop.
+that waits on a feed's lock or on the state file never blocks the event loop. Every status
+a route can answer is documented on it (:func:`service.api.errors.responses`).
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
-from service.api.deps import ManagerDep, RequireApiKey
-from service.api.models import ErrorOut, FeedOut, ReferenceReset
-from service.feeds.models import FeedPatch, FeedSpec, FeedStats, Which
+from service.api.deps import (
+    ContextDep,
+    ManagerDep,
+    RawBody,
+    RequireApiKey,
+    RequireViewer,
+    validate_body,
+)
+from service.api.errors import responses
+from service.api.models import FeedOut, ReferenceReset
+from service.api.readcache import Answer
+from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
 
 router = APIRouter(prefix="/feeds", tags=["feeds"])
 
-FeedId = Annotated[str, Path(min_length=1, max_length=63, description="feed id")]
+FeedId = Annotated[
+    str, Path(min_length=1, max_length=63, pattern=FEED_ID_PATTERN, description="feed id")
+]
 
-Responses = dict[int | str, dict[str, Any]]
-_NOT_FOUND: Responses = {404: {"model": ErrorOut, "description": "no such feed"}}
-_AUTH: Responses = {401: {"model": ErrorOut, "description": "missing or wrong X-API-Key"}}
-_INVALID: Responses = {422: {"model": ErrorOut, "description": "invalid body or parameter values"}}
+# who may call: reads need the viewer key (or none on loopback), changes the operator key
+_READ = (401, 422, 429)
+_WRITE = (401, 403, 413, 422, 429)
+_BODY = (400,)  # a body that is not UTF-8 JSON at all
 
 
-@router.get("", response_model=list[FeedOut], summary="List feeds")
+@router.get(
+    "",
+    response_model=list[FeedOut],
+    dependencies=[RequireViewer],
+    responses=responses(*_READ),
+    summary="List feeds",
+)
 def list_feeds(manager: ManagerDep) -> list[FeedOut]:
     return [FeedOut.from_spec(s) for s in manager.list()]
 
@@ -34,16 +52,31 @@ def list_feeds(manager: ManagerDep) -> list[FeedOut]:
     status_code=status.HTTP_201_CREATED,
     response_model=FeedOut,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_INVALID, 409: {"model": ErrorOut, "description": "id taken"}},
+    responses=responses(
+        *_BODY,
+        *_WRITE,
+        409,
+        503,
+        _409="the id or the output prefix is taken, the input key overlaps a feed's "
+        "outputs, or the feed limit is reached",
+        _503="zenoh is not reachable: the feed could not subscribe",
+    ),
     summary="Create a feed",
 )
-def create_feed(spec: FeedSpec, manager: ManagerDep, response: Response) -> FeedOut:
+def create_feed(spec: FeedSpec, raw: RawBody, manager: ManagerDep, response: Response) -> FeedOut:
+    spec = validate_body(FeedSpec, raw)  # exactly what the schema allows
     created = manager.create(spec)
     response.headers["Location"] = f"/feeds/{created.id}"
     return FeedOut.from_spec(created)
 
 
-@router.get("/{feed_id}", response_model=FeedOut, responses=_NOT_FOUND, summary="Read a feed")
+@router.get(
+    "/{feed_id}",
+    response_model=FeedOut,
+    dependencies=[RequireViewer],
+    responses=responses(*_READ, 404),
+    summary="Read a feed",
+)
 def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     return FeedOut.from_spec(manager.get(feed_id))
 
@@ -52,22 +85,36 @@ def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
     "/{feed_id}",
     response_model=FeedOut,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_NOT_FOUND, **_INVALID},
-    summary="Update a feed at runtime (engine and output are deep-merged)",
+    responses=responses(
+        *_BODY,
+        *_WRITE,
+        404,
+        409,
+        503,
+        _409="the new output prefix is taken or the input key overlaps a feed's outputs",
+        _503="the feed has failed (detail says why), or zenoh is not reachable",
+    ),
+    summary="Update a feed at runtime (engine, output and input are deep-merged)",
 )
-def update_feed(feed_id: FeedId, patch: FeedPatch, manager: ManagerDep) -> FeedOut:
-    return FeedOut.from_spec(manager.update(feed_id, patch))
+def update_feed(
+    feed_id: FeedId, patch: FeedPatch, raw: RawBody, manager: ManagerDep, ctx: ContextDep
+) -> FeedOut:
+    patch = validate_body(FeedPatch, raw)  # exactly what the schema allows
+    updated = manager.update(feed_id, patch)
+    ctx.reads.invalidate()
+    return FeedOut.from_spec(updated)
 
 
 @router.delete(
     "/{feed_id}",
     status_code=status.HTTP_204_NO_CONTENT,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_NOT_FOUND},
-    summary="Delete a feed",
+    responses=responses(*_WRITE, 404),
+    summary="Delete a feed (also a failed one)",
 )
-def delete_feed(feed_id: FeedId, manager: ManagerDep) -> Response:
+def delete_feed(feed_id: FeedId, manager: ManagerDep, ctx: ContextDep) -> Response:
     manager.delete(feed_id)
+    ctx.reads.invalidate()  # a change is visible at once in stats and health
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -76,7 +123,7 @@ def delete_feed(feed_id: FeedId, manager: ManagerDep) -> Response:
     status_code=status.HTTP_202_ACCEPTED,
     response_model=ReferenceReset,
     dependencies=[RequireApiKey],
-    responses={**_AUTH, **_NOT_FOUND},
+    responses=responses(*_WRITE, 404, 503, _503="the feed has failed (detail says why)"),
     summary="Reset the reference view to the current frame",
 )
 def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
@@ -85,32 +132,46 @@ def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
 
 
 @router.get(
-    "/{feed_id}/stats", response_model=FeedStats, responses=_NOT_FOUND, summary="Feed stats"
+    "/{feed_id}/stats",
+    response_model=FeedStats,
+    dependencies=[RequireViewer],
+    responses=responses(*_READ, 404),
+    summary="Feed stats (state, lock, rates, counters)",
 )
-def feed_stats(feed_id: FeedId, manager: ManagerDep) -> FeedStats:
-    return manager.stats(feed_id)
+async def feed_stats(feed_id: FeedId, ctx: ContextDep) -> Response:
+    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    def compute() -> Answer:
+        return Answer(200, ctx.manager.stats(feed_id).model_dump_json().encode())
+
+    answer = await ctx.reads.get(("stats", feed_id), compute)
+    return Response(answer.body, status_code=answer.status, media_type="application/json")
 
 
 @router.get(
     "/{feed_id}/snapshot.jpg",
     response_class=Response,
+    dependencies=[RequireViewer],
     responses={
         200: {"content": {"image/jpeg": {}}, "description": "the latest frame as JPEG"},
-        **_NOT_FOUND,
-        503: {"model": ErrorOut, "description": "no frame received yet"},
+        **responses(*_READ, 404, 409, _409="the feed has no frame yet (see Retry-After)"),
     },
     summary="Latest stabilized (or raw) frame as JPEG",
 )
-def snapshot(
+async def snapshot(
     feed_id: FeedId,
-    manager: ManagerDep,
+    ctx: ContextDep,
     which: Annotated[Which, Query(description="stabilized output or raw input")] = "stabilized",
 ) -> Response:
-    jpeg = manager.snapshot_jpeg(feed_id, which)
-    if jpeg is None:
-        raise HTTPException(
-            status.HTTP_503_SERVICE_UNAVAILABLE,
-            f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?",
-            headers={"Retry-After": "1"},
-        )
-    return Response(content=jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    def compute() -> Answer:
+        jpeg = ctx.manager.snapshot_jpeg(feed_id, which)
+        if jpeg is None:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?",
+                headers={"Retry-After": "1"},
+            )
+        return Answer(200, jpeg)
+
+    answer = await ctx.reads.get(("snapshot", feed_id, which), compute)
+    return Response(answer.body, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
