@@ -14,6 +14,12 @@ per-frame report: CSV or JSON by the file's extension. Columns / keys per frame:
 
 JSON adds a header (input, method, size, fps, counters, means). Exit codes: 0 done,
 2 bad arguments / unreadable input / unwritable output.
+
+``--method emd`` runs the offline EMD stabilizer instead (``service.emd``: two passes over
+the whole clip, so it sees the future; ``--complete`` fills the lost border from
+neighbouring frames) through :func:`service.media.emd_file.stabilize_file`, the same path
+as the REST batch jobs; ``.mp4`` outputs are H.264 (browser-playable). Its report columns
+are listed there; ``--config`` then reads an ``EmdConfig`` JSON.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from service.emd import EmdConfig, EmdError
 from service.engine import (
     BorderMode,
     EngineConfig,
@@ -38,6 +45,7 @@ from service.engine import (
     PipelinedStabilizer,
     Stabilizer,
 )
+from service.media.emd_file import stabilize_file
 from service.media.tables import warp_columns, write_table
 from service.media.video import VideoFileError, VideoSink, probe, read_frames
 from service.quality import QualityMeter
@@ -49,8 +57,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--method",
         default=Method.COMBI_PER.value,
-        choices=[m.value for m in Method],
-        help="evaluation setting (default combi-per)",
+        choices=[*(m.value for m in Method), EMD],
+        help="live engine setting (default combi-per), or emd: the offline two-pass "
+        "stabilizer (sees the whole clip)",
+    )
+    parser.add_argument(
+        "--complete",
+        action="store_true",
+        help="emd: fill the lost border from neighbouring frames (video completion)",
+    )
+    parser.add_argument(
+        "--cropping-rate",
+        action="store_true",
+        help="emd: also measure the paper's Cropping Rate (SIFT on every output frame)",
     )
     parser.add_argument(
         "--border",
@@ -59,12 +78,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="border policy of the output",
     )
     parser.add_argument("--report", type=Path, default=None, help="per-frame report .csv/.json")
-    parser.add_argument("--config", type=Path, default=None, help="EngineConfig as JSON file")
+    parser.add_argument(
+        "--config", type=Path, default=None, help="EngineConfig (emd: EmdConfig) as JSON file"
+    )
     parser.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
     parser.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads")
     parser.add_argument("--no-metrics", action="store_true", help="skip fd / mpvd")
     parser.add_argument("--fgr", action="store_true", help="also compute fgr (ViBe, slower)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+EMD = "emd"
 
 
 def _fail(msg: str) -> int:
@@ -99,6 +123,8 @@ def _row(res: FrameResult, metrics: dict[str, float]) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     if args.report is not None and args.report.suffix.lower() not in (".csv", ".json"):
         return _fail(f"--report must end in .csv or .json: {args.report}")
+    if args.method == EMD:
+        return _run_emd(args)
     try:
         cfg = _engine_config(args)
     except (OSError, ValueError) as exc:
@@ -188,3 +214,83 @@ def _header(
         "counters": {k: getattr(c, k) for k in c.__dataclass_fields__},
         "means": {k: _mean(rows, k) for k in ("fd", "mpvd", "fgr", "total_ms")},
     }
+
+
+def _emd_config(args: argparse.Namespace) -> EmdConfig:
+    base: dict[str, Any] = {}
+    if args.config is not None:
+        base = json.loads(args.config.read_text())
+    cfg = EmdConfig.model_validate(base)
+    if args.complete:
+        cfg = cfg.model_copy(
+            update={"completion": cfg.completion.model_copy(update={"enabled": True})}
+        )
+    return cfg
+
+
+class _StageBar:
+    """One tqdm bar per stage of the offline stabilizer (analyse, plan, render)."""
+
+    def __init__(self, total: int | None, disable: bool) -> None:
+        self.total, self.disable = total, disable
+        self._bar: tqdm[Any] | None = None
+        self._stage = ""
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if stage != self._stage:
+            self.close()
+            self._stage = stage
+            total = 100 if stage == "plan" or not self.total else self.total
+            unit = "%" if total == 100 and stage == "plan" else "frame"
+            self._bar = tqdm(total=total, unit=unit, desc=stage, disable=self.disable)
+        assert self._bar is not None
+        n = round(fraction * (self._bar.total or 0))
+        if n != self._bar.n:
+            self._bar.update(n - self._bar.n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def _run_emd(args: argparse.Namespace) -> int:
+    try:
+        cfg = _emd_config(args)
+    except (OSError, ValueError) as exc:
+        return _fail(f"bad EMD config: {exc}")
+    if args.threads is not None:
+        cv2.setNumThreads(max(0, args.threads))
+    try:
+        _, _, _, count = probe(args.input)
+    except VideoFileError:
+        return _fail(f"cannot read video: {args.input}")
+    total = min(count, args.max_frames or count) or None
+    bar = _StageBar(total, args.no_progress)
+    try:
+        done = stabilize_file(
+            args.input,
+            args.output,
+            cfg,
+            report=args.report,
+            max_frames=args.max_frames,
+            progress=bar,
+            cropping_rate=args.cropping_rate,
+        )
+    except (VideoFileError, EmdError) as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        return _fail(f"cannot write: {exc}")
+    finally:
+        bar.close()
+    r, m = done.result.report, done.measures
+    print(
+        f"{done.frames} frames in {done.seconds:.1f} s ({done.frames / done.seconds:.1f} "
+        f"frames/s, {1e3 * done.cpu_seconds / done.frames:.1f} CPU-ms/frame), emd"
+        f"{' with completion' if cfg.completion.enabled else ''}: view lost "
+        f"{100 * r.mean_missing:.1f} %, filled {100 * (r.mean_filled + r.mean_extrapolated):.1f}"
+        f" %, Liu stability {m['liu_stability']:.3f}, Stability Rate {m['stability_rate']:.3f}"
+        f" -> {args.output}",
+        file=sys.stderr,
+    )
+    return 0

@@ -63,6 +63,42 @@ class Settings(BaseSettings):
     dev_mode: bool = Field(False, description="development/demo: allow a missing API key")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
+    # -- offline batch jobs (service/jobs; docs/API.md "Jobs") ------------------------------
+    recordings_dir: Path | None = Field(
+        None,
+        description="folder of recorded clips a job may name (paths are confined to it); "
+        "unset: jobs can only be uploads",
+    )
+    results_dir: Path = Field(
+        Path("stillpoint-results"),
+        description="job outputs, uploads and the persisted job list (jobs.json)",
+    )
+    jobs_workers: int = Field(
+        1, ge=1, le=8, description="batch jobs running at once (each uses about one core)"
+    )
+    jobs_isolation: Literal["process", "thread"] = Field(
+        "process",
+        description="process: each job in a child process at the lowest CPU priority (no "
+        "GIL shared with the live feeds); thread: in the service process, at low priority",
+    )
+    jobs_upload_max_bytes: int = Field(
+        2 * 1024**3, ge=1024, description="largest clip accepted by POST /jobs/upload, bytes"
+    )
+    jobs_max_attempts: int = Field(
+        2,
+        ge=1,
+        le=10,
+        description="a job interrupted by a restart is run again from scratch until it has "
+        "been started this many times, then marked failed",
+    )
+
+    @field_validator("recordings_dir", mode="before")
+    @classmethod
+    def _no_recordings(cls, value: object) -> object:
+        return None if isinstance(value, str) and not value.strip() else value
+
+    # -- end of the jobs block -------------------------------------------------------------
+
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")
     @classmethod
     def _split_endpoints(cls, value: object) -> object:

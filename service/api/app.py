@@ -10,10 +10,11 @@ from fastapi import APIRouter, FastAPI
 from service import __version__
 from service.api.deps import ApiContext
 from service.api.errors import install_error_handlers
-from service.api.limits import BodyLimitMiddleware
 from service.api.metrics import build_registry
 from service.api.protocols import FeedService
-from service.api.routes import feeds, health, metrics
+from service.api.routes import feeds, health, jobs, metrics
+from service.api.uploads import PathBodyLimits
+from service.jobs import JobManager
 from service.settings import Settings
 from service.transport import Transport
 
@@ -60,7 +61,11 @@ def _index_router() -> APIRouter:
 
 
 def create_app(
-    settings: Settings, manager: FeedService, *, transport: Transport | None = None
+    settings: Settings,
+    manager: FeedService,
+    *,
+    transport: Transport | None = None,
+    job_manager: JobManager | None = None,
 ) -> FastAPI:
     """Build the REST application around a running feed manager.
 
@@ -68,6 +73,8 @@ def create_app(
     manager: the FeedManager (or anything with the :class:`FeedService` surface); the app
         never starts or closes it: its owner does.
     transport: the manager's zenoh transport, whose session ``/health`` reports.
+    job_manager: the batch-job manager (``/jobs``; None: those routes answer 503); like
+        the feed manager, started and closed by its owner.
     """
     app = FastAPI(
         title="Stillpoint",
@@ -86,10 +93,14 @@ def create_app(
     app.state.ctx = ctx
     app.state.metrics_registry = build_registry(manager)
     install_error_handlers(app)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=MAX_BODY_BYTES)
+    # jobs: the upload route takes clips up to the configured limit, the rest stays small
+    app.state.jobs = job_manager
+    upload_limit = {jobs.UPLOAD_PATH: settings.jobs_upload_max_bytes}
+    app.add_middleware(PathBodyLimits, default=MAX_BODY_BYTES, overrides=upload_limit)
     app.include_router(health.router)
     app.include_router(feeds.router)
     app.include_router(metrics.router)
+    app.include_router(jobs.router)
     dashboard = _dashboard_router()
     app.include_router(dashboard if dashboard is not None else _index_router())
     return app

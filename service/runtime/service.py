@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from service.api import create_app
 from service.feeds import FeedManager, FeedStore, JsonFileStore, MemoryStore, load_feeds_file
+from service.jobs import JobManager, JobsConfig, JsonJobStore
 from service.runtime.server import ApiServer
 from service.settings import Settings
 from service.transport import Transport
@@ -28,6 +29,7 @@ class RunningService:
     transport: Transport
     manager: FeedManager
     server: ApiServer
+    jobs: JobManager
 
     @property
     def api_url(self) -> str:
@@ -36,6 +38,19 @@ class RunningService:
 
 def _store(settings: Settings) -> FeedStore:
     return JsonFileStore(settings.state_file) if settings.state_file else MemoryStore()
+
+
+def job_manager(settings: Settings) -> JobManager:
+    """The batch-job manager the settings describe (not started)."""
+    config = JobsConfig(
+        results_dir=settings.results_dir,
+        recordings_dir=settings.recordings_dir,
+        workers=settings.jobs_workers,
+        isolation=settings.jobs_isolation,
+        max_attempts=settings.jobs_max_attempts,
+        upload_max_bytes=settings.jobs_upload_max_bytes,
+    )
+    return JobManager(JsonJobStore(settings.results_dir / "jobs.json"), config)
 
 
 @contextmanager
@@ -52,14 +67,17 @@ def running_service(settings: Settings) -> Iterator[RunningService]:
         manager = FeedManager(transport, _store(settings), predefined=predefined)
         stack.callback(manager.close)
         manager.start()  # opens the transport
-        app = create_app(settings, manager, transport=transport)
+        jobs = job_manager(settings)
+        jobs.start()
+        stack.callback(jobs.close)
+        app = create_app(settings, manager, transport=transport, job_manager=jobs)
         server = ApiServer(app, settings.api_host, settings.api_port, settings.log_level)
         # On exit (callbacks run last-registered first): stop accepting requests, stop the
         # feeds (which also ends open MJPEG streams, so uvicorn's graceful shutdown does not
-        # wait on them), join the server, close zenoh.
+        # wait on them), join the server, stop the jobs (re-queued), close zenoh.
         stack.callback(server.stop)
         stack.callback(manager.close)
         stack.callback(server.request_stop)
         server.start()
         log.info("API on %s, %d feed(s)", server.url, len(manager.list()))
-        yield RunningService(settings, transport, manager, server)
+        yield RunningService(settings, transport, manager, server, jobs)
