@@ -8,7 +8,9 @@ from hanging, it is not a timing assertion), ``warm_up`` (zenoh delivery), ``Fee
 Fixtures: ``port``, ``service_transport`` / ``client_transport`` (real zenoh peers on
 loopback: explicit tcp/127.0.0.1 endpoints, scouting off); ``app_service`` (the real app
 through its factory on a real FeedManager and zenoh session), ``camera``, ``jpeg_frames``,
-``pump``, ``subscribe_meta``.
+``pump``, ``subscribe_meta``; batch jobs: ``recordings`` (a recordings folder with a small
+shaky clip ``CLIP`` and a corrupt ``CORRUPT``), ``make_manager`` (job managers on a
+temporary results folder).
 """
 
 from __future__ import annotations
@@ -25,15 +27,19 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from numpy.typing import NDArray
 
 from service.api import create_app
+from service.emd.synthetic import ShakeSpec, ShakyClip, procedural_texture
 from service.engine import Counters, EngineConfig, FrameResult, Stabilizer
 from service.feeds import FeedManager, MemoryStore
 from service.feeds.models import FeedSpec
+from service.jobs import JobManager, JobsConfig, JsonJobStore
+from service.jobs.manager import Isolation
 from service.settings import Settings
 from service.sim.synthetic import SyntheticClip
 from service.transport import (
@@ -417,3 +423,60 @@ def processes() -> Iterator[list[Proc]]:
     finally:
         for proc in reversed(procs):
             proc.stop()
+
+
+# -- batch jobs (tests/jobs, tests/api/test_jobs_api.py) ----------------------------------
+CLIP = "flight/shaky.avi"
+CORRUPT = "broken.mp4"
+CLIP_FRAMES = 36
+
+
+def write_shaky_clip(path: Path, n: int = CLIP_FRAMES, size: tuple[int, int] = (256, 144)) -> None:
+    """A synthetic handheld clip (procedural texture, pan + sway + jitter), MJPEG AVI."""
+    spec = ShakeSpec(width=size[0], height=size[1], n_frames=n, pan=1.0, sway=8.0, jitter=3.0,
+                     jitter_deg=0.3, seed=4)  # fmt: skip
+    clip = ShakyClip(spec, procedural_texture(size[0] * 2, size[1] * 2, seed=3))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 25.0, size)
+    assert writer.isOpened()
+    for t in range(n):
+        writer.write(clip.frame(t))
+    writer.release()
+
+
+@pytest.fixture(scope="session")
+def recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("recordings")
+    write_shaky_clip(root / CLIP)
+    rng = np.random.default_rng(0)
+    (root / CORRUPT).write_bytes(b"\x00\x00\x00\x18ftypmp42" + rng.bytes(4000))
+    (root / "notes.txt").write_text("not a clip")
+    return root
+
+
+MakeManager = Callable[..., JobManager]
+
+
+@pytest.fixture
+def make_manager(tmp_path: Path, recordings: Path) -> Iterator[MakeManager]:
+    """``make_manager(isolation="thread", start=True, **config)``: a manager on this test's
+    results folder (a second call opens the same folder: a restarted service)."""
+    made: list[JobManager] = []
+
+    def make(isolation: Isolation = "thread", start: bool = True, **kw: object) -> JobManager:
+        results = tmp_path / "results"
+        cfg = JobsConfig(
+            results_dir=results,
+            recordings_dir=recordings,
+            isolation=isolation,
+            **kw,  # type: ignore[arg-type]
+        )
+        manager = JobManager(JsonJobStore(results / "jobs.json"), cfg)
+        if start:
+            manager.start()
+        made.append(manager)
+        return manager
+
+    yield make
+    for m in made:
+        m.close(timeout=20.0)

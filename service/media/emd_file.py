@@ -20,6 +20,7 @@ measures of :func:`plan_measures` (and the paper's Cropping Rate with ``cropping
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -270,6 +271,6 @@ def _header(input_path: Path, output: Path, config: EmdConfig, done: FileResult)
             "filled": r.mean_filled,
             "extrapolated": r.mean_extrapolated,
         },
-        "measures": done.measures,
+        "measures": {k: (v if math.isfinite(v) else None) for k, v in done.measures.items()},
         "lookahead": "whole clip (two passes: the path of every frame is planned first)",
     }

@@ -13,8 +13,7 @@ import pytest
 from service.jobs import Job, JobConflictError, JobManager, JobOptions, JobRequest, JobState
 from service.jobs.models import now
 from service.jobs.store import JsonJobStore
-from tests.fixtures import wait_until
-from tests.jobs.conftest import CLIP, CLIP_FRAMES, CORRUPT, MakeManager
+from tests.fixtures import CLIP, CLIP_FRAMES, CORRUPT, MakeManager, wait_until
 
 WAIT = 240.0  # bound on a job of the small clip on a loaded 2-core machine (not a timing test)
 
