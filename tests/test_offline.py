@@ -101,3 +101,33 @@ def test_console_script_process(video: Path, tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert f"{N} frames" in proc.stderr
     assert len(read_all(out)) == N
+
+
+def test_emd_method_with_completion_writes_h264_and_a_report(
+    video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, rep = tmp_path / "emd.mp4", tmp_path / "emd.json"
+    argv = ["stabilize", str(video), str(out), "--method", "emd", "--complete"]
+    code = main([*argv, "--report", str(rep), "--max-frames", "40", "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    assert "emd with completion" in capsys.readouterr().err
+    frames = read_all(out)
+    assert len(frames) == 40 and frames[0].shape == (H, W, 3)
+    cap = cv2.VideoCapture(str(out))
+    fourcc = int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").decode()
+    cap.release()
+    assert fourcc in ("avc1", "h264")  # browser-playable H.264
+    doc = json.loads(rep.read_text())
+    assert doc["method"] == "emd" and doc["complete"] is True and doc["frames_processed"] == 40
+    assert doc["cpu_s_per_frame"] > 0 and 0 < doc["measures"]["liu_cropping"] <= 1.2
+    row = doc["frames"][5]
+    assert {"missing", "filled", "extrapolated", "h00", "c0x", "inliers"} <= set(row)
+    # the lost border is filled: no pure-black border pixels left in the output
+    black = [float(np.mean(~f[:2].any(axis=2))) for f in frames]
+    assert max(black) < 0.05
+
+
+def test_emd_method_refuses_an_unreadable_input(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"not a video")
+    assert main(["stabilize", str(bad), str(tmp_path / "o.mp4"), "--method", "emd"]) == 2

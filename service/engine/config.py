@@ -62,6 +62,7 @@ class BorderMode(StrEnum):
     BLACK = "black"
     REPLICATE = "replicate"
     KEEP = "keep"  # pixels of the previous output persist
+    MOSAIC = "mosaic"  # a registered background of the reference view fills the border
 
 
 class _Frozen(BaseModel):
