@@ -121,5 +121,6 @@ def test_the_engine_renders_mosaic_outputs_without_black_borders(texture: Image)
         black.append(float(np.mean(~res.output.any(axis=2))))
     assert max(black[1:]) < 0.002
     gray = Stabilizer(EngineConfig(border=BorderMode.MOSAIC))
-    out = gray.process(cv2.cvtColor(view(texture, 0, 0), cv2.COLOR_BGR2GRAY)[:, :, None])
+    one = np.asarray(cv2.cvtColor(view(texture, 0, 0), cv2.COLOR_BGR2GRAY), np.uint8)
+    out = gray.process(one[:, :, None])
     assert out.output is not None and out.output.shape == (H, W, 1)
