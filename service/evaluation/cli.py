@@ -44,13 +44,22 @@ from service.evaluation.report import (
     throughput_targets,
     write_json,
 )
-from service.evaluation.runner import DEFAULT_METHODS, RAW, STILLPOINT, RunOptions, evaluate_clip
+from service.evaluation.runner import (
+    DEFAULT_METHODS,
+    OFFLINE,
+    RAW,
+    STILLPOINT,
+    RunOptions,
+    evaluate_clip,
+)
 from service.media.shared import find_shared_dir
 
 log = logging.getLogger("stillpoint.evaluate")
 
 #: at most this many ECC residuals per method and clip (the stride grows on long clips)
 MAX_ECC_SAMPLES = 600
+#: at most this many Cropping Rate samples (SIFT on input and output) per method and clip
+MAX_PAPER_SAMPLES = 300
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,8 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--methods",
         default=",".join(DEFAULT_METHODS),
-        help=f"comma-separated methods: Stillpoint settings ({settings}), raw, peers "
-        "(vidstab, vidstab-tripod, deshake, pyvidstab); default: %(default)s",
+        help=f"comma-separated methods: Stillpoint settings ({settings}), the offline "
+        "stabilizer (emd, emd-complete), raw, peers (vidstab, vidstab-tripod, deshake, "
+        "pyvidstab); default: %(default)s",
     )
     parser.add_argument("--clips", default="", help="comma-separated clip names (default: all)")
     parser.add_argument(
@@ -127,7 +137,7 @@ def _select(args: argparse.Namespace) -> tuple[list[ClipSpec], list[str]] | str:
     if args.max_frames:
         suite = [_capped(c, args.max_frames) for c in suite]
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    valid = {*STILLPOINT, RAW, "vidstab", "vidstab-tripod", "deshake", "pyvidstab"}
+    valid = {*STILLPOINT, *OFFLINE, RAW, "vidstab", "vidstab-tripod", "deshake", "pyvidstab"}
     bad = [m for m in methods if m not in valid]
     if bad:
         return f"unknown method(s) {bad}; choose from {sorted(valid)}"
@@ -144,7 +154,7 @@ def _list(suite: list[ClipSpec], peers: dict[str, Peer], shared: Path | None) ->
     print("clips:")
     for c in suite:
         print(f"  {c.name} ({c.kind})")
-    print("methods: " + ", ".join([*STILLPOINT, RAW]))
+    print("methods: " + ", ".join([*STILLPOINT, *OFFLINE, RAW]))
     for name, p in peers.items():
         why = p.unavailable_reason()
         print(f"  peer {name}: {'available' if why is None else 'unavailable: ' + why}")
@@ -217,6 +227,7 @@ def _run_suite(
             workdir=workdir,
             progress=not args.no_progress,
             keep_videos=args.keep_videos,
+            paper_stride=max(1, math.ceil(source.n_frames / MAX_PAPER_SAMPLES)),
         )
         payload["clips"].append(evaluate_clip(source, peers, opts))
         payload["run"]["seconds"] = time.perf_counter() - t0

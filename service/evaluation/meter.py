@@ -7,6 +7,12 @@ inter-frame motion fit of Liu et al.'s stability. Registration error (synthetic
 clips) uses ``service.quality.registration_error`` on the exact applied warps when
 they are known (Stillpoint, raw) and on the warps implied by the ECC residual otherwise;
 for known warps the ECC estimate is computed too and its disagreement reported.
+
+The EMD paper's measures (``service.emd.metrics``) sit beside Liu et al.'s, measured the
+same way for every method: the **Cropping Rate** (share of the input frame's SIFT features
+that survive in the output, every ``paper_stride`` frames) and the **Stability Rate**
+(low-frequency share of the Hilbert energy of the output's camera path, the chained
+inverse of the same inter-frame motions Liu's stability uses).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.arrays import Matrix
+from service.emd.metrics import OutputMeter, path_components, stability_rate
 from service.engine.geometry import Scaling
 from service.engine.image import proc_size, to_gray
 from service.evaluation.clips import Source
@@ -81,6 +88,7 @@ class MethodMeter:
     known_warps: bool
     ecc: EccResidualEstimator | None = None
     ecc_stride: int = 1
+    paper_stride: int = 1
     timing: Timing = field(default_factory=Timing)
 
     def __post_init__(self) -> None:
@@ -103,6 +111,8 @@ class MethodMeter:
         self._ecc_failed = 0
         self._ecc_prev: Matrix | None = None
         self._disagree: list[float] = []
+        self._paper = OutputMeter()
+        self._chain: list[Matrix] = [np.eye(3)]  # output t px -> output 0 px
         self.frames = 0
 
     def _view(self, frame: NDArray[np.uint8]) -> WarpedFrame:
@@ -129,9 +139,14 @@ class MethodMeter:
             m = estimate_motion(self._prev.gray, view.gray, self._prev.valid)
             if m is None:
                 self._motion_failures += 1
+                self._chain.append(self._chain[-1])
             else:
-                self._interframe.append(self._scaling.to_full(m))
+                full = self._scaling.to_full(m)
+                self._interframe.append(full)
+                self._chain.append(self._chain[-1] @ np.linalg.inv(full))
         self._prev = view
+        if i % self.paper_stride == 0:
+            self._paper.add(input_frame, output_frame)
         if self.known_warps and warp is not None:
             self._in_out.append(np.asarray(warp, dtype=np.float64))
         else:
@@ -170,6 +185,7 @@ class MethodMeter:
         """Every number of this method on this clip (JSON-ready; per-frame series included)."""
         q = self.quality.summary()
         st, sr = stability_components(self._interframe)
+        rate = stability_rate(path_components(np.stack(self._chain), *self._size))
         out: dict[str, Any] = {
             "frames": self.frames,
             "fd": q.fd,
@@ -183,6 +199,11 @@ class MethodMeter:
             "distortion": distortion(self._in_out),
             "warp_source_liu": "exact" if self.known_warps else "estimated",
             "valid_area": float(np.mean(self._valid_share)) if self._valid_share else math.nan,
+            "cropping_rate": self._paper.cropping_rate,
+            "cropping_rate_frames": len(self._paper.rates),
+            "stability_rate": rate.value,
+            "stability_rate_translation": rate.translation,
+            "stability_rate_rotation": rate.rotation,
             "motion_fit_failures": self._motion_failures,
             "seconds": self.timing.seconds,
             "cpu_seconds": self.timing.cpu_seconds,

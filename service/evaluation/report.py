@@ -242,8 +242,9 @@ def _clip_section(c: dict[str, Any]) -> list[str]:
     out += [
         "",
         "| method | fd (px) | mpvd | fgr (%) | ITF (dB) | stability (trans / rot) | cropping "
-        "| distortion | valid area | fps | fps per CPU-s | look-ahead |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| distortion | valid area | Cropping Rate | Stability Rate | fps | fps per CPU-s "
+        "| look-ahead |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m, r in ms.items():
         fps = r.get("throughput_fps")
@@ -256,7 +257,8 @@ def _clip_section(c: dict[str, Any]) -> list[str]:
             f"| {m} | {_f(r['fd'])} | {_f(r['mpvd'])} | {_f(100 * (r['fgr'] or math.nan))} | "
             f"{_f(r['itf_db'], 1)} | {_f(r['stability'])} ({_f(r['stability_translation'])} / "
             f"{_f(r['stability_rotation'])}) | {_f(r['cropping_ratio'], 3)} | "
-            f"{_f(r['distortion'], 3)} | {_f(r['valid_area'], 3)} | {fps_s} | "
+            f"{_f(r['distortion'], 3)} | {_f(r['valid_area'], 3)} | "
+            f"{_f(r.get('cropping_rate'), 3)} | {_f(r.get('stability_rate'), 3)} | {fps_s} | "
             f"{_f(r.get('cpu_fps'), 1)} | {la} |"
         )
         if r.get("short_output"):

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from service.arrays import U8
+from service.emd import CompletionConfig, EmdConfig, EmdStabilizer
 from service.engine.config import EngineConfig, Method
 from service.engine.result import FrameResult
 from service.engine.stabilizer import Stabilizer
@@ -36,7 +37,9 @@ RAW = "raw"
 STILLPOINT: dict[str, Method] = {m.value: m for m in Method if m is not Method.RAW}
 DEFAULT_STILLPOINT = ["combi-per", "combi-rig", "reglpos-per", "stabkal-per"]
 DEFAULT_PEERS = ["vidstab", "vidstab-tripod", "deshake", "pyvidstab"]
-DEFAULT_METHODS = [*DEFAULT_STILLPOINT, RAW, *DEFAULT_PEERS]
+#: offline methods (whole clip seen first) -> video completion on
+OFFLINE: dict[str, bool] = {"emd": False, "emd-complete": True}
+DEFAULT_METHODS = [*DEFAULT_STILLPOINT, *OFFLINE, RAW, *DEFAULT_PEERS]
 #: FFmpeg decode/encode baselines (filter-only fps) are timed on clips at least this tall
 CODEC_BASELINE_MIN_HEIGHT = 720
 
@@ -44,13 +47,15 @@ CODEC_BASELINE_MIN_HEIGHT = 720
 @dataclass
 class RunOptions:
     """How to run a clip. ecc_stride: ECC residual every N frames. workdir: temporary videos.
-    progress: show tqdm bars. keep_videos: leave the intermediate videos in workdir."""
+    progress: show tqdm bars. keep_videos: leave the intermediate videos in workdir.
+    paper_stride: the paper's Cropping Rate every N frames (SIFT on input and output)."""
 
     methods: list[str] = field(default_factory=lambda: list(DEFAULT_METHODS))
     ecc_stride: int = 1
     workdir: Path = Path(".")
     progress: bool = True
     keep_videos: bool = False
+    paper_stride: int = 1
 
 
 def _describe(name: str) -> str:
@@ -109,7 +114,7 @@ def evaluate_clip(source: Source, peers: dict[str, Peer], opts: RunOptions) -> d
     skipped: dict[str, str] = {}
     runnable: list[tuple[str, Peer]] = []
     for name in opts.methods:
-        if name in known:
+        if name in known or name in OFFLINE:
             continue
         peer = peers.get(name)
         reason = "unknown method" if peer is None else peer.unavailable_reason()
@@ -121,6 +126,8 @@ def evaluate_clip(source: Source, peers: dict[str, Peer], opts: RunOptions) -> d
 
     results: dict[str, dict[str, Any]] = {}
     input_path = _run_known(source, known, ecc, opts, results, write=bool(runnable))
+    for name in (m for m in opts.methods if m in OFFLINE):
+        results[name] = _run_offline(source, name, ecc, opts)
     if runnable:
         # decode/encode baseline for filter-only fps: where the throughput target is judged
         big = source.height >= CODEC_BASELINE_MIN_HEIGHT
@@ -215,6 +222,87 @@ def _run_known(
             r.pop("throughput_fps", None)
         results[n] = r
     return path
+
+
+class _TimedFrames:
+    """A pass over ``source.frames()`` whose own cost (rendering or decoding the clip) is
+    summed, so that it can be left out of the method's time."""
+
+    def __init__(self, source: Source) -> None:
+        self.source = source
+        self.wall = self.cpu = 0.0
+
+    def __call__(self) -> Iterator[U8]:
+        it = iter(self.source.frames())
+        while True:
+            c0, t0 = time.process_time(), time.perf_counter()
+            frame = next(it, None)
+            self.wall += time.perf_counter() - t0
+            self.cpu += time.process_time() - c0
+            if frame is None:
+                return
+            yield frame
+
+
+def _run_offline(
+    source: Source, name: str, ecc: EccResidualEstimator | None, opts: RunOptions
+) -> dict[str, Any]:
+    """One offline EMD method on the clip: both passes, every output measured as it is
+    rendered (the input frame of each output is kept until then)."""
+    complete = OFFLINE[name]
+    stab = EmdStabilizer(EmdConfig(completion=CompletionConfig(enabled=complete)))
+    meter = MethodMeter(
+        source,
+        known_warps=True,
+        ecc=ecc,
+        ecc_stride=opts.ecc_stride,
+        paper_stride=opts.paper_stride,
+    )
+    frames = _TimedFrames(source)
+    pending: dict[int, U8] = {}
+    spent = [0.0, 0.0]  # measurement wall, CPU
+
+    def render_source() -> Iterator[U8]:
+        for i, frame in enumerate(frames()):
+            pending[i] = frame
+            yield frame
+
+    bar = tqdm(
+        total=2 * source.n_frames,
+        desc=f"{source.name}: {name}",
+        disable=not opts.progress,
+        unit="f",
+        leave=False,
+    )
+    c0, t0 = time.process_time(), time.perf_counter()
+    try:
+        analysis = stab.analyse(frames, progress=None, n_frames=source.n_frames)
+        bar.update(analysis.n_frames)
+        plan = stab.plan(analysis)
+        for out in stab.render(render_source, analysis, plan):
+            m0, w0 = time.process_time(), time.perf_counter()
+            meter.add(out.index, pending.pop(out.index), out.image, plan.warps[out.index])
+            spent[0] += time.perf_counter() - w0
+            spent[1] += time.process_time() - m0
+            bar.update(1)
+    finally:
+        bar.close()
+    meter.timing = Timing(
+        seconds=time.perf_counter() - t0 - spent[0] - frames.wall,
+        cpu_seconds=time.process_time() - c0 - spent[1] - frames.cpu,
+        frames=analysis.n_frames,
+    )
+    r = meter.result()
+    r["kind"] = "offline"
+    r["description"] = (
+        "Stillpoint offline EMD stabilizer (service.emd, two passes"
+        + (", video completion" if complete else "")
+        + "); Liu warps: the homography fitted to each frame's mesh warp"
+    )
+    r["lookahead_frames"] = analysis.n_frames
+    r["two_pass"] = True
+    r["warp_source_liu"] = "mesh fit"
+    return r
 
 
 def _tick(bar: tqdm[Any]) -> None:

@@ -18,14 +18,15 @@ def test_quick_mode_tiny_clip_with_peers(tmp_path: Path, shared_dir: Path) -> No
         pytest.skip("ffmpeg not installed (the CI installs it)")
     out = tmp_path / "eval"
     argv = ["evaluate", "--quick", "--clips", "syn-windy", "--max-frames", "30"]
-    argv += ["--methods", "combi-per,stabkal-per,raw,deshake,vidstab", "--out", str(out)]
+    argv += ["--methods", "combi-per,stabkal-per,emd-complete,raw,deshake,vidstab"]
+    argv += ["--out", str(out)]
     argv += ["--shared", str(shared_dir), "--no-progress", "--workdir", str(tmp_path / "w")]
     assert main(argv) == 0
     res = json.loads((out / "results.json").read_text())
     (c,) = res["clips"]
     assert c["clip"]["frames"] == 30
     ms = c["methods"]
-    assert set(ms) == {"combi-per", "stabkal-per", "raw", "deshake", "vidstab"}
+    assert set(ms) == {"combi-per", "stabkal-per", "emd-complete", "raw", "deshake", "vidstab"}
     assert ms["combi-per"]["registration"]["source"] == "exact"
     assert ms["deshake"]["registration"]["source"] == "ecc"
     # a registration mode stays registered; the raw input of the windy profile does not
@@ -33,8 +34,14 @@ def test_quick_mode_tiny_clip_with_peers(tmp_path: Path, shared_dir: Path) -> No
     assert ms["combi-per"]["ecc_disagreement"]["mean_px"] < 0.5
     assert ms["vidstab"]["lookahead_frames"] == 30 and ms["deshake"]["lookahead_frames"] == 0
     assert ms["combi-per"]["throughput_fps"] > 0 and ms["vidstab"]["throughput_fps"] > 0
+    # the offline stabilizer sees the whole clip; the paper's measures beside Liu's
+    emd = ms["emd-complete"]
+    assert emd["kind"] == "offline" and emd["lookahead_frames"] == 30 and emd["two_pass"]
+    assert emd["throughput_fps"] > 0 and emd["valid_area"] > 0.99  # completed borders
+    for r in ms.values():
+        assert 0.0 < r["cropping_rate"] <= 1.0 and 0.0 < r["stability_rate"] <= 1.0
     md = (out / "report.md").read_text()
-    assert "## Targets" in md and "## syn-windy" in md
+    assert "## Targets" in md and "## syn-windy" in md and "Stability Rate" in md
     assert (out / "plots" / "syn-windy_registration.png").stat().st_size > 1000
     assert (out / "plots" / "bars_fd.png").exists()
     assert not list((tmp_path / "w").glob("*.mkv"))  # intermediate videos cleaned up
