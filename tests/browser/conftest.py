@@ -2,7 +2,8 @@
 
 - ``service``: ``stillpoint serve`` as a real process (REST on a free loopback port, zenoh
   peer listening on ``tcp/127.0.0.1:<free port>``, multicast scouting off, state file in a
-  temporary directory) with one feed, ``cam1``.
+  temporary directory) with one feed, ``cam1``, and a recordings folder holding the
+  small synthetic clip ``tests.fixtures.CLIP`` for the batch jobs.
 - ``camera``: the project's publisher (``python -m clients.publisher synthetic:calm``), a
   process streaming a synthetic hovering-drone clip (1280x720 JPEG, looping) on zenoh to
   ``stillpoint/cam1/raw`` at 15 frames/s, connected to the service's endpoint.
@@ -27,8 +28,8 @@ from typing import Any
 import httpx
 import pytest
 
+from tests.fixtures import CLIP, free_port, wait_until, write_shaky_clip
 from tests.fixtures import ROOT as REPO_ROOT
-from tests.fixtures import free_port, wait_until
 
 ARTIFACTS = REPO_ROOT / "artifacts"
 FEED_ID = "cam1"
@@ -98,6 +99,7 @@ def _healthy(url: str) -> bool:
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     tmp = tmp_path_factory.mktemp("dashboard-service")
+    write_shaky_clip(tmp / "recordings" / CLIP)
     api_port, zenoh_port = free_port(), free_port()
     api_key = secrets.token_urlsafe(24)
     env = {
@@ -106,6 +108,8 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         "STILLPOINT_DEV_MODE": "0",
         "STILLPOINT_ZENOH_MULTICAST_SCOUTING": "false",
         "STILLPOINT_LOG_LEVEL": "WARNING",
+        "STILLPOINT_RECORDINGS_DIR": str(tmp / "recordings"),
+        "STILLPOINT_RESULTS_DIR": str(tmp / "results"),
     }
     env.pop("STILLPOINT_FEEDS_FILE", None)
     cmd = [

@@ -74,4 +74,9 @@ export const api = {
   deleteFeed: (id) => call("DELETE", `/feeds/${encodeURIComponent(id)}`, { mutating: true }),
   resetReference: (id) =>
     call("POST", `/feeds/${encodeURIComponent(id)}/reference`, { mutating: true }),
+  listJobs: () => call("GET", "/jobs"),
+  recordings: () => call("GET", "/jobs/recordings"),
+  createJob: (request) => call("POST", "/jobs", { body: request, mutating: true }),
+  cancelJob: (id) => call("DELETE", `/jobs/${encodeURIComponent(id)}`, { mutating: true }),
+  jobResult: (id) => call("GET", `/jobs/${encodeURIComponent(id)}/result`),
 };

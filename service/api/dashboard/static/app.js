@@ -2,6 +2,7 @@
 // Plain ES modules, no build step. All changes go through the REST API with the operator's key.
 
 import { api, ApiError, getKey, setKey } from "./api.js";
+import { JobsPanel } from "./jobs.js";
 import { FeedPlots } from "./plots.js";
 import { MjpegView } from "./stream.js";
 
@@ -377,6 +378,8 @@ async function main() {
   });
   setInterval(refreshFeeds, POLL_MS);
   setInterval(refreshHistory, POLL_MS);
+  const jobs = new JobsPanel({ act, banner, reportError });
+  await jobs.start(POLL_MS);
   document.body.dataset.ready = "true";
 }
 
