@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import U8 as Frame
 from service.emd import CompletionConfig, EmdConfig, EmdStabilizer
 from service.emd.geometry import apply
 from service.emd.metrics import OutputMeter, output_path, path_components, stability_rate
@@ -44,8 +45,6 @@ from service.engine.config import EngineConfig, Method
 from service.evaluation.liu import cropping_ratio, distortion, stability_score
 from service.evaluation.peers import PeerError, PyVidStab, VidStabTwoPass
 from service.media.shared import find_shared_dir
-
-Frame = NDArray[np.uint8]
 
 REAL = [
     ("meshflow-shaky", "handheld_shaky_meshflow_640x360.avi"),

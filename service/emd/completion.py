@@ -32,11 +32,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import F32
+from service.arrays import U8 as Image
+from service.arrays import U8 as Mask  # (H, W) uint8, 255 = valid
+from service.arrays import Matrix as Mat3
 from service.emd.config import CompletionConfig
-from service.emd.geometry import Mat3
-from service.emd.render import DenseMap, Image
-
-Mask = NDArray[np.uint8]  # (H, W) uint8, 255 = valid
+from service.emd.render import DenseMap
 
 #: push-pull runs at 1 / _PP_SCALE of the resolution (the fill is smooth anyway)
 _PP_SCALE = 4
@@ -81,10 +82,9 @@ def push_pull_field(image: Image, known: Mask) -> NDArray[np.float32]:
     h, w = known.shape
     small = (max(1, w // _PP_SCALE), max(1, h // _PP_SCALE))
     pre = cv2.bitwise_and(image, image, mask=known)  # premultiplied by the 0/1 weight
-    f32 = NDArray[np.float32]
-    cs: list[f32] = [cv2.resize(pre, small, interpolation=cv2.INTER_AREA).astype(np.float32)]
+    cs: list[F32] = [cv2.resize(pre, small, interpolation=cv2.INTER_AREA).astype(np.float32)]
     w0 = cv2.resize(known, small, interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    ws: list[f32] = [np.asarray(w0, dtype=np.float32)]
+    ws: list[F32] = [np.asarray(w0, dtype=np.float32)]
     while min(cs[-1].shape[:2]) > 2 and float(ws[-1].min()) <= 1e-3:
         cs.append(np.asarray(cv2.pyrDown(cs[-1]), dtype=np.float32))
         ws.append(np.asarray(cv2.pyrDown(ws[-1]), dtype=np.float32))

@@ -176,6 +176,14 @@ class CompletionConfig(_Frozen):
 class RenderConfig(_Frozen):
     """Warping the frames through the mesh (one cv2.remap per image)."""
 
+    neutral_zoom: bool = Field(
+        True,
+        description="scale every output of the clip by one constant about the centre so "
+        "that the warps' scales have a geometric mean of 1: the output shows the input at "
+        "its own scale on average, with no systematic zoom-in from the smoothed scale and "
+        "the mesh (which Liu's cropping ratio counts as cropping; real phone clip: 1.0007 "
+        "mean scale before); stability is unchanged (a constant conjugation)",
+    )
     map_step: int = Field(
         8,
         ge=1,

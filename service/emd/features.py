@@ -12,11 +12,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import U8 as Frame
+from service.arrays import U8 as Gray
+from service.arrays import Matrix as Mat3
 from service.emd.config import MotionConfig
-from service.emd.geometry import Mat3
-
-Gray = NDArray[np.uint8]
-Frame = NDArray[np.uint8]
 
 
 def proc_size(width: int, height: int, proc_width: int) -> tuple[int, int]:

@@ -12,8 +12,10 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-Mat3 = NDArray[np.float64]
-Points = NDArray[np.float64]
+from service.arrays import F64
+from service.arrays import Matrix as Mat3
+
+Points = F64  # (N, 2) float64 px
 
 
 def scaling(full: tuple[int, int], proc: tuple[int, int]) -> Mat3:

@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-Offsets = NDArray[np.float64]  # (N, rows, cols, 2) px
+from service.arrays import F64
+
+Offsets = F64  # (N, rows, cols, 2) px
 
 #: the 8-neighbourhood Omega(i) of Eq. 1 as (drow, dcol)
 NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]

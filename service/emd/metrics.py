@@ -27,9 +27,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import hilbert
 
+from service.arrays import U8 as Frame
+from service.arrays import Matrix as Mat3
 from service.emd.config import MotionConfig, SignalConfig
-from service.emd.features import Frame, SiftMatcher, proc_size, to_proc_gray
-from service.emd.geometry import Mat3, conjugate, scale_angle, scaling
+from service.emd.features import SiftMatcher, proc_size, to_proc_gray
+from service.emd.geometry import conjugate, scale_angle, scaling
 from service.emd.signal import decompose
 
 #: the "half of the lowest frequencies": below a quarter cycle per frame

@@ -17,10 +17,11 @@ from collections import deque
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import U8 as Frame
+from service.arrays import Matrix as Mat3
 from service.emd.config import EmdConfig
-from service.emd.features import Features, Frame, PairFit, SiftMatcher, proc_size, to_proc_gray
+from service.emd.features import Features, PairFit, SiftMatcher, proc_size, to_proc_gray
 from service.emd.geometry import (
-    Mat3,
     apply,
     cell_centres,
     cell_of,

@@ -31,6 +31,7 @@ from service.emd.config import EmdConfig
 from service.emd.errors import EmdError
 from service.emd.geometry import mesh_vertices, scale_angle, similarity
 from service.emd.mesh import accumulate_offsets, mesh_samples, spatial_consistency
+from service.emd.render import sample_mesh
 from service.emd.results import Analysis, Plan, SignalFit
 from service.emd.signal import smooth_signal
 from service.emd.smoothing import feature_centric
@@ -146,6 +147,8 @@ def plan_paths(analysis: Analysis, cfg: EmdConfig, progress: Progress | None = N
     verts = mesh_vertices(w, h, rows, cols)
     samples = mesh_samples(base, paths, offsets, smoothed_offsets, verts)
     warps = np.stack([_fit_warp(samples[t], verts) for t in range(n)])
+    if cfg.render.neutral_zoom:
+        samples, warps = neutral_zoom(samples, warps, verts, centre)
     return Plan(
         original=sig,
         smoothed=smoothed,
@@ -156,6 +159,29 @@ def plan_paths(analysis: Analysis, cfg: EmdConfig, progress: Progress | None = N
         fits=tuple(fits),
         seconds=time.perf_counter() - t0,
     )
+
+
+def neutral_zoom(
+    samples: NDArray[np.float64],
+    warps: NDArray[np.float64],
+    verts: NDArray[np.float64],
+    centre: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The plan's vertex samples (N, R+1, C+1, 2) and warps (N, 3, 3) after one zoom
+    ``Z`` about ``centre`` for the whole clip, ``W'_t = Z W_t``, chosen so that the
+    geometric mean of the warps' scales is 1. The new output vertex v reads the input
+    where the old output read ``Z^-1 v = centre + g (v - centre)``."""
+    scales = np.array([scale_angle(w / w[2, 2])[0] for w in warps])
+    g = float(np.exp(np.mean(np.log(np.clip(scales, 1e-6, None)))))
+    if not math.isfinite(g) or abs(g - 1.0) < 1e-9:
+        return samples, warps
+    xs = centre[0] + g * (np.asarray(verts[0, :, 0]) - centre[0])
+    ys = centre[1] + g * (np.asarray(verts[:, 0, 1]) - centre[1])
+    out = np.stack([sample_mesh(samples[t], verts, xs, ys) for t in range(samples.shape[0])])
+    zoom = np.array(
+        [[1 / g, 0.0, centre[0] * (1 - 1 / g)], [0.0, 1 / g, centre[1] * (1 - 1 / g)], [0, 0, 1]]
+    )
+    return np.asarray(out, dtype=np.float64), np.asarray(zoom @ warps, dtype=np.float64)
 
 
 def _fit_warp(samples: NDArray[np.float64], verts: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -16,9 +16,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-Image = NDArray[np.uint8]
-CoarseMap = NDArray[np.float64]  # (ny, nx, 2) source px at the grid's coarse points
-DenseMap = NDArray[np.float32]  # (H, W, 2) source px of every output px, for cv2.remap
+from service.arrays import F32, F64
+from service.arrays import U8 as Image
+
+CoarseMap = F64  # (ny, nx, 2) source px at the grid's coarse points
+DenseMap = F32  # (H, W, 2) source px of every output px, for cv2.remap
 
 _PAD = 1  # coarse steps beyond the frame on each side
 
@@ -37,6 +39,21 @@ def _linear_weights(pos: NDArray[np.float64], knots: NDArray[np.float64]) -> NDA
     w[rows, idx] = 1.0 - frac
     w[rows, idx + 1] = frac
     return w
+
+
+def sample_mesh(
+    samples: NDArray[np.float64],
+    vertices: NDArray[np.float64],
+    xs: NDArray[np.float64],
+    ys: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """A mesh's map (vertex samples (R+1, C+1, 2) at the regular grid ``vertices``)
+    evaluated bilinearly at the grid of columns ``xs`` x rows ``ys`` (output px), linear
+    beyond the mesh: (len(ys), len(xs), 2)."""
+    wx = _linear_weights(xs, np.asarray(vertices[0, :, 0], dtype=np.float64))
+    wy = _linear_weights(ys, np.asarray(vertices[:, 0, 1], dtype=np.float64))
+    out = np.stack([wy @ samples[..., k] @ wx.T for k in range(2)], axis=2)
+    return np.asarray(out, dtype=np.float64)
 
 
 class MapGrid:
@@ -63,10 +80,7 @@ class MapGrid:
         a regular grid (see ``geometry.mesh_vertices``). Cells beyond the mesh extrapolate
         the outer cells linearly.
         """
-        wx = _linear_weights(self.xs, np.asarray(vertices[0, :, 0], dtype=np.float64))
-        wy = _linear_weights(self.ys, np.asarray(vertices[:, 0, 1], dtype=np.float64))
-        out = np.stack([wy @ samples[..., k] @ wx.T for k in range(2)], axis=2)
-        return np.asarray(out, dtype=np.float64)
+        return sample_mesh(samples, vertices, self.xs, self.ys)
 
     def upsample(self, coarse: CoarseMap) -> DenseMap:
         """(H, W, 2) float32 map for cv2.remap, linear between the coarse points."""

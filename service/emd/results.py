@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from service.emd.geometry import Mat3
+from service.arrays import Matrix as Mat3
 
 
 @dataclass(frozen=True, slots=True)

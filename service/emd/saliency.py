@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.emd.features import Gray
+from service.arrays import U8 as Gray
 
 
 def spectral_residual(gray: Gray, size: int = 64) -> NDArray[np.float32]:

@@ -22,10 +22,11 @@ from numpy.typing import NDArray
 from PyEMD import EMD
 from scipy.optimize import linprog
 
+from service.arrays import F64
 from service.emd.config import SignalConfig
 from service.emd.results import SignalFit
 
-Signal = NDArray[np.float64]  # (N,) one motion parameter per frame
+Signal = F64  # (N,) one motion parameter per frame
 
 #: EMD needs a handful of samples to find extrema; shorter signals are their own residue
 _MIN_EMD_SAMPLES = 8

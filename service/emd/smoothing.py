@@ -24,7 +24,9 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
-Signal = NDArray[np.float64]
+from service.arrays import F64
+
+Signal = F64
 
 
 def _windows(x: Signal, half: int) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from service.arrays import U8 as Frame
 from service.emd.completion import Completer, CompletionSource
 from service.emd.config import EmdConfig
 from service.emd.errors import Cancelled, EmdError, FrameError, SourceError
@@ -29,7 +30,6 @@ from service.emd.planner import plan_paths
 from service.emd.render import MapGrid, border_reads_outside, coarse_missing, remap
 from service.emd.results import Analysis, FrameMotion, Plan, RenderedFrame, Report
 
-Frame = NDArray[np.uint8]
 FrameSource = Callable[[], Iterable[Frame]]
 ProgressFn = Callable[[str, float], None]
 StopFn = Callable[[], bool]

@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from service.emd.geometry import Mat3, similarity
+from service.arrays import Matrix as Mat3
+from service.emd.geometry import similarity
 
 
 def procedural_texture(width: int, height: int, seed: int = 0) -> NDArray[np.uint8]:

@@ -9,22 +9,23 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from numpy.typing import NDArray
 
+from service.arrays import U8 as Frame
 from service.emd import (
     Cancelled,
     CompletionConfig,
     EmdConfig,
     EmdStabilizer,
     FrameError,
+    RenderConfig,
     RenderedFrame,
     SourceError,
 )
+from service.emd.geometry import mesh_vertices, scale_angle
+from service.emd.planner import _fit_warp
 from service.media.shared import find_shared_dir
 
 from .conftest import Analysed
-
-Frame = NDArray[np.uint8]
 
 
 def _short(shaky: Analysed, n: int = 24) -> list[Frame]:
@@ -179,3 +180,17 @@ def test_plan_needs_the_mesh_that_analysed(shaky: Analysed) -> None:
     other = EmdStabilizer(EmdConfig(mesh=MeshConfig(rows=4, cols=4)))
     with pytest.raises(EmdError, match="8x8 mesh"):
         other.plan(shaky.analysis)
+
+
+def test_neutral_zoom_keeps_the_input_scale_on_average(shaky: Analysed) -> None:
+    """The plan's warps have a geometric-mean scale of 1 (no systematic zoom-in), and the
+    vertex samples agree with the warps (the fitted homography is the zoomed one)."""
+    scales = np.array([scale_angle(w / w[2, 2])[0] for w in shaky.plan.warps])
+    assert abs(float(np.exp(np.log(scales).mean())) - 1.0) < 1e-9
+    w, h = shaky.analysis.width, shaky.analysis.height
+    verts = mesh_vertices(w, h, 8, 8)
+    for t in (0, 30, 71):
+        assert np.allclose(_fit_warp(shaky.plan.vertices[t], verts), shaky.plan.warps[t], atol=1e-3)
+    off = EmdStabilizer(EmdConfig(render=RenderConfig(neutral_zoom=False))).plan(shaky.analysis)
+    raw = np.array([scale_angle(w / w[2, 2])[0] for w in off.warps])
+    assert np.allclose(scales, raw / np.exp(np.log(raw).mean()), atol=1e-6)
