@@ -14,7 +14,11 @@ frame to its input):
 - black: share of output pixels that are pure black (borders), minus the input's share;
 - frames/s: frames over the method's wall-clock seconds (frames from memory for emd and
   combi-per; peers are whole processes, decoding and encoding included), and the ratio to
-  a bare ``cv2.warpPerspective`` pass over the same frames, measured in the same run.
+  a bare ``cv2.warpPerspective`` pass over the same frames, measured in the same run;
+- CPU ms/frame: CPU time (all threads) per frame, the load-independent figure on a shared
+  machine (peers: their child processes' CPU, decoding and encoding included).
+
+``--proc-width N`` runs emd with SIFT on N-px-wide images; ``--methods`` picks methods.
 
 No number is asserted. Peers that cannot run here are listed with the reason.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import tempfile
 import time
@@ -72,6 +77,7 @@ class Run:
     outputs: list[Frame]
     seconds: float
     extra: str = ""
+    cpu: float = float("nan")
 
 
 def read_clip(path: Path, max_frames: int | None) -> tuple[list[Frame], float]:
@@ -101,8 +107,14 @@ def synthetic_clip(shared: Path | None, n: int) -> Clip:
 
 
 # -- methods -----------------------------------------------------------------------------
-def run_emd(clip: Clip, completion: bool) -> tuple[Run, EmdStabilizer]:
+def run_emd(
+    clip: Clip, completion: bool, proc_width: int | None = None
+) -> tuple[Run, EmdStabilizer]:
     cfg = EmdConfig(completion=CompletionConfig(enabled=completion))
+    if proc_width is not None:
+        cfg = cfg.model_copy(
+            update={"motion": cfg.motion.model_copy(update={"proc_width": proc_width})}
+        )
     stab = EmdStabilizer(cfg)
     outs: list[Frame] = []
     t0, c0 = time.perf_counter(), time.process_time()
@@ -124,7 +136,7 @@ def run_emd(clip: Clip, completion: bool) -> tuple[Run, EmdStabilizer]:
             f"empty on {sum(1 for b in back if not b)} frames; "
             f"match ratio to t-1 median {np.median(ratios) if ratios else float('nan'):.2f}"
         )
-    return Run(outs, dt, extra), stab
+    return Run(outs, dt, extra, dc), stab
 
 
 def run_combi(clip: Clip) -> Run:
@@ -135,7 +147,8 @@ def run_combi(clip: Clip) -> Run:
         res = stab.process(f, render=True)
         outs.append(res.output if res.output is not None else np.zeros_like(f))
     dc = time.process_time() - c0
-    return Run(outs, time.perf_counter() - t0, f"{len(clip.frames) / dc:.1f} frames per CPU-second")
+    rate = f"{len(clip.frames) / dc:.1f} frames per CPU-second"
+    return Run(outs, time.perf_counter() - t0, rate, dc)
 
 
 def write_lossless(path: Path, frames: list[Frame], fps: float) -> None:
@@ -165,18 +178,21 @@ def run_peer(peer: VidStabTwoPass | PyVidStab, clip: Clip, work: Path) -> Run | 
     if len(frames) != len(clip.frames) or frames[0].shape != clip.frames[0].shape:
         return f"wrote {len(frames)} frames of {frames[0].shape if frames else None}"
     cpu = len(clip.frames) / run.cost.cpu if run.cost.cpu > 0 else float("nan")
-    return Run(frames, run.cost.wall, f"{cpu:.1f} frames per CPU-second (whole process)")
+    return Run(
+        frames, run.cost.wall, f"{cpu:.1f} frames per CPU-second (whole process)", run.cost.cpu
+    )
 
 
-def baseline_fps(clip: Clip) -> float:
-    """Frames/s of a bare cv2.warpPerspective (bilinear, black border) over the clip."""
+def baseline_fps(clip: Clip) -> tuple[float, float]:
+    """(frames/s, CPU ms/frame) of a bare cv2.warpPerspective (bilinear, black border)."""
     w, h = clip.size
     m = cv2.getRotationMatrix2D((w / 2, h / 2), 0.5, 1.0)
     hom = np.vstack([m, [0, 0, 1]])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in clip.frames:
         cv2.warpPerspective(f, hom, (w, h), flags=cv2.INTER_LINEAR)
-    return len(clip.frames) / (time.perf_counter() - t0)
+    n = len(clip.frames)
+    return n / (time.perf_counter() - t0), 1e3 * (time.process_time() - c0) / n
 
 
 # -- measures ----------------------------------------------------------------------------
@@ -231,24 +247,36 @@ def fmt(v: float, spec: str = ".3f") -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
+METHODS = ("emd", "emd+completion", "combi-per", "vidstab", "pyvidstab")
+
+
+def bench_clip(
+    clip: Clip,
+    work: Path,
+    log: Callable[[str], None],
+    methods: tuple[str, ...] = METHODS,
+    proc_width: int | None = None,
+) -> None:
     w, h = clip.size
     log(f"\n## {clip.name}: {w}x{h}, {len(clip.frames)} frames")
-    base = baseline_fps(clip)
-    emd_run, emd_stab = run_emd(clip, completion=False)
+    base, base_cpu = baseline_fps(clip)
+    emd_run, emd_stab = run_emd(clip, completion=False, proc_width=proc_width)
     an = emd_stab.analyse(lambda: iter(clip.frames))
     plan = emd_stab.plan(an)
     input_path = path_from_signal(plan.original, np.array([(w - 1) / 2, (h - 1) / 2]))
-    rows: list[tuple[str, Run | str]] = [
-        ("raw", Run(clip.frames, float("inf"))),
-        ("emd", emd_run),
-        ("emd+completion", run_emd(clip, completion=True)[0]),
-        ("combi-per", run_combi(clip)),
-        ("vidstab (2-pass)", run_peer(VidStabTwoPass(tripod=False), clip, work)),
-        ("pyvidstab", run_peer(PyVidStab(), clip, work)),
-    ]
+    rows: list[tuple[str, Run | str]] = [("raw", Run(clip.frames, float("inf")))]
+    if "emd" in methods:
+        rows.append(("emd", emd_run))
+    if "emd+completion" in methods:
+        rows.append(("emd+completion", run_emd(clip, True, proc_width)[0]))
+    if "combi-per" in methods:
+        rows.append(("combi-per", run_combi(clip)))
+    if "vidstab" in methods:
+        rows.append(("vidstab (2-pass)", run_peer(VidStabTwoPass(tripod=False), clip, work)))
+    if "pyvidstab" in methods:
+        rows.append(("pyvidstab", run_peer(PyVidStab(), clip, work)))
     gt = clip.truth is not None
-    head = "| method | Liu stab | Liu crop | Liu dist | CR | SR | black | fps | x warp |"
+    head = "| method | Liu stab | Liu crop | Liu dist | CR | SR | black | fps | x warp | CPU ms/f |"
     head += " accel px/f² |" if gt else ""
     log(head)
     log("|" + "---|" * (head.count("|") - 1))
@@ -264,7 +292,8 @@ def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
         line = (
             f"| {name} | {fmt(m['liu_stab'])} | {fmt(m['liu_crop'])} | {fmt(m['liu_dist'])} | "
             f"{fmt(m['cr'])} | {fmt(m['sr'])} | {fmt(100 * m['black'], '.1f')}% | "
-            f"{fmt(fps, '.1f')} | {fmt(fps / base, '.3f')} |"
+            f"{fmt(fps, '.1f')} | {fmt(fps / base, '.3f')} | "
+            f"{fmt(1e3 * run.cpu / len(clip.frames), '.1f')} |"
         )
         if gt:
             line += f" {fmt(m['accel'], '.2f')} |"
@@ -272,10 +301,12 @@ def bench_clip(clip: Clip, work: Path, log: Callable[[str], None]) -> None:
         if run.extra:
             notes.append(f"- {name}: {run.extra}")
         run.outputs = []
-    log(f"\nbaseline cv2.warpPerspective: {base:.1f} frames/s")
+    log(f"\nbaseline cv2.warpPerspective: {base:.1f} frames/s, {base_cpu:.2f} CPU ms/frame")
     ref = scores.get("vidstab (2-pass)")
     if ref is not None and clip.truth is None:
         for name in ("emd", "emd+completion"):
+            if name not in scores:
+                continue
             m = scores[name]
             ok_s = m["liu_stab"] >= ref["liu_stab"]
             ok_c = m["liu_crop"] >= ref["liu_crop"]
@@ -294,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--quick", action="store_true", help="at most 120 frames per clip")
     p.add_argument("--clips", nargs="*", help="only these clip names")
+    p.add_argument("--methods", nargs="*", default=list(METHODS), choices=METHODS)
+    p.add_argument("--proc-width", type=int, default=None, help="emd: SIFT image width, px")
     a = p.parse_args(argv)
     limit = 120 if a.quick else None
     shared = find_shared_dir()
@@ -312,9 +345,12 @@ def main(argv: list[str] | None = None) -> int:
     if not wanted or "synthetic-720p" in wanted:
         clips.append(synthetic_clip(shared, 120 if a.quick else 240))
     print(f"# EMD offline stabilizer benchmark ({'quick' if a.quick else 'full'})")
+    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     with tempfile.TemporaryDirectory(prefix="emd-bench-") as tmp:
         for clip in clips:
-            bench_clip(clip, Path(tmp), lambda s: print(s, flush=True))
+            bench_clip(
+                clip, Path(tmp), lambda s: print(s, flush=True), tuple(a.methods), a.proc_width
+            )
             clip.frames = []
     return 0
 

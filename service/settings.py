@@ -78,8 +78,9 @@ class Settings(BaseSettings):
     )
     jobs_isolation: Literal["process", "thread"] = Field(
         "process",
-        description="process: each job in a child process at the lowest CPU priority (no "
-        "GIL shared with the live feeds); thread: in the service process, at low priority",
+        description="process: each job in a child process at the lowest CPU priority (nice "
+        "19, SCHED_IDLE; no GIL shared with the live feeds); thread: in a worker thread of "
+        "the service at that priority",
     )
     jobs_upload_max_bytes: int = Field(
         2 * 1024**3, ge=1024, description="largest clip accepted by POST /jobs/upload, bytes"

@@ -83,14 +83,16 @@ class MapGrid:
         return sample_mesh(samples, vertices, self.xs, self.ys)
 
     def upsample(self, coarse: CoarseMap) -> DenseMap:
-        """(H, W, 2) float32 map for cv2.remap, linear between the coarse points."""
+        """(H, W, 2) float32 map for cv2.remap, linear between the coarse points (a view of
+        a slightly larger array: not C-contiguous)."""
         ny, nx = coarse.shape[:2]
         s = self.step
         big = cv2.resize(
             coarse.astype(np.float32), (nx * s, ny * s), interpolation=cv2.INTER_LINEAR
         )
         o = _PAD * s
-        return np.ascontiguousarray(big[o : o + self.height, o : o + self.width])
+        # a view (cv2.remap takes strided maps): copying the crop cost 10 % of a 720p remap
+        return np.asarray(big[o : o + self.height, o : o + self.width], dtype=np.float32)
 
 
 def remap(image: Image, dense: DenseMap, interpolation: int = cv2.INTER_LINEAR) -> Image:

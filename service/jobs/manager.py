@@ -1,12 +1,13 @@
 """The job manager: a persisted job list and a bounded pool of workers.
 
 - **Pool**: ``workers`` threads (default 1) take queued jobs in submission order; at most
-  that many jobs run at once, whatever is submitted. Each job runs in a child process at
-  the lowest CPU priority with one OpenCV thread (``isolation="process"``, the default:
-  it shares no GIL with the live feeds' threads, so a job's Python work (EMD sifting,
-  the per-frame bookkeeping) never delays a feed's frame), or in the worker thread itself,
-  lowered to nice 19 on its native thread id (``isolation="thread"``: no process start-up;
-  the GIL is still shared).
+  that many jobs run at once, whatever is submitted. Each job runs in a child process
+  whose threads all run at the lowest CPU priority (nice 19 and ``SCHED_IDLE``) with one
+  OpenCV thread (``isolation="process"``, the default: it shares no GIL with the live
+  feeds' threads, so a job's Python work (EMD sifting, the per-frame bookkeeping) never
+  delays a feed's frame), or in the worker thread itself, lowered the same way on its
+  native thread id (``isolation="thread"``: no process start-up, but the GIL and OpenCV's
+  and BLAS's thread pools, at normal priority, are shared with the feeds).
 - **Persistence**: every change of state is saved atomically (:mod:`.store`); progress is
   saved at most every ``save_interval`` seconds.
 - **Restart** (:meth:`JobManager.start`): queued jobs are queued again in their order. A job

@@ -6,8 +6,9 @@ the whole run succeeded, so a folder never holds a half-written result under a f
 Failures become a :class:`JobFailed` whose message is the reason the client reads
 (:func:`failure_reason`); cancellation raises ``service.emd.Cancelled``.
 
-Child processes (``jobs_isolation="process"``) start with the ``spawn`` method, lower their
-own CPU priority to the lowest (nice 19) and use one OpenCV thread, then report over a pipe:
+Child processes (``jobs_isolation="process"``) start with the ``spawn`` method, lower the
+CPU priority of all their threads to the lowest (nice 19 and ``SCHED_IDLE``) and use one
+OpenCV thread, then report over a pipe:
 ``("progress", stage, fraction)`` messages and one final ``("done", JobResult JSON)``,
 ``("failed", reason)`` or ``("cancelled",)``.
 """
@@ -47,12 +48,29 @@ class JobFailed(Exception):
 
 
 def lower_priority(native_id: int = 0) -> None:
-    """Lower the CPU priority of a thread (Linux: its native id) or, with 0, of this
-    process, to the lowest (nice 19). A failure is logged, never raised."""
+    """Lower the CPU priority of one thread (Linux: its native id; 0: the calling thread)
+    to the lowest: nice 19 and, where the OS has it, ``SCHED_IDLE`` (runs only on CPU time
+    nothing else wants). A failure is logged, never raised."""
     try:
         os.setpriority(os.PRIO_PROCESS, native_id, LOW_PRIORITY)
     except (OSError, AttributeError) as exc:  # not permitted, or not on this platform
         log.warning("cannot lower the priority of job worker %s: %s", native_id, exc)
+    idle = getattr(os, "SCHED_IDLE", None)
+    if idle is not None:
+        try:
+            os.sched_setscheduler(native_id, idle, os.sched_param(0))
+        except OSError as exc:
+            log.debug("SCHED_IDLE refused for %s: %s", native_id, exc)
+
+
+def lower_process_priority() -> None:
+    """Lower every thread of this process (Linux lists them in /proc/self/task; threads
+    started at import, such as the BLAS pool's, would otherwise keep the normal priority),
+    and the threads it starts later inherit it."""
+    tasks = Path("/proc/self/task")
+    ids = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [0]
+    for tid in ids:
+        lower_priority(tid)
 
 
 def failure_reason(exc: BaseException, name: str) -> str:
@@ -141,7 +159,7 @@ class _Throttle:
 
 def child_main(job_json: str, input_path: str, folder: str, conn: Connection, stop: Event) -> None:
     """Entry point of a job's child process (see the module docstring)."""
-    lower_priority(0)
+    lower_process_priority()
     cv2.setNumThreads(1)
     job = Job.model_validate_json(job_json)
     try:
