@@ -158,25 +158,42 @@ class _Throttle:
 
 
 def child_main(job_json: str, input_path: str, folder: str, conn: Connection, stop: Event) -> None:
-    """Entry point of a job's child process (see the module docstring)."""
+    """Entry point of a job's child process (see the module docstring).
+
+    The child also stops (as if cancelled) when its parent is gone: a service killed
+    without a chance to stop its jobs leaves no orphan writing into the job's folder while
+    the restarted service runs the job again."""
     lower_process_priority()
     cv2.setNumThreads(1)
     job = Job.model_validate_json(job_json)
+    parent = os.getppid()
+    orphaned = False
+
+    def send(msg: tuple[object, ...]) -> None:
+        nonlocal orphaned
+        try:
+            conn.send(msg)
+        except OSError:  # the parent's end is closed: it died
+            orphaned = True
+
+    def should_stop() -> bool:
+        return orphaned or stop.is_set() or os.getppid() != parent
+
     try:
         result = run_job(
             job,
             Path(input_path),
             Path(folder),
-            progress=_Throttle(lambda s, f: conn.send(("progress", s, f))),
-            should_stop=stop.is_set,
+            progress=_Throttle(lambda s, f: send(("progress", s, f))),
+            should_stop=should_stop,
         )
     except Cancelled:
-        conn.send(("cancelled",))
+        send(("cancelled",))
     except JobFailed as exc:
-        conn.send(("failed", str(exc)))
+        send(("failed", str(exc)))
     except BaseException as exc:  # the parent must hear of every end
-        conn.send(("failed", failure_reason(exc, job.input)))
+        send(("failed", failure_reason(exc, job.input)))
     else:
-        conn.send(("done", result.model_dump_json()))
+        send(("done", result.model_dump_json()))
     finally:
         conn.close()
