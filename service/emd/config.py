@@ -196,6 +196,15 @@ class RenderConfig(_Frozen):
 class EmdConfig(_Frozen):
     """Everything the offline stabilizer needs; JSON round-trips for a later job runner."""
 
+    threads: int = Field(
+        2,
+        ge=1,
+        le=16,
+        description="threads of both passes: pass 1 detects SIFT features of the next "
+        "frames while the current one is matched, pass 2 renders the next frames while the "
+        "current one is handed out; the results are identical whatever the count",
+    )
+
     motion: MotionConfig = Field(default_factory=MotionConfig)
     mesh: MeshConfig = Field(default_factory=MeshConfig)
     signal: SignalConfig = Field(default_factory=SignalConfig)

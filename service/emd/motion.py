@@ -12,6 +12,7 @@ frames are kept, never images.
 
 from __future__ import annotations
 
+import threading
 from collections import deque
 
 import numpy as np
@@ -50,6 +51,7 @@ class MotionAnalyzer:
         self._a = scaling(self.size, self.proc)
         self._a_inv: Mat3 = np.asarray(np.linalg.inv(self._a), dtype=np.float64)
         self._matcher = SiftMatcher(cfg.motion)
+        self._local = threading.local()
         mesh = cfg.mesh
         self._centres = cell_centres(width, height, mesh.rows, mesh.cols)
         depth = cfg.completion.max_range if cfg.completion.enabled else 1
@@ -57,13 +59,26 @@ class MotionAnalyzer:
         self._index = -1
         self._last_fit: PairFit | None = None
 
-    def add(self, frame: Frame) -> FrameMotion:
-        """The motion of the next frame ((H, W, 3) uint8 BGR of the clip's size)."""
-        self._index += 1
+    def prepare(self, frame: Frame) -> tuple[Features, NDArray[np.float64]]:
+        """The per-frame part of :meth:`add` that needs no other frame: SIFT keypoints and
+        cell saliency of ``frame``. Thread-safe (one SIFT detector per thread), so frames
+        can be prepared ahead on a pool while :meth:`add_prepared` runs in order."""
         mesh = self.cfg.mesh
         gray = to_proc_gray(frame, self.proc)
-        feats = self._matcher.detect(gray)
-        sal = cell_saliency(gray, mesh.rows, mesh.cols, mesh.saliency_size)
+        matcher = getattr(self._local, "matcher", None)
+        if matcher is None:
+            matcher = self._local.matcher = SiftMatcher(self.cfg.motion)
+        feats = matcher.detect(gray)
+        return feats, cell_saliency(gray, mesh.rows, mesh.cols, mesh.saliency_size)
+
+    def add(self, frame: Frame) -> FrameMotion:
+        """The motion of the next frame ((H, W, 3) uint8 BGR of the clip's size)."""
+        return self.add_prepared(*self.prepare(frame))
+
+    def add_prepared(self, feats: Features, sal: NDArray[np.float64]) -> FrameMotion:
+        """The motion of the next frame from its :meth:`prepare` (frames in order)."""
+        self._index += 1
+        mesh = self.cfg.mesh
         zero = np.zeros((mesh.rows, mesh.cols, 2))
         motion = FrameMotion(self._index, False, np.eye(3), np.eye(3), zero, sal, len(feats))
         if self._history:

@@ -14,7 +14,9 @@ frames. ``progress(stage, fraction)`` is called as the work advances (stages "an
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +26,7 @@ from service.arrays import U8 as Frame
 from service.emd.completion import Completer, CompletionSource
 from service.emd.config import EmdConfig
 from service.emd.errors import Cancelled, EmdError, FrameError, SourceError
+from service.emd.features import Features
 from service.emd.geometry import mesh_vertices
 from service.emd.motion import MotionAnalyzer
 from service.emd.planner import plan_paths
@@ -98,16 +101,30 @@ class EmdStabilizer:
         analyzer: MotionAnalyzer | None = None
         size: tuple[int, int] | None = None
         motions: list[FrameMotion] = []
-        for i, raw in enumerate(_frames(source, "analyse")):
-            if should_stop is not None and should_stop():
-                raise Cancelled("analyse")
-            frame = check_frame(raw, i, size)
-            if analyzer is None:
-                size = (frame.shape[1], frame.shape[0])
-                analyzer = MotionAnalyzer(self.config, *size)
-            motions.append(analyzer.add(frame))
-            if progress is not None and n_frames:
-                progress("analyse", min(1.0, (i + 1) / n_frames))
+        ahead = max(0, self.config.threads - 1)  # frames prepared on the pool ahead
+        pending: deque[Future[tuple[Features, NDArray[np.float64]]]] = deque()
+        with ThreadPoolExecutor(max(1, ahead), thread_name_prefix="emd-analyse") as pool:
+            try:
+                for i, raw in enumerate(_frames(source, "analyse")):
+                    if should_stop is not None and should_stop():
+                        raise Cancelled("analyse")
+                    frame = check_frame(raw, i, size)
+                    if analyzer is None:
+                        size = (frame.shape[1], frame.shape[0])
+                        analyzer = MotionAnalyzer(self.config, *size)
+                    if ahead == 0:
+                        motions.append(analyzer.add(frame))
+                    else:
+                        pending.append(pool.submit(analyzer.prepare, frame))
+                        if len(pending) > ahead:
+                            motions.append(analyzer.add_prepared(*pending.popleft().result()))
+                    if progress is not None and n_frames:
+                        progress("analyse", min(1.0, (len(motions)) / n_frames))
+                while pending and analyzer is not None:
+                    motions.append(analyzer.add_prepared(*pending.popleft().result()))
+            finally:
+                for f in pending:
+                    f.cancel()
         if analyzer is None or size is None:
             raise SourceError("analyse: the frame source yielded no frames")
         if progress is not None:
@@ -153,29 +170,51 @@ class EmdStabilizer:
                 window[read] = check_frame(raw, read, (w, h))
                 read += 1
 
-        for t in range(n):
-            if should_stop is not None and should_stop():
-                raise Cancelled("render")
-            fill_to(min(n - 1, t + reach))
-            for old in [k for k in window if k < t - reach]:
-                del window[old]
+        def render_one(t: int, near: dict[int, Frame]) -> RenderedFrame:
             coarse = grid.from_mesh(plan.vertices[t], verts)
             dense = grid.upsample(coarse)
-            image = remap(window[t], dense)
+            image = remap(near[t], dense)
             missing = coarse_missing(coarse, w, h)
             if complete and border_reads_outside(dense, w, h):
-                own = CompletionSource(window[t], np.eye(3))
+                own = CompletionSource(near[t], np.eye(3))
                 c0 = time.perf_counter()
-                sources = _neighbour_sources(analysis, t, window)
+                sources = _neighbour_sources(analysis, t, near)
                 done = completer.complete(image, dense, own, sources)
                 spent = time.perf_counter() - c0
-                yield RenderedFrame(
+                return RenderedFrame(
                     t, done.image, missing, done.filled, done.extrapolated, done.used, spent
                 )
-            else:
-                yield RenderedFrame(t, image, missing)
-            if progress is not None:
-                progress("render", (t + 1) / n)
+            return RenderedFrame(t, image, missing)
+
+        ahead = max(0, cfg.threads - 1)  # frames rendered on the pool ahead of the caller
+        queued: deque[Future[RenderedFrame]] = deque()
+        submitted = 0
+        with ThreadPoolExecutor(max(1, ahead), thread_name_prefix="emd-render") as pool:
+            try:
+                for t in range(n):
+                    if should_stop is not None and should_stop():
+                        raise Cancelled("render")
+                    # frame k needs the window [k - reach, k + reach]
+                    while submitted < min(n, t + ahead + 1):
+                        k = submitted
+                        fill_to(min(n - 1, k + reach))
+                        near = {j: window[j] for j in range(max(0, k - reach), k + reach + 1)
+                                if j in window}  # fmt: skip
+                        if ahead == 0:
+                            done_now: Future[RenderedFrame] = Future()
+                            done_now.set_result(render_one(k, near))
+                            queued.append(done_now)
+                        else:
+                            queued.append(pool.submit(render_one, k, near))
+                        submitted += 1
+                        for old in [j for j in window if j < submitted - reach - 1]:
+                            del window[old]
+                    yield queued.popleft().result()
+                    if progress is not None:
+                        progress("render", (t + 1) / n)
+            finally:
+                for f in queued:
+                    f.cancel()
         if next(frames, None) is not None:
             raise SourceError(
                 f"render: the source yielded more frames than the {n} pass 1 saw "

@@ -194,3 +194,20 @@ def test_neutral_zoom_keeps_the_input_scale_on_average(shaky: Analysed) -> None:
     off = EmdStabilizer(EmdConfig(render=RenderConfig(neutral_zoom=False))).plan(shaky.analysis)
     raw = np.array([scale_angle(w / w[2, 2])[0] for w in off.warps])
     assert np.allclose(scales, raw / np.exp(np.log(raw).mean()), atol=1e-6)
+
+
+def test_results_do_not_depend_on_the_thread_count(shaky: Analysed) -> None:
+    """Both passes run frames ahead on a pool; the plan and every output frame are the same
+    with 1 and 3 threads (with completion, whose window the pool must keep intact)."""
+    frames = _short(shaky, 30)
+    outs: dict[int, list[RenderedFrame]] = {}
+    plans = {}
+    for threads in (1, 3):
+        cfg = EmdConfig(threads=threads, completion=CompletionConfig(enabled=True))
+        got: list[RenderedFrame] = []
+        res = EmdStabilizer(cfg).stabilize(lambda: iter(frames), sink=got.append)
+        outs[threads], plans[threads] = got, res.plan
+    assert np.array_equal(plans[1].vertices, plans[3].vertices)
+    assert [o.index for o in outs[3]] == list(range(30))
+    for a, b in zip(outs[1], outs[3], strict=True):
+        assert np.array_equal(a.image, b.image) and a.filled == b.filled
