@@ -18,7 +18,8 @@ frame to its input):
 - CPU ms/frame: CPU time (all threads) per frame, the load-independent figure on a shared
   machine (peers: their child processes' CPU, decoding and encoding included).
 
-``--proc-width N`` runs emd with SIFT on N-px-wide images; ``--methods`` picks methods.
+``--proc-width N`` runs emd with SIFT on N-px-wide images, ``--threads N`` with that many
+threads per pass; ``--methods`` picks methods.
 
 No number is asserted. Peers that cannot run here are listed with the reason.
 """
@@ -108,9 +109,11 @@ def synthetic_clip(shared: Path | None, n: int) -> Clip:
 
 # -- methods -----------------------------------------------------------------------------
 def run_emd(
-    clip: Clip, completion: bool, proc_width: int | None = None
+    clip: Clip, completion: bool, proc_width: int | None = None, threads: int | None = None
 ) -> tuple[Run, EmdStabilizer]:
     cfg = EmdConfig(completion=CompletionConfig(enabled=completion))
+    if threads is not None:
+        cfg = cfg.model_copy(update={"threads": threads})
     if proc_width is not None:
         cfg = cfg.model_copy(
             update={"motion": cfg.motion.model_copy(update={"proc_width": proc_width})}
@@ -256,11 +259,12 @@ def bench_clip(
     log: Callable[[str], None],
     methods: tuple[str, ...] = METHODS,
     proc_width: int | None = None,
+    threads: int | None = None,
 ) -> None:
     w, h = clip.size
     log(f"\n## {clip.name}: {w}x{h}, {len(clip.frames)} frames")
     base, base_cpu = baseline_fps(clip)
-    emd_run, emd_stab = run_emd(clip, completion=False, proc_width=proc_width)
+    emd_run, emd_stab = run_emd(clip, False, proc_width, threads)
     an = emd_stab.analyse(lambda: iter(clip.frames))
     plan = emd_stab.plan(an)
     input_path = path_from_signal(plan.original, np.array([(w - 1) / 2, (h - 1) / 2]))
@@ -268,7 +272,7 @@ def bench_clip(
     if "emd" in methods:
         rows.append(("emd", emd_run))
     if "emd+completion" in methods:
-        rows.append(("emd+completion", run_emd(clip, True, proc_width)[0]))
+        rows.append(("emd+completion", run_emd(clip, True, proc_width, threads)[0]))
     if "combi-per" in methods:
         rows.append(("combi-per", run_combi(clip)))
     if "vidstab" in methods:
@@ -327,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clips", nargs="*", help="only these clip names")
     p.add_argument("--methods", nargs="*", default=list(METHODS), choices=METHODS)
     p.add_argument("--proc-width", type=int, default=None, help="emd: SIFT image width, px")
+    p.add_argument("--threads", type=int, default=None, help="emd: EmdConfig.threads")
     a = p.parse_args(argv)
     limit = 120 if a.quick else None
     shared = find_shared_dir()
@@ -349,7 +354,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="emd-bench-") as tmp:
         for clip in clips:
             bench_clip(
-                clip, Path(tmp), lambda s: print(s, flush=True), tuple(a.methods), a.proc_width
+                clip,
+                Path(tmp),
+                lambda s: print(s, flush=True),
+                tuple(a.methods),
+                a.proc_width,
+                a.threads,
             )
             clip.frames = []
     return 0
