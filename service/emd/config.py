@@ -176,6 +176,14 @@ class CompletionConfig(_Frozen):
 class RenderConfig(_Frozen):
     """Warping the frames through the mesh (one cv2.remap per image)."""
 
+    neutral_zoom: bool = Field(
+        True,
+        description="scale every output of the clip by one constant about the centre so "
+        "that the warps' scales have a geometric mean of 1: the output shows the input at "
+        "its own scale on average, with no systematic zoom-in from the smoothed scale and "
+        "the mesh (which Liu's cropping ratio counts as cropping; real phone clip: 1.0007 "
+        "mean scale before); stability is unchanged (a constant conjugation)",
+    )
     map_step: int = Field(
         8,
         ge=1,
@@ -187,6 +195,15 @@ class RenderConfig(_Frozen):
 
 class EmdConfig(_Frozen):
     """Everything the offline stabilizer needs; JSON round-trips for a later job runner."""
+
+    threads: int = Field(
+        2,
+        ge=1,
+        le=16,
+        description="threads of both passes: pass 1 detects SIFT features of the next "
+        "frames while the current one is matched, pass 2 renders the next frames while the "
+        "current one is handed out; the results are identical whatever the count",
+    )
 
     motion: MotionConfig = Field(default_factory=MotionConfig)
     mesh: MeshConfig = Field(default_factory=MeshConfig)

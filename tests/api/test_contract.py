@@ -77,5 +77,21 @@ def test_openapi_contract_holds() -> None:
     generated, passed = parse_summary(output)
     print(f"schemathesis: {generated} generated, {passed} passed")
     assert run.returncode == 0, output[-6000:]
-    assert "No issues found" in output
+    assert "No issues found" in output or only_unreachable_job_results(output), output[-3000:]
     assert generated >= 500 and passed == generated, output[-2000:]
+
+
+# A job's result exists only once a real clip has been stabilized (minutes of work, and the
+# demo has no recordings folder): schemathesis can only reach their 404, and says so.
+# tests/api/test_jobs_api.py covers those routes on a done job.
+UNREACHABLE = {"GET /jobs/{job_id}/result", "GET /jobs/{job_id}/result/{name}"}
+
+
+def only_unreachable_job_results(output: str) -> bool:
+    """True when schemathesis's only warning is missing test data for the job results."""
+    m = re.search(r"WARNINGS =+\n(.*?)\n=+ SUMMARY", output, re.S)
+    if m is None or "Missing test data" not in m.group(1):
+        return False
+    listed = set(re.findall(r"^\s+- ([A-Z]+ \S+)$", m.group(1), re.M))
+    others = re.sub(r"Missing test data.*?💡[^\n]*", "", m.group(1), flags=re.S).strip()
+    return listed <= UNREACHABLE and not others
