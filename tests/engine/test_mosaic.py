@@ -124,3 +124,30 @@ def test_the_engine_renders_mosaic_outputs_without_black_borders(texture: Image)
     one = np.asarray(cv2.cvtColor(view(texture, 0, 0), cv2.COLOR_BGR2GRAY), np.uint8)
     out = gray.process(one[:, :, None])
     assert out.output is not None and out.output.shape == (H, W, 1)
+
+
+def test_with_a_lens_the_covered_output_is_the_lens_warp_and_the_border_is_filled(
+    texture: Image,
+) -> None:
+    """Through a lens (the one remap of the undistorted view) the mosaic keeps the plain
+    BLACK render wherever the frame covers the output beyond the seam, and fills the rest."""
+    from service.camera_model import CameraConfig
+    from service.engine.geometry import Scaling
+    from service.engine.lens import Lens
+
+    lens = Lens.of(CameraConfig(distortion=(-0.12, 0.0, 0.0, 0.0, 0.0)), Scaling((W, H), (W, H)))
+    assert lens is not None
+    mosaic, black = make_warper(BorderMode.MOSAIC), make_warper(BorderMode.BLACK)
+    reference = view(texture, 0.0, 0.0)
+    mosaic.render(reference, np.eye(3), lens)
+    for dx, dy in [(6.5, -3.2), (14.2, 8.1)]:
+        frame = view(texture, dx, dy)
+        out = mosaic.render(frame, shift(dx, dy), lens)
+        plain = black.render(frame, shift(dx, dy), lens)
+        white = black.render(np.full_like(frame, 255), shift(dx, dy), lens)
+        seen = (white.min(axis=2) >= 255).astype(np.uint8)  # fully covered output px
+        covered = cv2.erode(seen, np.ones((19, 19), np.uint8)) > 0  # 9 px beyond the seam
+        assert covered.mean() > 0.5
+        assert np.array_equal(out[covered], plain[covered])
+        lost = cv2.dilate(seen, np.ones((3, 3), np.uint8)) == 0
+        assert lost.any() and (out[lost].max(axis=1) > 0).mean() > 0.95  # the border is filled
