@@ -44,10 +44,13 @@ def test_nominal_defaults() -> None:
 
 
 def test_quaternion_normalised_and_rejected() -> None:
-    cam = CameraModel(width=64, height=48, cam_from_gyro=(0.0, 0.0, 0.0, -2.0))
-    assert cam.cam_from_gyro == (0.0, 0.0, 0.0, 1.0)
-    with pytest.raises(ValidationError):
-        CameraModel(width=64, height=48, cam_from_gyro=(0.0, 0.0, 0.0, 0.0))
+    cam = CameraModel(width=64, height=48, cam_from_gyro=(0.0, 0.0, 0.0, -0.8))
+    assert cam.cam_from_gyro == (0.0, 0.0, 0.0, 1.0)  # normalised, canonical sign w >= 0
+    cam = CameraModel(width=64, height=48, cam_from_gyro=(0.0, 0.0, 0.7071, 0.7071))
+    assert np.allclose(cam.cam_from_gyro, (0.0, 0.0, 2**-0.5, 2**-0.5), atol=1e-12)
+    for bad in [(0.0, 0.0, 0.0, 0.0), (0.1, 0.2, 0.3, 0.4), (0.0, 0.0, 0.0, -2.0)]:
+        with pytest.raises(ValidationError):  # no unit quaternion: every |q| < 0.5, or > 1
+            CameraModel(width=64, height=48, cam_from_gyro=bad)
     with pytest.raises(ValidationError):
         CameraModel(width=64, height=48, readout_s=-0.01)
 
