@@ -4,9 +4,9 @@
 speak plain Python types (:class:`Message`, bytes), so nothing else imports zenoh.
 
 Quality of service (docs/WIRE.md, "QoS"): frames go out with ``CongestionControl.DROP``
-at ``Priority.DATA_LOW``; meta at ``Priority.DATA`` and control at
-``Priority.INTERACTIVE_HIGH``. zenoh runs one tx pipeline per priority, so a frame
-backlog never delays meta or control messages.
+at ``Priority.DATA_LOW``; meta at ``Priority.DATA``, IMU batches at ``Priority.DATA_HIGH``
+(DROP) and control at ``Priority.INTERACTIVE_HIGH``. zenoh runs one tx pipeline per
+priority, so a frame backlog never delays meta or control messages.
 """
 
 from __future__ import annotations
@@ -33,12 +33,15 @@ class Channel(StrEnum):
     FRAMES = "frames"
     META = "meta"
     CONTROL = "control"
+    IMU = "imu"
 
 
 _QOS: dict[Channel, tuple[zenoh.Priority, zenoh.CongestionControl]] = {
     Channel.FRAMES: (zenoh.Priority.DATA_LOW, zenoh.CongestionControl.DROP),
     Channel.META: (zenoh.Priority.DATA, zenoh.CongestionControl.DROP),
     Channel.CONTROL: (zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.BLOCK),
+    # small batches ahead of the frames they cover: above frames and meta, never blocking
+    Channel.IMU: (zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.DROP),
 }
 
 

@@ -215,14 +215,13 @@ def _parse_constant(literal: str) -> float:
     raise WireError(RejectReason.BAD_ATTACHMENT, f"attachment has {literal}, not JSON")
 
 
-def parse_header(attachment: bytes | None) -> FrameHeader:
-    """Parse the JSON attachment; None or empty gives an empty header.
+def parse_json_object(attachment: bytes | memoryview) -> dict[str, Any]:
+    """The JSON object of a non-empty attachment, within the limits of docs/WIRE.md.
 
     Bounded: at most ``MAX_ATTACHMENT_BYTES`` of UTF-8, nesting at most
     ``MAX_ATTACHMENT_DEPTH``, integers of at most ``MAX_INT_DIGITS`` digits (64 bits),
-    finite numbers only. Raises WireError(BAD_ATTACHMENT) for anything else."""
-    if not attachment:
-        return FrameHeader()
+    finite numbers only. Raises WireError(BAD_ATTACHMENT) for anything else (shared by the
+    frame and the IMU attachments)."""
     if len(attachment) > MAX_ATTACHMENT_BYTES:
         raise WireError(RejectReason.BAD_ATTACHMENT, f"attachment over {MAX_ATTACHMENT_BYTES} B")
     try:
@@ -246,6 +245,17 @@ def parse_header(attachment: bytes | None) -> FrameHeader:
         raise WireError(RejectReason.BAD_ATTACHMENT, f"attachment is not JSON: {exc}") from None
     if not isinstance(data, dict):
         raise WireError(RejectReason.BAD_ATTACHMENT, "attachment must be a JSON object")
+    return data
+
+
+def parse_header(attachment: bytes | None) -> FrameHeader:
+    """Parse the JSON attachment; None or empty gives an empty header.
+
+    Bounded as :func:`parse_json_object`. Raises WireError(BAD_ATTACHMENT) for anything
+    else."""
+    if not attachment:
+        return FrameHeader()
+    data = parse_json_object(attachment)
     ts = data.get("ts")
     if ts is not None and (isinstance(ts, bool) or not isinstance(ts, int | float)):
         raise WireError(RejectReason.BAD_ATTACHMENT, "attachment 'ts' must be a finite number")
