@@ -74,6 +74,23 @@ class FeedStatsCollector(Collector):
         correction = gauge("mean_correction_pixels", "Mean corner displacement of the warp, px")
         mpvd = gauge("mpvd", "Running mean pixel value difference of the output")
         fd = gauge("frame_displacement_pixels", "Frame displacement to the reference, px")
+        imu_batches = counter("imu_batches_received", "IMU messages received (docs/WIRE.md)")
+        imu_samples = counter("imu_samples_received", "IMU samples in the decoded messages")
+        imu_rejected = CounterMetricFamily(
+            f"{PREFIX}_feed_imu_rejected",
+            "IMU messages refused, by reason",
+            labels=["feed", "reason"],
+        )
+        imu_dropped = CounterMetricFamily(
+            f"{PREFIX}_feed_imu_samples_dropped",
+            "IMU samples the engine's buffer refused, by reason",
+            labels=["feed", "reason"],
+        )
+        gyro_used = gauge("gyro_in_use", "1 when the gyro covered the last processed frame")
+        calib = gauge("calibration", "Online camera-gyro calibration estimate (SI, px)", ("param",))
+        calib_std = gauge(
+            "calibration_std", "One standard deviation of the calibration estimate", ("param",)
+        )
 
         for s in stats:
             f = [s.id]
@@ -99,8 +116,13 @@ class FeedStatsCollector(Collector):
             for family, val in ((correction, s.mean_correction_px), (mpvd, s.mpvd), (fd, s.fd)):
                 if val is not None:
                     family.add_metric(f, val)
+            if s.imu is not None:
+                _imu_metrics(s, imu_batches, imu_samples, imu_rejected, imu_dropped, gyro_used)
+                _calibration_metrics(s, calib, calib_std)
         yield from (received, processed, dropped, rejected, resets, engine)
         yield from (fps, latency, lock, up, feed_state, since, correction, mpvd, fd)
+        yield from (imu_batches, imu_samples, imu_rejected, imu_dropped, gyro_used)
+        yield from (calib, calib_std)
         yield from self._capacity()
 
     def _capacity(self) -> Iterator[Metric]:
@@ -124,6 +146,52 @@ class FeedStatsCollector(Collector):
 
     def describe(self) -> Iterator[Metric]:
         return iter(())  # families depend on the feeds present at scrape time
+
+
+def _imu_metrics(
+    s: FeedStats,
+    batches: CounterMetricFamily,
+    samples: CounterMetricFamily,
+    rejected: CounterMetricFamily,
+    dropped: CounterMetricFamily,
+    used: GaugeMetricFamily,
+) -> None:
+    imu = s.imu
+    if imu is None:
+        return
+    batches.add_metric([s.id], imu.batches_received)
+    samples.add_metric([s.id], imu.samples_received)
+    for reason, n in sorted(imu.rejected.items()):
+        rejected.add_metric([s.id, reason], n)
+    for reason, n in sorted(imu.samples_dropped.items()):
+        dropped.add_metric([s.id, reason], n)
+    used.add_metric([s.id], 1.0 if imu.in_use else 0.0)
+
+
+def _calibration_metrics(s: FeedStats, est: GaugeMetricFamily, std: GaugeMetricFamily) -> None:
+    """t_d, t_r, f, c, b_g (per axis) and q_c (quaternion) with their standard deviations."""
+    cal = None if s.imu is None else s.imu.calibration
+    if cal is None:
+        return
+    sd = cal.std
+    values: dict[str, tuple[float, float | None]] = {
+        "f_px": (cal.f_px, sd.f_px),
+        "cx_px": (cal.cx_px, sd.cx_px),
+        "cy_px": (cal.cy_px, sd.cy_px),
+        "readout_seconds": (cal.readout_s, sd.readout_s),
+        "delay_seconds": (cal.delay_s, sd.delay_s),
+    }
+    for axis, b, b_sd in zip("xyz", cal.gyro_bias, sd.gyro_bias, strict=True):
+        values[f"gyro_bias_{axis}_rad_s"] = (b, b_sd)
+    for name, q in zip(("qx", "qy", "qz", "qw"), cal.cam_from_gyro, strict=True):
+        values[f"cam_from_gyro_{name}"] = (q, None)
+    for axis, r_sd in zip("xyz", sd.rot_deg, strict=True):
+        values[f"cam_from_gyro_rot_{axis}_deg"] = (0.0, r_sd)
+    for name, (value, dev) in values.items():
+        if not name.startswith("cam_from_gyro_rot_"):
+            est.add_metric([s.id, name], value)
+        if dev is not None:
+            std.add_metric([s.id, name], dev)
 
 
 def build_registry(manager: FeedService) -> CollectorRegistry:

@@ -170,8 +170,9 @@ class FeedManager:
 
     def _check_conflicts(self, spec: FeedSpec, *, ignore: str | None = None) -> None:
         """FeedExistsError (409) when ``spec`` would share an output prefix with another
-        feed, or when any feed's input key (its own included) overlaps any feed's output
-        keys: a feed must never consume stabilized frames or meta (its own: a loop)."""
+        feed, when any feed's input or IMU key (its own included) overlaps any feed's output
+        keys (a feed must never consume stabilized frames or meta; its own: a loop), or when
+        its IMU key overlaps its own input key (frames on the IMU decoder and vice versa)."""
         others = [w.spec for w in self._workers.values() if w.spec.id not in (spec.id, ignore)]
         for other in others:
             if other.resolved_output_prefix == spec.resolved_output_prefix:
@@ -183,12 +184,20 @@ class FeedManager:
                 if reader is not spec and writer is not spec:
                     continue  # pairs of existing feeds were checked when they came
                 for out in (writer.stabilized_key, writer.meta_key):
-                    if intersects(reader.resolved_input_key, out):
-                        who = "its own" if reader is writer else f"feed {writer.id!r}'s"
-                        raise FeedExistsError(
-                            f"feed {reader.id!r}: input key {reader.resolved_input_key!r} "
-                            f"overlaps {who} output {out!r}"
-                        )
+                    for what, key in (
+                        ("input key", reader.resolved_input_key),
+                        ("IMU key", reader.resolved_imu_key),
+                    ):
+                        if intersects(key, out):
+                            who = "its own" if reader is writer else f"feed {writer.id!r}'s"
+                            raise FeedExistsError(
+                                f"feed {reader.id!r}: {what} {key!r} overlaps {who} output {out!r}"
+                            )
+        if intersects(spec.resolved_imu_key, spec.resolved_input_key):
+            raise FeedExistsError(
+                f"feed {spec.id!r}: IMU key {spec.resolved_imu_key!r} overlaps its input key "
+                f"{spec.resolved_input_key!r}"
+            )
 
     # ---- CRUD ------------------------------------------------------------------------
     def list(self) -> builtins.list[FeedSpec]:

@@ -5,13 +5,48 @@ from __future__ import annotations
 import numpy as np
 
 from service.engine.result import FrameResult
-from service.transport import FrameMeta, Message
+from service.gyro.calibration import CalibrationEstimate
+from service.transport import CalibrationReport, CalibrationStdReport, FrameMeta, Message
 from service.transport.wire import DecodedFrame
 
 
 def correction_px(result: FrameResult) -> float:
     """Mean displacement (px) of the frame corners under the applied warp."""
     return float(np.mean(np.linalg.norm(result.corners, axis=1)))
+
+
+def _triple(v: object) -> tuple[float, float, float]:
+    a, b, c = (float(x) for x in np.asarray(v, dtype=np.float64).reshape(3))
+    return a, b, c
+
+
+def calibration_report(est: CalibrationEstimate | None) -> CalibrationReport | None:
+    """The wire / stats form of the engine's calibration estimate (None stays None)."""
+    if est is None:
+        return None
+    cam, sd = est.camera, est.std
+    cx, cy = cam.principal_point
+    x, y, z, w = (float(v) for v in cam.cam_from_gyro)
+    return CalibrationReport(
+        f_px=float(cam.f),
+        cx_px=float(cx),
+        cy_px=float(cy),
+        readout_s=float(cam.readout_s),
+        delay_s=float(cam.gyro_delay_s),
+        gyro_bias=_triple(cam.gyro_bias),
+        cam_from_gyro=(x, y, z, w),
+        std=CalibrationStdReport(
+            f_px=float(sd.f_px),
+            cx_px=float(sd.cx_px),
+            cy_px=float(sd.cy_px),
+            readout_s=float(sd.readout_s),
+            delay_s=float(sd.delay_s),
+            gyro_bias=_triple(sd.bias),
+            rot_deg=_triple(sd.rot_deg),
+        ),
+        updates=int(est.updates),
+        frozen=bool(est.frozen),
+    )
 
 
 def build_meta(
@@ -25,13 +60,16 @@ def build_meta(
     engine_ms: float,
     latency_ms: float,
     mpvd: float | None,
+    gyro: bool = False,
+    calibration: CalibrationReport | None = None,
 ) -> FrameMeta:
     """The meta of docs/WIRE.md for processed frame number ``index`` of ``feed``.
 
     result: the engine's result; frame: the decoded input (its attachment gives the source
     index and timestamp); message: the received sample (reception time); reference_index:
     the engine's reference frame (None before it has one); engine_ms: engine time of this
-    frame; latency_ms: receive -> publish; mpvd: the feed's running mpvd, or None.
+    frame; latency_ms: receive -> publish; mpvd: the feed's running mpvd, or None;
+    gyro: the IMU covered the frame; calibration: the online calibration, or None.
     """
     fields: dict[str, object] = {
         **result.scalars(),
@@ -50,5 +88,7 @@ def build_meta(
         "engine_ms": engine_ms,
         "latency_ms": latency_ms,
         "mpvd": mpvd,
+        "gyro": gyro,
+        "calibration": calibration,
     }
     return FrameMeta.model_validate(fields)

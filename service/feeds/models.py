@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from service.engine.config import EngineConfig
 from service.engine.result import LockState
 from service.transport.keys import KEY_EXPR_PATTERN, KEY_PATTERN, check_key_expr
+from service.transport.meta import CalibrationReport
 from service.transport.wire import (
     DEFAULT_MAX_PIXELS,
     MAX_DIMENSION,
@@ -94,6 +95,16 @@ InputKey = Annotated[
         "feed's output keys (409).",
     ),
 ]
+ImuKey = Annotated[
+    str,
+    Field(
+        pattern=KEY_EXPR_PATTERN,
+        max_length=MAX_KEY_LENGTH,
+        description="IMU batches key expression (docs/WIRE.md, 'IMU'; same form as "
+        "input_key); default stillpoint/<id>/imu. It may not overlap any feed's output keys "
+        "nor the feed's own input_key (409).",
+    ),
+]
 OutputPrefix = Annotated[
     str,
     Field(
@@ -112,12 +123,13 @@ class FeedSpec(BaseModel):
 
     id: str = Field(..., pattern=FEED_ID_PATTERN, description="feed id, used in key expressions")
     input_key: InputKey | None = None
+    imu_key: ImuKey | None = None
     output_prefix: OutputPrefix | None = None
     engine: EngineConfig = Field(default_factory=EngineConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
     input: InputPolicy = Field(default_factory=InputPolicy)
 
-    @field_validator("input_key", "output_prefix")
+    @field_validator("input_key", "imu_key", "output_prefix")
     @classmethod
     def _zenoh_accepts(cls, v: str | None) -> str | None:
         # the patterns match exactly what zenoh accepts (tests/transport/test_keys.py);
@@ -127,6 +139,10 @@ class FeedSpec(BaseModel):
     @property
     def resolved_input_key(self) -> str:
         return self.input_key or f"stillpoint/{self.id}/raw"
+
+    @property
+    def resolved_imu_key(self) -> str:
+        return self.imu_key or f"stillpoint/{self.id}/imu"
 
     @property
     def resolved_output_prefix(self) -> str:
@@ -175,17 +191,18 @@ else:
 class FeedPatch(BaseModel):
     """A partial update. ``engine``, ``output`` and ``input`` are deep-merged into the
     current values (a field left out, or a section given as null, keeps its value);
-    ``input_key`` or ``output_prefix`` null goes back to the default."""
+    ``input_key``, ``imu_key`` or ``output_prefix`` null goes back to the default."""
 
     model_config = ConfigDict(extra="forbid")
 
     input_key: InputKey | None = None
+    imu_key: ImuKey | None = None
     output_prefix: OutputPrefix | None = None
     engine: EnginePatch | None = Field(None, description="partial EngineConfig")
     output: OutputPatch | None = Field(None, description="partial OutputConfig")
     input: InputPatch | None = Field(None, description="partial InputPolicy")
 
-    @field_validator("input_key", "output_prefix")
+    @field_validator("input_key", "imu_key", "output_prefix")
     @classmethod
     def _zenoh_accepts(cls, v: str | None) -> str | None:
         return None if v is None else check_key_expr(v)
@@ -227,6 +244,39 @@ class FeedState(StrEnum):
 FeedLock = Literal["locked", "coasting", "lost", "stalled"]
 
 
+class ImuStats(BaseModel):
+    """The feed's IMU input (docs/WIRE.md, "IMU"): messages, samples, the engine's use of
+    them and the online calibration."""
+
+    key: str = Field(..., description="the IMU key expression subscribed")
+    batches_received: int = Field(0, description="IMU messages received")
+    batches_rejected: int = Field(0, description="IMU messages refused by the decoder")
+    rejected: dict[str, int] = Field(
+        default_factory=dict, description="refused IMU messages by reason (docs/WIRE.md)"
+    )
+    batches_overflowed: int = Field(
+        0, description="decoded batches dropped because 256 waited for the engine"
+    )
+    seq_gaps: int = Field(0, description="batch sequence numbers skipped (lost batches)")
+    seq_out_of_order: int = Field(0, description="batches whose seq was not above the last")
+    samples_received: int = Field(0, description="samples in the decoded batches")
+    samples_accepted: int = Field(0, description="samples the engine's IMU buffer kept")
+    samples_reordered: int = Field(0, description="accepted samples that arrived out of order")
+    samples_dropped: dict[str, int] = Field(
+        default_factory=dict,
+        description="samples the buffer refused, by reason: out_of_range, absurd_time, late, "
+        "duplicate, non_finite, bad_shape",
+    )
+    gaps: int = Field(0, description="gaps over 50 ms between samples")
+    clock_resets: int = Field(0, description="IMU clock restarts accepted")
+    frames_covered: int = Field(0, description="frames whose exposure the IMU covered")
+    frames_uncovered: int = Field(0, description="frames of this IMU feed it did not cover")
+    in_use: bool = Field(False, description="the gyro covered the last processed frame")
+    calibration: CalibrationReport | None = Field(
+        None, description="online camera-gyro calibration (null when gyro.calibrate is off)"
+    )
+
+
 class FeedStats(BaseModel):
     """Rolling statistics of a running feed (GET /feeds/{id}/stats)."""
 
@@ -259,6 +309,7 @@ class FeedStats(BaseModel):
     height: int | None = None
     last_error: str | None = None
     counters: dict[str, int] = Field(default_factory=dict, description="engine counters")
+    imu: ImuStats | None = Field(None, description="the IMU input; null until an IMU message")
 
 
 __all__ = [
@@ -270,6 +321,7 @@ __all__ = [
     "FeedState",
     "FeedStats",
     "FeedUnavailableError",
+    "ImuStats",
     "InputPolicy",
     "OutputConfig",
     "ValidationError",

@@ -35,6 +35,12 @@ Size changes: a frame of another size than the current one is rejected (``size_c
 until ``FeedSpec.input.size_change_frames`` consecutive frames have the new size; that
 frame becomes the new reference (``reference_reset: true`` in its meta).
 
+IMU: an engine that takes IMU samples (:class:`~service.feeds.imu.InertialEngine`, e.g.
+``Stabilizer``) gets a subscription on ``FeedSpec.resolved_imu_key``; batches are decoded
+on the zenoh thread and handed to the engine by the engine thread right before each frame
+(:mod:`service.feeds.imu`), and every frame's ``ts`` goes to ``estimate``. A feed that
+receives no IMU message runs exactly as without the subscription.
+
 The newest frames for snapshots live in :mod:`service.feeds.snapshot`, the meta is
 :func:`service.feeds.meta.build_meta`.
 """
@@ -58,7 +64,8 @@ from service.engine.config import BorderMode, EngineConfig
 from service.engine.result import Counters, FrameResult, LockState
 from service.feeds.faults import FeedFaults
 from service.feeds.governor import FrameGovernor, Token
-from service.feeds.meta import build_meta, correction_px
+from service.feeds.imu import FeedImu, InertialEngine
+from service.feeds.meta import build_meta, calibration_report, correction_px
 from service.feeds.models import (
     FeedLock,
     FeedSpec,
@@ -69,9 +76,17 @@ from service.feeds.models import (
 )
 from service.feeds.snapshot import Snapshots
 from service.feeds.stats import FrameRecord, StatsCollector
+from service.gyro.imu import ImuBuffer
 from service.quality import FeedQualityMeter
 from service.transport.meta import META_ENCODING
-from service.transport.session import Channel, LatestSubscription, Message, Publisher, Transport
+from service.transport.session import (
+    Channel,
+    LatestSubscription,
+    Message,
+    Publisher,
+    Subscription,
+    Transport,
+)
 from service.transport.wire import (
     DecodedFrame,
     FrameEncoding,
@@ -159,6 +174,7 @@ class _Processed:
     reference_index: int | None
     small: NDArray[np.uint8]
     token: Token | None
+    gyro: bool = False  # the IMU covered this frame
 
 
 def _release(token: Token | None) -> None:
@@ -198,6 +214,12 @@ class FeedWorker:
         self._transport = transport
         self._engine = engine_factory(spec.engine)
         self._staged = self._engine if isinstance(self._engine, StagedEngine) else None
+        engine = self._engine
+        self._inertial: InertialEngine | None = (
+            engine if isinstance(engine, InertialEngine) and self._staged is not None else None
+        )
+        self._imu = FeedImu(spec.id)
+        self._imu_sub: Subscription | None = None
         self._stats = stats or StatsCollector()
         self._quality = FeedQualityMeter()
         self._stop = threading.Event()
@@ -239,6 +261,10 @@ class FeedWorker:
         try:
             self._declare_outputs(self._spec)
             self._sub = self._transport.subscribe_latest(self._spec.resolved_input_key)
+            if self._inertial is not None:
+                self._imu_sub = self._transport.subscribe(
+                    self._spec.resolved_imu_key, self._imu.on_message
+                )
         except BaseException:
             self.stop()
             raise
@@ -315,8 +341,10 @@ class FeedWorker:
         self._stop.set()
         with self._ctl:
             sub, self._sub = self._sub, None
-        if sub is not None:
-            sub.close()
+            imu_sub, self._imu_sub = self._imu_sub, None
+        for s in (sub, imu_sub):
+            if s is not None:
+                s.close()
         for thread in list(self._threads.values()):
             if thread is not threading.current_thread():
                 thread.join(timeout)
@@ -374,6 +402,16 @@ class FeedWorker:
                     self._base_dropped += old_sub.dropped
             if old_sub is not None:
                 old_sub.close()
+        if (
+            self._inertial is not None
+            and spec.resolved_imu_key != old.resolved_imu_key
+            and not self._stop.is_set()
+        ):
+            new_imu = self._transport.subscribe(spec.resolved_imu_key, self._imu.on_message)
+            with self._ctl:
+                old_imu, self._imu_sub = self._imu_sub, new_imu
+            if old_imu is not None:
+                old_imu.close()
         if spec.resolved_output_prefix != old.resolved_output_prefix:
             self._declare_outputs(spec)
 
@@ -526,7 +564,16 @@ class FeedWorker:
             self._engine.reconfigure(config)
         if reset or item.new_size:
             self._engine.reset_reference()
-        if self._staged is not None:  # rendered by the emit thread
+        gyro = False
+        if self._inertial is not None:  # IMU first, then the frame (rendered by emit)
+            ts = item.frame.header.ts
+            t = self._imu.frame_time(ts if ts is not None else item.msg.received)
+            self._imu.drain(self._inertial)
+            covered = self._engine.counters.imu_frames
+            result = self._inertial.estimate(item.frame.image, item.prepared, ts=t)
+            gyro = self._engine.counters.imu_frames > covered
+            self._imu.in_use = gyro
+        elif self._staged is not None:  # rendered by the emit thread
             result = self._staged.estimate(item.frame.image, item.prepared)
         else:
             result = self._engine.process(item.frame.image, render=True)
@@ -541,6 +588,7 @@ class FeedWorker:
             reference_index=_ref_index(self._engine),
             small=item.small,
             token=item.token,
+            gyro=gyro,
         )
 
     def _emit_loop(self) -> None:
@@ -592,6 +640,8 @@ class FeedWorker:
             engine_ms=engine_ms,
             latency_ms=latency_ms,
             mpvd=self._mpvd_running,
+            gyro=item.gyro,
+            calibration=calibration_report(res.calibration),
         )
         raw_jpeg = msg.payload if frame.encoding is FrameEncoding.JPEG else None
         self._snapshots.update(
@@ -707,6 +757,19 @@ class FeedWorker:
         counters: dict[str, int] = {k: int(v) for k, v in asdict(engine_counters).items()}
         counters.update(self._faults.counters.as_dict())
         counters.update({f"rejected_{k}": v for k, v in summary.rejections.items()})
+        imu = None
+        if self._inertial is not None and self._imu.active:
+            counters.update(self._imu.counters())
+            buffer = self._inertial.imu
+            if buffer is not None:
+                counters.update(_buffer_counters(buffer))
+            imu = self._imu.stats(
+                self._spec.resolved_imu_key,
+                buffer,
+                int(engine_counters.imu_frames),
+                int(engine_counters.imu_uncovered),
+                self._inertial.last_calibration,
+            )
         size = self._size
         engine_lock: LockState | None = summary.lock
         since = None if summary.last_t is None else max(0.0, time.time() - summary.last_t)
@@ -740,6 +803,7 @@ class FeedWorker:
             height=None if size is None else size[1],
             last_error=self._faults.last_error,
             counters=counters,
+            imu=imu,
         )
 
     def _state(self, processed: int, since_last: float | None) -> FeedState:
@@ -752,6 +816,19 @@ class FeedWorker:
         if since_last > self._spec.input.stall_after_s:
             return FeedState.STALLED
         return FeedState.RUNNING
+
+
+def _buffer_counters(buffer: ImuBuffer) -> dict[str, int]:
+    """The engine's IMU buffer counters as flat ``imu_*`` counters."""
+    c = buffer.counters
+    out = {
+        "imu_samples_accepted": int(c.accepted),
+        "imu_samples_reordered": int(c.reordered),
+        "imu_gaps": int(c.gaps),
+        "imu_clock_resets": int(c.clock_resets),
+    }
+    out.update({f"imu_dropped_{k.value}": int(v) for k, v in list(c.dropped.items())})
+    return out
 
 
 def _ref_index(engine: Engine) -> int | None:

@@ -2,7 +2,13 @@
 
 from service.transport.config import DEFAULT_ENDPOINT, ZenohMode, ZenohOptions, build_config
 from service.transport.mailbox import LatestMailbox
-from service.transport.meta import META_ENCODING, META_SCHEMA, FrameMeta
+from service.transport.meta import (
+    META_ENCODING,
+    META_SCHEMA,
+    CalibrationReport,
+    CalibrationStdReport,
+    FrameMeta,
+)
 from service.transport.session import (
     Channel,
     LatestSubscription,
@@ -31,6 +37,8 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "META_ENCODING",
     "META_SCHEMA",
+    "CalibrationReport",
+    "CalibrationStdReport",
     "Channel",
     "DecodedFrame",
     "EncodedFrame",

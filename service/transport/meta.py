@@ -8,6 +8,38 @@ META_SCHEMA = "stillpoint.meta/1"
 META_ENCODING = f"application/json;{META_SCHEMA}"
 
 
+class CalibrationStdReport(BaseModel):
+    """One standard deviation of each calibration estimate (same units as the estimate)."""
+
+    f_px: float
+    cx_px: float
+    cy_px: float
+    readout_s: float
+    delay_s: float
+    gyro_bias: tuple[float, float, float] = Field(..., description="rad/s per gyro axis")
+    rot_deg: tuple[float, float, float] = Field(
+        ..., description="camera-gyro rotation q_c, degrees per axis"
+    )
+
+
+class CalibrationReport(BaseModel):
+    """The online camera-gyro calibration (docs/CONVENTIONS.md, "Camera model"): the current
+    estimate of f, c_x, c_y, t_r, t_d, b_g, q_c and their uncertainties."""
+
+    f_px: float = Field(..., description="focal length f, full-res px")
+    cx_px: float = Field(..., description="principal point c_x, full-res px")
+    cy_px: float = Field(..., description="principal point c_y, full-res px")
+    readout_s: float = Field(..., description="rolling-shutter readout t_r, s")
+    delay_s: float = Field(..., description="gyro delay t_d, s (gyro clock minus frame ts)")
+    gyro_bias: tuple[float, float, float] = Field(..., description="gyro bias b_g, rad/s")
+    cam_from_gyro: tuple[float, float, float, float] = Field(
+        ..., description="camera-gyro rotation q_c, quaternion (x, y, z, w)"
+    )
+    std: CalibrationStdReport
+    updates: int = Field(..., description="accepted calibration updates")
+    frozen: bool = Field(..., description="the estimate is frozen (engine.gyro.freeze)")
+
+
 class FrameMeta(BaseModel):
     """One JSON object per processed frame. Units: px, ms, seconds since the Unix epoch.
 
@@ -41,6 +73,10 @@ class FrameMeta(BaseModel):
     engine_ms: float = Field(..., description="Stabilizer.process wall time, ms")
     latency_ms: float = Field(..., description="receive -> publish inside the service, ms")
     mpvd: float | None = Field(None, description="running mean pixel value difference")
+    gyro: bool = Field(False, description="the IMU covered this frame: gyro rows and motion")
+    calibration: CalibrationReport | None = Field(
+        None, description="the online camera-gyro calibration (null without IMU)"
+    )
 
     def to_json_bytes(self) -> bytes:
         return self.model_dump_json(by_alias=True).encode()

@@ -1,0 +1,186 @@
+"""A feed's IMU input (docs/WIRE.md, "IMU"): decoded on the zenoh thread, queued, and
+handed to the engine on the engine's own thread.
+
+The engine is not thread-safe and belongs to the feed's engine stage, so the zenoh
+callback (:meth:`FeedImu.on_message`) only decodes (total: every refusal is counted by
+reason and logged rate-limited) and appends to a bounded queue; the engine stage calls
+:meth:`FeedImu.drain` right before each frame, which pushes the waiting batches into
+``engine.add_imu`` in arrival order. Samples are aligned to frames by time alone.
+
+Times: frames' ``ts`` and IMU ``t`` share the publisher's clock (typically seconds since
+the Unix epoch). Before they reach the engine both are moved to a feed-local origin (a
+whole second one minute before the first frame's ``ts``), so the engine's time arithmetic
+(row times, the calibration's delay derivatives) works on small numbers, not on 1.7e9 s.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import Counter, deque
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.engine.result import FrameResult
+from service.feeds.meta import calibration_report
+from service.feeds.models import ImuStats
+from service.feeds.stats import RateLimitedLog
+from service.gyro.calibration import CalibrationEstimate
+from service.gyro.imu import ImuBatch, ImuBuffer, PushReport
+from service.transport.imu_wire import DecodedImu, ImuWireError, decode_imu
+from service.transport.session import Message
+
+log = logging.getLogger("service.feeds.worker")
+
+MAX_QUEUED_BATCHES = 256
+"""Decoded batches waiting for the engine at most; beyond, the oldest is dropped (counted)."""
+ORIGIN_LEAD_S = 60.0
+"""The feed-local time origin lies this long before the first frame's ``ts`` (whole s)."""
+
+
+@runtime_checkable
+class InertialEngine(Protocol):
+    """What the feed needs from an engine that takes IMU samples (``Stabilizer`` is one)."""
+
+    def add_imu(self, batch: ImuBatch) -> PushReport: ...
+
+    @property
+    def imu(self) -> ImuBuffer | None: ...
+
+    @property
+    def last_calibration(self) -> CalibrationEstimate | None: ...
+
+    def estimate(
+        self, frame: NDArray[np.uint8], prepared: Any = None, ts: float | None = None
+    ) -> FrameResult: ...
+
+
+class FeedImu:
+    """The IMU input of one feed: counters, the queue, the time origin. Thread-safe."""
+
+    def __init__(self, feed_id: str) -> None:
+        self.feed_id = feed_id
+        self._lock = threading.Lock()
+        self._queue: deque[DecodedImu] = deque()
+        self._log = RateLimitedLog()
+        self.batches_received = 0
+        self.samples_received = 0
+        self.overflowed = 0
+        self.seq_gaps = 0
+        self.seq_out_of_order = 0
+        self._rejected: Counter[str] = Counter()
+        self._last_seq: int | None = None
+        self._origin: float | None = None  # engine thread only
+        self.in_use = False  # engine thread writes, readers take a snapshot
+        self.last_error: str | None = None
+
+    @property
+    def active(self) -> bool:
+        """Whether any IMU message (valid or not) arrived."""
+        with self._lock:
+            return self.batches_received > 0 or bool(self._rejected)
+
+    # ---- zenoh thread ----------------------------------------------------------------
+    def on_message(self, msg: Message) -> None:
+        """Decode one IMU message and queue it; never raises (refusals are counted)."""
+        try:
+            dec = decode_imu(msg.payload, msg.encoding, msg.attachment)
+        except ImuWireError as exc:
+            self._reject(exc.reason.value, str(exc))
+            return
+        except Exception as exc:  # the decoder is total; a bug must not reach zenoh
+            self._reject("bad_attachment", f"IMU decoder error: {exc!r}")
+            return
+        with self._lock:
+            self.batches_received += 1
+            self.samples_received += dec.count
+            seq = dec.header.seq
+            if seq is not None:
+                last = self._last_seq
+                if last is not None and seq <= last:
+                    self.seq_out_of_order += 1
+                elif last is not None and seq > last + 1:
+                    self.seq_gaps += seq - last - 1
+                self._last_seq = seq
+            self._queue.append(dec)
+            if len(self._queue) > MAX_QUEUED_BATCHES:
+                self._queue.popleft()
+                self.overflowed += 1
+
+    def _reject(self, reason: str, message: str) -> None:
+        with self._lock:
+            self._rejected[reason] += 1
+            self.last_error = message
+        ok, suppressed = self._log.allow()
+        if ok:
+            more = f" ({suppressed} more since the last report)" if suppressed else ""
+            log.warning("feed %s: rejected an IMU message: %s%s", self.feed_id, message, more)
+
+    # ---- engine thread ---------------------------------------------------------------
+    def frame_time(self, ts: float) -> float:
+        """A frame's ``ts`` on the feed-local clock (fixes the origin on the first call)."""
+        if self._origin is None:
+            self._origin = float(math.floor(ts) - ORIGIN_LEAD_S) if math.isfinite(ts) else 0.0
+        return ts - self._origin
+
+    def drain(self, engine: InertialEngine) -> int:
+        """Push the waiting batches into ``engine`` (after :meth:`frame_time` of the frame
+        they precede); returns how many."""
+        with self._lock:
+            batches = list(self._queue)
+            self._queue.clear()
+        origin = self._origin if self._origin is not None else 0.0
+        for dec in batches:
+            engine.add_imu(ImuBatch(dec.t - origin, dec.gyro, dec.accel))
+        return len(batches)
+
+    # ---- any thread ------------------------------------------------------------------
+    def counters(self) -> dict[str, int]:
+        """Flat ``imu_*`` counters for ``FeedStats.counters`` (and /metrics)."""
+        with self._lock:
+            out = {
+                "imu_batches_received": self.batches_received,
+                "imu_samples_received": self.samples_received,
+                "imu_batches_rejected": sum(self._rejected.values()),
+                "imu_batches_overflowed": self.overflowed,
+                "imu_seq_gaps": self.seq_gaps,
+                "imu_seq_out_of_order": self.seq_out_of_order,
+            }
+            out.update({f"imu_rejected_{k}": v for k, v in self._rejected.items()})
+        return out
+
+    def stats(
+        self,
+        key: str,
+        buffer: ImuBuffer | None,
+        covered: int,
+        uncovered: int,
+        calibration: CalibrationEstimate | None,
+    ) -> ImuStats:
+        with self._lock:
+            rejected = dict(self._rejected)
+            received, samples = self.batches_received, self.samples_received
+            overflowed, gaps, ooo = self.overflowed, self.seq_gaps, self.seq_out_of_order
+        c = buffer.counters if buffer is not None else None
+        return ImuStats(
+            key=key,
+            batches_received=received,
+            batches_rejected=sum(rejected.values()),
+            rejected=rejected,
+            batches_overflowed=overflowed,
+            seq_gaps=gaps,
+            seq_out_of_order=ooo,
+            samples_received=samples,
+            samples_accepted=0 if c is None else int(c.accepted),
+            samples_reordered=0 if c is None else int(c.reordered),
+            samples_dropped={} if c is None else {k.value: int(v) for k, v in c.dropped.items()},
+            gaps=0 if c is None else int(c.gaps),
+            clock_resets=0 if c is None else int(c.clock_resets),
+            frames_covered=covered,
+            frames_uncovered=uncovered,
+            in_use=self.in_use,
+            calibration=calibration_report(calibration),
+        )
