@@ -7,6 +7,16 @@ heavy_traffic, windy; see ``service.media.sources``). Frames go to ``--key`` (de
 docs/WIRE.md. Files and synthetic clips are paced at their frame rate (or ``--fps``);
 cameras and streams at the rate they deliver. ``--loop`` restarts a file or clip at its
 end. The loop itself is ``service.media.publish``.
+
+IMU (docs/WIRE.md, "IMU"): ``--imu LOG`` streams an IMU log (EuRoC's ``imu0/data.csv``
+layout, or any ``t, gx, gy, gz[, ax, ay, az]`` table) paced with the frames on
+``--imu-key`` (default: the key's parent + ``/imu``, the feed's default), with
+``--timestamps FILE`` for the frame times on the log's clock and ``--time-scale 1e-9``
+for nanosecond clocks (EuRoC). A synthetic clip sends its simulated IMU unless
+``--no-imu``. Example (EuRoC)::
+
+    python -m clients.publisher cam0.mp4 --key stillpoint/euroc/raw \
+        --imu imu0/data.csv --timestamps cam0/data.csv --time-scale 1e-9
 """
 
 from __future__ import annotations
@@ -16,6 +26,7 @@ import logging
 import sys
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 
 from clients.common import add_zenoh_arguments, stop_on_signals, zenoh_options
 from service.media.publish import DEFAULT_KEY, PublisherConfig, publish
@@ -51,6 +62,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--wait-subscriber", type=float, default=0.0, metavar="S", help="wait for a subscriber"
     )
+    parser.add_argument(
+        "--imu", type=Path, default=None, help="IMU log: t, gx, gy, gz[, ax, ay, az] per line"
+    )
+    parser.add_argument(
+        "--timestamps", type=Path, default=None, help="frame times, one per line (log clock)"
+    )
+    parser.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="unit of the IMU log and timestamp clocks in s (1e-9: nanoseconds, EuRoC)",
+    )
+    parser.add_argument("--imu-key", default=None, help="IMU key (default: <key parent>/imu)")
+    parser.add_argument("--no-imu", action="store_true", help="do not send a synthetic clip's IMU")
     add_zenoh_arguments(parser)
     return parser
 
@@ -69,6 +94,11 @@ def config_from_args(args: argparse.Namespace) -> PublisherConfig:
         seed=args.seed,
         wait_subscriber_s=args.wait_subscriber,
         zenoh=zenoh_options(args),
+        imu=args.imu,
+        timestamps=args.timestamps,
+        time_scale=args.time_scale,
+        imu_key=args.imu_key,
+        send_imu=not args.no_imu,
     )
 
 
@@ -84,9 +114,15 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
     except (OSError, ValueError, TransportError) as exc:
         print(f"publisher: {exc}", file=sys.stderr)
         return 1
+    imu = (
+        f", {report.imu_samples} IMU samples in {report.imu_batches} batches to "
+        f"{config.resolved_imu_key}"
+        if report.imu_batches
+        else ""
+    )
     print(
         f"published {report.frames} frames to {config.key} in {report.seconds:.1f} s "
-        f"({report.fps:.1f} fps)",
+        f"({report.fps:.1f} fps){imu}",
         flush=True,
     )
     return 0

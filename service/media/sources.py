@@ -5,7 +5,8 @@ None at the end); ``live`` sources (cameras, streams) are paced by the device it
 never rewound. ``open_source`` maps a source spec to one:
 
 - ``synthetic`` / ``synthetic:<preset>``: a hovering-drone clip of :mod:`service.sim`
-  (presets :data:`SYNTHETIC_PRESETS`);
+  (presets :data:`SYNTHETIC_PRESETS`), with its IMU log (:meth:`SyntheticSource.imu`;
+  frame i is stamped ``i / fps`` on the same clock);
 - a camera index (``0``), an RTSP/HTTP URL or a video file path: ``cv2.VideoCapture``.
 """
 
@@ -17,9 +18,10 @@ import cv2
 import numpy as np
 
 from service.arrays import U8
+from service.gyro.imu import ImuBatch
 from service.sim import SceneConfig, SyntheticClip
 
-SYNTHETIC_PRESETS = ("calm", "heavy_traffic", "windy")
+SYNTHETIC_PRESETS = ("calm", "heavy_traffic", "windy", "rolling_shutter")
 
 
 class FrameSource(Protocol):
@@ -86,6 +88,12 @@ class SyntheticSource:
     def rewind(self) -> bool:
         self._i = 0
         return True
+
+    def imu(self) -> ImuBatch:
+        """The clip's IMU log: gyro-clock times (frame i is at ``i / fps`` on the camera
+        clock, the gyro clock runs ``gyro_delay_s`` ahead), gyro rad/s, accelerometer."""
+        log = self._clip.imu()
+        return ImuBatch(log.t, log.gyro, log.accel)
 
     def close(self) -> None:
         pass
