@@ -134,7 +134,7 @@ class FeedImu:
             self._queue.clear()
         origin = self._origin if self._origin is not None else 0.0
         for dec in batches:
-            engine.add_imu(ImuBatch(dec.t - origin, dec.gyro, dec.accel))
+            engine.add_imu(ImuBatch(dec.times_from(origin), dec.gyro, dec.accel))
         return len(batches)
 
     # ---- any thread ------------------------------------------------------------------

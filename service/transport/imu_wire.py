@@ -108,6 +108,20 @@ class DecodedImu:
     accel: NDArray[np.float64] | None
     header: ImuHeader
 
+    def times_from(self, origin: float) -> NDArray[np.float64]:
+        """``t - origin`` without the rounding of ``t``: ``(t_col * unit) + (t0 - origin)``
+        (the difference of two epoch times is exact), so relative times keep their
+        precision."""
+        scaled = self.t_rel
+        return np.asarray(scaled + (self.header.t0 - origin), dtype=np.float64)
+
+    @property
+    def t_rel(self) -> NDArray[np.float64]:
+        """The ``t`` column in seconds, before ``t0``."""
+        return self._t_rel
+
+    _t_rel: NDArray[np.float64]
+
     @property
     def count(self) -> int:
         return int(self.t.shape[0])
@@ -199,7 +213,8 @@ def _decode(
         )
     gyro = np.ascontiguousarray(rows[:, 1:4])
     accel = np.ascontiguousarray(rows[:, 4:7]) if cols == 7 else None
-    return DecodedImu(np.ascontiguousarray(t), gyro, accel, header)
+    scaled = np.asarray(rows[:, 0] * TIME_UNITS[header.t_unit], dtype=np.float64)
+    return DecodedImu(np.ascontiguousarray(t), gyro, accel, header, scaled)
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,207 @@
+"""The IMU over zenoh, end to end on real loopback sessions: a synthetic rolling-shutter
+clip and its IMU published to a feed with a gyro method (the feed uses the gyro, the online
+calibration's estimates appear in meta and stats, freezing it through the feed definition
+works live), malformed IMU messages are counted by reason while the frames go on, and a
+feed that receives no IMU produces exactly what the engine alone produces."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from service.engine import EngineConfig, Method, Stabilizer
+from service.engine.config import GyroConfig
+from service.feeds.models import FeedSpec
+from service.feeds.worker import FeedWorker
+from service.gyro.imu import ImuBatch
+from service.media.publish import ImuStream
+from service.sim.synthetic import SceneConfig, SyntheticClip
+from service.transport import Channel, FrameMeta, Transport, encode_frame
+from service.transport.imu_wire import IMU_ENCODING, encode_imu
+from service.transport.wire import FrameEncoding
+from tests.fixtures import FeedClient, camera_of, wait_until, warm_up
+
+N_FRAMES = 36
+EXTRA = 3  # frames after freezing
+FPS = 25.0
+
+
+@pytest.fixture(scope="module")
+def rs_clip() -> SyntheticClip:
+    return SyntheticClip(
+        SceneConfig.rolling_shutter(
+            width=320, height=240, n_frames=N_FRAMES + EXTRA, fps=FPS, n_cars=2
+        )
+    )
+
+
+@pytest.fixture(scope="module")
+def rs_frames(rs_clip: SyntheticClip) -> list[NDArray[np.uint8]]:
+    return [rs_clip.frame(i) for i in range(N_FRAMES + EXTRA)]
+
+
+def _spec(clip: SyntheticClip, feed_id: str) -> FeedSpec:
+    """A gyro feed from a rough start: the intrinsics known, t_r, t_d, b_g, q_c not."""
+    engine = EngineConfig(
+        method=Method.COMBI_PER_GYRO,
+        camera=camera_of(clip),
+        gyro=GyroConfig(calibrate=True, calibrate_every=2),
+    )
+    return FeedSpec(id=feed_id, engine=engine)
+
+
+@pytest.fixture()
+def gyro_worker(service_transport: Transport, rs_clip: SyntheticClip) -> Iterator[FeedWorker]:
+    w = FeedWorker(_spec(rs_clip, "gyro"), service_transport)
+    w.start()
+    yield w
+    w.stop()
+
+
+def _send(client: FeedClient, image: NDArray[np.uint8], index: int, ts: float) -> FrameMeta:
+    before = len(client.metas)
+    enc = encode_frame(image, FrameEncoding.BGR8, index=index, ts=ts)
+    client.pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+    if not client.wait_metas(before + 1, 30.0):
+        raise AssertionError(f"no meta for frame {index}")
+    return client.metas[before]
+
+
+def _malformed() -> list[tuple[str, bytes, str, bytes | None]]:
+    """(expected reason, payload, encoding, attachment) of hostile IMU messages."""
+    good = encode_imu(np.array([1.0, 1.0025]), np.zeros((2, 3)))
+    nan = struct.pack("<8d", 1.0, math.nan, 0, 0, 1.0025, 0, 0, 0)
+    return [
+        ("bad_attachment", good.payload, IMU_ENCODING, b"{not json"),
+        ("bad_attachment", good.payload, IMU_ENCODING, b"[" * 5000 + b"]" * 5000),
+        ("bad_attachment", good.payload, IMU_ENCODING, b'{"v": 1, "count": 1' + b"0" * 99 + b"}"),
+        ("bad_count", good.payload, IMU_ENCODING, json.dumps(
+            {"v": 1, "fields": "t,gx,gy,gz", "count": 10**9}).encode()),
+        ("size_mismatch", good.payload[:-8], IMU_ENCODING, good.attachment),
+        ("non_finite", nan, IMU_ENCODING, good.attachment),
+        ("unknown_encoding", good.payload, "image/jpeg", good.attachment),
+        ("empty", b"", IMU_ENCODING, good.attachment),
+        ("bad_version", good.payload, IMU_ENCODING, b'{"v": 7}'),
+    ]  # fmt: skip
+
+
+def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
+    gyro_worker: FeedWorker,
+    client_transport: Transport,
+    rs_clip: SyntheticClip,
+    rs_frames: list[NDArray[np.uint8]],
+) -> None:
+    spec = gyro_worker.spec
+    client = FeedClient(client_transport, spec, watch_frames=False)
+    imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)  # lock-step
+    hostile = _malformed()
+    # warm-up: a malformed probe until the feed counts one (zenoh routes are set up then)
+    probe = hostile[-1]
+    sent_probes: list[int] = []
+
+    def put_probe() -> None:
+        imu_pub.put(probe[1], encoding=probe[2], attachment=probe[3])
+        sent_probes.append(1)
+
+    warm_up(put_probe, lambda: gyro_worker.stats().imu is not None)
+    probes = len(sent_probes)
+    log = rs_clip.imu()
+    stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
+    base = float(math.floor(time.time()))
+    metas = []
+    for i, image in enumerate(rs_frames[:N_FRAMES]):
+        stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
+        if i == N_FRAMES // 2:  # the hostile messages between two frames
+            for _, payload, encoding, attachment in hostile:
+                imu_pub.put(payload, encoding=encoding, attachment=attachment)
+        metas.append(_send(client, image, i, base + rs_clip.frame_time(i)))
+
+    assert [m.source_index for m in metas] == list(range(N_FRAMES)), "no frame lost"
+    assert all(m.gyro for m in metas[1:]), "every frame after the first batch uses the gyro"
+    assert all(m.calibration is not None for m in metas)
+    stats = gyro_worker.stats()
+    imu = stats.imu
+    assert imu is not None and imu.in_use and imu.key == spec.resolved_imu_key
+    assert imu.frames_covered >= N_FRAMES - 1 and imu.frames_uncovered <= 1
+    # every hostile message counted by its reason; nothing else refused
+
+    def refused() -> int:
+        got = gyro_worker.stats().imu
+        return 0 if got is None else got.batches_rejected
+
+    wait_until(lambda: refused() >= probes + len(hostile))
+    imu = gyro_worker.stats().imu
+    assert imu is not None
+    expected: dict[str, int] = {"bad_version": probes}
+    for reason, *_ in hostile:
+        expected[reason] = expected.get(reason, 0) + 1
+    assert imu.rejected == expected
+    assert imu.batches_rejected == sum(expected.values())
+    # every good sample reached the engine's buffer, in order, none lost or duplicated
+    assert imu.batches_received == stream.seq and imu.seq_gaps == 0 == imu.seq_out_of_order
+    assert imu.samples_received == int(np.searchsorted(stream.t, stream.frame_time(N_FRAMES)
+                                                        + stream.lead_s))  # fmt: skip
+    assert imu.samples_accepted == imu.samples_received
+    assert sum(imu.samples_dropped.values()) == 0
+    assert stats.frames_processed == N_FRAMES and stats.frames_rejected == 0
+    assert stats.counters["engine_errors"] == 0 and stats.counters["imu_batches_rejected"] > 0
+    # the calibration ran and reports finite estimates with uncertainties
+    cal = imu.calibration
+    assert cal is not None and cal.updates >= 3 and not cal.frozen
+    assert metas[-1].calibration is not None and metas[-1].calibration.updates == cal.updates
+    sd = cal.std
+    for v in (sd.f_px, sd.readout_s, sd.delay_s, *sd.gyro_bias, *sd.rot_deg):
+        assert math.isfinite(v) and v > 0.0
+    assert abs(cal.f_px - float(rs_clip.calibration.k[0, 0])) < 0.05 * cal.f_px
+    assert abs(math.hypot(*cal.cam_from_gyro) - 1.0) < 1e-9
+
+    # freezing through the feed definition (PATCH engine.gyro.freeze) works live
+    frozen = spec.engine.model_copy(update={"gyro": spec.engine.gyro.model_copy(
+        update={"freeze": True})})  # fmt: skip
+    gyro_worker.update(spec.model_copy(update={"engine": frozen}))
+    for i in range(N_FRAMES, N_FRAMES + EXTRA):
+        stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
+        meta = _send(client, rs_frames[i], i, base + rs_clip.frame_time(i))
+        assert meta.gyro and meta.calibration is not None and meta.calibration.frozen
+        assert meta.calibration.updates == cal.updates and not meta.reference_reset
+    after = gyro_worker.stats().imu
+    assert after is not None and after.calibration is not None and after.calibration.frozen
+
+
+def test_feed_without_imu_matches_the_engine_alone(
+    service_transport: Transport,
+    client_transport: Transport,
+    small_clip: SyntheticClip,
+) -> None:
+    """No IMU message: the feed's warps are bit-for-bit those of a Stabilizer that never
+    heard of an IMU, and neither meta nor stats mention one."""
+    frames = [small_clip.frame(i) for i in range(10)]
+    worker = FeedWorker(FeedSpec(id="plain"), service_transport)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, worker.spec, watch_frames=False)
+        client.connect(frames[0], 0, frames=False)
+        for i in range(1, len(frames)):
+            client.step(frames[i], i)
+        metas = list(client.metas)
+        stats = worker.stats()
+    finally:
+        worker.stop()
+    feed_imu = ("imu_batches", "imu_samples", "imu_rejected", "imu_dropped", "imu_seq")
+    assert stats.imu is None and not any(k.startswith(feed_imu) for k in stats.counters)
+    assert stats.counters["imu_frames"] == 0 == stats.counters["imu_uncovered"]
+    assert not any(m.gyro or m.calibration is not None for m in metas)
+    reference = Stabilizer(EngineConfig())
+    warm = [m for m in metas if m.source_index == 0]
+    expected = [reference.process(frames[0], render=False).warp for _ in warm]
+    expected += [reference.process(f, render=False).warp for f in frames[1:]]
+    assert len(metas) == len(expected)
+    for meta, warp in zip(metas, expected, strict=True):
+        assert np.allclose(np.asarray(meta.warp), warp, atol=1e-9, rtol=0.0)
