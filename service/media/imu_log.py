@@ -5,7 +5,8 @@ or whitespace-separated, ``#`` comments and one non-numeric header line allowed.
 the gyro clock (seconds, or nanoseconds with ``time_scale=1e-9``: EuRoC's ``imu0`` files);
 gyro in rad/s and accelerometer in m/s^2, IMU axes (docs/CONVENTIONS.md, "Gyro, rolling
 shutter and 3D rotation"). A timestamps file holds one frame time per line (first column,
-the same clock unit), in frame order.
+the same clock unit; further columns, e.g. EuRoC's ``cam0/data.csv`` file names, are
+ignored), in frame order.
 """
 
 from __future__ import annotations
@@ -22,13 +23,13 @@ class ImuLogError(ValueError):
     """The file is not a table of IMU samples or timestamps."""
 
 
-def _table(path: Path, min_cols: int) -> F64:
+def _table(path: Path, min_cols: int, max_cols: int | None = None) -> F64:
     rows: list[list[float]] = []
     for n, line in enumerate(Path(path).read_text().splitlines()):
         text = line.split("#", 1)[0].strip()
         if not text:
             continue
-        parts = text.replace(",", " ").split()
+        parts = text.replace(",", " ").split()[:max_cols]
         try:
             rows.append([float(v) for v in parts])
         except ValueError:
@@ -51,4 +52,4 @@ def read_imu_log(path: Path, time_scale: float = 1.0, t0: float = 0.0) -> ImuBat
 
 def read_timestamps(path: Path, time_scale: float = 1.0, t0: float = 0.0) -> F64:
     """(N,) frame timestamps ``t * time_scale - t0`` s, in frame order."""
-    return np.asarray(_table(path, 1)[:, 0] * time_scale - t0, dtype=np.float64)
+    return np.asarray(_table(path, 1, max_cols=1)[:, 0] * time_scale - t0, dtype=np.float64)
