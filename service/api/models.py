@@ -21,6 +21,7 @@ class FeedKeys(_Out):
     """The zenoh key expressions a feed uses, resolved from its spec."""
 
     input: str = Field(..., description="raw frames are read from this key expression")
+    imu: str = Field(..., description="IMU batches are read from this key expression")
     stabilized: str = Field(..., description="stabilized frames are published here")
     meta: str = Field(..., description="one JSON meta record per processed frame")
 
@@ -33,7 +34,10 @@ class FeedOut(FeedSpec):
     @classmethod
     def from_spec(cls, spec: FeedSpec) -> FeedOut:
         keys = FeedKeys(
-            input=spec.resolved_input_key, stabilized=spec.stabilized_key, meta=spec.meta_key
+            input=spec.resolved_input_key,
+            imu=spec.resolved_imu_key,
+            stabilized=spec.stabilized_key,
+            meta=spec.meta_key,
         )
         return cls(**spec.model_dump(), keys=keys)
 

@@ -227,6 +227,10 @@ def test_too_long_feed_id_in_path_is_422(app_service: AppService, steady: dict[s
         ({"id": "kx", "input_key": "stillpoint/**"}, 409, "overlaps its own output"),
         ({"id": "kx", "input_key": "stillpoint/steady/*"}, 409, "feed 'steady'"),
         ({"id": "kx", "output_prefix": "cams/kx", "input_key": "cams/**"}, 409, "overlaps"),
+        ({"id": "kx", "imu_key": "a/**/**"}, 422, "imu_key"),
+        ({"id": "kx", "imu_key": "stillpoint/kx/*"}, 409, "IMU key 'stillpoint/kx/*' overlaps"),
+        ({"id": "kx", "imu_key": "stillpoint/steady/meta"}, 409, "feed 'steady'"),
+        ({"id": "kx", "input_key": "cams/kx/*", "imu_key": "cams/kx/imu"}, 409, "its input key"),
     ],
 )
 def test_key_expressions_are_checked(

@@ -15,6 +15,7 @@ def test_create_list_get_update_delete(app_service: AppService) -> None:
     assert body["engine"]["method"] == "stabkal-rig"
     assert body["keys"] == {
         "input": "stillpoint/crud/raw",
+        "imu": "stillpoint/crud/imu",
         "stabilized": "stillpoint/crud/stabilized",
         "meta": "stillpoint/crud/meta",
     }
@@ -40,16 +41,24 @@ def test_create_list_get_update_delete(app_service: AppService) -> None:
 
 def test_custom_keys(app_service: AppService) -> None:
     c = app_service.client
-    spec = {"id": "keyed", "input_key": "cams/front/jpeg", "output_prefix": "out/front"}
+    spec = {
+        "id": "keyed",
+        "input_key": "cams/front/jpeg",
+        "imu_key": "cams/front/gyro",
+        "output_prefix": "out/front",
+    }
     r = c.post("/feeds", json=spec, headers=AUTH)
     assert r.status_code == 201, r.text
     assert r.json()["keys"] == {
         "input": "cams/front/jpeg",
+        "imu": "cams/front/gyro",
         "stabilized": "out/front/stabilized",
         "meta": "out/front/meta",
     }
     r = c.patch("/feeds/keyed", json={"input_key": "cams/back/jpeg"}, headers=AUTH)
     assert r.json()["keys"]["input"] == "cams/back/jpeg"
+    r = c.patch("/feeds/keyed", json={"imu_key": None}, headers=AUTH)
+    assert r.json()["keys"]["imu"] == "stillpoint/keyed/imu"
     assert c.delete("/feeds/keyed", headers=AUTH).status_code == 204
 
 
