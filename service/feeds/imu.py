@@ -37,6 +37,9 @@ log = logging.getLogger("service.feeds.worker")
 
 MAX_QUEUED_BATCHES = 256
 """Decoded batches waiting for the engine at most; beyond, the oldest is dropped (counted)."""
+SEQ_RESTART = 64
+"""A ``seq`` this far below the highest seen is a restarted publisher (counted once as out
+of order, then followed); a smaller step back is a reordered batch (the highest kept)."""
 ORIGIN_LEAD_S = 60.0
 """The feed-local time origin lies this long before the first frame's ``ts`` (whole s)."""
 
@@ -102,9 +105,12 @@ class FeedImu:
                 last = self._last_seq
                 if last is not None and seq <= last:
                     self.seq_out_of_order += 1
-                elif last is not None and seq > last + 1:
-                    self.seq_gaps += seq - last - 1
-                self._last_seq = seq
+                    if last - seq > SEQ_RESTART:  # a restarted publisher: follow it
+                        self._last_seq = seq
+                else:
+                    if last is not None and seq > last + 1:
+                        self.seq_gaps += seq - last - 1
+                    self._last_seq = seq
             self._queue.append(dec)
             if len(self._queue) > MAX_QUEUED_BATCHES:
                 self._queue.popleft()
