@@ -20,7 +20,7 @@ from service.media.shared import load_texture
 from service.media.video import probe, read_frames
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
-Profile = Literal["calm", "heavy_traffic", "windy", "low_altitude"]
+Profile = Literal["calm", "heavy_traffic", "windy", "low_altitude", "rolling_shutter"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +103,8 @@ def quick_suite() -> list[ClipSpec]:
         SyntheticSpec("syn-traffic", "heavy_traffic", 640, 360, 80, _TEX_URBAN, seed=2),
         SyntheticSpec("syn-windy", "windy", 640, 360, 120, _TEX_PARK, seed=3),
         SyntheticSpec("syn-windy-1080p", "windy", 1920, 1080, 40, _TEX_MAIN, seed=4),
+        # 30 ms readout, 2-4 px vibration at 8-20 Hz, a MEMS gyro: the gyro settings' clip
+        SyntheticSpec("syn-rolling-shutter", "rolling_shutter", 640, 360, 80, _TEX_MAIN, seed=6),
         RealSpec("real-meshflow-small", "handheld_shaky_meshflow_small_320x180.avi", 80),
         RealSpec("real-topdown-parking", "topdown_parkinglot_intel_768x432.mp4", 80),
         RealSpec("real-mav-euroc", "mav_euroc_v101_cam0_752x480_lossless.mp4", 80),
@@ -116,6 +118,9 @@ def full_suite() -> list[ClipSpec]:
         SyntheticSpec("syn-traffic", "heavy_traffic", 1920, 1080, 1500, _TEX_URBAN, seed=2),
         SyntheticSpec("syn-windy", "windy", 1920, 1080, 3000, _TEX_PARK, seed=3),
         SyntheticSpec("syn-long-720p", "windy", 1280, 720, 15000, _TEX_MAIN, seed=5),
+        SyntheticSpec(
+            "syn-rolling-shutter", "rolling_shutter", 1920, 1080, 1500, _TEX_MAIN, seed=6
+        ),
         *_REAL_ALL,
     ]
 

@@ -33,8 +33,21 @@ from service.media.video import LosslessWriter, read_frames
 log = logging.getLogger(__name__)
 
 RAW = "raw"
-STILLPOINT: dict[str, Method] = {m.value: m for m in Method if m is not Method.RAW}
-DEFAULT_STILLPOINT = ["combi-per", "combi-rig", "reglpos-per", "stabkal-per"]
+STILLPOINT: dict[str, Method] = {
+    m.value: m for m in Method if m not in (Method.RAW, Method.GYRO_REGRESSION)
+}
+"""The online settings (gyro-regression needs its offline plan: ``stillpoint stabilize``)."""
+DEFAULT_STILLPOINT = [
+    "combi-per",
+    "combi-rig",
+    "reglpos-per",
+    "stabkal-per",
+    "combi-per-gyro",
+    "gyro-slerp",
+    "gyro-ukf",
+]
+"""The gyro settings run on the synthetic clips (each has an IMU stream with its exact
+calibration) and are skipped on real clips."""
 DEFAULT_PEERS = ["vidstab", "vidstab-tripod", "deshake", "pyvidstab"]
 DEFAULT_METHODS = [*DEFAULT_STILLPOINT, RAW, *DEFAULT_PEERS]
 #: FFmpeg decode/encode baselines (filter-only fps) are timed on clips at least this tall
@@ -109,9 +122,13 @@ def evaluate_clip(source: Source, peers: dict[str, Peer], opts: RunOptions) -> d
         ecc = EccResidualEstimator(source.clean_reference)
     known = [m for m in opts.methods if m == RAW or m in STILLPOINT]
     skipped: dict[str, str] = {}
+    if source.clip is None:  # no IMU stream: the gyro settings cannot run
+        for name in [m for m in known if m != RAW and STILLPOINT[m].needs_imu]:
+            known.remove(name)
+            skipped[name] = "needs an IMU (synthetic clips have one; this clip has none)"
     runnable: list[tuple[str, Peer]] = []
     for name in opts.methods:
-        if name in known:
+        if name in known or name in skipped:
             continue
         peer = peers.get(name)
         reason = "unknown method" if peer is None else peer.unavailable_reason()
@@ -161,7 +178,9 @@ def _run_known(
     write: bool,
 ) -> Path | None:
     """Lockstep pass: Stillpoint settings and raw; writes the peers' input when ``write``."""
-    stabs = {n: Stabilizer(EngineConfig(method=STILLPOINT[n])) for n in names if n != RAW}
+    stabs = {n: _stabilizer(source, STILLPOINT[n]) for n in names if n != RAW}
+    clip = source.clip
+    gyro = clip is not None and any(STILLPOINT[n].needs_imu for n in stabs)
     meters = {
         n: MethodMeter(source, known_warps=True, ecc=ecc, ecc_stride=opts.ecc_stride) for n in names
     }
@@ -193,7 +212,13 @@ def _run_known(
     try:
         timings = {n: meters[n].timing for n in stabs}
         lockstep(
-            source.frames(), stabs, observe, timings, before=before, progress=lambda _: _tick(bar)
+            source.frames(),
+            stabs,
+            observe,
+            timings,
+            before=before,
+            progress=lambda _: _tick(bar),
+            ts=clip.frame_time if gyro and clip is not None else None,
         )
     finally:
         bar.close()
@@ -217,6 +242,17 @@ def _run_known(
             r.pop("throughput_fps", None)
         results[n] = r
     return path
+
+
+def _stabilizer(source: Source, method: Method) -> Stabilizer:
+    """The engine of one setting: the 2D settings with the default camera model (as a user
+    runs them); the gyro settings with the synthetic clip's camera model and its whole IMU
+    log (``service.evaluation.stress``, calibrating online from it)."""
+    if not method.needs_imu or source.clip is None:
+        return Stabilizer(EngineConfig(method=method))
+    from service.evaluation.stress import gyro_engine
+
+    return gyro_engine(source.clip, method)
 
 
 def _tick(bar: tqdm[Any]) -> None:

@@ -90,6 +90,11 @@ def camera_config(cal: Calibration, gyro: bool = False) -> CameraConfig:
     )
 
 
+def gyro_engine(clip: SyntheticClip, method: Method) -> Stabilizer:
+    """A gyro setting on ``clip``: its camera model and its whole IMU log attached."""
+    return _engine(clip, method, True, None)
+
+
 def _engine(
     clip: SyntheticClip, method: Method, camera: bool, base: EngineConfig | None
 ) -> Stabilizer:
