@@ -153,8 +153,11 @@ class ImuStream:
 
 
 def open_imu_stream(config: PublisherConfig, source: FrameSource) -> ImuStream | None:
-    """The IMU to publish with ``source``, or None. Raises OSError / ValueError (bad log)."""
-    fps = config.fps or source.fps
+    """The IMU to publish with ``source``, or None. Raises OSError / ValueError (bad log).
+
+    Frame times without a timestamps file are ``i / source.fps`` (the recording's own rate,
+    whatever ``config.fps`` paces the publishing at)."""
+    fps = source.fps
     scale = config.time_scale
     stamps = None
     if config.timestamps is not None:
