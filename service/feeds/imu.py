@@ -189,4 +189,5 @@ class FeedImu:
             frames_uncovered=uncovered,
             in_use=self.in_use,
             calibration=calibration_report(calibration),
+            last_error=self.last_error,
         )

@@ -275,6 +275,7 @@ class ImuStats(BaseModel):
     calibration: CalibrationReport | None = Field(
         None, description="online camera-gyro calibration (null when gyro.calibrate is off)"
     )
+    last_error: str | None = Field(None, description="the last refused IMU message's reason")
 
 
 class FeedStats(BaseModel):

@@ -144,6 +144,7 @@ def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
         expected[reason] = expected.get(reason, 0) + 1
     assert imu.rejected == expected
     assert imu.batches_rejected == sum(expected.values())
+    assert imu.last_error is not None and stats.last_error is None, "frames are not blamed"
     # every good sample reached the engine's buffer, in order, none lost or duplicated
     assert imu.batches_received == stream.seq and imu.seq_gaps == 0 == imu.seq_out_of_order
     assert imu.samples_received == int(np.searchsorted(stream.t, stream.frame_time(N_FRAMES)
