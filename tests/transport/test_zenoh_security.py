@@ -117,6 +117,28 @@ def test_access_control_refuses_unauthorized_puts(router: Router) -> None:
         assert spy.payloads() == []
 
 
+def test_imu_batches_pass_from_cameras_only(router: Router) -> None:
+    """The IMU key is a camera input like the frames' (docs/WIRE.md, "IMU"): a camera's
+    batches reach the service; a viewer's forgeries never do."""
+    with (
+        Transport(router.client("camera")) as camera,
+        Transport(router.client("stillpoint")) as service,
+        Transport(router.client("viewer")) as viewer,
+    ):
+        imu = Inbox()
+        service.subscribe("stillpoint/cam1/imu", imu.add)
+        cam_imu = camera.publisher("stillpoint/cam1/imu", Channel.CONTROL)
+        view_forged = viewer.publisher("stillpoint/cam1/imu", Channel.CONTROL)
+        assert wait_until(lambda: cam_imu.has_subscribers)
+        for i in range(20):
+            view_forged.put(b"forged by a viewer", encoding="text/plain")
+            cam_imu.put(b"imu %d" % i, encoding="text/plain")
+            time.sleep(0.01)
+        assert wait_until(lambda: len(imu.payloads()) >= 20)
+        time.sleep(0.3)  # anything still in flight arrives now
+        assert all(p.startswith(b"imu") for p in imu.payloads())
+
+
 def test_authorized_flow_end_to_end(router: Router) -> None:
     """A feed of the service (user stillpoint) stabilizes a camera's frames (user camera)
     for a viewer (user viewer), all through the secured router."""
