@@ -206,3 +206,51 @@ def test_feed_without_imu_matches_the_engine_alone(
     assert len(metas) == len(expected)
     for meta, warp in zip(metas, expected, strict=True):
         assert np.allclose(np.asarray(meta.warp), warp, atol=1e-9, rtol=0.0)
+
+
+def test_a_corpus_of_mutated_imu_messages_never_stops_the_feed(
+    service_transport: Transport, client_transport: Transport, small_clip: SyntheticClip
+) -> None:
+    """300 mutated IMU messages (bytes flipped in payload and attachment, truncations) on a
+    live feed: every one is either accepted or refused with a counted reason, and the feed
+    goes on processing frames."""
+    worker = FeedWorker(FeedSpec(id="corpus"), service_transport)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, worker.spec, watch_frames=False)
+        client.connect(small_clip.frame(0), 0, frames=False)
+        pub = client_transport.publisher(worker.spec.resolved_imu_key, Channel.CONTROL)
+        rng = np.random.default_rng(11)
+        good = encode_imu(1765620000.0 + np.arange(8) / 400.0, rng.normal(0, 0.1, (8, 3)), seq=0)
+        sent = 0
+        for _ in range(300):
+            payload, att = bytearray(good.payload), bytearray(good.attachment)
+            for _ in range(int(rng.integers(1, 6))):
+                target = payload if rng.random() < 0.5 or not att else att
+                if target:
+                    target[int(rng.integers(0, len(target)))] = int(rng.integers(0, 256))
+            if rng.random() < 0.2:
+                payload = payload[: int(rng.integers(0, len(payload) + 1))]
+            pub.put(bytes(payload), encoding=good.encoding, attachment=bytes(att))
+            sent += 1
+
+        def seen() -> int:
+            imu = worker.stats().imu
+            return 0 if imu is None else imu.batches_received + imu.batches_rejected
+
+        assert wait_until(lambda: seen() >= sent)
+        imu = worker.stats().imu
+        assert imu is not None and seen() == sent
+        assert imu.batches_rejected > 0 and set(imu.rejected) <= {
+            "empty", "bad_attachment", "bad_version", "bad_layout", "bad_count",
+            "size_mismatch", "non_finite", "bad_time",
+        }  # fmt: skip
+        before = len(client.metas)
+        for i in range(1, 4):
+            meta = client.step(small_clip.frame(i), i)
+            assert meta.source_index == i
+        assert len(client.metas) == before + 3 and worker.alive
+        stats = worker.stats()
+        assert stats.counters["engine_errors"] == 0 == stats.counters["stage_crashes"]
+    finally:
+        worker.stop()
