@@ -39,6 +39,12 @@ PREWARP_LEVELS = 0
 # follow parallax that grows as the camera drifts.
 PARALLAX_MEMORY = 0.1
 MIN_FIT_POINTS = 8
+# The global hypothesis (RegistrationEstimator.global_guess): ORB features of the reference
+# and of the frame, matched by descriptor whatever the displacement, and a robust
+# homography on at least GLOBAL_MIN_MATCHES inliers. It only seeds KLT (which refines it).
+GLOBAL_FEATURES = 1500
+GLOBAL_RATIO = 0.8
+GLOBAL_MIN_MATCHES = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,6 +144,8 @@ class RegistrationEstimator:
         self._ref: Gray | None = None
         self._ref_pts: Points = np.empty((0, 2), np.float32)
         self._bias: NDArray[np.float64] = np.zeros((0, 2))
+        self._orb: cv2.ORB | None = None
+        self._ref_orb: tuple[Points, NDArray[np.uint8]] | None = None  # lazily, once per ref
 
     @property
     def reference_corners(self) -> int:
@@ -153,6 +161,42 @@ class RegistrationEstimator:
         self._ref = img
         self._ref_pts = detect_corners(img, self._cfg)
         self._bias = np.zeros((len(self._ref_pts), 2))
+        self._ref_orb = None
+
+    def _describe(self, img: Gray) -> tuple[Points, NDArray[np.uint8]] | None:
+        if self._orb is None:
+            self._orb = cv2.ORB.create(GLOBAL_FEATURES)
+        kps, desc = self._orb.detectAndCompute(img, None)
+        if desc is None or len(kps) < GLOBAL_MIN_MATCHES:
+            return None
+        pts = np.array([k.pt for k in kps], dtype=np.float32)
+        return pts, np.asarray(desc, dtype=np.uint8)
+
+    def global_guess(self, img: Gray) -> NDArray[np.float64] | None:
+        """A pose-free estimate of frame -> reference (proc px), or None: ORB descriptors
+        matched between the frame and the reference (ratio test), a MAGSAC homography on
+        the ideal coordinates. It does not depend on any prediction, so after a blank
+        during a gust, a long coast or a lost trajectory it still finds the reference view
+        (KLT from it then gives the accurate registration). Costs one ORB pass per call
+        (the reference's is computed once)."""
+        if self._ref is None:
+            return None
+        if self._ref_orb is None:
+            self._ref_orb = self._describe(self._ref)
+        cur = self._describe(img)
+        if self._ref_orb is None or cur is None:
+            return None
+        ref_pts, ref_desc = self._ref_orb
+        pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(cur[1], ref_desc, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < GLOBAL_RATIO * p[1].distance]
+        if len(good) < GLOBAL_MIN_MATCHES:
+            return None
+        src = self._ideal(cur[0][[m.queryIdx for m in good]])
+        dst = self._ideal(ref_pts[[m.trainIdx for m in good]])
+        m, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 3.0)
+        if m is None or mask is None or int(mask.sum()) < GLOBAL_MIN_MATCHES:
+            return None
+        return np.asarray(m, dtype=np.float64)
 
     def learn(self, est: Estimate) -> None:
         """Fold an *accepted* registration's residuals into each reference corner's running

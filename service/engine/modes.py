@@ -88,7 +88,9 @@ class Gate:
       ``strong_inliers`` inliers and ``strong_ratio`` of its tracked points): its own
       support outweighs the trajectory, whatever state the trajectory and the filter are
       in (a fast gust, a lost short-term step, a long coast). Also after more than
-      ``snap_after`` consecutive rejected registrations that agree with each other.
+      ``snap_after`` consecutive rejected measurements that agree with each other (the
+      measurement: ``R_i ∘ T_i`` for the combiners with a trajectory, which stays put while
+      the camera moves, so a streak builds during a gust too).
     - REJECT: otherwise.
     """
 
@@ -120,9 +122,12 @@ class Gate:
         elif strong or self._close(reg, self._last_accepted):
             verdict = Verdict.REBASE
         else:
+            # Agreement is judged on the measurement z, not on the raw registration: with a
+            # trajectory, z = R_i ∘ T_i holds still while the camera moves (a gust after a
+            # blank: every R_i differs from the last by the frame's motion, z does not).
             last = self._last_rejected
-            self._streak = self._streak + 1 if last is not None and self._close(last, reg) else 1
-            self._last_rejected = reg
+            self._streak = self._streak + 1 if last is not None and self._close(last, z) else 1
+            self._last_rejected = z
             if self._streak > self._cfg.snap_after:
                 verdict = Verdict.REBASE
         if verdict is not Verdict.REJECT:

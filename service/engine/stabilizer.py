@@ -527,8 +527,25 @@ class Stabilizer:
                 best = (k, est, warp)
             if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
                 return best[1], best[2], True
+        # None strong: the pose-free hypothesis (descriptor matching against the reference)
+        # seeds one more attempt, so re-acquisition needs no good prediction at all.
+        seed = self._reg.global_guess(prep.features)
+        if seed is not None:
+            starts.append(self._scaling.to_full(seed))
+            est = self._reg.estimate(prep.features, seed, full_pyramid=True)
+            warp = self._to_warp(est.matrix) if est.inliers >= loss.min_inliers else None
+            if est.inliers > reported.inliers:
+                reported = est
+            if warp is not None:
+                found.append((len(starts) - 1, est, warp))
+                if best is None or est.inliers > best[1].inliers:
+                    best = (len(starts) - 1, est, warp)
+                if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
+                    return best[1], best[2], True
         if best is None:
-            return self._register_direct(prep, starts, reported)
+            return self._register_direct(
+                prep, starts[:-1] if seed is not None else starts, reported
+            )
         return best[1], best[2], False
 
     def _register_direct(

@@ -76,6 +76,28 @@ def test_relocks_within_a_few_frames_whatever_the_trajectory_state() -> None:
     assert stab.lock.value == "locked"
 
 
+def test_relocks_on_the_first_frame_after_a_blank_during_a_fast_gust(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Blank frames at a gust's peak (sweep clip s13: gust, yaw turn, altitude, blanks,
+    occluders): the trajectory breaks, the camera moves by more than the gate while nothing
+    is seen, and every registration started from a pose (prediction, last accepted,
+    reference) is weak. The pose-free hypothesis (ORB against the reference) seeds KLT, so
+    the first visible frame is registered again. Without it the view stayed ~80 px off for
+    30 frames (16.9 px mean, 44 px max on this clip)."""
+    from service.engine.estimators import RegistrationEstimator
+    from service.evaluation.stress import sweep_source
+    from service.sim.sweep import stress_sweep
+
+    item = stress_sweep(50, 0, 640, 360, 4.0)[13]
+    assert {"gust", "blank"} <= set(item.disturbances)
+    (score,) = score_clip(sweep_source(item), (COMBI,))
+    assert score.max_px <= 0.5 and score.mean_px <= 0.05, score
+    monkeypatch.setattr(RegistrationEstimator, "global_guess", lambda self, img: None)
+    (without,) = score_clip(sweep_source(item), (COMBI,))
+    assert without.max_px > 10.0, without  # the mechanism is what holds the bound
+
+
 def test_roofs_do_not_pull_the_registration() -> None:
     """Roofs 10-40 m high over a quarter of the view while the camera is pushed around:
     their parallax would bias the fit; the per-corner residual bias leaves them out."""
