@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +51,7 @@ from service.engine.result import Counters, FrameResult, LockState, StageTimings
 from service.engine.rotation_modes import ROTATION_COMBINERS, PlanCombiner, RotationCombiner
 from service.engine.rowbands import ImageShutter
 from service.engine.sensor import Geometry, RowMaps, rectify_proc
+from service.engine.state import StateError, decode_attrs, encode_attrs
 from service.engine.tracking import LKTracker
 from service.engine.warps import Warp, image_corners, quad_is_degenerate
 from service.gyro.calibration import CalibrationEstimate
@@ -63,6 +65,8 @@ _MIN_PROC_SIDE = 32
 # A reference flatter than this (grey-level standard deviation) holds nothing to register
 # to, not even for ECC: it is replaced by the next frame that does.
 MIN_DIRECT_STD = 2.0
+# render-side memory, rebuilt from the config on restore (see Stabilizer.export_state)
+_NOT_EXPORTED = frozenset({"_warper"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -222,6 +226,26 @@ class Stabilizer:
             self._set_bounds(self._size)
             if self._inertial is not None:
                 self._inertial.reconfigure(config.gyro)
+
+    # -- state (failover) ---------------------------------------------------------------
+    def export_state(self) -> dict[str, Any]:
+        """The whole registration state as plain JSON-able values (:mod:`service.engine.
+        state`): config, reference images at processing resolution, estimators, trajectory,
+        Kalman filter, lock, counters. An engine given it by :meth:`restore_state`
+        continues exactly as this one would. The border's render memory (KEEP) is not part
+        of it. Raises StateError when the state holds something that cannot be exported
+        (e.g. an offline gyro-regression plan)."""
+        return encode_attrs({k: v for k, v in vars(self).items() if k not in _NOT_EXPORTED})
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Continue from an :meth:`export_state` (of any process). Raises StateError when
+        the state is malformed (this engine is then unchanged)."""
+        attrs = decode_attrs(state)
+        config = attrs.get("_config")
+        if not isinstance(config, EngineConfig):
+            raise StateError("engine state without a config")
+        vars(self).update(attrs)
+        self._warper = make_warper(config.border)
 
     # -- stages -------------------------------------------------------------------------
     def prepare(self, frame: Frame) -> Prepared:
