@@ -42,6 +42,7 @@ class FeedManager:
     store: where definitions persist (default: memory only).
     predefined: feeds from the declarative feeds file (see module docstring).
     engine_factory: builds a feed's engine from its EngineConfig (default: Stabilizer).
+    owner: the cluster worker this manager runs in (named in every feed's meta and stats).
     """
 
     def __init__(
@@ -57,8 +58,10 @@ class FeedManager:
         max_feeds: int = 64,
         feed_nice: int = FEED_NICE,
         watchdog_s: float = 1.0,
+        owner: str | None = None,
     ) -> None:
         self._transport = transport
+        self._owner = owner
         self._store: FeedStore = store if store is not None else MemoryStore()
         self._predefined = list(predefined)
         self._engine_factory = engine_factory
@@ -146,7 +149,9 @@ class FeedManager:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    def _start_worker(self, spec: FeedSpec) -> FeedWorker:
+    def _start_worker(
+        self, spec: FeedSpec, engine_state: dict[str, Any] | None = None
+    ) -> FeedWorker:
         worker = FeedWorker(
             spec,
             self._transport,
@@ -154,7 +159,10 @@ class FeedManager:
             stats=StatsCollector(window_s=self._stats_window_s, history_s=self._history_s),
             governor=self._governor,
             nice=self._feed_nice,
+            owner=self._owner,
         )
+        if engine_state is not None:
+            worker.restore_engine_state(engine_state)
         worker.start()
         return worker
 
@@ -198,8 +206,10 @@ class FeedManager:
     def get(self, feed_id: str) -> FeedSpec:
         return self._worker(feed_id).spec
 
-    def create(self, spec: FeedSpec) -> FeedSpec:
-        """Start a new feed; raises FeedExistsError (id or output prefix taken)."""
+    def create(self, spec: FeedSpec, engine_state: dict[str, Any] | None = None) -> FeedSpec:
+        """Start a new feed; raises FeedExistsError (id or output prefix taken).
+        ``engine_state``: continue from another worker's registration state
+        (:meth:`engine_state`; the cluster's failover)."""
         with self._lock:
             if spec.id in self._workers:
                 raise FeedExistsError(f"feed {spec.id!r} exists already")
@@ -208,7 +218,7 @@ class FeedManager:
                     f"this service runs at most {self._max_feeds} feeds (STILLPOINT_MAX_FEEDS)"
                 )
             self._check_conflicts(spec)
-            worker = self._start_worker(spec)
+            worker = self._start_worker(spec, engine_state)
             self._workers[spec.id] = worker
             try:
                 self._persist()
@@ -234,6 +244,26 @@ class FeedManager:
                 raise
             log.info("feed %s updated", feed_id)
             return new
+
+    def replace(self, spec: FeedSpec) -> FeedSpec:
+        """Apply a whole new definition of an existing feed live (as :meth:`update`)."""
+        with self._lock:
+            worker = self._worker(spec.id)
+            old = worker.spec
+            if spec == old:
+                return spec
+            self._check_conflicts(spec, ignore=spec.id)
+            worker.update(spec)
+            try:
+                self._persist()
+            except BaseException:
+                worker.update(old)
+                raise
+            return spec
+
+    def engine_state(self, feed_id: str) -> dict[str, Any] | None:
+        """The feed's registration state now (see ``FeedWorker.export_engine_state``)."""
+        return self._worker(feed_id).export_engine_state()
 
     def delete(self, feed_id: str) -> None:
         with self._lock:

@@ -25,13 +25,15 @@ def build_meta(
     engine_ms: float,
     latency_ms: float,
     mpvd: float | None,
+    worker: str | None = None,
 ) -> FrameMeta:
     """The meta of docs/WIRE.md for processed frame number ``index`` of ``feed``.
 
     result: the engine's result; frame: the decoded input (its attachment gives the source
     index and timestamp); message: the received sample (reception time); reference_index:
     the engine's reference frame (None before it has one); engine_ms: engine time of this
-    frame; latency_ms: receive -> publish; mpvd: the feed's running mpvd, or None.
+    frame; latency_ms: receive -> publish; mpvd: the feed's running mpvd, or None; worker:
+    the cluster worker that processed it (None in a single process).
     """
     fields: dict[str, object] = {
         **result.scalars(),
@@ -51,4 +53,6 @@ def build_meta(
         "latency_ms": latency_ms,
         "mpvd": mpvd,
     }
+    if worker is not None:
+        fields["worker"] = worker
     return FrameMeta.model_validate(fields)

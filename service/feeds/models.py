@@ -143,8 +143,9 @@ class FeedSpec(BaseModel):
 
 def partial_model(model: type[BaseModel], name: str) -> type[BaseModel]:
     """``model`` with every field optional (absent = unchanged), nested models partial
-    too, the same bounds (and schema extras), unknown fields refused, null refused where ``model`` refuses it:
-    the schema of a deep-merged PATCH says exactly what applying it accepts."""
+    too, the same bounds (and schema extras), unknown fields refused, null refused where
+    ``model`` refuses it: the schema of a deep-merged PATCH says exactly what applying it
+    accepts."""
     fields: dict[str, Any] = {}
     for field_name, info in model.model_fields.items():
         annotation: Any = info.annotation
@@ -258,6 +259,9 @@ class FeedStats(BaseModel):
     height: int | None = None
     last_error: str | None = None
     counters: dict[str, int] = Field(default_factory=dict, description="engine counters")
+    worker: str | None = Field(
+        None, description="the cluster worker that owns the feed (null: in-process feeds)"
+    )
 
 
 __all__ = [

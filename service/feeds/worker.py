@@ -191,8 +191,11 @@ class FeedWorker:
         stats: StatsCollector | None = None,
         governor: FrameGovernor | None = None,
         nice: int = FEED_NICE,
+        owner: str | None = None,
     ) -> None:
         self._spec = spec
+        self._owner = owner  # the cluster worker running this feed (meta, stats)
+        self._engine_lock = threading.Lock()  # the engine thread vs. export_engine_state
         self._governor = governor
         self._nice = nice
         self._transport = transport
@@ -522,14 +525,15 @@ class FeedWorker:
             self._faults.size_changed(self._size, size)
         self._size = size
         t0 = time.perf_counter()
-        if config is not None:
-            self._engine.reconfigure(config)
-        if reset or item.new_size:
-            self._engine.reset_reference()
-        if self._staged is not None:  # rendered by the emit thread
-            result = self._staged.estimate(item.frame.image, item.prepared)
-        else:
-            result = self._engine.process(item.frame.image, render=True)
+        with self._engine_lock:
+            if config is not None:
+                self._engine.reconfigure(config)
+            if reset or item.new_size:
+                self._engine.reset_reference()
+            if self._staged is not None:  # rendered by the emit thread
+                result = self._staged.estimate(item.frame.image, item.prepared)
+            else:
+                result = self._engine.process(item.frame.image, render=True)
         if item.new_size and not result.reference_reset:
             result = replace(result, reference_reset=True)
         return _Processed(
@@ -592,6 +596,7 @@ class FeedWorker:
             engine_ms=engine_ms,
             latency_ms=latency_ms,
             mpvd=self._mpvd_running,
+            worker=self._owner,
         )
         raw_jpeg = msg.payload if frame.encoding is FrameEncoding.JPEG else None
         self._snapshots.update(
@@ -675,6 +680,35 @@ class FeedWorker:
             except Exception as exc:  # zenoh errors (e.g. session closing): count and go on
                 self._faults.error("publish_errors", f"publish on {pub.key} failed: {exc!r}")
 
+    # ---- registration state (cluster failover) ---------------------------------------
+    def export_engine_state(self) -> dict[str, Any] | None:
+        """The engine's registration state between two frames (``Stabilizer.export_state``),
+        None when the engine has none or it cannot be exported now."""
+        export = getattr(self._engine, "export_state", None)
+        if export is None:
+            return None
+        with self._engine_lock:
+            try:
+                state: dict[str, Any] = export()
+            except (ValueError, RuntimeError) as exc:  # StateError; a set resized by render
+                log.debug("feed %s: no engine state now: %s", self._spec.id, exc)
+                return None
+        return state
+
+    def restore_engine_state(self, state: dict[str, Any]) -> bool:
+        """Continue from a state of another worker (call before :meth:`start`); False when
+        the engine refuses it (it then starts afresh)."""
+        restore = getattr(self._engine, "restore_state", None)
+        if restore is None:
+            return False
+        with self._engine_lock:
+            try:
+                restore(state)
+            except ValueError as exc:  # StateError
+                log.warning("feed %s: engine state not restored: %s", self._spec.id, exc)
+                return False
+        return True
+
     # ---- observation (any thread) ----------------------------------------------------
     @property
     def frame_version(self) -> int:
@@ -740,6 +774,7 @@ class FeedWorker:
             height=None if size is None else size[1],
             last_error=self._faults.last_error,
             counters=counters,
+            worker=self._owner,
         )
 
     def _state(self, processed: int, since_last: float | None) -> FeedState:

@@ -41,6 +41,9 @@ class FrameMeta(BaseModel):
     engine_ms: float = Field(..., description="Stabilizer.process wall time, ms")
     latency_ms: float = Field(..., description="receive -> publish inside the service, ms")
     mpvd: float | None = Field(None, description="running mean pixel value difference")
+    worker: str | None = Field(
+        None, description="the cluster worker that processed the frame (absent: one process)"
+    )
 
     def to_json_bytes(self) -> bytes:
         return self.model_dump_json(by_alias=True).encode()
