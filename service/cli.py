@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stabilize": ("service.offline", "stabilize a video file offline and write a report"),
     "serve": ("service.runtime.serve", "run the streaming service (zenoh + REST API)"),
     "demo": ("service.runtime.demo", "run service + synthetic publisher, embedded zenoh"),
+    "worker": ("service.cluster.worker", "run feed engines as a cluster worker (zenoh)"),
     "evaluate": ("service.evaluation.cli", "score Stillpoint against peer stabilizers"),
     "keygen": ("service.runtime.keygen", "generate an API key, or every deployment secret"),
 }

@@ -9,8 +9,10 @@ querying side, with the text).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -86,32 +88,39 @@ class Watcher:
 
 
 class Queryable:
-    """A queryable whose queries a Python thread serves with ``handler``."""
+    """A queryable whose queries a Python thread serves with ``handler`` (zenoh's callback
+    only queues them)."""
 
     def __init__(self, transport: Transport, key: str, handler: Handler) -> None:
         self.key = key
         self._handler = handler
+        self._queries: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=256)
         try:
             self._q: zenoh.Queryable[Any] | None = transport.session.declare_queryable(
-                key, zenoh.handlers.FifoChannel(256)
+                key, self._on_query
             )
         except zenoh.ZError as exc:
             raise TransportError(f"cannot declare queryable on {key!r}: {exc}") from exc
         self._thread = threading.Thread(target=self._serve, name=f"queryable-{key}", daemon=True)
         self._thread.start()
 
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            self._queries.put_nowait(query)
+        except queue.Full:  # unanswered: the querier times out
+            log.warning("queryable %s: too many queries waiting, one dropped", self.key)
+
     def _serve(self) -> None:
-        q = self._q
-        while q is not None:
-            try:
-                query = q.recv()
-            except (zenoh.ZError, RuntimeError, AttributeError):
-                return  # undeclared
+        while True:
+            query = self._queries.get()
+            if query is None:
+                return
             try:
                 self._answer(query)
             except Exception:  # a failed reply (session closing) never kills the thread
                 log.debug("replying on %s failed", self.key, exc_info=True)
-            q = self._q
+            finally:
+                del query  # dropping the query finalises it (the querier sees the end)
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -135,6 +144,13 @@ class Queryable:
                 q.undeclare()  # type: ignore[no-untyped-call]
             except zenoh.ZError:
                 log.debug("undeclaring queryable %s failed", self.key, exc_info=True)
+            while True:  # unblock the thread even when the queue is full
+                try:
+                    self._queries.put(None, timeout=0.1)
+                    break
+                except queue.Full:
+                    with contextlib.suppress(queue.Empty):
+                        self._queries.get_nowait()
         if self._thread is not threading.current_thread():
             self._thread.join(2.0)
 
@@ -202,3 +218,12 @@ def put(transport: Transport, key: str, payload: bytes) -> None:
         transport.session.put(key, payload, encoding=JSON)
     except zenoh.ZError as exc:
         raise TransportError(f"cannot put on {key!r}: {exc}") from exc
+
+
+def live_tokens(transport: Transport, key: str, timeout: float = 1.0) -> list[str]:
+    """The keys of the liveliness tokens alive now under ``key`` (a blocking query)."""
+    try:
+        replies = transport.session.liveliness().get(key, timeout=timeout)
+    except zenoh.ZError as exc:
+        raise TransportError(f"cannot query liveliness of {key!r}: {exc}") from exc
+    return [str(r.ok.key_expr) for r in replies if r.ok is not None]

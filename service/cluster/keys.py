@@ -1,0 +1,35 @@
+"""The cluster's key expressions. All live under ``stillpoint/@...``: a verbatim chunk
+(``@``) that no wildcard of a user's key expression matches (a feed subscribing to
+``stillpoint/**`` never sees them), and that feed keys cannot contain (keys.py refuses
+``@``)."""
+
+from __future__ import annotations
+
+ROOT = "stillpoint"
+WORKERS = f"{ROOT}/@workers"
+"""Liveliness tokens: ``stillpoint/@workers/<worker id>``, one per live worker."""
+REGISTRY = f"{ROOT}/@registry/feeds"
+"""Queryable of the control plane(s): the JSON list of every feed definition."""
+REGISTRY_CHANGED = f"{ROOT}/@registry/changed"
+"""Put by a control plane after any change of the registry (workers re-read it)."""
+STATE = f"{ROOT}/@state"
+"""``stillpoint/@state/<feed>``: the owner's registration-state snapshots (put), and the
+queryables of every process that caches them (a storage in the zenoh sense)."""
+CTL = f"{ROOT}/@ctl"
+"""``stillpoint/@ctl/<feed>/<op>``: the owner's control queryable of a feed."""
+
+
+def worker_token(worker_id: str) -> str:
+    return f"{WORKERS}/{worker_id}"
+
+
+def worker_of(token_key: str) -> str:
+    return token_key.rsplit("/", 1)[-1]
+
+
+def state_key(feed_id: str) -> str:
+    return f"{STATE}/{feed_id}"
+
+
+def ctl_key(feed_id: str, op: str) -> str:
+    return f"{CTL}/{feed_id}/{op}"

@@ -1,0 +1,370 @@
+"""``stillpoint worker``: a process that runs the feeds it owns.
+
+Membership: the worker declares the liveliness token ``stillpoint/@workers/<id>`` and
+watches the others' (zenoh tells every process when a worker's session ends, also by
+kill -9: the router drops the transport). Ownership: a feed is run by
+``ownership.owner(feed, live workers)``; every worker computes the same answer, so no
+coordinator decides. The feeds themselves run in a :class:`FeedManager` (the same
+per-feed stages as in one process), with this worker named in meta and stats.
+
+Failover: the owner puts each feed's registration state (``Stabilizer.export_state``) on
+``stillpoint/@state/<feed>`` at most every ``state_period_s`` and when the reference
+changes; every worker caches the newest (:class:`StateCache`). A worker that becomes the
+owner restores the newest state it or any cache holds, so it continues registering to
+the same reference. On a planned move (a worker joined), the old owner stops the feed
+and puts a final ``handover`` state; the new owner waits for it (at most
+``handover_wait_s``), so the two never run the feed together.
+
+Control: the owner declares ``stillpoint/@ctl/<feed>/*`` (``stats``, ``reset``,
+``snapshot``, ``alive``), which the control planes query; zenoh routes the query to
+whoever declared it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import socket
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any
+
+from service.cluster import keys
+from service.cluster.ownership import owner
+from service.cluster.registry import read_registry
+from service.cluster.statestore import FeedState, StateCache, publish_state
+from service.feeds.manager import FeedManager
+from service.feeds.models import FeedSpec
+from service.transport import Transport, TransportError
+from service.transport.cluster import (
+    Queryable,
+    QueryFailed,
+    Request,
+    Token,
+    Watcher,
+    declare_token,
+    live_tokens,
+    watch_liveliness,
+)
+
+log = logging.getLogger(__name__)
+
+STATE_PERIOD_S = 1.0
+REGISTRY_PERIOD_S = 1.0
+HANDOVER_WAIT_S = 1.5
+TICK_S = 0.05
+PUBLISH_CHECK_S = 0.2
+"""How often the owner checks its feeds for a state to publish (reference changes)."""
+
+
+def new_worker_id() -> str:
+    host = socket.gethostname().split(".")[0] or "host"
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in host)
+    return f"{safe}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+@dataclass(slots=True)
+class _Owned:
+    spec: FeedSpec
+    ctl: Queryable
+    seq: int = 0
+    last_state: float = 0.0
+    reference: int | None = None
+
+
+class ClusterWorker:
+    """Runs the feeds this worker owns (see the module docstring). A context manager."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        worker_id: str | None = None,
+        *,
+        state_period_s: float = STATE_PERIOD_S,
+        registry_period_s: float = REGISTRY_PERIOD_S,
+        handover_wait_s: float = HANDOVER_WAIT_S,
+        max_feeds: int = 64,
+        feed_nice: int = 10,
+    ) -> None:
+        self.id = worker_id or new_worker_id()
+        self._transport = transport
+        self._state_period = state_period_s
+        self._registry_period = registry_period_s
+        self._handover_wait = handover_wait_s
+        self._manager = FeedManager(
+            transport, owner=self.id, max_feeds=max_feeds, feed_nice=feed_nice
+        )
+        self._live: set[str] = set()
+        self._live_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._specs: dict[str, FeedSpec] = {}
+        self._registry_read = 0.0
+        self._registry_dirty = True
+        self._owned: dict[str, _Owned] = {}
+        self._token: Token | None = None
+        self._watcher: Watcher | None = None
+        self._cache: StateCache | None = None
+        self._thread: threading.Thread | None = None
+        self._changed_sub: Any = None
+        self._states_checked = 0.0
+        self._prev_live: set[str] = set()  # the live set of the previous reconcile step
+
+    # ---- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        self._manager.start()  # opens the transport
+        self._cache = StateCache(self._transport)
+        self._changed_sub = self._transport.subscribe(keys.REGISTRY_CHANGED, self._on_changed)
+        self._watcher = watch_liveliness(self._transport, f"{keys.WORKERS}/*", self._on_live)
+        # the watcher's history arrives asynchronously: ask once, synchronously, so that
+        # the first reconcile never sees a live set of this worker alone
+        existing = {keys.worker_of(k) for k in live_tokens(self._transport, f"{keys.WORKERS}/*")}
+        self._token = declare_token(self._transport, keys.worker_token(self.id))
+        with self._live_lock:
+            self._live |= existing | {self.id}
+        self._prev_live = existing  # the cluster as it was before this worker joined
+        self._thread = threading.Thread(target=self._run, name="cluster-worker", daemon=True)
+        self._thread.start()
+        log.info("worker %s started", self.id)
+
+    def close(self) -> None:
+        """Hand every feed over (final states), leave the cluster, stop."""
+        self._stop.set()
+        self._wake.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(10.0)
+        if self._token is not None:
+            self._token.close()
+        for feed_id in list(self._owned):
+            self._release(feed_id, reason="handover")
+        for entity in (self._watcher, self._changed_sub, self._cache):
+            if entity is not None:
+                entity.close()
+        self._manager.close()
+
+    def __enter__(self) -> ClusterWorker:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # ---- zenoh callbacks (quick, no zenoh calls) -------------------------------------
+    def _on_live(self, key: str, alive: bool) -> None:
+        worker = keys.worker_of(key)
+        with self._live_lock:
+            if alive:
+                self._live.add(worker)
+            elif worker != self.id:
+                self._live.discard(worker)
+        self._wake.set()
+
+    def _on_changed(self, _msg: object) -> None:
+        self._registry_dirty = True
+        self._wake.set()
+
+    # ---- the loop --------------------------------------------------------------------
+    def live(self) -> set[str]:
+        with self._live_lock:
+            return set(self._live)
+
+    def owned(self) -> list[str]:
+        return sorted(self._owned)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(TICK_S)
+            self._wake.clear()
+            try:
+                self._step()
+            except Exception:  # the loop must survive anything (e.g. zenoh hiccups)
+                log.exception("worker %s: reconcile step failed", self.id)
+                self._stop.wait(0.5)
+
+    def _step(self) -> None:
+        now = time.monotonic()
+        if self._registry_dirty or now - self._registry_read >= self._registry_period:
+            self._registry_dirty = False
+            self._registry_read = now
+            try:
+                specs = read_registry(self._transport)
+            except (TransportError, QueryFailed, ValueError) as exc:
+                log.warning("worker %s: registry unreadable: %s", self.id, exc)
+                specs = None
+            if specs is not None:  # no control plane answered: keep what we know
+                self._specs = specs
+        live = self.live()
+        prev_live, self._prev_live = self._prev_live, live
+        mine = {f for f in self._specs if owner(f, live) == self.id}
+        for feed_id in sorted(set(self._owned) - mine):
+            if self._stop.is_set():
+                return
+            self._release(feed_id, reason="handover")
+        for feed_id in sorted(mine - set(self._owned)):
+            if self._stop.is_set():
+                return
+            self._take(self._specs[feed_id], live, prev_live)
+        for feed_id in sorted(mine & set(self._owned)):
+            owned = self._owned[feed_id]
+            spec = self._specs[feed_id]
+            if spec != owned.spec:
+                try:
+                    self._manager.replace(spec)
+                    owned.spec = spec
+                except Exception as exc:
+                    log.error("worker %s: feed %s not updated: %s", self.id, feed_id, exc)
+        if now - self._states_checked >= PUBLISH_CHECK_S:
+            self._states_checked = now
+            self._publish_states()
+
+    def _take(self, spec: FeedSpec, live: set[str], prev_live: set[str]) -> None:
+        """Start ``spec`` here, from the newest registration state there is."""
+        assert self._cache is not None
+        t0 = time.time()
+        previous = owner(spec.id, prev_live)
+        state: FeedState | None
+        if previous is not None and previous != self.id and previous in live:
+            # a planned move: the old owner is alive and stops the feed; wait for its
+            # final (handover) state rather than run the feed twice
+            state = self._cache.wait_newer(spec.id, t0 - 0.05, self._handover_wait)
+        else:
+            state = self._cache.fetch(spec.id)
+        engine = None if state is None else state.engine
+        try:
+            self._manager.create(spec, engine_state=engine)
+        except Exception as exc:
+            log.error("worker %s: feed %s not started: %s", self.id, spec.id, exc)
+            return
+        ctl = Queryable(self._transport, keys.ctl_key(spec.id, "*"), self._control)
+        self._owned[spec.id] = _Owned(spec, ctl)
+        log.info(
+            "worker %s took feed %s (%s)",
+            self.id,
+            spec.id,
+            "fresh"
+            if state is None
+            else f"state of {state.worker}, {time.time() - state.t:.2f} s old",
+        )
+
+    def _release(self, feed_id: str, reason: str) -> None:
+        owned = self._owned.pop(feed_id, None)
+        if owned is None:
+            return
+        owned.ctl.close()
+        engine = None
+        try:
+            engine = self._manager.engine_state(feed_id)
+        except Exception:
+            log.debug("feed %s: no final state", feed_id, exc_info=True)
+        try:
+            self._manager.delete(feed_id)
+        except Exception:
+            log.debug("feed %s: stop failed", feed_id, exc_info=True)
+        if engine is not None and feed_id in self._specs:  # a deleted feed leaves no state
+            self._put_state(feed_id, owned, engine, reason)
+        log.info("worker %s released feed %s", self.id, feed_id)
+
+    def _publish_states(self) -> None:
+        now = time.monotonic()
+        for feed_id, owned in list(self._owned.items()):
+            try:
+                stats = self._manager.stats(feed_id)
+            except Exception:
+                continue
+            reference = stats.reference_index
+            changed = reference is not None and reference != owned.reference
+            if not changed and now - owned.last_state < self._state_period:
+                continue
+            if stats.frames_processed == 0:
+                continue
+            engine = self._manager.engine_state(feed_id)
+            if engine is None:
+                continue
+            owned.last_state = now
+            owned.reference = reference
+            self._put_state(feed_id, owned, engine, "reference" if changed else "periodic")
+
+    def _put_state(self, feed_id: str, owned: _Owned, engine: dict[str, Any], why: str) -> None:
+        owned.seq += 1
+        state = FeedState(feed_id, self.id, time.time(), owned.seq, engine, why)
+        try:
+            publish_state(self._transport, state)
+        except TransportError as exc:
+            log.warning("feed %s: state not published: %s", feed_id, exc)
+
+    # ---- control queryable -----------------------------------------------------------
+    def _control(self, request: Request) -> bytes:
+        parts = request.key.split("/")
+        feed_id, op = parts[-2], parts[-1]
+        if op == "stats":
+            return self._manager.stats(feed_id).model_dump_json().encode()
+        if op == "alive":
+            return json.dumps(self._manager.workers_alive().get(feed_id, False)).encode()
+        if op == "reset":
+            self._manager.reset_reference(feed_id)
+            return b"{}"
+        if op.startswith("snapshot-"):
+            which = op.removeprefix("snapshot-")
+            if which not in ("raw", "stabilized"):
+                raise ValueError(f"no snapshot {which!r}")
+            jpeg = self._manager.snapshot_jpeg(feed_id, which)  # type: ignore[arg-type]
+            return b"" if jpeg is None else jpeg
+        raise ValueError(f"unknown control operation {op!r}")
+
+
+# ---- the command ---------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--id", help="worker id (default: host-pid-random)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh connect")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh listen")
+    parser.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
+    parser.add_argument("--zenoh-config", help="zenoh JSON5 config file")
+    parser.add_argument("--log-level", help="DEBUG, INFO, WARNING, ...")
+    parser.add_argument(
+        "--state-period", type=float, default=STATE_PERIOD_S, help="s between state snapshots"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from service.runtime.serve import configure_logging, settings_error, settings_from
+    from service.runtime.server import StopSignal
+
+    try:
+        # a worker serves no REST API: the API key rules do not apply to it
+        settings = settings_from(args, api_host="127.0.0.1", dev_mode=True)
+    except ValidationError as exc:
+        print(settings_error(exc), file=sys.stderr)
+        return 2
+    configure_logging(settings.log_level)
+    transport = Transport(settings.zenoh_options())
+    worker = ClusterWorker(
+        transport,
+        args.id,
+        state_period_s=args.state_period,
+        max_feeds=settings.max_feeds,
+        feed_nice=settings.feed_nice,
+    )
+    with StopSignal() as stop:
+        try:
+            worker.start()
+        except TransportError as exc:
+            print(f"stillpoint worker: {exc}", file=sys.stderr)
+            transport.close()
+            return 1
+        print(f"stillpoint worker {worker.id} running", flush=True)
+        try:
+            while not stop.wait(0.5):
+                pass
+        finally:
+            worker.close()
+            transport.close()
+    print(f"stillpoint worker {worker.id} stopped", flush=True)
+    return 0
