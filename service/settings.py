@@ -109,6 +109,17 @@ class Settings(BaseSettings):
     feed_nice: int = Field(
         10, ge=0, le=19, description="OS priority increment of the feed threads (API: 0)"
     )
+    # cluster (issue 13; docs/DEPLOY.md "Cluster")
+    workers: int = Field(
+        0,
+        ge=0,
+        le=256,
+        description="feed worker processes (0: feeds run as threads of this process; "
+        "N: this process is the control plane and the feeds run in `stillpoint worker`s)",
+    )
+    local_workers: bool = Field(
+        True, description="with workers > 0: start and supervise them on this machine"
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")

@@ -35,6 +35,29 @@ from service.transport.session import Transport
 log = logging.getLogger(__name__)
 
 
+def check_conflicts(spec: FeedSpec, others: Sequence[FeedSpec]) -> None:
+    """FeedExistsError (409) when ``spec`` would share an output prefix with another
+    feed, or when any feed's input key (its own included) overlaps any feed's output
+    keys: a feed must never consume stabilized frames or meta (its own: a loop).
+    ``others``: the other feeds (not ``spec`` itself)."""
+    for other in others:
+        if other.resolved_output_prefix == spec.resolved_output_prefix:
+            raise FeedExistsError(
+                f"output prefix {spec.resolved_output_prefix!r} is used by feed {other.id!r}"
+            )
+    for reader in [spec, *others]:
+        for writer in [spec, *others]:
+            if reader is not spec and writer is not spec:
+                continue  # pairs of existing feeds were checked when they came
+            for out in (writer.stabilized_key, writer.meta_key):
+                if intersects(reader.resolved_input_key, out):
+                    who = "its own" if reader is writer else f"feed {writer.id!r}'s"
+                    raise FeedExistsError(
+                        f"feed {reader.id!r}: input key {reader.resolved_input_key!r} "
+                        f"overlaps {who} output {out!r}"
+                    )
+
+
 class FeedManager:
     """Owns one :class:`FeedWorker` per feed. Thread-safe. A context manager.
 
@@ -177,26 +200,8 @@ class FeedManager:
         return worker
 
     def _check_conflicts(self, spec: FeedSpec, *, ignore: str | None = None) -> None:
-        """FeedExistsError (409) when ``spec`` would share an output prefix with another
-        feed, or when any feed's input key (its own included) overlaps any feed's output
-        keys: a feed must never consume stabilized frames or meta (its own: a loop)."""
         others = [w.spec for w in self._workers.values() if w.spec.id not in (spec.id, ignore)]
-        for other in others:
-            if other.resolved_output_prefix == spec.resolved_output_prefix:
-                raise FeedExistsError(
-                    f"output prefix {spec.resolved_output_prefix!r} is used by feed {other.id!r}"
-                )
-        for reader in [spec, *others]:
-            for writer in [spec, *others]:
-                if reader is not spec and writer is not spec:
-                    continue  # pairs of existing feeds were checked when they came
-                for out in (writer.stabilized_key, writer.meta_key):
-                    if intersects(reader.resolved_input_key, out):
-                        who = "its own" if reader is writer else f"feed {writer.id!r}'s"
-                        raise FeedExistsError(
-                            f"feed {reader.id!r}: input key {reader.resolved_input_key!r} "
-                            f"overlaps {who} output {out!r}"
-                        )
+        check_conflicts(spec, others)
 
     # ---- CRUD ------------------------------------------------------------------------
     def list(self) -> builtins.list[FeedSpec]:

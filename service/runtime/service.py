@@ -12,6 +12,8 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 
 from service.api import create_app
+from service.cluster.control import ClusterFeedService
+from service.cluster.runtime import start_control_plane
 from service.feeds import FeedManager, FeedStore, JsonFileStore, MemoryStore, load_feeds_file
 from service.feeds.governor import FrameGovernor
 from service.runtime.server import ApiServer
@@ -27,7 +29,7 @@ class RunningService:
 
     settings: Settings
     transport: Transport
-    manager: FeedManager
+    manager: FeedManager | ClusterFeedService
     server: ApiServer
 
     @property
@@ -48,18 +50,22 @@ def running_service(settings: Settings) -> Iterator[RunningService]:
     """
     predefined = load_feeds_file(settings.feeds_file) if settings.feeds_file else []
     with ExitStack() as stack:
-        transport = Transport(settings.zenoh_options())
-        stack.callback(transport.close)
-        manager = FeedManager(
-            transport,
-            _store(settings),
-            predefined=predefined,
-            governor=FrameGovernor(settings.frames_in_flight or None),
-            max_feeds=settings.max_feeds,
-            feed_nice=settings.feed_nice,
-        )
-        stack.callback(manager.close)
-        manager.start()  # opens the transport
+        manager: FeedManager | ClusterFeedService
+        if settings.workers > 0:  # a cluster control plane (issue 13)
+            transport, manager = start_control_plane(settings, _store(settings), predefined, stack)
+        else:
+            transport = Transport(settings.zenoh_options())
+            stack.callback(transport.close)
+            manager = FeedManager(
+                transport,
+                _store(settings),
+                predefined=predefined,
+                governor=FrameGovernor(settings.frames_in_flight or None),
+                max_feeds=settings.max_feeds,
+                feed_nice=settings.feed_nice,
+            )
+            stack.callback(manager.close)
+            manager.start()  # opens the transport
         app = create_app(settings, manager, transport=transport)
         server = ApiServer(app, settings.api_host, settings.api_port, settings.log_level)
         # On exit (callbacks run last-registered first): stop accepting requests, stop the

@@ -1,0 +1,336 @@
+"""The control plane of a cluster: the feed registry and the REST API's feed service.
+
+:class:`ClusterFeedService` is what ``stillpoint serve`` runs instead of a
+:class:`FeedManager` when ``STILLPOINT_WORKERS`` is set (> 0): it keeps the feed
+definitions (persisted in the same state file, the feeds file overriding them as in one
+process), serves them to the workers (:class:`RegistryServer`), keeps a copy of every
+feed's registration state (:class:`StateCache`: the states survive any worker), and
+answers the REST API's calls: definitions from the registry (same 404/409/422 errors as
+in one process), run-time calls (stats, snapshot, reference reset) by a query to the
+feed's owner over ``stillpoint/@ctl/<feed>/<op>``. With no live owner yet, stats say
+``waiting`` and the other calls answer 503 (FeedUnavailableError).
+
+:class:`LocalWorkers` starts and supervises the local ``stillpoint worker`` processes.
+"""
+
+from __future__ import annotations
+
+import builtins
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Self
+
+from service.cluster import keys
+from service.cluster.ownership import owner
+from service.cluster.registry import RegistryServer
+from service.cluster.statestore import StateCache
+from service.feeds.manager import check_conflicts
+from service.feeds.models import (
+    FeedExistsError,
+    FeedNotFoundError,
+    FeedPatch,
+    FeedSpec,
+    FeedState,
+    FeedStats,
+    FeedUnavailableError,
+    Which,
+    apply_patch,
+)
+from service.feeds.store import FeedStore, MemoryStore
+from service.transport import Transport, TransportError
+from service.transport.cluster import QueryFailed, Watcher, get, live_tokens, watch_liveliness
+
+log = logging.getLogger(__name__)
+
+QUERY_TIMEOUT_S = 2.0
+_ERRORS: dict[str, type[Exception]] = {
+    "FeedNotFoundError": FeedNotFoundError,
+    "FeedUnavailableError": FeedUnavailableError,
+    "FeedExistsError": FeedExistsError,
+}
+
+
+class ClusterFeedService:
+    """The REST API's feed service over a cluster of workers. Thread-safe; a context
+    manager. The transport is opened by :meth:`start`, not closed."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        store: FeedStore | None = None,
+        *,
+        predefined: Sequence[FeedSpec] = (),
+        max_feeds: int = 64,
+        query_timeout_s: float = QUERY_TIMEOUT_S,
+    ) -> None:
+        self._transport = transport
+        self._store: FeedStore = store if store is not None else MemoryStore()
+        self._predefined = list(predefined)
+        self._max_feeds = max_feeds
+        self._timeout = query_timeout_s
+        self._lock = threading.RLock()
+        self._specs: dict[str, FeedSpec] = {}
+        self._invalid: builtins.list[str] = []
+        self._live: set[str] = set()
+        self._registry: RegistryServer | None = None
+        self._cache: StateCache | None = None
+        self._watcher: Watcher | None = None
+
+    # ---- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        with self._lock:
+            if self._registry is not None:
+                return
+            self._transport.open()
+            specs = {s.id: s for s in self._store.load()}
+            self._invalid = list(getattr(self._store, "invalid", []))
+            overridden = False
+            for spec in self._predefined:
+                overridden = overridden or specs.get(spec.id) != spec
+                specs[spec.id] = spec
+            for spec in specs.values():
+                try:
+                    check_conflicts(spec, list(self._specs.values()))
+                except FeedExistsError as exc:
+                    self._invalid.append(f"feed {spec.id!r} not started: {exc}")
+                    continue
+                self._specs[spec.id] = spec
+            if overridden:
+                self._persist()
+            self._cache = StateCache(self._transport)
+            self._watcher = watch_liveliness(self._transport, f"{keys.WORKERS}/*", self._on_live)
+            existing = live_tokens(self._transport, f"{keys.WORKERS}/*")
+            self._live |= {keys.worker_of(k) for k in existing}
+            self._registry = RegistryServer(self._transport, self.list)
+            self._registry.changed()
+        log.info("control plane started with %d feed(s)", len(self._specs))
+
+    def close(self) -> None:
+        with self._lock:
+            entities = (self._registry, self._watcher, self._cache)
+            self._registry = self._watcher = self._cache = None
+        for entity in entities:
+            if entity is not None:
+                try:
+                    entity.close()
+                except Exception:
+                    log.debug("closing %s failed", entity, exc_info=True)
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _on_live(self, key: str, alive: bool) -> None:
+        worker = keys.worker_of(key)
+        with self._lock:
+            if alive:
+                self._live.add(worker)
+            else:
+                self._live.discard(worker)
+
+    def live_workers(self) -> builtins.list[str]:
+        with self._lock:
+            return sorted(self._live)
+
+    def owner_of(self, feed_id: str) -> str | None:
+        """The worker that owns ``feed_id`` by the live set this control plane sees."""
+        return owner(feed_id, self.live_workers())
+
+    def _persist(self) -> None:
+        self._store.save(list(self._specs.values()))
+
+    def _changed(self) -> None:
+        registry = self._registry
+        if registry is not None:
+            try:
+                registry.changed()
+            except TransportError as exc:  # the workers re-read the registry every second
+                log.warning("registry change not announced: %s", exc)
+
+    # ---- definitions (the registry) --------------------------------------------------
+    def list(self) -> builtins.list[FeedSpec]:
+        with self._lock:
+            return list(self._specs.values())
+
+    def get(self, feed_id: str) -> FeedSpec:
+        with self._lock:
+            spec = self._specs.get(feed_id)
+        if spec is None:
+            raise FeedNotFoundError(f"no feed {feed_id!r}")
+        return spec
+
+    def create(self, spec: FeedSpec) -> FeedSpec:
+        with self._lock:
+            if spec.id in self._specs:
+                raise FeedExistsError(f"feed {spec.id!r} exists already")
+            if len(self._specs) >= self._max_feeds:
+                raise FeedExistsError(
+                    f"this service runs at most {self._max_feeds} feeds (STILLPOINT_MAX_FEEDS)"
+                )
+            check_conflicts(spec, list(self._specs.values()))
+            self._specs[spec.id] = spec
+            try:
+                self._persist()
+            except BaseException:
+                del self._specs[spec.id]
+                raise
+        self._changed()
+        log.info("feed %s created (input %s)", spec.id, spec.resolved_input_key)
+        return spec
+
+    def update(self, feed_id: str, patch: FeedPatch) -> FeedSpec:
+        with self._lock:
+            old = self.get(feed_id)
+            new = apply_patch(old, patch)
+            check_conflicts(new, [s for s in self._specs.values() if s.id != feed_id])
+            self._specs[feed_id] = new
+            try:
+                self._persist()
+            except BaseException:
+                self._specs[feed_id] = old
+                raise
+        self._changed()
+        log.info("feed %s updated", feed_id)
+        return new
+
+    def delete(self, feed_id: str) -> None:
+        with self._lock:
+            old = self.get(feed_id)
+            del self._specs[feed_id]
+            try:
+                self._persist()
+            except BaseException:
+                self._specs[feed_id] = old
+                raise
+            if self._cache is not None:
+                self._cache.forget(feed_id)
+        self._changed()
+        log.info("feed %s deleted", feed_id)
+
+    def problems(self) -> builtins.list[str]:
+        with self._lock:
+            out = list(self._invalid)
+            if self._specs and not self._live:
+                out.append("no live worker: no feed is processed")
+        return out
+
+    # ---- run time (the owner) --------------------------------------------------------
+    def _ctl(self, feed_id: str, op: str) -> bytes:
+        self.get(feed_id)  # 404 first, as in one process
+        try:
+            replies = get(self._transport, keys.ctl_key(feed_id, op), timeout=self._timeout)
+        except QueryFailed as exc:
+            name, _, text = str(exc).partition(": ")
+            raise _ERRORS.get(name, FeedUnavailableError)(text or str(exc)) from None
+        if not replies:
+            who = self.owner_of(feed_id)
+            raise FeedUnavailableError(
+                f"feed {feed_id!r}: no live worker runs it yet"
+                + (f" (owner {who} did not answer)" if who else " (no live worker)")
+            )
+        return replies[0].payload
+
+    def reset_reference(self, feed_id: str) -> None:
+        self._ctl(feed_id, "reset")
+
+    def stats(self, feed_id: str) -> FeedStats:
+        try:
+            return FeedStats.model_validate_json(self._ctl(feed_id, "stats"))
+        except FeedUnavailableError as exc:
+            if "no live worker runs it" not in str(exc):
+                raise
+            return FeedStats(
+                id=feed_id, state=FeedState.WAITING, failure=str(exc), worker=self.owner_of(feed_id)
+            )
+
+    def snapshot_jpeg(self, feed_id: str, which: Which = "stabilized") -> bytes | None:
+        return self._ctl(feed_id, f"snapshot-{which}") or None
+
+    def workers_alive(self) -> dict[str, bool]:
+        """Per feed: its owner answers and its stage threads run (one query for all)."""
+        alive = dict.fromkeys(s.id for s in self.list())
+        try:
+            replies = get(self._transport, f"{keys.CTL}/*/alive", timeout=1.0, all_replies=True)
+        except (TransportError, QueryFailed):
+            replies = []
+        out = dict.fromkeys(alive, False)
+        for reply in replies:
+            feed_id = reply.key.split("/")[-2]
+            if feed_id in out:
+                out[feed_id] = out[feed_id] or bool(json.loads(reply.payload))
+        return out
+
+
+class LocalWorkers:
+    """``count`` local ``stillpoint worker`` processes, restarted when one exits."""
+
+    def __init__(self, count: int, argv: Sequence[str], env: dict[str, str] | None = None) -> None:
+        self._count = count
+        self._argv = list(argv)
+        self._env = {**os.environ, **(env or {})}
+        host = socket.gethostname().split(".")[0] or "host"
+        self._ids = [
+            "".join(c if c.isalnum() or c in "-_" else "-" for c in f"{host}-{os.getpid()}-{i}")
+            for i in range(count)
+        ]
+        self._procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.restarts = 0
+
+    @property
+    def ids(self) -> builtins.list[str]:
+        return list(self._ids)
+
+    def _spawn(self, wid: str) -> None:
+        self._procs[wid] = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "worker", "--id", wid, *self._argv],
+            env=self._env,
+            stdin=subprocess.DEVNULL,
+        )
+
+    def start(self) -> None:
+        for wid in self._ids:
+            self._spawn(wid)
+        self._thread = threading.Thread(target=self._supervise, name="local-workers", daemon=True)
+        self._thread.start()
+        log.info("started %d local worker(s): %s", self._count, ", ".join(self._ids))
+
+    def _supervise(self) -> None:
+        backoff: dict[str, float] = {}
+        while not self._stop.wait(0.5):
+            for wid, proc in list(self._procs.items()):
+                if proc.poll() is None or self._stop.is_set():
+                    continue
+                now = time.monotonic()
+                if now < backoff.get(wid, 0.0):
+                    continue
+                log.warning("local worker %s exited (%s): restarting", wid, proc.returncode)
+                backoff[wid] = now + 2.0
+                self.restarts += 1
+                self._spawn(wid)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        for proc in self._procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self._procs.values():
+            try:
+                proc.wait(15.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
