@@ -254,3 +254,51 @@ def test_cluster_ownership_failover_and_join(cluster: tuple[list[Proc], list[int
         finally:
             camera.close()
             registry.close()
+
+
+def test_cluster_survives_a_router(cluster: tuple[list[Proc], list[int]]) -> None:
+    """kill -9 the router everyone connected to first: sessions move to the other router
+    of the mesh, every feed is processed again by its owner, with the same reference."""
+    procs, ports = cluster
+    clip = SyntheticClip(SceneConfig.windy(width=W, height=H, n_frames=N_CLIP, seed=12))
+    options = ZenohOptions(
+        mode="client", connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports), listen=()
+    )
+    metas = Metas()
+    expected = {f: owner(f, WORKERS) for f in FEEDS}
+
+    def steady(t0: float) -> bool:
+        got = metas.since(t0)
+        return all(
+            len(got.get(f, [])) >= 5 and {s.worker for s in got[f]} == {expected[f]} for f in FEEDS
+        )
+
+    with Transport(options) as t:
+        registry = RegistryServer(t, lambda: [FeedSpec(id=f) for f in FEEDS])
+        t.subscribe("stillpoint/*/meta", metas.on_meta)
+        workers = [worker_proc(w, ports) for w in WORKERS]
+        procs.extend(workers)
+        for proc in workers:
+            proc.wait_for("running", timeout_s=60.0)
+        camera = Camera(t, clip)
+        try:
+            assert wait_until(lambda: steady(time.time() - 1.5), timeout_s=60.0)
+            time.sleep(1.5)
+            last_before = {f: metas.since(0)[f][-1] for f in FEEDS}
+            t_kill = time.time()
+            procs[0].popen.kill()  # router1: the first endpoint of every client
+            procs[0].wait(10.0)
+            assert wait_until(lambda: steady(max(time.time() - 1.5, t_kill)), timeout_s=30.0), {
+                f: {s.worker for s in v} for f, v in metas.since(time.time() - 1.5).items()
+            }
+            got = metas.since(t_kill)
+            for f in FEEDS:
+                back = got[f]
+                print(f"router loss {f}: processed again after {back[0].t - t_kill:.2f} s")
+                mine = [s for s in back if s.worker == expected[f]]
+                jump = jump_px(last_before[f], mine[-5:], clip)
+                print(f"router loss {f}: output jump {jump:.3f} px")
+                assert jump <= MAX_JUMP_PX, (f, jump)
+        finally:
+            camera.close()
+            registry.close()
