@@ -1,0 +1,322 @@
+"""Cluster benchmark on loopback: ``python -m bench.cluster_bench [capacity|failover|all]``.
+
+Real processes: a zenoh router (``service.runtime.router``), ``stillpoint worker``
+processes, and this process as camera (pre-encoded JPEG frames of a synthetic clip, each
+stamped with ``time.time()``), feed registry (as a control plane serves it) and viewer
+(the feeds' meta). Numbers are printed, nothing is asserted.
+
+- ``capacity``: N feeds of 720p at 25 fps for ``--seconds``, run by one worker process
+  (all feeds as threads of one interpreter, as ``stillpoint serve`` runs them today) and
+  by ``--workers`` processes; per run: processed fps per feed, frames not processed
+  (dropped by latest-frame-wins), added latency p50/p99 (viewer reception of the meta -
+  publish timestamp of its frame), CPU of the workers per feed (100 % = one core).
+- ``failover``: three workers, four feeds at 640x360 12 fps; ``--kills`` times kill -9 the
+  worker with the most feeds, then start a new one; per kill: time from the kill to the
+  first meta of each moved feed from its new owner, and the output jump (px, worst
+  corner, against the clip's ground truth: how far the new owner's output lies from the
+  old owner's reference view).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.cluster.ownership import owner
+from service.cluster.registry import RegistryServer
+from service.feeds.models import FeedSpec
+from service.sim.synthetic import SceneConfig, SyntheticClip
+from service.transport import FrameMeta, Message, Transport, ZenohOptions, encode_frame
+from service.transport.session import Channel
+from service.transport.wire import FrameHeader
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def spawn(argv: list[str], quiet: bool = True) -> subprocess.Popen[bytes]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
+    env.update(
+        {
+            "STILLPOINT_ZENOH_LISTEN": "",
+            "STILLPOINT_ZENOH_MULTICAST_SCOUTING": "false",
+            "STILLPOINT_ZENOH_CONNECT_TIMEOUT_MS": "-1",
+            "STILLPOINT_LOG_LEVEL": "WARNING",
+        }
+    )
+    out = subprocess.DEVNULL if quiet else None
+    return subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env, stdout=out, stderr=out)
+
+
+def worker(wid: str, port: int) -> subprocess.Popen[bytes]:
+    return spawn(
+        ["-m", "service.cli", "worker", "--id", wid, "--zenoh-mode", "client",
+         "--connect", f"tcp/127.0.0.1:{port}"]
+    )  # fmt: skip
+
+
+def cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass
+class Viewer:
+    metas: dict[str, list[tuple[float, FrameMeta]]] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_meta(self, msg: Message) -> None:
+        meta = FrameMeta.from_json_bytes(msg.payload)
+        with self.lock:
+            self.metas.setdefault(meta.feed, []).append((msg.received, meta))
+
+    def since(self, t: float) -> dict[str, list[tuple[float, FrameMeta]]]:
+        with self.lock:
+            return {f: [x for x in v if x[0] >= t] for f, v in self.metas.items()}
+
+
+class Camera:
+    def __init__(self, t: Transport, feeds: list[str], frames: list[bytes], fps: float) -> None:
+        self._pubs = [t.publisher(f"stillpoint/{f}/raw", Channel.FRAMES) for f in feeds]
+        self._frames, self._fps = frames, fps
+        self._stop = threading.Event()
+        self.sent = 0
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        t0, i, n = time.monotonic(), 0, len(self._frames)
+        while not self._stop.is_set():
+            k = i % (2 * n - 2) if n > 1 else 0
+            jpeg = self._frames[k if k < n else 2 * n - 2 - k]  # back and forth
+            header = FrameHeader(index=i, ts=time.time()).to_bytes()
+            for pub in self._pubs:
+                pub.put(jpeg, encoding="image/jpeg", attachment=header)
+            self.sent += 1
+            i += 1
+            self._stop.wait(max(0.0, t0 + i / self._fps - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+def encoded(clip: SyntheticClip, n: int) -> list[bytes]:
+    return [encode_frame(clip.frame(i)).payload for i in range(n)]
+
+
+def wait_metas(viewer: Viewer, feeds: list[str], timeout: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = viewer.since(time.time() - 1.0)
+        if all(len(got.get(f, [])) >= 3 for f in feeds):
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def capacity(args: argparse.Namespace) -> None:
+    clip = SyntheticClip(SceneConfig.calm(width=1280, height=720, n_frames=40, seed=3))
+    frames = encoded(clip, 40)
+    print("\n== capacity: 720p25 feeds, one worker process (threads) vs processes ==")
+    print(f"{'mode':<14}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
+          f"{'CPU/feed %':>12}")  # fmt: skip
+    for procs in (1, args.workers):
+        for n in args.feeds:
+            port = free_port()
+            router = spawn(["-m", "service.runtime.router", "--listen", f"tcp/127.0.0.1:{port}"])
+            time.sleep(1.5)
+            feeds = [f"c{i}" for i in range(n)]
+            opts = ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",), listen=())
+            workers = [worker(f"w{k}", port) for k in range(procs)]
+            try:
+                with Transport(opts) as t:
+                    specs = [FeedSpec(id=f) for f in feeds]
+                    registry = RegistryServer(t, specs.copy)
+                    viewer = Viewer()
+                    t.subscribe("stillpoint/*/meta", viewer.on_meta)
+                    camera = Camera(t, feeds, frames, 25.0)
+                    ok = wait_metas(viewer, feeds)
+                    time.sleep(args.warmup)
+                    t0, sent0 = time.time(), camera.sent
+                    c0 = sum(cpu_s(w.pid) for w in workers)
+                    time.sleep(args.seconds)
+                    c1 = sum(cpu_s(w.pid) for w in workers)
+                    t1, sent1 = time.time(), camera.sent
+                    camera.close()
+                    registry.close()
+                got = viewer.since(t0)
+                window = [(r, m) for f in feeds for r, m in got.get(f, []) if r <= t1]
+                lat = [(r - m.source_ts) * 1e3 for r, m in window if m.source_ts is not None]
+                fps = len(window) / n / (t1 - t0)
+                lost = 100.0 * (1.0 - len(window) / max(1, (sent1 - sent0) * n))
+                p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
+                cpu = 100.0 * (c1 - c0) / (t1 - t0) / n
+                mode = "1 process" if procs == 1 else f"{procs} processes"
+                note = "" if ok else "  (feeds did not all start)"
+                print(f"{mode:<14}{n:>6}{fps:>10.1f}{max(0.0, lost):>8.1f}{p50:>8.0f}{p99:>8.0f}"
+                      f"{cpu:>12.0f}{note}", flush=True)  # fmt: skip
+            finally:
+                for w in workers:
+                    w.send_signal(signal.SIGTERM)
+                for w in workers:
+                    try:
+                        w.wait(15)
+                    except subprocess.TimeoutExpired:
+                        w.kill()
+                router.send_signal(signal.SIGTERM)
+                router.wait(10)
+
+
+def _corner_distance(a: np.ndarray, b: np.ndarray, w: int, h: int) -> float:
+    c = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
+    pa, pb = a @ c, b @ c
+    return float(np.max(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0)))
+
+
+def failover(args: argparse.Namespace) -> None:
+    w, h, fps, n_clip = 640, 360, 12.0, 4000
+    clip = SyntheticClip(SceneConfig.windy(width=w, height=h, n_frames=n_clip, seed=9))
+    feeds = [f"f{i}" for i in range(4)]
+    port = free_port()
+    router = spawn(["-m", "service.runtime.router", "--listen", f"tcp/127.0.0.1:{port}"])
+    time.sleep(1.5)
+    live: dict[str, subprocess.Popen[bytes]] = {}
+    counter = 0
+
+    def add() -> None:
+        nonlocal counter
+        wid = f"w{counter}"
+        counter += 1
+        live[wid] = worker(wid, port)
+
+    print(f"\n== failover: 3 workers, {len(feeds)} feeds {w}x{h} at {fps:g} fps, "
+          f"{args.kills} x kill -9 ==")  # fmt: skip
+    opts = ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",), listen=())
+    times: list[float] = []
+    jumps: list[float] = []
+    try:
+        with Transport(opts) as t:
+            registry = RegistryServer(t, lambda: [FeedSpec(id=f) for f in feeds])
+            viewer = Viewer()
+            t.subscribe("stillpoint/*/meta", viewer.on_meta)
+            for _ in range(3):
+                add()
+            stop = threading.Event()
+
+            def publish() -> None:
+                pubs = [t.publisher(f"stillpoint/{f}/raw", Channel.FRAMES) for f in feeds]
+                t0, i = time.monotonic(), 0
+                while not stop.is_set() and i < n_clip:
+                    enc = encode_frame(clip.frame(i), index=i, ts=time.time())
+                    for pub in pubs:
+                        pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+                    i += 1
+                    stop.wait(max(0.0, t0 + i / fps - time.monotonic()))
+
+            cam = threading.Thread(target=publish, daemon=True)
+            cam.start()
+            for k in range(args.kills):
+                ids = sorted(live)
+                expected = {f: owner(f, ids) for f in feeds}
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline:
+                    got = viewer.since(time.time() - 1.5)
+                    if all(
+                        len(got.get(f, [])) >= 5 and {m.worker for _, m in got[f]} == {expected[f]}
+                        for f in feeds
+                    ):
+                        break
+                    time.sleep(0.2)
+                time.sleep(1.2)  # a state snapshot since the last move
+                victim = max(ids, key=lambda x: sum(v == x for v in expected.values()))
+                moved = [f for f in feeds if expected[f] == victim]
+                before = {f: viewer.since(0)[f][-1][1] for f in moved}
+                t_kill = time.time()
+                live.pop(victim).kill()
+                after = {f: owner(f, sorted(live)) for f in feeds}
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    got = viewer.since(t_kill)
+                    if all(
+                        sum(m.worker == after[f] for _, m in got.get(f, [])) >= 5 for f in moved
+                    ):
+                        break
+                    time.sleep(0.1)
+                got = viewer.since(t_kill)
+                for f in moved:
+                    new = [(r, m) for r, m in got.get(f, []) if m.worker == after[f]]
+                    if not new:
+                        print(f"kill {k + 1}: {f} not resumed within 30 s")
+                        continue
+                    b = before[f]
+                    ref = clip.homography(b.source_index or 0) @ np.linalg.inv(np.asarray(b.warp))
+                    jump = max(
+                        _corner_distance(
+                            np.asarray(m.warp),
+                            np.linalg.inv(ref) @ clip.homography(m.source_index or 0),
+                            w,
+                            h,
+                        )
+                        for _, m in new[:5]
+                    )
+                    times.append(new[0][0] - t_kill)
+                    jumps.append(jump)
+                    took = new[0][0] - t_kill
+                    print(f"kill {k + 1}: {victim} -> {after[f]} {f}: failover "
+                          f"{took:.2f} s, output jump {jump:.3f} px", flush=True)  # fmt: skip
+                add()
+            stop.set()
+            cam.join(5)
+            registry.close()
+    finally:
+        for p in live.values():
+            p.send_signal(signal.SIGTERM)
+        for p in live.values():
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        router.send_signal(signal.SIGTERM)
+        router.wait(10)
+    if times:
+        print(f"failover over {len(times)} moved feeds: median {np.median(times):.2f} s, "
+              f"max {max(times):.2f} s; output jump median {np.median(jumps):.3f} px, "
+              f"max {max(jumps):.3f} px")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("what", nargs="?", default="all", choices=["capacity", "failover", "all"])
+    p.add_argument("--feeds", type=int, nargs="+", default=[2, 4, 6], help="720p25 feed counts")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--warmup", type=float, default=3.0)
+    p.add_argument("--kills", type=int, default=10)
+    args = p.parse_args(argv)
+    print(f"cluster bench on {os.cpu_count()} cores (shared with whatever else runs)")
+    if args.what in ("failover", "all"):
+        failover(args)
+    if args.what in ("capacity", "all"):
+        capacity(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
