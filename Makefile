@@ -7,7 +7,7 @@ EXTRAS ?= dev
 comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
-.PHONY: install demo test check lint typecheck bench bench-engine bench-stress bench-e2e bench-reliability evaluate evaluate-full clean
+.PHONY: install demo test check lint typecheck bench bench-engine bench-stress bench-e2e bench-reliability bench-cluster evaluate evaluate-full clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,9 @@ bench-stress: $(STAMP)  ## the seeded stress sweep (50 sky-hard 720p clips) + th
 
 bench-e2e: $(STAMP)  ## end-to-end over zenoh on loopback
 	$(BIN)/python -m bench.e2e_bench
+
+bench-cluster: $(STAMP)  ## worker processes: failover time and output jump over kills, capacity
+	$(BIN)/python -m bench.cluster_bench
 
 bench-reliability: $(STAMP)  ## overload, REST under load, schemathesis contract (soak: see README)
 	$(BIN)/python -m bench.reliability_bench overload

@@ -121,6 +121,10 @@ class StateCache:
                 best = state
         return best
 
+    def feeds(self) -> set[str]:
+        with self._lock:
+            return set(self._latest)
+
     def forget(self, feed: str) -> None:
         with self._lock:
             self._latest.pop(feed, None)

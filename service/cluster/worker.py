@@ -199,6 +199,9 @@ class ClusterWorker:
                 specs = None
             if specs is not None:  # no control plane answered: keep what we know
                 self._specs = specs
+                assert self._cache is not None
+                for gone in self._cache.feeds() - set(specs):  # a feed made again starts afresh
+                    self._cache.forget(gone)
         live = self.live()
         prev_live, self._prev_live = self._prev_live, live
         mine = {f for f in self._specs if owner(f, live) == self.id}

@@ -707,7 +707,13 @@ class FeedWorker:
             except ValueError as exc:  # StateError
                 log.warning("feed %s: engine state not restored: %s", self._spec.id, exc)
                 return False
+            if self._engine_config() != self._spec.engine:  # changed since the snapshot
+                self._engine.reconfigure(self._spec.engine)
         return True
+
+    def _engine_config(self) -> EngineConfig | None:
+        config = getattr(self._engine, "config", None)
+        return config if isinstance(config, EngineConfig) else None
 
     # ---- observation (any thread) ----------------------------------------------------
     @property
