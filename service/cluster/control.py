@@ -11,6 +11,13 @@ feed's owner over ``stillpoint/@ctl/<feed>/<op>``. With no live owner yet, stats
 ``waiting`` and the other calls answer 503 (FeedUnavailableError).
 
 :class:`LocalWorkers` starts and supervises the local ``stillpoint worker`` processes.
+
+Several control planes share one registry: every change is an *entry* (the definition,
+or a deletion) with a version (wall clock of the change, then the control plane's id),
+put on ``stillpoint/@registry/spec/<feed>``; every control plane applies entries newer
+than its own (last writer wins) and persists them in its state file, and answers queries
+on those keys, which a control plane that starts asks first. Definitions read from the
+files (state and feeds file) have version 0: any entry made at run time wins over them.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Self
+from typing import Any, Self
 
 from service.cluster import keys
 from service.cluster.ownership import owner
@@ -45,8 +52,17 @@ from service.feeds.models import (
     apply_patch,
 )
 from service.feeds.store import FeedStore, MemoryStore
-from service.transport import Transport, TransportError
-from service.transport.cluster import QueryFailed, Watcher, get, live_tokens, watch_liveliness
+from service.transport import Message, Transport, TransportError
+from service.transport.cluster import (
+    Queryable,
+    QueryFailed,
+    Request,
+    Watcher,
+    get,
+    live_tokens,
+    put,
+    watch_liveliness,
+)
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +99,11 @@ class ClusterFeedService:
         self._registry: RegistryServer | None = None
         self._cache: StateCache | None = None
         self._watcher: Watcher | None = None
+        self.id = f"cp-{socket.gethostname().split('.')[0]}-{os.getpid()}-{id(self) % 10000}"
+        self._versions: dict[str, tuple[float, str]] = {}  # feed -> version of its entry
+        self._deleted: dict[str, tuple[float, str]] = {}  # tombstones: feed -> version
+        self._entries_sub: Any = None
+        self._entries_q: Queryable | None = None
 
     # ---- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -105,6 +126,23 @@ class ClusterFeedService:
                 self._specs[spec.id] = spec
             if overridden:
                 self._persist()
+            self._versions = dict.fromkeys(self._specs, (0.0, ""))
+            self._entries_sub = self._transport.subscribe(
+                f"{keys.REGISTRY_SPECS}/*", self._on_entry
+            )
+            self._entries_q = Queryable(
+                self._transport, f"{keys.REGISTRY_SPECS}/*", self._answer_entries
+            )
+            try:  # what the other control planes know (newer entries win)
+                replies = get(self._transport, f"{keys.REGISTRY_SPECS}/*", all_replies=True)
+            except (TransportError, QueryFailed) as exc:
+                log.warning("registry: other control planes not asked: %s", exc)
+                replies = []
+            changed = [self._apply(r.payload, persist=False) for r in replies]
+            if any(changed):
+                self._persist()
+            for feed_id in self._specs:  # ours, for those that lack them
+                self._announce(feed_id)
             self._cache = StateCache(self._transport)
             self._watcher = watch_liveliness(self._transport, f"{keys.WORKERS}/*", self._on_live)
             existing = live_tokens(self._transport, f"{keys.WORKERS}/*")
@@ -115,8 +153,15 @@ class ClusterFeedService:
 
     def close(self) -> None:
         with self._lock:
-            entities = (self._registry, self._watcher, self._cache)
+            entities = (
+                self._registry,
+                self._watcher,
+                self._cache,
+                self._entries_q,
+                self._entries_sub,
+            )
             self._registry = self._watcher = self._cache = None
+            self._entries_q = self._entries_sub = None
         for entity in entities:
             if entity is not None:
                 try:
@@ -149,6 +194,70 @@ class ClusterFeedService:
 
     def _persist(self) -> None:
         self._store.save(list(self._specs.values()))
+
+    # ---- the shared registry (entries, see the module docstring) ---------------------
+    def _entry(self, feed_id: str) -> bytes:
+        spec = self._specs.get(feed_id)
+        t, origin = self._versions.get(feed_id) or self._deleted.get(feed_id) or (0.0, "")
+        body = {
+            "feed": feed_id,
+            "t": t,
+            "origin": origin,
+            "spec": None if spec is None else spec.model_dump(mode="json"),
+        }
+        return json.dumps(body).encode()
+
+    def _announce(self, feed_id: str) -> None:
+        try:
+            put(self._transport, f"{keys.REGISTRY_SPECS}/{feed_id}", self._entry(feed_id))
+        except TransportError as exc:  # the others still find it by a query
+            log.warning("registry entry of %s not announced: %s", feed_id, exc)
+
+    def _bump(self, feed_id: str) -> tuple[float, str]:
+        """A version newer than any this control plane saw for ``feed_id``."""
+        old = self._versions.get(feed_id) or self._deleted.get(feed_id) or (0.0, "")
+        return (max(time.time(), old[0] + 1e-6), self.id)
+
+    def _apply(self, payload: bytes, *, persist: bool = True) -> bool:
+        """Apply another control plane's entry when it is newer; whether it changed."""
+        try:
+            body = json.loads(payload)
+            feed_id = str(body["feed"])
+            version = (float(body["t"]), str(body["origin"]))
+            spec = None if body["spec"] is None else FeedSpec.model_validate(body["spec"])
+        except (ValueError, KeyError, TypeError) as exc:
+            log.warning("registry: malformed entry ignored: %s", exc)
+            return False
+        with self._lock:
+            if version[1] == self.id:
+                return False
+            current = self._versions.get(feed_id) or self._deleted.get(feed_id)
+            if current is not None and version <= current:
+                return False
+            if spec is None:
+                self._specs.pop(feed_id, None)
+                self._versions.pop(feed_id, None)
+                self._deleted[feed_id] = version
+                if self._cache is not None:
+                    self._cache.forget(feed_id)
+            else:
+                self._specs[feed_id] = spec
+                self._versions[feed_id] = version
+                self._deleted.pop(feed_id, None)
+            if persist:
+                self._persist()
+        log.info(
+            "registry: feed %s %s by %s", feed_id, "deleted" if spec is None else "set", version[1]
+        )
+        return True
+
+    def _on_entry(self, msg: Message) -> None:
+        self._apply(msg.payload)
+
+    def _answer_entries(self, request: Request) -> builtins.list[tuple[str, bytes]]:
+        with self._lock:
+            feeds = set(self._specs) | set(self._deleted)
+            return [(f"{keys.REGISTRY_SPECS}/{f}", self._entry(f)) for f in sorted(feeds)]
 
     def _changed(self) -> None:
         registry = self._registry
@@ -185,6 +294,9 @@ class ClusterFeedService:
             except BaseException:
                 del self._specs[spec.id]
                 raise
+            self._versions[spec.id] = self._bump(spec.id)
+            self._deleted.pop(spec.id, None)
+        self._announce(spec.id)
         self._changed()
         log.info("feed %s created (input %s)", spec.id, spec.resolved_input_key)
         return spec
@@ -200,6 +312,8 @@ class ClusterFeedService:
             except BaseException:
                 self._specs[feed_id] = old
                 raise
+            self._versions[feed_id] = self._bump(feed_id)
+        self._announce(feed_id)
         self._changed()
         log.info("feed %s updated", feed_id)
         return new
@@ -215,6 +329,9 @@ class ClusterFeedService:
                 raise
             if self._cache is not None:
                 self._cache.forget(feed_id)
+            self._deleted[feed_id] = self._bump(feed_id)
+            self._versions.pop(feed_id, None)
+        self._announce(feed_id)
         self._changed()
         log.info("feed %s deleted", feed_id)
 

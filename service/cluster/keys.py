@@ -12,6 +12,10 @@ REGISTRY = f"{ROOT}/@registry/feeds"
 """Queryable of the control plane(s): the JSON list of every feed definition."""
 REGISTRY_CHANGED = f"{ROOT}/@registry/changed"
 """Put by a control plane after any change of the registry (workers re-read it)."""
+REGISTRY_SPECS = f"{ROOT}/@registry/spec"
+"""``stillpoint/@registry/spec/<feed>``: one registry entry (a definition, or a deletion)
+with its version, put by the control plane that made the change and kept by every
+control plane (see ``service.cluster.control``); their queryables answer late joiners."""
 STATE = f"{ROOT}/@state"
 """``stillpoint/@state/<feed>``: the owner's registration-state snapshots (put), and the
 queryables of every process that caches them (a storage in the zenoh sense)."""

@@ -139,10 +139,11 @@ class ClusterWorker:
         thread, self._thread = self._thread, None
         if thread is not None:
             thread.join(10.0)
-        if self._token is not None:
-            self._token.close()
+        # final states first, then the token: whoever takes a feed over finds its state
         for feed_id in list(self._owned):
             self._release(feed_id, reason="handover")
+        if self._token is not None:
+            self._token.close()
         for entity in (self._watcher, self._changed_sub, self._cache):
             if entity is not None:
                 entity.close()
