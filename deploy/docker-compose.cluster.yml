@@ -1,5 +1,6 @@
 # Stillpoint as a cluster (docs/DEPLOY.md, "Cluster"): two zenoh routers in a mesh, a
-# control plane (REST API, dashboard, feed registry) and a scalable worker service.
+# two control planes (REST API, dashboard, one shared feed registry) and a scalable
+# worker service.
 #
 #   stillpoint keygen --out deploy/secrets
 #   set -a; . deploy/secrets/keys.env; set +a
@@ -75,6 +76,29 @@ services:
     secrets: [zenoh_stillpoint_password]
     ports: ["8000:8000"]
 
+  control2:
+    # a second control plane: the same registry (entries shared over zenoh, its own
+    # state file), the API on :8001; either may die
+    image: stillpoint:0.1.0
+    init: true
+    restart: unless-stopped
+    depends_on: [zenoh1, zenoh2, control]
+    environment:
+      <<: *zenoh-client
+      STILLPOINT_WORKERS: "1"
+      STILLPOINT_LOCAL_WORKERS: "false"
+      STILLPOINT_API_HOST: 0.0.0.0
+      STILLPOINT_API_PORT: "8000"
+      STILLPOINT_API_KEY: ${STILLPOINT_API_KEY:?run stillpoint keygen --out deploy/secrets and load keys.env}
+      STILLPOINT_VIEWER_KEY: ${STILLPOINT_VIEWER_KEY:-}
+      STILLPOINT_STATE_FILE: /var/lib/stillpoint/state.json
+      STILLPOINT_FEEDS_FILE: /etc/stillpoint/feeds.yaml
+    volumes:
+      - state2:/var/lib/stillpoint
+      - ./feeds.yaml:/etc/stillpoint/feeds.yaml:ro
+    secrets: [zenoh_stillpoint_password]
+    ports: ["8001:8000"]
+
   worker:
     # feed engines; scale with `--scale worker=N` (about one per core, docs/DEPLOY.md)
     image: stillpoint:0.1.0
@@ -90,6 +114,7 @@ services:
 
 volumes:
   state: {}
+  state2: {}
 
 secrets:
   zenoh_users:

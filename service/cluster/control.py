@@ -343,10 +343,12 @@ class ClusterFeedService:
         return out
 
     # ---- run time (the owner) --------------------------------------------------------
-    def _ctl(self, feed_id: str, op: str) -> bytes:
+    def _ctl(self, feed_id: str, op: str, payload: bytes | None = None) -> bytes:
         self.get(feed_id)  # 404 first, as in one process
         try:
-            replies = get(self._transport, keys.ctl_key(feed_id, op), timeout=self._timeout)
+            replies = get(
+                self._transport, keys.ctl_key(feed_id, op), payload, timeout=self._timeout
+            )
         except QueryFailed as exc:
             name, _, text = str(exc).partition(": ")
             raise _ERRORS.get(name, FeedUnavailableError)(text or str(exc)) from None
@@ -373,6 +375,24 @@ class ClusterFeedService:
 
     def snapshot_jpeg(self, feed_id: str, which: Which = "stabilized") -> bytes | None:
         return self._ctl(feed_id, f"snapshot-{which}") or None
+
+    def frame_version(self, feed_id: str) -> int:
+        """The owner's frame version (the dashboard's streams); -1 with no owner yet (a
+        value the owner's counter never has, so a stream refreshes when one takes over)."""
+        try:
+            return int(json.loads(self._ctl(feed_id, "version")))
+        except FeedUnavailableError:
+            return -1
+
+    def history(self, feed_id: str, since: float | None = None) -> builtins.list[dict[str, Any]]:
+        """The owner's per-frame records (the dashboard's plots); since a move, only the
+        new owner's."""
+        body = None if since is None else json.dumps(since).encode()
+        try:
+            records = json.loads(self._ctl(feed_id, "history", body))
+        except FeedUnavailableError:
+            return []
+        return [dict(r) for r in records]
 
     def workers_alive(self) -> dict[str, bool]:
         """Per feed: its owner answers and its stage threads run (one query for all)."""

@@ -16,8 +16,8 @@ and puts a final ``handover`` state; the new owner waits for it (at most
 ``handover_wait_s``), so the two never run the feed together.
 
 Control: the owner declares ``stillpoint/@ctl/<feed>/*`` (``stats``, ``reset``,
-``snapshot``, ``alive``), which the control planes query; zenoh routes the query to
-whoever declared it.
+``snapshot-raw``, ``snapshot-stabilized``, ``alive``, ``version``, ``history``), which
+the control planes query; zenoh routes the query to whoever declared it.
 """
 
 from __future__ import annotations
@@ -310,6 +310,13 @@ class ClusterWorker:
             return self._manager.stats(feed_id).model_dump_json().encode()
         if op == "alive":
             return json.dumps(self._manager.workers_alive().get(feed_id, False)).encode()
+        if op == "version":
+            return json.dumps(self._manager.frame_version(feed_id)).encode()
+        if op == "history":
+            since = request.json()
+            return json.dumps(
+                self._manager.history(feed_id, None if since is None else float(since))
+            ).encode()
         if op == "reset":
             self._manager.reset_reference(feed_id)
             return b"{}"

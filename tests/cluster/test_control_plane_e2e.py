@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
@@ -111,6 +112,16 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
                     assert stats.worker == owner(f, live), (f, stats.worker, live)
                     assert {m.worker for m in since(time.time() - 1.0, f)} == {stats.worker}
                 assert set(workers) <= set(live)
+
+                # the dashboard's plot history and frame versions come from the owner
+                history = httpx.get(
+                    f"http://127.0.0.1:{aport}/feeds/north/history", headers={"X-API-Key": KEY}
+                )
+                assert history.status_code == 200, history.text
+                columns = history.json()
+                assert columns["id"] == "north"
+                assert any(isinstance(v, list) and len(v) >= 5 for v in columns.values()), columns
+                assert len(api.snapshot("north")) > 100
 
                 # PATCH and reference reset reach the owner
                 t_patch = time.time()
