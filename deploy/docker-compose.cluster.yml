@@ -1,4 +1,4 @@
-# Stillpoint as a cluster (docs/DEPLOY.md, "Cluster"): two zenoh routers in a mesh, a
+# Stillpoint as a cluster (docs/DEPLOY.md, "Cluster"): two zenoh routers in a mesh,
 # two control planes (REST API, dashboard, one shared feed registry) and a scalable
 # worker service.
 #
