@@ -96,18 +96,24 @@ class StateCache:
             entry = self._latest.get(feed)
         return None if entry is None else FeedState.from_bytes(entry[1])
 
-    def wait_newer(self, feed: str, than: float, timeout: float) -> FeedState | None:
-        """The newest state of ``feed`` once it is newer than ``than`` (or after ``timeout``
-        s: whatever is newest then, possibly None)."""
+    def wait_handover(
+        self, feed: str, worker: str, after: float, timeout: float
+    ) -> FeedState | None:
+        """Wait until ``worker`` has put its hand-over state of ``feed`` (one newer than
+        ``after``), at most ``timeout`` s; then the newest state there is (None: none)."""
         deadline = time.monotonic() + timeout
         with self._lock:
             while True:
                 entry = self._latest.get(feed)
+                state = None if entry is None else FeedState.from_bytes(entry[1])
+                if state is not None and (
+                    state.reason == "handover" and state.worker == worker and state.t > after
+                ):
+                    return state
                 left = deadline - time.monotonic()
-                if (entry is not None and entry[0] > than) or left <= 0:
-                    break
+                if left <= 0:
+                    return state
                 self._lock.wait(left)
-        return None if entry is None else FeedState.from_bytes(entry[1])
 
     def fetch(self, feed: str, timeout: float = 1.0) -> FeedState | None:
         """The newest state any cache of the cluster holds for ``feed`` (local first)."""

@@ -12,8 +12,8 @@ Failover: the owner puts each feed's registration state (``Stabilizer.export_sta
 changes; every worker caches the newest (:class:`StateCache`). A worker that becomes the
 owner restores the newest state it or any cache holds, so it continues registering to
 the same reference. On a planned move (a worker joined), the old owner stops the feed
-and puts a final ``handover`` state; the new owner waits for it (at most
-``handover_wait_s``), so the two never run the feed together.
+and puts a final ``handover`` state; the new owner waits for it while the old owner
+lives (at most ``handover_wait_s``), so the two never run the feed together.
 
 Control: the owner declares ``stillpoint/@ctl/<feed>/*`` (``stats``, ``reset``,
 ``snapshot-raw``, ``snapshot-stabilized``, ``alive``, ``version``, ``history``), which
@@ -56,7 +56,9 @@ log = logging.getLogger(__name__)
 
 STATE_PERIOD_S = 1.0
 REGISTRY_PERIOD_S = 1.0
-HANDOVER_WAIT_S = 1.5
+HANDOVER_WAIT_S = 5.0
+"""How long a new owner waits for the live old owner's hand-over state (it then starts
+from the newest state there is)."""
 TICK_S = 0.05
 PUBLISH_CHECK_S = 0.2
 """How often the owner checks its feeds for a state to publish (reference changes)."""
@@ -231,12 +233,12 @@ class ClusterWorker:
         """Start ``spec`` here, from the newest registration state there is."""
         assert self._cache is not None
         t0 = time.time()
-        previous = owner(spec.id, prev_live)
+        previous = owner(spec.id, prev_live - {self.id})  # not this worker: it does not run it
         state: FeedState | None
         if previous is not None and previous != self.id and previous in live:
             # a planned move: the old owner is alive and stops the feed; wait for its
             # final (handover) state rather than run the feed twice
-            state = self._cache.wait_newer(spec.id, t0 - 0.05, self._handover_wait)
+            state = self._wait_handover(spec.id, previous, t0)
         else:
             state = self._cache.fetch(spec.id)
         engine = None if state is None else state.engine
@@ -255,6 +257,20 @@ class ClusterWorker:
             if state is None
             else f"state of {state.worker}, {time.time() - state.t:.2f} s old",
         )
+
+    def _wait_handover(self, feed_id: str, previous: str, t0: float) -> FeedState | None:
+        """The old owner's hand-over state, waited for while it is alive (at most
+        ``handover_wait_s``); then the newest state there is."""
+        assert self._cache is not None
+        deadline = time.monotonic() + self._handover_wait
+        while True:
+            left = deadline - time.monotonic()
+            state = self._cache.wait_handover(feed_id, previous, t0 - 2.0, min(0.1, left))
+            done = state is not None and state.reason == "handover" and state.worker == previous
+            if done or left <= 0 or self._stop.is_set():
+                return state
+            if previous not in self.live():  # it died meanwhile: take what there is
+                return self._cache.fetch(feed_id)
 
     def _release(self, feed_id: str, reason: str) -> None:
         owned = self._owned.pop(feed_id, None)

@@ -212,6 +212,10 @@ def test_cluster_ownership_failover_and_join(cluster: tuple[list[Proc], list[int
                 print(f"failover {f}: {failover:.2f} s, output jump {jump:.3f} px")
                 assert failover <= FAILOVER_S, (f, failover)
                 assert not any(s.reset for s in new), f"{f}: the new owner reset the reference"
+                # nobody else processed it: the dead owner's last in-flight metas at most
+                others = {s.worker for s in got[f]} - {after_owner[f]}
+                assert others <= {victim}, (f, others)
+                assert all(s.t < new[0].t for s in got[f] if s.worker == victim), f
                 assert jump <= MAX_JUMP_PX, (f, jump)
                 # the check would see a new reference: the camera moved well over 1 px
                 assert reset_would_move_px(last_before[f], new[:8], clip) > 3.0
@@ -246,6 +250,15 @@ def test_cluster_ownership_failover_and_join(cluster: tuple[list[Proc], list[int
                 if f in to_new:
                     assert workers_seen <= {after_owner[f], joined}, (f, workers_seen)
                     new = [s for s in got[f] if s.worker == joined]
+                    # a hand-over, not a double: the old owner stopped before the new began
+                    old_last = max((s.t for s in got[f] if s.worker == after_owner[f]), default=0)
+                    logs = "\n".join(
+                        line
+                        for w in (after_owner[f], joined)
+                        for line in workers[w].lines
+                        if f in line and ("took" in line or "released" in line)
+                    )
+                    assert old_last <= new[0].t, (f, old_last, new[0].t, logs)
                     jump = jump_px(last_before[f], new[:8], clip)
                     print(f"planned move {f}: output jump {jump:.3f} px")
                     assert jump <= MAX_JUMP_PX, (f, jump)
