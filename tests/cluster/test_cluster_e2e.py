@@ -254,7 +254,7 @@ def test_cluster_ownership_failover_and_join(cluster: tuple[list[Proc], list[int
                     old_last = max((s.t for s in got[f] if s.worker == after_owner[f]), default=0)
                     logs = "\n".join(
                         line
-                        for w in (after_owner[f], joined)
+                        for w in (str(after_owner[f]), joined)
                         for line in workers[w].lines
                         if f in line and ("took" in line or "released" in line)
                     )
