@@ -432,7 +432,17 @@ class LocalWorkers:
 
     def _spawn(self, wid: str) -> None:
         self._procs[wid] = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "worker", "--id", wid, *self._argv],
+            [
+                sys.executable,
+                "-m",
+                "service.cli",
+                "worker",
+                "--id",
+                wid,
+                "--parent-pid",
+                str(os.getpid()),
+                *self._argv,
+            ],
             env=self._env,
             stdin=subprocess.DEVNULL,
         )

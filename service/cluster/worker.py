@@ -356,6 +356,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--state-period", type=float, default=STATE_PERIOD_S, help="s between state snapshots"
     )
+    parser.add_argument(
+        "--parent-pid", type=int, help="stop when this process (the control plane) is gone"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -389,7 +392,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"stillpoint worker {worker.id} running", flush=True)
         try:
             while not stop.wait(0.5):
-                pass
+                if args.parent_pid is not None and os.getppid() != args.parent_pid:
+                    log.warning("worker %s: the control plane is gone, stopping", worker.id)
+                    break
         finally:
             worker.close()
             transport.close()

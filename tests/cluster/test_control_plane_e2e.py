@@ -190,3 +190,24 @@ def _corner_distance(a: np.ndarray, b: np.ndarray) -> float:
     c = np.array([[0, 0, 1], [W - 1, 0, 1], [W - 1, H - 1, 1], [0, H - 1, 1]], float).T
     pa, pb = a @ c, b @ c
     return float(np.max(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0)))
+
+
+def test_local_workers_end_with_their_control_plane(tmp_path: Path) -> None:
+    """kill -9 of the control plane leaves no orphaned worker behind."""
+    env = {
+        "STILLPOINT_API_KEY": KEY,
+        "STILLPOINT_API_PORT": str(free_port()),
+        "STILLPOINT_ZENOH_LISTEN": f"tcp/127.0.0.1:{free_port()}",
+        "STILLPOINT_STATE_FILE": str(tmp_path / "state.json"),
+        "STILLPOINT_WORKERS": "1",
+    }
+    with processes() as procs:
+        serve = Proc("serve", ["-m", "service.cli", "serve"], env)
+        procs.append(serve)
+        line = serve.wait_for("stillpoint worker ", timeout_s=60.0)
+        wid = line.split()[2]
+        pids = [int(p) for p in os.listdir("/proc") if p.isdigit() and _is_worker(int(p), wid)]
+        assert len(pids) == 1
+        serve.popen.kill()
+        serve.wait(10.0)
+        assert wait_until(lambda: not _is_worker(pids[0], wid), timeout_s=20.0)
