@@ -10,6 +10,10 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   by ``--workers`` processes; per run: processed fps per feed, frames not processed
   (dropped by latest-frame-wins), added latency p50/p99 (viewer reception of the meta -
   publish timestamp of its frame), CPU of the workers per feed (100 % = one core).
+- ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
+  (stats, snapshot, health in turn; ``bench.reliability_bench``'s load) for
+  ``--seconds``, feeds in the service's process (``STILLPOINT_WORKERS=0``) against a
+  control plane with ``--workers`` local worker processes: p50/p99 per route.
 - ``failover``: three workers, four feeds at 640x360 12 fps; ``--kills`` times kill -9 the
   worker with the most feeds, then start a new one; per kill: time from the kill to the
   first meta of each moved feed from its new owner, and the output jump (px, worst
@@ -24,6 +28,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -301,9 +306,87 @@ def failover(args: argparse.Namespace) -> None:
               f"max {max(jumps):.3f} px")  # fmt: skip
 
 
+def rest(args: argparse.Namespace) -> None:
+    import multiprocessing as mp
+
+    import httpx
+
+    from bench.reliability_bench import BENCH_KEY, _rest_main
+    from service.feeds.stats import latency_percentiles
+
+    clip = SyntheticClip(SceneConfig.calm(width=1280, height=720, n_frames=40, seed=3))
+    frames = encoded(clip, 40)
+    feeds = [f"r{i}" for i in range(4)]
+    print(f"\n== REST under load: 4 x 720p25, {args.clients} clients, {args.seconds:g} s ==")
+    print(
+        f"{'feeds run in':<22}{'route':<10}{'requests':>9}{'p50 ms':>8}{'p99 ms':>8}{'errors':>8}"
+    )
+    for workers in (0, args.workers):
+        zport, aport = free_port(), free_port()
+        env = {
+            "STILLPOINT_API_KEY": BENCH_KEY,
+            "STILLPOINT_API_PORT": str(aport),
+            "STILLPOINT_ZENOH_LISTEN": f"tcp/127.0.0.1:{zport}",
+            "STILLPOINT_STATE_FILE": "",
+            "STILLPOINT_RESULTS_DIR": tempfile.mkdtemp(prefix="stillpoint-bench-"),
+            "STILLPOINT_WORKERS": str(workers),
+            "STILLPOINT_LOG_LEVEL": "WARNING",
+        }
+        base = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
+        serve = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve"], cwd=ROOT, env={**base, **env},
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        url = f"http://127.0.0.1:{aport}"
+        try:
+            with httpx.Client(base_url=url, headers={"X-API-Key": BENCH_KEY}) as http:
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline:
+                    try:
+                        http.get("/health")
+                        break
+                    except httpx.HTTPError:
+                        time.sleep(0.3)
+                for f in feeds:
+                    http.post("/feeds", json={"id": f}).raise_for_status()
+            opts = ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{zport}",), listen=())
+            with Transport(opts) as t:
+                viewer = Viewer()
+                t.subscribe("stillpoint/*/meta", viewer.on_meta)
+                camera = Camera(t, feeds, frames, 25.0)
+                wait_metas(viewer, feeds)
+                time.sleep(args.warmup)
+                ctx = mp.get_context("spawn")
+                conn, child = ctx.Pipe()
+                load = ctx.Process(
+                    target=_rest_main, args=(url, feeds, args.clients, args.seconds, 0.0, child)
+                )
+                load.start()
+                result = conn.recv() if conn.poll(args.seconds + 120) else None
+                load.join(30)
+                camera.close()
+            where = "1 process (threads)" if workers == 0 else f"{workers} worker processes"
+            if result is None:
+                print(f"{where:<22}the REST load did not finish")
+                continue
+            for name, values in result["times"].items():
+                p50, p99 = latency_percentiles(values)
+                print(f"{where:<22}{name:<10}{len(values):>9}{p50 or 0:>8.0f}{p99 or 0:>8.0f}"
+                      f"{result['errors'][name]:>8}", flush=True)  # fmt: skip
+        finally:
+            serve.send_signal(signal.SIGTERM)
+            try:
+                serve.wait(30)
+            except subprocess.TimeoutExpired:
+                serve.kill()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", nargs="?", default="all", choices=["capacity", "failover", "all"])
+    p.add_argument(
+        "what", nargs="?", default="all", choices=["capacity", "failover", "rest", "all"]
+    )
+    p.add_argument("--clients", type=int, default=50, help="rest: concurrent REST clients")
     p.add_argument("--feeds", type=int, nargs="+", default=[2, 4, 6], help="720p25 feed counts")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     p.add_argument("--seconds", type=float, default=10.0)
@@ -315,6 +398,8 @@ def main(argv: list[str] | None = None) -> int:
         failover(args)
     if args.what in ("capacity", "all"):
         capacity(args)
+    if args.what in ("rest", "all"):
+        rest(args)
     return 0
 
 

@@ -60,6 +60,7 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
         "STILLPOINT_API_PORT": str(aport),
         "STILLPOINT_ZENOH_LISTEN": f"tcp/127.0.0.1:{zport}",
         "STILLPOINT_STATE_FILE": str(tmp_path / "state.json"),
+        "STILLPOINT_RESULTS_DIR": str(tmp_path / "results"),
         "STILLPOINT_WORKERS": "2",
         "STILLPOINT_LOG_LEVEL": "INFO",
     }
@@ -199,6 +200,7 @@ def test_local_workers_end_with_their_control_plane(tmp_path: Path) -> None:
         "STILLPOINT_API_PORT": str(free_port()),
         "STILLPOINT_ZENOH_LISTEN": f"tcp/127.0.0.1:{free_port()}",
         "STILLPOINT_STATE_FILE": str(tmp_path / "state.json"),
+        "STILLPOINT_RESULTS_DIR": str(tmp_path / "results"),
         "STILLPOINT_WORKERS": "1",
     }
     with processes() as procs:

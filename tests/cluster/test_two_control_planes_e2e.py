@@ -34,6 +34,7 @@ def _env(router: int, api: int, state: Path, **extra: str) -> dict[str, str]:
         "STILLPOINT_ZENOH_LISTEN": "",
         "STILLPOINT_ZENOH_CONNECT_TIMEOUT_MS": "-1",
         "STILLPOINT_STATE_FILE": str(state),
+        "STILLPOINT_RESULTS_DIR": str(state.parent / f"results-{state.stem}"),
         "STILLPOINT_LOG_LEVEL": "INFO",
         **extra,
     }
