@@ -116,6 +116,8 @@ class ClusterWorker:
         self._changed_sub: Any = None
         self._states_checked = 0.0
         self._prev_live: set[str] = set()  # the live set of the previous reconcile step
+        self._known: set[str] | None = None  # the feeds of the registry read before
+        self._registry_ok = False  # a registry was read at least once
 
     # ---- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -202,11 +204,16 @@ class ClusterWorker:
                 specs = None
             if specs is not None:  # no control plane answered: keep what we know
                 self._specs = specs
+                self._registry_ok = True
                 assert self._cache is not None
                 for gone in self._cache.feeds() - set(specs):  # a feed made again starts afresh
                     self._cache.forget(gone)
         live = self.live()
         prev_live, self._prev_live = self._prev_live, live
+        # a feed the registry did not have at the previous step is new: nobody ran it
+        known = set(self._specs) if self._known is None else self._known
+        if self._registry_ok:
+            self._known = set(self._specs)
         mine = {f for f in self._specs if owner(f, live) == self.id}
         for feed_id in sorted(set(self._owned) - mine):
             if self._stop.is_set():
@@ -215,7 +222,7 @@ class ClusterWorker:
         for feed_id in sorted(mine - set(self._owned)):
             if self._stop.is_set():
                 return
-            self._take(self._specs[feed_id], live, prev_live)
+            self._take(self._specs[feed_id], live, prev_live if feed_id in known else set())
         for feed_id in sorted(mine & set(self._owned)):
             owned = self._owned[feed_id]
             spec = self._specs[feed_id]
@@ -230,7 +237,8 @@ class ClusterWorker:
             self._publish_states()
 
     def _take(self, spec: FeedSpec, live: set[str], prev_live: set[str]) -> None:
-        """Start ``spec`` here, from the newest registration state there is."""
+        """Start ``spec`` here, from the newest registration state there is. ``prev_live``:
+        the live set when somebody may have run the feed (empty for a new feed)."""
         assert self._cache is not None
         t0 = time.time()
         previous = owner(spec.id, prev_live - {self.id})  # not this worker: it does not run it

@@ -80,6 +80,7 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
             StillpointClient(f"http://127.0.0.1:{api2}", KEY) as c2,
             Transport(options) as t,
         ):
+            t_create = time.time()
             c1.create_feed(FeedSpec(id="mast"))
             assert wait_until(lambda: [f.id for f in c2.list_feeds()] == ["mast"], 10.0)
             with pytest.raises(ApiError) as exc:
@@ -101,6 +102,12 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
             cam = threading.Thread(target=camera, daemon=True)
             cam.start()
             try:
+                # a new feed starts at once (no hand-over wait: nobody ran it before)
+                assert wait_until(lambda: bool(metas), 20.0)
+                with lock:
+                    first = metas[0][0]
+                print(f"new feed: first output {first - t_create:.2f} s after it was created")
+                assert first - t_create < 4.5
                 assert wait_until(lambda: c2.stats("mast").frames_processed >= 5, 60.0), one.output[
                     -3000:
                 ]
