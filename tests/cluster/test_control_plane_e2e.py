@@ -85,8 +85,19 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
             StillpointClient(f"http://127.0.0.1:{aport}", KEY) as api,
             Transport(options) as t,
         ):
+            assert wait_until(lambda: serve.output.count(" running") >= 2, 60.0), serve.output
+            t.subscribe("stillpoint/*/meta", on_meta)
+            camera = Camera(t, clip)  # before the feeds exist: they start on creation
+            t_create = time.time()
             for f in FEEDS:
                 api.create_feed(FeedSpec(id=f))
+            # a new feed starts at once on its owner (nobody owes it a hand-over)
+            assert wait_until(lambda: all(since(0, f) for f in FEEDS), 20.0)
+            for f in FEEDS:
+                with lock:
+                    first = min(r for r, m in metas if m.feed == f)
+                print(f"control plane: {f} first output {first - t_create:.2f} s after creation")
+                assert first - t_create < 4.5, f
             # the same errors as in one process, answered by the registry
             with pytest.raises(ApiError) as exc:
                 api.create_feed(FeedSpec(id="north"))
@@ -98,8 +109,6 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
                 api.update_feed("north", {"engine": {"method": "no-such-method"}})
             assert exc.value.status == 422
 
-            t.subscribe("stillpoint/*/meta", on_meta)
-            camera = Camera(t, clip)
             try:
                 assert wait_until(
                     lambda: all(api.stats(f).frames_processed >= 10 for f in FEEDS), 60.0
