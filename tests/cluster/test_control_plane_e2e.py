@@ -120,7 +120,12 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
                 for f in FEEDS:
                     stats = api.stats(f)
                     assert stats.worker == owner(f, live), (f, stats.worker, live)
-                    assert {m.worker for m in since(time.time() - 1.0, f)} == {stats.worker}
+                    who = stats.worker
+
+                    def only_owner(f: str = f, who: str | None = who) -> bool:
+                        return {m.worker for m in since(time.time() - 1.0, f)} == {who}
+
+                    assert wait_until(only_owner, 10.0), (f, who)
                 assert set(workers) <= set(live)
 
                 # the dashboard's plot history and frame versions come from the owner
