@@ -164,15 +164,17 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
                 t_kill = time.time()
                 os.kill(worker_pids[0], signal.SIGKILL)
                 assert wait_until(
-                    lambda: len([m for m in since(t_kill, "east") if m.worker]) >= 5, 30.0
+                    lambda: len([m for m in since(t_kill, "east") if m.worker != victim]) >= 3,
+                    30.0,
                 )
-                after = since(t_kill, "east")
+                after = [m for m in since(t_kill, "east") if m.worker != victim]
+                resumed = after[0].received_ts - t_kill  # the new owner's first frame
                 print(
-                    f"control plane: east resumed {after[0].received_ts - t_kill:.2f} s after "
-                    f"the kill on {after[0].worker}"
+                    f"control plane: east resumed {resumed:.2f} s after the kill "
+                    f"on {after[0].worker}"
                 )
                 assert not any(m.reference_reset for m in after)
-                assert after[0].received_ts - t_kill <= 3.0
+                assert resumed <= 3.0
                 ref = clip.homography(before.source_index or 0) @ np.linalg.inv(before.warp)
                 jump = max(
                     _corner_distance(
