@@ -144,7 +144,6 @@ class RegistrationEstimator:
         self._ref: Gray | None = None
         self._ref_pts: Points = np.empty((0, 2), np.float32)
         self._bias: NDArray[np.float64] = np.zeros((0, 2))
-        self._orb: cv2.ORB | None = None
         self._ref_orb: tuple[Points, NDArray[np.uint8]] | None = None  # lazily, once per ref
 
     @property
@@ -164,9 +163,9 @@ class RegistrationEstimator:
         self._ref_orb = None
 
     def _describe(self, img: Gray) -> tuple[Points, NDArray[np.uint8]] | None:
-        if self._orb is None:
-            self._orb = cv2.ORB.create(GLOBAL_FEATURES)
-        kps, desc = self._orb.detectAndCompute(img, None)
+        # a detector per call (creating one is cheap): no OpenCV object in the engine's
+        # state (engine/state.py exports it as plain values), none shared between threads
+        kps, desc = cv2.ORB.create(GLOBAL_FEATURES).detectAndCompute(img, None)
         if desc is None or len(kps) < GLOBAL_MIN_MATCHES:
             return None
         pts = np.array([k.pt for k in kps], dtype=np.float32)

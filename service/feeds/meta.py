@@ -62,6 +62,7 @@ def build_meta(
     mpvd: float | None,
     gyro: bool = False,
     calibration: CalibrationReport | None = None,
+    worker: str | None = None,
 ) -> FrameMeta:
     """The meta of docs/WIRE.md for processed frame number ``index`` of ``feed``.
 
@@ -69,7 +70,8 @@ def build_meta(
     index and timestamp); message: the received sample (reception time); reference_index:
     the engine's reference frame (None before it has one); engine_ms: engine time of this
     frame; latency_ms: receive -> publish; mpvd: the feed's running mpvd, or None;
-    gyro: the IMU covered the frame; calibration: the online calibration, or None.
+    gyro: the IMU covered the frame; calibration: the online calibration, or None; worker:
+    the cluster worker that processed it (None in a single process).
     """
     fields: dict[str, object] = {
         **result.scalars(),
@@ -91,4 +93,6 @@ def build_meta(
         "gyro": gyro,
         "calibration": calibration,
     }
+    if worker is not None:
+        fields["worker"] = worker
     return FrameMeta.model_validate(fields)

@@ -311,6 +311,9 @@ class FeedStats(BaseModel):
     last_error: str | None = None
     counters: dict[str, int] = Field(default_factory=dict, description="engine counters")
     imu: ImuStats | None = Field(None, description="the IMU input; null until an IMU message")
+    worker: str | None = Field(
+        None, description="the cluster worker that owns the feed (null: in-process feeds)"
+    )
 
 
 __all__ = [

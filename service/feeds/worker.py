@@ -207,8 +207,11 @@ class FeedWorker:
         stats: StatsCollector | None = None,
         governor: FrameGovernor | None = None,
         nice: int = FEED_NICE,
+        owner: str | None = None,
     ) -> None:
         self._spec = spec
+        self._owner = owner  # the cluster worker running this feed (meta, stats)
+        self._engine_lock = threading.Lock()  # the engine thread vs. export_engine_state
         self._governor = governor
         self._nice = nice
         self._transport = transport
@@ -560,23 +563,24 @@ class FeedWorker:
             self._faults.size_changed(self._size, size)
         self._size = size
         t0 = time.perf_counter()
-        if config is not None:
-            self._engine.reconfigure(config)
-        if reset or item.new_size:
-            self._engine.reset_reference()
-        gyro = False
-        if self._inertial is not None:  # IMU first, then the frame (rendered by emit)
-            ts = item.frame.header.ts
-            t = self._imu.frame_time(ts if ts is not None else item.msg.received)
-            self._imu.drain(self._inertial)
-            covered = self._engine.counters.imu_frames
-            result = self._inertial.estimate(item.frame.image, item.prepared, ts=t)
-            gyro = self._engine.counters.imu_frames > covered
-            self._imu.in_use = gyro
-        elif self._staged is not None:  # rendered by the emit thread
-            result = self._staged.estimate(item.frame.image, item.prepared)
-        else:
-            result = self._engine.process(item.frame.image, render=True)
+        with self._engine_lock:
+            if config is not None:
+                self._engine.reconfigure(config)
+            if reset or item.new_size:
+                self._engine.reset_reference()
+            gyro = False
+            if self._inertial is not None:  # IMU first, then the frame (rendered by emit)
+                ts = item.frame.header.ts
+                t = self._imu.frame_time(ts if ts is not None else item.msg.received)
+                self._imu.drain(self._inertial)
+                covered = self._engine.counters.imu_frames
+                result = self._inertial.estimate(item.frame.image, item.prepared, ts=t)
+                gyro = self._engine.counters.imu_frames > covered
+                self._imu.in_use = gyro
+            elif self._staged is not None:  # rendered by the emit thread
+                result = self._staged.estimate(item.frame.image, item.prepared)
+            else:
+                result = self._engine.process(item.frame.image, render=True)
         if item.new_size and not result.reference_reset:
             result = replace(result, reference_reset=True)
         return _Processed(
@@ -642,6 +646,7 @@ class FeedWorker:
             mpvd=self._mpvd_running,
             gyro=item.gyro,
             calibration=calibration_report(res.calibration),
+            worker=self._owner,
         )
         raw_jpeg = msg.payload if frame.encoding is FrameEncoding.JPEG else None
         self._snapshots.update(
@@ -725,6 +730,41 @@ class FeedWorker:
             except Exception as exc:  # zenoh errors (e.g. session closing): count and go on
                 self._faults.error("publish_errors", f"publish on {pub.key} failed: {exc!r}")
 
+    # ---- registration state (cluster failover) ---------------------------------------
+    def export_engine_state(self) -> dict[str, Any] | None:
+        """The engine's registration state between two frames (``Stabilizer.export_state``),
+        None when the engine has none or it cannot be exported now."""
+        export = getattr(self._engine, "export_state", None)
+        if export is None:
+            return None
+        with self._engine_lock:
+            try:
+                state: dict[str, Any] = export()
+            except (ValueError, RuntimeError) as exc:  # StateError; a set resized by render
+                log.debug("feed %s: no engine state now: %s", self._spec.id, exc)
+                return None
+        return state
+
+    def restore_engine_state(self, state: dict[str, Any]) -> bool:
+        """Continue from a state of another worker (call before :meth:`start`); False when
+        the engine refuses it (it then starts afresh)."""
+        restore = getattr(self._engine, "restore_state", None)
+        if restore is None:
+            return False
+        with self._engine_lock:
+            try:
+                restore(state)
+            except ValueError as exc:  # StateError
+                log.warning("feed %s: engine state not restored: %s", self._spec.id, exc)
+                return False
+            if self._engine_config() != self._spec.engine:  # changed since the snapshot
+                self._engine.reconfigure(self._spec.engine)
+        return True
+
+    def _engine_config(self) -> EngineConfig | None:
+        config = getattr(self._engine, "config", None)
+        return config if isinstance(config, EngineConfig) else None
+
     # ---- observation (any thread) ----------------------------------------------------
     @property
     def frame_version(self) -> int:
@@ -804,6 +844,7 @@ class FeedWorker:
             last_error=self._faults.last_error,
             counters=counters,
             imu=imu,
+            worker=self._owner,
         )
 
     def _state(self, processed: int, since_last: float | None) -> FeedState:

@@ -12,8 +12,11 @@ API, the feeds and zenoh, in that order.
 from __future__ import annotations
 
 import argparse
+import atexit
 import secrets
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -51,7 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def demo_settings(args: argparse.Namespace, api_key: str) -> Settings:
-    """The service settings of the demo: loopback peer, in-memory feeds, dev mode."""
+    """The service settings of the demo: loopback peer, in-memory feeds, dev mode; batch
+    job results in a temporary folder removed at exit (like the feeds, nothing of a demo
+    stays behind in the working directory)."""
+    results = Path(tempfile.mkdtemp(prefix="stillpoint-demo-results-"))
+    atexit.register(shutil.rmtree, results, ignore_errors=True)
     return Settings(
         zenoh_mode="peer",
         zenoh_listen=(f"tcp/127.0.0.1:{args.zenoh_port}",),
@@ -59,6 +66,7 @@ def demo_settings(args: argparse.Namespace, api_key: str) -> Settings:
         zenoh_multicast_scouting=False,
         state_file=None,
         feeds_file=None,
+        results_dir=results,
         api_host="127.0.0.1",
         api_port=args.port,
         api_key=api_key,

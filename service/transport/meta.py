@@ -77,6 +77,9 @@ class FrameMeta(BaseModel):
     calibration: CalibrationReport | None = Field(
         None, description="the online camera-gyro calibration (null without IMU)"
     )
+    worker: str | None = Field(
+        None, description="the cluster worker that processed the frame (absent: one process)"
+    )
 
     def to_json_bytes(self) -> bytes:
         return self.model_dump_json(by_alias=True).encode()
