@@ -56,9 +56,12 @@ log = logging.getLogger(__name__)
 
 STATE_PERIOD_S = 1.0
 REGISTRY_PERIOD_S = 1.0
-HANDOVER_WAIT_S = 5.0
+HANDOVER_WAIT_S = 15.0
 """How long a new owner waits for the live old owner's hand-over state (it then starts
-from the newest state there is)."""
+from the newest state there is, logged as a warning: the two may overlap briefly). An old
+owner releases a feed on its next reconcile step, one feed at a time; on a saturated
+machine that took longer than 5 s in a test run, so the wait is generous: a planned move
+must not run a feed twice."""
 TICK_S = 0.05
 PUBLISH_CHECK_S = 0.2
 """How often the owner checks its feeds for a state to publish (reference changes)."""
@@ -242,13 +245,24 @@ class ClusterWorker:
         assert self._cache is not None
         t0 = time.time()
         previous = owner(spec.id, prev_live - {self.id})  # not this worker: it does not run it
+        latest = self._cache.fetch(spec.id)
+        if (
+            (previous is None or previous not in live)
+            and latest is not None
+            and latest.reason != "handover"
+            and latest.worker != self.id
+            and latest.worker in live
+        ):
+            # the live set seen at start may be incomplete (liveliness replies still on
+            # their way): whoever published the feed's newest state runs it
+            previous = latest.worker
         state: FeedState | None
         if previous is not None and previous != self.id and previous in live:
             # a planned move: the old owner is alive and stops the feed; wait for its
             # final (handover) state rather than run the feed twice
             state = self._wait_handover(spec.id, previous, t0)
         else:
-            state = self._cache.fetch(spec.id)
+            state = latest
         engine = None if state is None else state.engine
         try:
             self._manager.create(spec, engine_state=engine)
@@ -276,6 +290,12 @@ class ClusterWorker:
             state = self._cache.wait_handover(feed_id, previous, t0 - 2.0, min(0.1, left))
             done = state is not None and state.reason == "handover" and state.worker == previous
             if done or left <= 0 or self._stop.is_set():
+                if not done and left <= 0:
+                    log.warning(
+                        "worker %s: no hand-over of feed %s from the live %s within %.0f s; "
+                        "starting from the newest state",
+                        self.id, feed_id, previous, self._handover_wait,
+                    )  # fmt: skip
                 return state
             if previous not in self.live():  # it died meanwhile: take what there is
                 return self._cache.fetch(feed_id)

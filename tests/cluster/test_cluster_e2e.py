@@ -250,15 +250,21 @@ def test_cluster_ownership_failover_and_join(cluster: tuple[list[Proc], list[int
                 if f in to_new:
                     assert workers_seen <= {after_owner[f], joined}, (f, workers_seen)
                     new = [s for s in got[f] if s.worker == joined]
-                    # a hand-over, not a double: the old owner stopped before the new began
-                    old_last = max((s.t for s in got[f] if s.worker == after_owner[f]), default=0)
+                    # a hand-over, not a double: the old owner stopped before the new began.
+                    # Judged on the camera's frame indices: the metas of two publishers may
+                    # reach this subscriber in either order within a few ms (zenoh orders
+                    # per publisher only), the frames each worker processed may not overlap.
+                    old_last = max(
+                        (s.source_index for s in got[f] if s.worker == after_owner[f]),
+                        default=-1,
+                    )
                     logs = "\n".join(
                         line
                         for w in (str(after_owner[f]), joined)
                         for line in workers[w].lines
                         if f in line and ("took" in line or "released" in line)
                     )
-                    assert old_last <= new[0].t, (f, old_last, new[0].t, logs)
+                    assert old_last < new[0].source_index, (f, old_last, new[0], logs)
                     jump = jump_px(last_before[f], new[:8], clip)
                     print(f"planned move {f}: output jump {jump:.3f} px")
                     assert jump <= MAX_JUMP_PX, (f, jump)
