@@ -130,11 +130,16 @@ def test_imu_batches_pass_from_cameras_only(router: Router) -> None:
         cam_imu = camera.publisher("stillpoint/cam1/imu", Channel.CONTROL)
         view_forged = viewer.publisher("stillpoint/cam1/imu", Channel.CONTROL)
         assert wait_until(lambda: cam_imu.has_subscribers)
-        for i in range(20):
+        # forgeries beside authorized batches until 20 batches are in (on a loaded machine
+        # the first puts after the route appears can be late: count arrivals, not puts)
+        deadline = time.monotonic() + 30.0
+        i = 0
+        while len(imu.payloads()) < 20 and time.monotonic() < deadline:
             view_forged.put(b"forged by a viewer", encoding="text/plain")
             cam_imu.put(b"imu %d" % i, encoding="text/plain")
+            i += 1
             time.sleep(0.01)
-        assert wait_until(lambda: len(imu.payloads()) >= 20)
+        assert len(imu.payloads()) >= 20, (i, len(imu.payloads()))
         time.sleep(0.3)  # anything still in flight arrives now
         assert all(p.startswith(b"imu") for p in imu.payloads())
 
