@@ -20,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Container, Iterator, Sequence
@@ -384,6 +385,10 @@ class Proc:
         self.name = name
         full_env = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
         full_env.update(env or {})
+        # batch-job results never land in the checkout (serve's default is relative)
+        full_env.setdefault(
+            "STILLPOINT_RESULTS_DIR", tempfile.mkdtemp(prefix=f"stillpoint-test-{name}-")
+        )
         full_env["PYTHONUNBUFFERED"] = "1"
         self.popen = subprocess.Popen(
             [sys.executable, *argv],
