@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +23,7 @@ import yaml
 from pydantic import ValidationError
 
 from service.feeds.models import FeedSpec
+from service.files import write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -155,33 +154,8 @@ class JsonFileStore:
         feeds = [s.model_dump(mode="json") for s in specs] + kept
         doc = {"version": STATE_VERSION, "feeds": feeds}
         payload = json.dumps(doc, indent=2, sort_keys=True).encode()
-        directory = self.path.parent
         with self._lock:
-            directory.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=directory)
-            try:
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(payload)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, self.path)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
-            _fsync_dir(directory)
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        dir_fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # not supported on this platform/filesystem
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        log.debug("fsync of %s not supported", directory)
-    finally:
-        os.close(dir_fd)
+            write_atomic(self.path, payload)
 
 
 def load_feeds_file(path: Path | str) -> list[FeedSpec]:

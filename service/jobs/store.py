@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,6 +14,7 @@ from typing import Protocol
 
 from pydantic import ValidationError
 
+from service.files import write_atomic
 from service.jobs.models import Job
 
 log = logging.getLogger(__name__)
@@ -79,30 +78,5 @@ class JsonJobStore:
         """Write ``jobs`` atomically."""
         doc = {"version": STORE_VERSION, "jobs": [j.model_dump(mode="json") for j in jobs]}
         payload = json.dumps(doc, indent=1).encode()
-        directory = self.path.parent
         with self._lock:
-            directory.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=directory)
-            try:
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(payload)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, self.path)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
-            _fsync_dir(directory)
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        log.debug("fsync of %s not supported", directory)
-    finally:
-        os.close(fd)
+            write_atomic(self.path, payload)

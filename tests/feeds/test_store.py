@@ -35,7 +35,7 @@ def test_failed_write_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.Mon
     def boom(*_args: object) -> None:
         raise OSError("disk full")
 
-    monkeypatch.setattr("service.feeds.store.os.replace", boom)
+    monkeypatch.setattr("service.files.os.replace", boom)
     with pytest.raises(OSError, match="disk full"):
         store.save(SPECS[:1])
     assert store.load() == SPECS
