@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -528,18 +529,30 @@ class Stabilizer:
         """
         loss = self._config.loss
         w, h = self._size_or_fail()
-        starts = [g.to_matrix() for g in guesses] + [np.eye(3)]  # last: the reference pose
-        plan: list[tuple[int, bool]] = []  # (start index, full pyramid)
-        if guesses:
-            plan.append((0, weak))
-            if not weak:
-                plan.append((0, True))
-        plan += [(k, True) for k in range(1, len(starts))]
+        poses = [g.to_matrix() for g in guesses] + [np.eye(3)]  # last: the reference pose
+        starts = list(poses)  # every attempt's start (frame -> reference, full res)
+
+        def attempts() -> Iterator[tuple[int, Matrix | None, bool]]:
+            """(start index, proc-px guess or None for the reference pose, full pyramid)."""
+            plan: list[tuple[int, bool]] = []
+            if guesses:
+                plan.append((0, weak))
+                if not weak:
+                    plan.append((0, True))
+            plan += [(k, True) for k in range(1, len(poses))]
+            for k, full in plan:
+                yield k, None if k == len(poses) - 1 else self._scaling.to_proc(poses[k]), full
+            # None strong: the pose-free hypothesis (descriptor matching against the
+            # reference) seeds one more attempt, so re-acquisition needs no prediction.
+            seed = self._reg.global_guess(prep.features)
+            if seed is not None:
+                starts.append(self._scaling.to_full(seed))
+                yield len(starts) - 1, seed, True
+
         found: list[tuple[int, Estimate, Warp]] = []
         best: tuple[int, Estimate, Warp] | None = None
         reported = Estimate(None, 0, 0)  # the counts of the best attempt, for the result
-        for k, full in plan:
-            guess = None if k == len(starts) - 1 else self._scaling.to_proc(starts[k])
+        for k, guess, full in attempts():
             est = self._reg.estimate(prep.features, guess, full_pyramid=full)
             if est.inliers > reported.inliers or reported.matrix is None:
                 reported = est
@@ -551,25 +564,8 @@ class Stabilizer:
                 best = (k, est, warp)
             if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
                 return best[1], best[2], True
-        # None strong: the pose-free hypothesis (descriptor matching against the reference)
-        # seeds one more attempt, so re-acquisition needs no good prediction at all.
-        seed = self._reg.global_guess(prep.features)
-        if seed is not None:
-            starts.append(self._scaling.to_full(seed))
-            est = self._reg.estimate(prep.features, seed, full_pyramid=True)
-            warp = self._to_warp(est.matrix) if est.inliers >= loss.min_inliers else None
-            if est.inliers > reported.inliers:
-                reported = est
-            if warp is not None:
-                found.append((len(starts) - 1, est, warp))
-                if best is None or est.inliers > best[1].inliers:
-                    best = (len(starts) - 1, est, warp)
-                if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
-                    return best[1], best[2], True
         if best is None:
-            return self._register_direct(
-                prep, starts[:-1] if seed is not None else starts, reported
-            )
+            return self._register_direct(prep, poses, reported)
         return best[1], best[2], False
 
     def _register_direct(
