@@ -127,6 +127,18 @@ def _fail(msg: str) -> int:
     return 2
 
 
+def _open_input(args: argparse.Namespace) -> tuple[float, int | None] | None:
+    """Apply ``--threads``, probe the input: (fps, frames to process or None when
+    unknown), or None when it cannot be read."""
+    if args.threads is not None:
+        cv2.setNumThreads(max(0, args.threads))
+    try:
+        _, _, fps, count = probe(args.input)
+    except VideoFileError:
+        return None
+    return fps, min(count, args.max_frames or count) or None
+
+
 def _engine_config(args: argparse.Namespace) -> EngineConfig:
     base: dict[str, Any] = {}
     if args.config is not None:
@@ -238,13 +250,10 @@ def run(args: argparse.Namespace) -> int:
         cfg = _engine_config(args)
     except (OSError, ValueError) as exc:
         return _fail(f"bad engine config: {exc}")
-    if args.threads is not None:
-        cv2.setNumThreads(max(0, args.threads))
-    try:
-        _, _, fps, count = probe(args.input)
-    except VideoFileError:
+    opened = _open_input(args)
+    if opened is None:
         return _fail(f"cannot read video: {args.input}")
-    total = min(count, args.max_frames or count) or None
+    fps, total = opened
     try:
         imu = _imu_buffer(args)
         stamps = (
@@ -406,13 +415,10 @@ def _run_emd(args: argparse.Namespace) -> int:
         cfg = _emd_config(args)
     except (OSError, ValueError) as exc:
         return _fail(f"bad EMD config: {exc}")
-    if args.threads is not None:
-        cv2.setNumThreads(max(0, args.threads))
-    try:
-        _, _, _, count = probe(args.input)
-    except VideoFileError:
+    opened = _open_input(args)
+    if opened is None:
         return _fail(f"cannot read video: {args.input}")
-    total = min(count, args.max_frames or count) or None
+    total = opened[1]
     bar = _StageBar(total, args.no_progress)
     try:
         done = stabilize_file(
