@@ -16,7 +16,13 @@ asserted. Sections:
    calibration EKF running on a second thread.
 3. Smoother cost per frame (SLERP, UKF, both with the border projection).
 4. Regression cost per iteration on a 20 s clip, both solvers, and their convergence.
-5. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
+5. Per-row registration error on a SYNTHETIC 1920x1080 rolling-shutter clip (30 ms readout,
+   2-4 px vibration at 8-20 Hz, a MEMS gyro with delay, bias walk and a 5 deg mounting,
+   cars; over the roundabout orthophoto when present): the error of every grid row (16 x 54
+   points) against its own true pose (``service.evaluation.stress.score_clip``), for the 2D
+   settings and the gyro ones, each given the clip's camera model, against the issue's
+   targets (at most 1/3 of the best 2D setting, at most 0.3 px).
+6. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
    from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
    nominal mounting), compared with T_BS.
 """
@@ -455,6 +461,59 @@ def euroc(quick: bool) -> None:
     )
 
 
+PER_ROW_2D = ("combi-per", "reglpos-per")
+PER_ROW_GYRO = ("combi-per-gyro", "regkal-per-gyro", "gyro-slerp", "gyro-ukf")
+
+
+def per_row(quick: bool) -> None:
+    from service.engine import Method
+    from service.evaluation.clips import SyntheticSpec, open_source
+    from service.evaluation.stress import score_clip
+    from service.media.shared import find_shared_dir
+
+    frames = 60 if quick else 250
+    spec = SyntheticSpec(
+        "syn-rolling-shutter-1080p",
+        "rolling_shutter",
+        1920,
+        1080,
+        frames,
+        "campus_roundabout_orthophoto_cropped_2612x3940.jpg",
+        seed=6,
+    )
+    source = open_source(spec, find_shared_dir())
+    methods = [Method(m) for m in PER_ROW_2D + PER_ROW_GYRO]
+    t0 = time.perf_counter()
+    scores = {s.method: s for s in score_clip(source, methods, rows=54)}
+    real = source.clip is not None and source.clip.config.texture is not None
+    print(
+        f"\n== per-row error: SYNTHETIC 1920x1080 rolling-shutter clip, {frames} frames "
+        f"({'orthophoto' if real else 'procedural'} texture), 16 x 54 grid, full-res px, "
+        f"{time.perf_counter() - t0:.0f} s"
+    )
+    cols = f"{'row mean':>9}{'worst row':>10}{'frame p95':>10}{'lock %':>8}{'fps':>7}"
+    print(f"   {'setting':<18}{cols}")
+    for name, s in scores.items():
+        print(
+            f"   {name:<18}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
+            f"{100 * s.lock_share:8.1f}{s.fps:7.1f}"
+        )
+    best_2d = min(scores[m].per_row.mean() for m in PER_ROW_2D)
+    best_gyro = min(PER_ROW_GYRO, key=lambda m: scores[m].per_row.mean())
+    g = scores[best_gyro].per_row.mean()
+    print(
+        f"   best 2D {best_2d:.3f} px; best gyro setting {best_gyro} {g:.3f} px = "
+        f"{g / best_2d:.2f} x best 2D (target <= 0.33 and <= 0.3 px)"
+    )
+    ys = scores[best_gyro].row_ys
+    picks = np.linspace(0, len(ys) - 1, 7).round().astype(int)
+    head = "".join(f"{ys[k]:>8.0f}" for k in picks)
+    print(f"   per-row profile, sensor y: {head}")
+    for name in (*PER_ROW_2D[:1], best_gyro):
+        row = "".join(f"{scores[name].per_row[k]:8.3f}" for k in picks)
+        print(f"   {name:<26}{row}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short run")
@@ -463,6 +522,7 @@ def main() -> None:
     throughput(args.quick)
     smoothers(args.quick)
     regression(args.quick)
+    per_row(args.quick)
     euroc(args.quick)
 
 

@@ -52,6 +52,11 @@ class ClipScore:
     lock_share: float
     fps: float
     per_frame: F64 = field(repr=False, compare=False)
+    per_row: F64 = field(repr=False, compare=False)
+    """(rows,) mean error of each grid row over the observable frames: the per-row error
+    (every row of a rolling-shutter frame has its own pose)."""
+    row_ys: F64 = field(repr=False, compare=False)
+    """(rows,) sensor y of those grid rows (full-res px)."""
 
 
 def sweep_source(item: SweepClip, texture: U8 | None = None) -> Source:
@@ -118,14 +123,18 @@ def score_clip(
     min_ground: float = MIN_GROUND,
     camera: bool = True,
     engine: EngineConfig | None = None,
+    rows: int = 9,
 ) -> list[ClipScore]:
     """Run ``methods`` in lockstep on a synthetic ``source`` and score each. ``camera``:
     configure each engine with the clip's camera model (``camera_config``); False: the
     engine's default model (a pinhole of nominal field of view, global shutter).
-    ``engine``: the configuration they share otherwise (each with its own method)."""
+    ``engine``: the configuration they share otherwise (each with its own method).
+    ``rows``: rows of the 16-column error grid (9: the registration grid; more for a finer
+    per-row profile, ``ClipScore.per_row``)."""
     clip = source.clip
     assert clip is not None, "the stress sweep needs a synthetic clip"
-    pts = grid_points(source.width, source.height)
+    nx = 16
+    pts = grid_points(source.width, source.height, nx, rows)
     stabs = {m.value: _engine(clip, m, camera, engine) for m in methods}
     timings = {m.value: Timing() for m in methods}
     mapped: dict[str, list[F64]] = {m.value: [] for m in methods}
@@ -151,6 +160,7 @@ def score_clip(
         per_frame = np.linalg.norm(vectors, axis=2).mean(axis=1)
         seen = vectors[keep] if keep.any() else vectors
         summary = summarize_registration(seen, source.fps)
+        row_err = np.linalg.norm(seen, axis=2).reshape(len(seen), rows, nx).mean(axis=(0, 2))
         out.append(
             ClipScore(
                 clip=source.name,
@@ -165,6 +175,8 @@ def score_clip(
                 lock_share=float(np.mean(locks[name])),
                 fps=timings[name].fps,
                 per_frame=per_frame,
+                per_row=np.asarray(row_err, dtype=np.float64),
+                row_ys=np.asarray(pts[::nx, 1], dtype=np.float64),
             )
         )
     return out
