@@ -99,7 +99,11 @@ class Settings(BaseSettings):
     )
     dev_mode: bool = Field(False, description="development/demo: allow a missing API key")
     api_read_cache_ms: int = Field(
-        250, ge=0, le=10_000, description="stats and health answers are at most this old, ms"
+        250,
+        ge=0,
+        le=10_000,
+        description="stats, health and snapshots are recomputed when older than this (ms); up to "
+        "4x older ones are served while one refresh runs",
     )
     # capacity
     max_feeds: int = Field(32, ge=1, le=1024, description="feeds this service runs at most")

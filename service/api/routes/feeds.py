@@ -139,7 +139,7 @@ def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
     summary="Feed stats (state, lock, rates, counters)",
 )
 async def feed_stats(feed_id: FeedId, ctx: ContextDep) -> Response:
-    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    # answered from the read cache (service.api.readcache): at most 1 s old
     def compute() -> Answer:
         return Answer(200, ctx.manager.stats(feed_id).model_dump_json().encode())
 
@@ -162,7 +162,7 @@ async def snapshot(
     ctx: ContextDep,
     which: Annotated[Which, Query(description="stabilized output or raw input")] = "stabilized",
 ) -> Response:
-    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    # answered from the read cache (service.api.readcache): at most 1 s old
     def compute() -> Answer:
         jpeg = ctx.manager.snapshot_jpeg(feed_id, which)
         if jpeg is None:

@@ -91,7 +91,7 @@ def _reasons(ctx: ApiContext, zenoh: ZenohHealth, feeds: list[FeedWorkerHealth])
     summary="Service health (zenoh session, feed workers, capacity)",
 )
 async def health(ctx: ContextDep) -> Response:
-    # answered from the read cache (service.api.readcache): at most 0.25 s old
+    # answered from the read cache (service.api.readcache): at most 1 s old
     answer = await ctx.reads.get("health", lambda: _health(ctx))
     return Response(answer.body, status_code=answer.status, media_type="application/json")
 
