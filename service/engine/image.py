@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from service.arrays import U8
 
@@ -80,10 +81,32 @@ def normalize_local(gray: Gray, sigma: float, floor: float) -> Gray:
     changes (cloud shadows, vignetting) cancel, and KLT's brightness-constancy assumption
     holds between a frame and a reference taken hours earlier. ``floor`` (grey levels)
     keeps flat, noisy regions from being amplified into texture.
+
+    Both fields are smooth at the scale ``sigma``, so they are computed on an area-averaged
+    image ``_FIELD_STEP`` times smaller (a box average then a Gaussian of ``sigma / step``:
+    about the full-resolution Gaussian) and brought back with bilinear interpolation. At
+    576x324 this is 0.8 ms instead of 3.7 ms, within 0.6 grey levels of the full-resolution
+    filter on average (bench numbers in docs/CONVENTIONS.md).
     """
+    step = _FIELD_STEP if sigma >= 2.0 * _FIELD_STEP else 1
     g = gray.astype(np.float32)
-    mu = cv2.GaussianBlur(g, (0, 0), sigma)
+    mu = _smooth(g, sigma, step)
     d = g - mu
-    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma))
+    sd = np.sqrt(_smooth(d * d, sigma, step))
     out = 128.0 + 40.0 * d / (sd + np.float32(floor))
     return np.asarray(np.clip(out, 0.0, 255.0), dtype=np.uint8)
+
+
+_FIELD_STEP = 4
+"""Downsampling of the normalisation's mean and deviation fields (see normalize_local)."""
+
+
+def _smooth(img: NDArray[np.float32], sigma: float, step: int) -> NDArray[np.float32]:
+    """Gaussian local mean of ``img`` at ``sigma`` px, computed ``step`` times smaller."""
+    if step == 1:
+        return np.asarray(cv2.GaussianBlur(img, (0, 0), sigma), dtype=np.float32)
+    h, w = img.shape
+    small = (max(1, w // step), max(1, h // step))
+    low = cv2.resize(img, small, interpolation=cv2.INTER_AREA)
+    low = cv2.GaussianBlur(low, (0, 0), sigma / step)
+    return np.asarray(cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR), dtype=np.float32)

@@ -621,11 +621,14 @@ class Stabilizer:
         t0 = time.perf_counter()
         short = Estimate(None, 0, 0)
         s_warp: Warp | None = None
+        # a blank frame (covered lens, a dropped picture) holds no image to track: tracks
+        # into it land anywhere and a few agree by chance, so nothing is estimated from it
+        seen = self._usable and float(prep.gray.std()) >= MIN_DIRECT_STD
         if self._usable and self._combiner.uses_trajectory and self._gyro_motion:
             gyro_step = None if self._gyro is None else self._gyro.step
             if gyro_step is not None:
                 s_warp = self._to_warp(self._scaling.to_proc(gyro_step))
-        elif self._usable and self._combiner.uses_trajectory:
+        elif seen and self._combiner.uses_trajectory:
             short = self._short.estimate(prep.features)
             s_warp = self._plausible(self._to_warp(short.matrix))
         t1 = time.perf_counter()
@@ -638,9 +641,10 @@ class Stabilizer:
             self._direct_used = False
             if self._combiner.uses_registration and self._usable:
                 attempted = True
-                reg, r_warp, strong = self._register(
-                    prep, self._combiner.registration_guesses(), weak=s_warp is None
-                )
+                if seen:
+                    reg, r_warp, strong = self._register(
+                        prep, self._combiner.registration_guesses(), weak=s_warp is None
+                    )
             t2 = time.perf_counter()
             step = self._combiner.update(r_warp, strong)
             warp, accepted = step.warp.to_matrix(), step.accepted
@@ -679,7 +683,7 @@ class Stabilizer:
             reg_tracked=reg.tracked,
             reg_inliers=reg.inliers,
             registration_ok=accepted,
-            estimator=("direct" if self._direct_used else "klt") if attempted else "none",
+            estimator=("direct" if self._direct_used else "klt") if attempted and seen else "none",
             timings=StageTimings(
                 prepare_ms=prep.ms,
                 track_ms=(t1 - t0) * 1e3,
