@@ -127,7 +127,8 @@ function renderList() {
     line.textContent = s
       ? `${fmt(s.fps)} fps · ${s.frames_dropped} dropped · ${fmt(s.latency_ms_p50, 1, " ms")} p50`
       : "no stats yet";
-    method.textContent = feed.engine.method;
+    // in a cluster the owning worker process is named (stats.worker; null in-process)
+    method.textContent = s && s.worker ? `${feed.engine.method} · ${s.worker}` : feed.engine.method;
     return li;
   });
   const same = rows.length === list.children.length && rows.every((li, i) => list.children[i] === li);
@@ -179,6 +180,7 @@ function renderDetailStats() {
     ["fd", fmt(s.fd, 2)],
     ["mpvd", fmt(s.mpvd, 2)],
   ];
+  if (s.worker) items.push(["worker", s.worker]); // the cluster worker that owns the feed
   summary.replaceChildren(
     ...items.map(([k, v]) => {
       const span = document.createElement("span");
