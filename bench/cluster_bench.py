@@ -13,7 +13,10 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
 - ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
   (stats, snapshot, health in turn; ``bench.reliability_bench``'s load) for
   ``--seconds``, feeds in the service's process (``STILLPOINT_WORKERS=0``) against a
-  control plane with ``--workers`` local worker processes: p50/p99 per route.
+  control plane with ``--workers`` local worker processes: p50/p99 per route, for a
+  closed-loop flood and for clients polling every ``--interval`` s, each against the same
+  server with its feeds idle (the baseline of the same run: the load generator shares the
+  2 cores, so part of every latency is its own).
 - ``failover``: three workers, four feeds at 640x360 12 fps; ``--kills`` times kill -9 the
   worker with the most feeds, then start a new one; per kill: time from the kill to the
   first meta of each moved feed from its new owner, and the output jump (px, worst
@@ -33,6 +36,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -317,10 +321,32 @@ def rest(args: argparse.Namespace) -> None:
     clip = SyntheticClip(SceneConfig.calm(width=1280, height=720, n_frames=40, seed=3))
     frames = encoded(clip, 40)
     feeds = [f"r{i}" for i in range(4)]
-    print(f"\n== REST under load: 4 x 720p25, {args.clients} clients, {args.seconds:g} s ==")
     print(
-        f"{'feeds run in':<22}{'route':<10}{'requests':>9}{'p50 ms':>8}{'p99 ms':>8}{'errors':>8}"
+        f"\n== REST under load: 4 x 720p25, {args.clients} clients, {args.seconds:g} s per run =="
     )
+    print(
+        "   load: 'flood' = every client sends its next request as soon as the last one is "
+        f"answered (closed loop); 'paced' = every client polls once per {args.interval:g} s. "
+        "Baseline: the same server and load with the feeds created but no frames sent. "
+        "The first second of each run is not recorded (warm-up)."
+    )
+    print(
+        f"{'feeds run in':<22}{'load':<7}{'feeds':<6}{'route':<10}{'requests':>9}{'p50 ms':>8}"
+        f"{'p99 ms':>8}{'x idle':>8}{'errors':>8}"
+    )
+    ctx = mp.get_context("spawn")
+
+    def load(url: str, interval: float) -> dict[str, Any] | None:
+        conn, child = ctx.Pipe()
+        proc = ctx.Process(
+            target=_rest_main,
+            args=(url, feeds, args.clients, args.seconds, interval, child, 1.0),
+        )
+        proc.start()
+        result: dict[str, Any] | None = conn.recv() if conn.poll(args.seconds + 121) else None
+        proc.join(30)
+        return result
+
     for workers in (0, args.workers):
         zport, aport = free_port(), free_port()
         env = {
@@ -338,6 +364,7 @@ def rest(args: argparse.Namespace) -> None:
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         url = f"http://127.0.0.1:{aport}"
+        where = "1 process (threads)" if workers == 0 else f"{workers} worker processes"
         try:
             with httpx.Client(base_url=url, headers={"X-API-Key": BENCH_KEY}) as http:
                 deadline = time.monotonic() + 60
@@ -349,6 +376,9 @@ def rest(args: argparse.Namespace) -> None:
                         time.sleep(0.3)
                 for f in feeds:
                     http.post("/feeds", json={"id": f}).raise_for_status()
+            time.sleep(args.warmup)
+            paces = {"flood": 0.0, "paced": args.interval}
+            idle = {name: load(url, pace) for name, pace in paces.items()}
             opts = ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{zport}",), listen=())
             with Transport(opts) as t:
                 viewer = Viewer()
@@ -356,23 +386,21 @@ def rest(args: argparse.Namespace) -> None:
                 camera = Camera(t, feeds, frames, 25.0)
                 wait_metas(viewer, feeds)
                 time.sleep(args.warmup)
-                ctx = mp.get_context("spawn")
-                conn, child = ctx.Pipe()
-                load = ctx.Process(
-                    target=_rest_main, args=(url, feeds, args.clients, args.seconds, 0.0, child)
-                )
-                load.start()
-                result = conn.recv() if conn.poll(args.seconds + 120) else None
-                load.join(30)
+                busy = {name: load(url, pace) for name, pace in paces.items()}
                 camera.close()
-            where = "1 process (threads)" if workers == 0 else f"{workers} worker processes"
-            if result is None:
-                print(f"{where:<22}the REST load did not finish")
-                continue
-            for name, values in result["times"].items():
-                p50, p99 = latency_percentiles(values)
-                print(f"{where:<22}{name:<10}{len(values):>9}{p50 or 0:>8.0f}{p99 or 0:>8.0f}"
-                      f"{result['errors'][name]:>8}", flush=True)  # fmt: skip
+            for pace in paces:
+                for state, result in (("idle", idle[pace]), ("busy", busy[pace])):
+                    if result is None:
+                        print(f"{where:<22}{pace:<7}{state:<6}the REST load did not finish")
+                        continue
+                    for name, values in result["times"].items():
+                        p50, p99 = latency_percentiles(values)
+                        ref = idle[pace]
+                        base99 = latency_percentiles(ref["times"][name])[1] if ref else None
+                        ratio = (p99 or 0) / base99 if base99 else float("nan")
+                        print(f"{where:<22}{pace:<7}{state:<6}{name:<10}{len(values):>9}"
+                              f"{p50 or 0:>8.0f}{p99 or 0:>8.0f}{ratio:>8.2f}"
+                              f"{result['errors'][name]:>8}", flush=True)  # fmt: skip
         finally:
             serve.send_signal(signal.SIGTERM)
             try:
@@ -387,6 +415,9 @@ def main(argv: list[str] | None = None) -> int:
         "what", nargs="?", default="all", choices=["capacity", "failover", "rest", "all"]
     )
     p.add_argument("--clients", type=int, default=50, help="rest: concurrent REST clients")
+    p.add_argument(
+        "--interval", type=float, default=0.2, help="rest: s between a paced client's polls"
+    )
     p.add_argument("--feeds", type=int, nargs="+", default=[2, 4, 6], help="720p25 feed counts")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     p.add_argument("--seconds", type=float, default=10.0)

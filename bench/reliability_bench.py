@@ -112,8 +112,18 @@ def _service_main(
 
 # ---- REST load process --------------------------------------------------------------------
 def _rest_main(
-    url: str, feeds: list[str], clients: int, duration: float, interval: float, conn: Connection
+    url: str,
+    feeds: list[str],
+    clients: int,
+    duration: float,
+    interval: float,
+    conn: Connection,
+    warmup: float = 0.0,
 ) -> None:
+    """``clients`` threads request stats, snapshot and health in turn for ``duration`` s
+    (each waits ``interval`` s between requests; 0: closed loop) and send the latencies
+    (ms) per route. Requests sent in the first ``warmup`` s are made but not recorded (the
+    read cache's first computations, the clients' connections)."""
     import httpx
 
     routes = {
@@ -124,7 +134,8 @@ def _rest_main(
     times: dict[str, list[float]] = {name: [] for name in routes}
     errors: dict[str, int] = dict.fromkeys(routes, 0)
     lock = threading.Lock()
-    deadline = time.monotonic() + duration
+    recording = time.monotonic() + warmup
+    deadline = recording + duration
     max_requests = 200_000  # the bound on the loop, whatever the speed
 
     def client(n: int) -> None:
@@ -136,17 +147,19 @@ def _rest_main(
                 name = ("stats", "snapshot", "health")[i % 3]
                 paths = routes[name]
                 path = paths[i % len(paths)]
+                record = time.monotonic() >= recording
                 t0 = time.perf_counter()
                 try:
                     ok = http.get(path).status_code < 500 or name == "health"
                 except httpx.HTTPError:
                     ok = False
                 ms = (time.perf_counter() - t0) * 1e3
-                with lock:
-                    times[name].append(ms)
-                    errors[name] += not ok
-                    if sum(len(v) for v in times.values()) >= max_requests:
-                        return
+                if record:
+                    with lock:
+                        times[name].append(ms)
+                        errors[name] += not ok
+                        if sum(len(v) for v in times.values()) >= max_requests:
+                            return
                 i += 1
                 if interval > 0:
                     time.sleep(interval)
