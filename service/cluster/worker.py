@@ -269,7 +269,12 @@ class ClusterWorker:
         except Exception as exc:
             log.error("worker %s: feed %s not started: %s", self.id, spec.id, exc)
             return
-        ctl = Queryable(self._transport, keys.ctl_key(spec.id, "*"), self._control)
+        feed_id = spec.id
+        ctl = Queryable(
+            self._transport,
+            keys.ctl_key(feed_id, "*"),
+            lambda request: self._control(feed_id, request),
+        )
         self._owned[spec.id] = _Owned(spec, ctl)
         log.info(
             "worker %s took feed %s (%s)",
@@ -347,9 +352,14 @@ class ClusterWorker:
             log.warning("feed %s: state not published: %s", feed_id, exc)
 
     # ---- control queryable -----------------------------------------------------------
-    def _control(self, request: Request) -> bytes:
-        parts = request.key.split("/")
-        feed_id, op = parts[-2], parts[-1]
+    def _control(self, feed_id: str, request: Request) -> list[tuple[str, bytes]]:
+        """The answer of one control operation on the feed (``request.key`` ends with the
+        operation; a wildcard query over all feeds, such as ``stillpoint/@ctl/*/alive``,
+        reaches every owned feed's queryable) under the feed's own key."""
+        op = request.key.split("/")[-1]
+        return [(keys.ctl_key(feed_id, op), self._operation(feed_id, op, request))]
+
+    def _operation(self, feed_id: str, op: str, request: Request) -> bytes:
         if op == "stats":
             return self._manager.stats(feed_id).model_dump_json().encode()
         if op == "alive":

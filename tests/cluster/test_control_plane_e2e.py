@@ -127,6 +127,11 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
 
                     assert wait_until(only_owner, 10.0), (f, who)
                 assert set(workers) <= set(live)
+                # health asks every owner at once (a wildcard query over the feeds' control
+                # queryables): every feed is alive and the service is ok
+                health = api.health()
+                assert health.status == "ok", health
+                assert {f.id: f.alive for f in health.feeds} == dict.fromkeys(FEEDS, True)
 
                 # the dashboard's plot history and frame versions come from the owner
                 history = httpx.get(

@@ -72,7 +72,9 @@ def _reasons(ctx: ApiContext, zenoh: ZenohHealth, feeds: list[FeedWorkerHealth])
     elif ctx.settings.zenoh_mode == "client" and zenoh.routers == 0:
         reasons.append("client mode and no zenoh router is reachable")
     for f in feeds:
-        if f.alive is False or f.state is FeedState.FAILED:
+        if f.state is FeedState.WAITING and f.alive is not True:  # no worker runs it yet
+            reasons.append(f"feed {f.id!r} is waiting: {f.last_error or 'no worker runs it yet'}")
+        elif f.alive is False or f.state is FeedState.FAILED:
             reasons.append(f"feed {f.id!r} has failed: {f.last_error or 'worker threads dead'}")
     if isinstance(ctx.manager, CapacitySource):
         reasons.extend(ctx.manager.problems())
