@@ -12,6 +12,7 @@ unprotected by accident.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Literal, Self
 
@@ -115,11 +116,12 @@ class Settings(BaseSettings):
     )
     # cluster (issue 13; docs/DEPLOY.md "Cluster")
     workers: int = Field(
-        0,
+        default_factory=lambda: os.cpu_count() or 1,
         ge=0,
         le=256,
-        description="feed worker processes (0: feeds run as threads of this process; "
-        "N: this process is the control plane and the feeds run in `stillpoint worker`s)",
+        description="feed worker processes (default: one per core). N > 0: this process is "
+        "the control plane and the feeds run in `stillpoint worker`s; 0: the feeds run as "
+        "threads of this process",
     )
     local_workers: bool = Field(
         True, description="with workers > 0: start and supervise them on this machine"

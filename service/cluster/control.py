@@ -93,6 +93,7 @@ class ClusterFeedService:
         self._max_feeds = max_feeds
         self._timeout = query_timeout_s
         self._lock = threading.RLock()
+        self._closed = False  # run-time calls then answer 404, as a stopped manager's do
         self._specs: dict[str, FeedSpec] = {}
         self._invalid: builtins.list[str] = []
         self._live: set[str] = set()
@@ -153,6 +154,7 @@ class ClusterFeedService:
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True  # ends the dashboard's open streams (uvicorn waits on them)
             entities = (
                 self._registry,
                 self._watcher,
@@ -345,6 +347,8 @@ class ClusterFeedService:
     # ---- run time (the owner) --------------------------------------------------------
     def _ctl(self, feed_id: str, op: str, payload: bytes | None = None) -> bytes:
         self.get(feed_id)  # 404 first, as in one process
+        if self._closed:
+            raise FeedNotFoundError(f"feed {feed_id!r}: the service is stopping")
         try:
             replies = get(
                 self._transport, keys.ctl_key(feed_id, op), payload, timeout=self._timeout

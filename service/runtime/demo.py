@@ -22,6 +22,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from service.api.protocols import WorkerHealthSource
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedNotFoundError, FeedSpec, FeedStats, FeedStoreError
 from service.runtime.demo_source import DemoPublisher, PublisherError
@@ -121,6 +122,25 @@ def _print_stats(svc: RunningService) -> None:
             continue
 
 
+WORKER_START_S = 60.0
+"""How long the demo waits for its feed's worker (a process with worker processes)."""
+
+
+def _wait_running(svc: RunningService, feed_id: str, stop: StopSignal) -> bool:
+    """Whether the feed's stage threads run (in a worker process: once one has started and
+    taken the feed), within WORKER_START_S; True at once for in-process feeds."""
+    manager = svc.manager
+    if not isinstance(manager, WorkerHealthSource):
+        return True
+    deadline = time.monotonic() + WORKER_START_S
+    while time.monotonic() < deadline:
+        if manager.workers_alive().get(feed_id):
+            return True
+        if stop.wait(0.2):
+            return True  # Ctrl-C: the caller stops
+    return False
+
+
 def run(args: argparse.Namespace) -> int:
     api_key = secrets.token_urlsafe(18)
     try:
@@ -135,6 +155,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             with running_service(settings) as svc:
                 svc.manager.create(spec)
+                if not _wait_running(svc, spec.id, stop):
+                    print("stillpoint demo: no feed worker started in time", file=sys.stderr)
+                    return 1
                 publisher = DemoPublisher.from_args(
                     args, endpoint=settings.zenoh_listen[0], key=spec.resolved_input_key
                 )
