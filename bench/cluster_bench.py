@@ -9,7 +9,9 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   (all feeds as threads of one interpreter, as ``stillpoint serve`` runs them today) and
   by ``--workers`` processes; per run: processed fps per feed, frames not processed
   (dropped by latest-frame-wins), added latency p50/p99 (viewer reception of the meta -
-  publish timestamp of its frame), CPU of the workers per feed (100 % = one core).
+  publish timestamp of its frame), CPU of the workers per feed (100 % = one core). With
+  ``--shm`` the worker processes run twice more, with zenoh's same-host shared memory
+  off (plain loopback TCP) and on in every process (camera, router, workers).
 - ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
   (stats, snapshot, health in turn; ``bench.reliability_bench``'s load) for
   ``--seconds``, feeds in the service's process (``STILLPOINT_WORKERS=0``) against a
@@ -59,7 +61,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def spawn(argv: list[str], quiet: bool = True) -> subprocess.Popen[bytes]:
+def spawn(argv: list[str], quiet: bool = True, shm: bool | None = None) -> subprocess.Popen[bytes]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
     env.update(
         {
@@ -69,14 +71,16 @@ def spawn(argv: list[str], quiet: bool = True) -> subprocess.Popen[bytes]:
             "STILLPOINT_LOG_LEVEL": "WARNING",
         }
     )
+    if shm is not None:
+        env["STILLPOINT_ZENOH_SHARED_MEMORY"] = str(shm).lower()
     out = subprocess.DEVNULL if quiet else None
     return subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env, stdout=out, stderr=out)
 
 
-def worker(wid: str, port: int) -> subprocess.Popen[bytes]:
+def worker(wid: str, port: int, shm: bool | None = None) -> subprocess.Popen[bytes]:
     return spawn(
         ["-m", "service.cli", "worker", "--id", wid, "--zenoh-mode", "client",
-         "--connect", f"tcp/127.0.0.1:{port}"]
+         "--connect", f"tcp/127.0.0.1:{port}"], shm=shm,
     )  # fmt: skip
 
 
@@ -144,16 +148,29 @@ def capacity(args: argparse.Namespace) -> None:
     clip = SyntheticClip(SceneConfig.calm(width=1280, height=720, n_frames=40, seed=3))
     frames = encoded(clip, 40)
     print("\n== capacity: 720p25 feeds, one worker process (threads) vs processes ==")
-    print(f"{'mode':<14}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
+    print(f"{'mode':<20}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
           f"{'CPU/feed %':>12}")  # fmt: skip
-    for procs in (1, args.workers):
+    # (processes, shared memory): zenoh's default, then with --shm the processes run with
+    # same-host shared memory off (plain loopback TCP) and on, everywhere
+    runs: list[tuple[int, bool | None]] = [(1, None), (args.workers, None)]
+    if args.shm:
+        runs += [(args.workers, False), (args.workers, True)]
+    for procs, shm in runs:
         for n in args.feeds:
             port = free_port()
-            router = spawn(["-m", "service.runtime.router", "--listen", f"tcp/127.0.0.1:{port}"])
+            flag = [] if shm is None else ["--shared-memory" if shm else "--no-shared-memory"]
+            router = spawn(
+                ["-m", "service.runtime.router", "--listen", f"tcp/127.0.0.1:{port}", *flag]
+            )
             time.sleep(1.5)
             feeds = [f"c{i}" for i in range(n)]
-            opts = ZenohOptions(mode="client", connect=(f"tcp/127.0.0.1:{port}",), listen=())
-            workers = [worker(f"w{k}", port) for k in range(procs)]
+            opts = ZenohOptions(
+                mode="client",
+                connect=(f"tcp/127.0.0.1:{port}",),
+                listen=(),
+                shared_memory=shm,
+            )
+            workers = [worker(f"w{k}", port, shm) for k in range(procs)]
             try:
                 with Transport(opts) as t:
                     specs = [FeedSpec(id=f) for f in feeds]
@@ -178,8 +195,10 @@ def capacity(args: argparse.Namespace) -> None:
                 p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
                 cpu = 100.0 * (c1 - c0) / (t1 - t0) / n
                 mode = "1 process" if procs == 1 else f"{procs} processes"
+                if shm is not None:
+                    mode += ", shm" if shm else ", tcp"
                 note = "" if ok else "  (feeds did not all start)"
-                print(f"{mode:<14}{n:>6}{fps:>10.1f}{max(0.0, lost):>8.1f}{p50:>8.0f}{p99:>8.0f}"
+                print(f"{mode:<20}{n:>6}{fps:>10.1f}{max(0.0, lost):>8.1f}{p50:>8.0f}{p99:>8.0f}"
                       f"{cpu:>12.0f}{note}", flush=True)  # fmt: skip
             finally:
                 for w in workers:
@@ -423,6 +442,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--warmup", type=float, default=3.0)
     p.add_argument("--kills", type=int, default=10)
+    p.add_argument(
+        "--shm",
+        action="store_true",
+        help="capacity: also run the worker processes with zenoh shared memory off, then on",
+    )
     args = p.parse_args(argv)
     print(f"cluster bench on {os.cpu_count()} cores (shared with whatever else runs)")
     if args.what in ("failover", "all"):

@@ -28,6 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="zenoh JSON5 config applied first")
     parser.add_argument("--multicast", action="store_true", help="enable multicast scouting")
     parser.add_argument(
+        "--shared-memory",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="same-host shared memory for large messages (default: zenoh's)",
+    )
+    parser.add_argument(
         "--auth-dictionary",
         type=Path,
         help="user:password file for user/password authentication (overrides the config's)",
@@ -41,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
         config_file=args.config,
         multicast_scouting=args.multicast,
         auth_dictionary_file=args.auth_dictionary,
+        shared_memory=args.shared_memory,
     )
     with StopSignal() as stop:
         try:

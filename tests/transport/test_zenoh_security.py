@@ -117,6 +117,47 @@ def test_access_control_refuses_unauthorized_puts(router: Router) -> None:
         assert spy.payloads() == []
 
 
+def test_cluster_keys_are_shared_by_the_service_processes_only(router: Router) -> None:
+    """Control plane and feed workers (user ``stillpoint``) share the cluster keys: a
+    worker's liveliness token, a control queryable, state snapshots. A camera or a viewer
+    can neither see, query nor forge them."""
+    from service.cluster import keys
+    from service.transport.cluster import Queryable, declare_token, get, live_tokens
+
+    with (
+        Transport(router.client("stillpoint")) as worker,
+        Transport(router.client("stillpoint")) as control,
+        Transport(router.client("camera")) as camera,
+        Transport(router.client("viewer")) as viewer,
+    ):
+        token = declare_token(worker, keys.worker_token("w1"))
+        ctl = Queryable(worker, keys.ctl_key("cam1", "*"), lambda request: b"true")
+        states = Inbox()
+        control.subscribe(keys.state_key("*"), states.add)
+        try:
+            assert wait_until(lambda: live_tokens(control, f"{keys.WORKERS}/*") != [])
+            assert [r.payload for r in get(control, keys.ctl_key("cam1", "alive"))] == [b"true"]
+            snapshot = worker.publisher(keys.state_key("cam1"), Channel.CONTROL)
+            assert wait_until(lambda: snapshot.has_subscribers)
+            forged = [
+                c.publisher(keys.state_key("cam1"), Channel.CONTROL) for c in (camera, viewer)
+            ]
+            for i in range(20):
+                for pub in forged:
+                    pub.put(b"forged", encoding="text/plain")
+                snapshot.put(b"state %d" % i, encoding="text/plain")
+                time.sleep(0.01)
+            assert wait_until(lambda: len(states.payloads()) >= 20)
+            time.sleep(0.3)
+            assert all(p.startswith(b"state") for p in states.payloads())
+            for outsider in (camera, viewer):
+                assert live_tokens(outsider, f"{keys.WORKERS}/*") == []
+                assert get(outsider, keys.ctl_key("cam1", "alive"), timeout=1.0) == []
+        finally:
+            ctl.close()
+            token.close()
+
+
 def test_imu_batches_pass_from_cameras_only(router: Router) -> None:
     """The IMU key is a camera input like the frames' (docs/WIRE.md, "IMU"): a camera's
     batches reach the service; a viewer's forgeries never do."""
