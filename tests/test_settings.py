@@ -38,6 +38,17 @@ def test_defaults_are_an_embedded_loopback_peer(monkeypatch: pytest.MonkeyPatch)
     assert s.api_host == "127.0.0.1" and not s.zenoh_multicast_scouting
 
 
+def test_feeds_run_in_one_worker_process_per_core_by_default(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("STILLPOINT_API_KEY", KEY)
+    monkeypatch.delenv("STILLPOINT_WORKERS", raising=False)
+    monkeypatch.setattr("os.cpu_count", lambda: 3)
+    assert Settings().workers == 3
+    monkeypatch.setenv("STILLPOINT_WORKERS", "0")  # the feeds as threads of the service
+    assert Settings().workers == 0
+
+
 @pytest.mark.parametrize("key", [None, "", "   ", "changeme", "short-key"])
 def test_insecure_api_key_is_refused(monkeypatch: pytest.MonkeyPatch, key: str | None) -> None:
     monkeypatch.delenv("STILLPOINT_API_KEY", raising=False)

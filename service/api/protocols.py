@@ -41,10 +41,15 @@ class WorkerHealthSource(Protocol):
 
 
 @runtime_checkable
-class CapacitySource(Protocol):
-    """Optional: a manager that measures its frame capacity and knows feeds it could not
-    start (``problems``)."""
-
-    def capacity(self) -> Capacity: ...
+class ProblemSource(Protocol):
+    """Optional: a manager that knows what keeps it from running every feed (feeds it could
+    not start, workers still starting); each problem degrades ``/health``."""
 
     def problems(self) -> list[str]: ...
+
+
+@runtime_checkable
+class CapacitySource(Protocol):
+    """Optional: a manager that measures its frame capacity."""
+
+    def capacity(self) -> Capacity: ...

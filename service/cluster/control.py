@@ -94,6 +94,7 @@ class ClusterFeedService:
         self._timeout = query_timeout_s
         self._lock = threading.RLock()
         self._closed = False  # run-time calls then answer 404, as a stopped manager's do
+        self._expected = 0  # local workers started for this control plane
         self._specs: dict[str, FeedSpec] = {}
         self._invalid: builtins.list[str] = []
         self._live: set[str] = set()
@@ -337,11 +338,21 @@ class ClusterFeedService:
         self._changed()
         log.info("feed %s deleted", feed_id)
 
+    def expect_workers(self, count: int) -> None:
+        """``count`` local workers are started for this control plane: until that many are
+        live (at start, or while one restarts) ``/health`` is degraded, so a caller that
+        waits for it sees the feeds on their final owners."""
+        with self._lock:
+            self._expected = count
+
     def problems(self) -> builtins.list[str]:
         with self._lock:
             out = list(self._invalid)
-            if self._specs and not self._live:
+            live, expected = len(self._live), self._expected
+            if self._specs and not live:
                 out.append("no live worker: no feed is processed")
+            elif live < expected:
+                out.append(f"{live} of {expected} local workers are live (starting)")
         return out
 
     # ---- run time (the owner) --------------------------------------------------------

@@ -65,6 +65,7 @@ def start_control_plane(
             {"STILLPOINT_ZENOH_LISTEN": "", "STILLPOINT_WORKERS": "0"},
         )
         stack.callback(workers.close)
+        service.expect_workers(settings.workers)
         workers.start()
     log.info(
         "control plane: zenoh %s listen=%s connect=%s, %d local worker(s), pid %d",

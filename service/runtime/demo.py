@@ -22,7 +22,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from service.api.protocols import WorkerHealthSource
+from service.api.protocols import ProblemSource, WorkerHealthSource
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedNotFoundError, FeedSpec, FeedStats, FeedStoreError
 from service.runtime.demo_source import DemoPublisher, PublisherError
@@ -127,14 +127,16 @@ WORKER_START_S = 60.0
 
 
 def _wait_running(svc: RunningService, feed_id: str, stop: StopSignal) -> bool:
-    """Whether the feed's stage threads run (in a worker process: once one has started and
-    taken the feed), within WORKER_START_S; True at once for in-process feeds."""
+    """Whether the feed's stage threads run (with worker processes: once every local worker
+    is live and the feed's owner runs it), within WORKER_START_S; True at once for
+    in-process feeds."""
     manager = svc.manager
     if not isinstance(manager, WorkerHealthSource):
         return True
     deadline = time.monotonic() + WORKER_START_S
     while time.monotonic() < deadline:
-        if manager.workers_alive().get(feed_id):
+        starting = isinstance(manager, ProblemSource) and manager.problems()
+        if not starting and manager.workers_alive().get(feed_id):
             return True
         if stop.wait(0.2):
             return True  # Ctrl-C: the caller stops

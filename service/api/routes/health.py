@@ -17,7 +17,7 @@ from fastapi import APIRouter, Response
 from service import __version__
 from service.api.deps import ApiContext, ContextDep
 from service.api.models import CapacityOut, FeedWorkerHealth, Health, ZenohHealth
-from service.api.protocols import CapacitySource, WorkerHealthSource
+from service.api.protocols import CapacitySource, ProblemSource, WorkerHealthSource
 from service.api.readcache import Answer
 from service.feeds.models import FeedNotFoundError, FeedState
 
@@ -76,7 +76,7 @@ def _reasons(ctx: ApiContext, zenoh: ZenohHealth, feeds: list[FeedWorkerHealth])
             reasons.append(f"feed {f.id!r} is waiting: {f.last_error or 'no worker runs it yet'}")
         elif f.alive is False or f.state is FeedState.FAILED:
             reasons.append(f"feed {f.id!r} has failed: {f.last_error or 'worker threads dead'}")
-    if isinstance(ctx.manager, CapacitySource):
+    if isinstance(ctx.manager, ProblemSource):
         reasons.extend(ctx.manager.problems())
     return reasons
 
