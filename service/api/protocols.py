@@ -49,6 +49,14 @@ class ProblemSource(Protocol):
 
 
 @runtime_checkable
+class RevisionSource(Protocol):
+    """Optional: a manager whose feed definitions may change outside this API (another
+    control plane): ``revision`` changes whenever the feed's definition does."""
+
+    def revision(self, feed_id: str) -> object: ...
+
+
+@runtime_checkable
 class CapacitySource(Protocol):
     """Optional: a manager that measures its frame capacity."""
 

@@ -15,7 +15,9 @@ straight from the event loop, without touching a feed's locks:
 
 An answer is therefore at most ``max_stale_s`` old. ``invalidate`` (after a write) drops
 the answers, and a computation that started before it is not stored, so a read after a
-write always sees the write. ``ttl_s = 0`` computes every time.
+write always sees the write. A change made elsewhere (another control plane of a
+cluster) changes the feed's ``revision``, and an answer of another revision is never
+served. ``ttl_s = 0`` computes every time.
 """
 
 from __future__ import annotations
@@ -48,40 +50,48 @@ class ReadCache:
         self.ttl_s = ttl_s
         self.max_stale_s = max(ttl_s, 4.0 * ttl_s if max_stale_s is None else max_stale_s)
         self._clock = clock
-        self._entries: dict[Hashable, tuple[float, Answer]] = {}
+        self._entries: dict[Hashable, tuple[float, Answer, object]] = {}
         self._locks: dict[Hashable, asyncio.Lock] = {}
         self._generation: dict[Hashable, int] = {}
         self._refreshing: dict[Hashable, asyncio.Task[None]] = {}
 
-    async def get(self, key: Hashable, compute: Callable[[], Answer]) -> Answer:
+    async def get(
+        self, key: Hashable, compute: Callable[[], Answer], revision: object = None
+    ) -> Answer:
         """The cached answer for ``key`` (see the module docstring), or ``compute()`` (in a
-        thread). Exceptions of a computation the caller waits for propagate and are not
+        thread). ``revision``: what the answer depends on beyond time (a feed definition's
+        version, changed by another control plane): an answer of another revision is never
+        served. Exceptions of a computation the caller waits for propagate and are not
         cached; those of a background refresh are logged (the next caller past
         ``max_stale_s`` computes again)."""
         entry = self._entries.get(key)
-        if entry is not None:
+        if entry is not None and entry[2] == revision:
             age = self._clock() - entry[0]
             if age < self.ttl_s:
                 return entry[1]
             if age < self.max_stale_s:
-                self._revalidate(key, compute)
+                self._revalidate(key, compute, revision)
                 return entry[1]
         lock = self._locks.setdefault(key, asyncio.Lock())
         async with lock:
             entry = self._entries.get(key)  # computed while we waited
-            if entry is not None and self._clock() - entry[0] < self.ttl_s:
+            fresh = entry is not None and self._clock() - entry[0] < self.ttl_s
+            if entry is not None and fresh and entry[2] == revision:
                 return entry[1]
-            return await self._compute(key, compute)
+            return await self._compute(key, compute, revision)
 
-    async def _compute(self, key: Hashable, compute: Callable[[], Answer]) -> Answer:
+    async def _compute(
+        self, key: Hashable, compute: Callable[[], Answer], revision: object
+    ) -> Answer:
         generation = self._generation.setdefault(key, 0)
         started = self._clock()
         answer = await anyio.to_thread.run_sync(compute)
         if self.ttl_s > 0 and self._generation.get(key, 0) == generation:
-            self._entries[key] = (started, answer)  # its age counts from when it was read
+            # its age counts from when it was read
+            self._entries[key] = (started, answer, revision)
         return answer
 
-    def _revalidate(self, key: Hashable, compute: Callable[[], Answer]) -> None:
+    def _revalidate(self, key: Hashable, compute: Callable[[], Answer], revision: object) -> None:
         running = self._refreshing.get(key)
         if running is not None and not running.done():
             return
@@ -90,7 +100,7 @@ class ReadCache:
             lock = self._locks.setdefault(key, asyncio.Lock())
             try:
                 async with lock:
-                    await self._compute(key, compute)
+                    await self._compute(key, compute, revision)
             except Exception:  # a background read: the waiting path reports it
                 log.exception("background refresh of %r failed", key)
             finally:

@@ -187,6 +187,13 @@ class ClusterFeedService:
             else:
                 self._live.discard(worker)
 
+    def revision(self, feed_id: str) -> object:
+        """The version of the feed's registry entry (a definition or its deletion), from this
+        control plane's own changes and the others' alike: the API's read cache keeps an
+        answer only while it is unchanged, so a feed deleted or patched through another
+        control plane is never served from before (lock-free: a dict read)."""
+        return self._versions.get(feed_id) or self._deleted.get(feed_id)
+
     def live_workers(self) -> builtins.list[str]:
         with self._lock:
             return sorted(self._live)

@@ -126,6 +126,23 @@ def test_a_failing_background_refresh_keeps_the_stale_answer_then_raises() -> No
     asyncio.run(main())
 
 
+def test_an_answer_of_another_revision_is_never_served() -> None:
+    """A feed patched or deleted through another control plane changes its revision: the
+    cached answer is not served, fresh or stale."""
+
+    async def main() -> None:
+        clock, src = Clock(), Source()
+        cache = ReadCache(0.25, clock=clock)
+        assert (await cache.get("k", src, revision=1)).body == b"v1"
+        assert (await cache.get("k", src, revision=1)).body == b"v1"  # fresh, same revision
+        assert (await cache.get("k", src, revision=2)).body == b"v2"  # fresh, but changed
+        clock.t += 0.5
+        assert (await cache.get("k", src, revision=None)).body == b"v3"  # stale and changed
+        assert src.calls == 3
+
+    asyncio.run(main())
+
+
 def test_zero_ttl_computes_every_time() -> None:
     async def main() -> None:
         src = Source()

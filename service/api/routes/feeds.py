@@ -12,6 +12,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.api.deps import (
+    ApiContext,
     ContextDep,
     ManagerDep,
     RawBody,
@@ -21,6 +22,7 @@ from service.api.deps import (
 )
 from service.api.errors import responses
 from service.api.models import FeedOut, ReferenceReset
+from service.api.protocols import RevisionSource
 from service.api.readcache import Answer
 from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
 
@@ -131,6 +133,13 @@ def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
     return ReferenceReset(id=feed_id)
 
 
+def _revision(ctx: ApiContext, feed_id: str) -> object:
+    """The feed definition's version where it can change outside this API (a cluster's other
+    control planes), else None: writes through this API invalidate the cache themselves."""
+    manager = ctx.manager
+    return manager.revision(feed_id) if isinstance(manager, RevisionSource) else None
+
+
 @router.get(
     "/{feed_id}/stats",
     response_model=FeedStats,
@@ -143,7 +152,7 @@ async def feed_stats(feed_id: FeedId, ctx: ContextDep) -> Response:
     def compute() -> Answer:
         return Answer(200, ctx.manager.stats(feed_id).model_dump_json().encode())
 
-    answer = await ctx.reads.get(("stats", feed_id), compute)
+    answer = await ctx.reads.get(("stats", feed_id), compute, _revision(ctx, feed_id))
     return Response(answer.body, status_code=answer.status, media_type="application/json")
 
 
@@ -173,5 +182,5 @@ async def snapshot(
             )
         return Answer(200, jpeg)
 
-    answer = await ctx.reads.get(("snapshot", feed_id, which), compute)
+    answer = await ctx.reads.get(("snapshot", feed_id, which), compute, _revision(ctx, feed_id))
     return Response(answer.body, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
