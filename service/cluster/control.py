@@ -67,6 +67,9 @@ from service.transport.cluster import (
 log = logging.getLogger(__name__)
 
 QUERY_TIMEOUT_S = 2.0
+OWNER_WAIT_S = 3.0
+"""How long a reset or snapshot waits for the owner to take a feed just created or moved
+(typically 0.1-0.3 s on one machine) before it answers 503."""
 _ERRORS: dict[str, type[Exception]] = {
     "FeedNotFoundError": FeedNotFoundError,
     "FeedUnavailableError": FeedUnavailableError,
@@ -363,17 +366,32 @@ class ClusterFeedService:
         return out
 
     # ---- run time (the owner) --------------------------------------------------------
-    def _ctl(self, feed_id: str, op: str, payload: bytes | None = None) -> bytes:
+    def _ctl(
+        self, feed_id: str, op: str, payload: bytes | None = None, wait: bool = False
+    ) -> bytes:
+        """The owner's answer to ``op``. ``wait``: a feed just created (or moving) is taken
+        by its owner a moment later; wait up to OWNER_WAIT_S for it instead of failing
+        (the calls that have no answer without the owner: reset, snapshots)."""
         self.get(feed_id)  # 404 first, as in one process
         if self._closed:
             raise FeedNotFoundError(f"feed {feed_id!r}: the service is stopping")
-        try:
-            replies = get(
-                self._transport, keys.ctl_key(feed_id, op), payload, timeout=self._timeout
-            )
-        except QueryFailed as exc:
-            name, _, text = str(exc).partition(": ")
-            raise _ERRORS.get(name, FeedUnavailableError)(text or str(exc)) from None
+        deadline = time.monotonic() + OWNER_WAIT_S
+        while True:
+            try:
+                replies = get(
+                    self._transport, keys.ctl_key(feed_id, op), payload, timeout=self._timeout
+                )
+            except QueryFailed as exc:
+                name, _, text = str(exc).partition(": ")
+                raise _ERRORS.get(name, FeedUnavailableError)(text or str(exc)) from None
+            if (
+                replies
+                or not wait
+                or self.owner_of(feed_id) is None
+                or time.monotonic() >= deadline
+            ):
+                break
+            time.sleep(0.05)
         if not replies:
             who = self.owner_of(feed_id)
             raise FeedUnavailableError(
@@ -383,7 +401,7 @@ class ClusterFeedService:
         return replies[0].payload
 
     def reset_reference(self, feed_id: str) -> None:
-        self._ctl(feed_id, "reset")
+        self._ctl(feed_id, "reset", wait=True)
 
     def stats(self, feed_id: str) -> FeedStats:
         try:
@@ -396,7 +414,7 @@ class ClusterFeedService:
             )
 
     def snapshot_jpeg(self, feed_id: str, which: Which = "stabilized") -> bytes | None:
-        return self._ctl(feed_id, f"snapshot-{which}") or None
+        return self._ctl(feed_id, f"snapshot-{which}", wait=True) or None
 
     def frame_version(self, feed_id: str) -> int:
         """The owner's frame version (the dashboard's streams); -1 with no owner yet (a

@@ -91,6 +91,9 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
             t_create = time.time()
             for f in FEEDS:
                 api.create_feed(FeedSpec(id=f))
+            # a control call right after the creation waits for the owner to take the feed
+            # (it answered 503 while the owner had not declared its queryable yet)
+            api.reset_reference(FEEDS[-1])
             # a new feed starts at once on its owner (nobody owes it a hand-over)
             assert wait_until(lambda: all(since(0, f) for f in FEEDS), 20.0)
             for f in FEEDS:
