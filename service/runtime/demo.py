@@ -94,6 +94,9 @@ def stats_line(s: FeedStats) -> str:
 def banner(svc: RunningService, spec: FeedSpec, api_key: str, source: str) -> str:
     url = svc.api_url
     endpoint = svc.settings.zenoh_listen[0]
+    mode = svc.transport.options.mode  # with worker processes, the router of the workers
+    workers = svc.settings.workers
+    feeds_run = f"{workers} worker process(es)" if workers > 0 else "this process (threads)"
     return "\n".join(
         [
             "Stillpoint demo",
@@ -102,7 +105,8 @@ def banner(svc: RunningService, spec: FeedSpec, api_key: str, source: str) -> st
             f"  snapshot   {url}/feeds/{spec.id}/snapshot.jpg   (input: ?which=raw)",
             f"  stats      {url}/feeds/{spec.id}/stats   metrics: {url}/metrics",
             f"  API key    {api_key}   (X-API-Key header for POST/PATCH/DELETE; dev only)",
-            f"  zenoh      peer on {endpoint} (multicast scouting off; connect there)",
+            f"  zenoh      {mode} on {endpoint} (multicast scouting off; connect there)",
+            f"  feeds in   {feeds_run}",
             f"    raw        {spec.resolved_input_key}",
             f"    stabilized {spec.stabilized_key}",
             f"    meta       {spec.meta_key}",

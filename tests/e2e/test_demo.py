@@ -3,6 +3,7 @@ endpoint work, that the printed dev key authorises changes, and a clean Ctrl-C."
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import threading
@@ -41,7 +42,8 @@ def test_demo_prints_serves_and_stops_on_ctrl_c() -> None:
             f"{url}/docs",
             f"dashboard  {url}/",
             f"{url}/feeds/demo/snapshot.jpg",
-            f"peer on tcp/127.0.0.1:{zenoh_port}",
+            f"on tcp/127.0.0.1:{zenoh_port} (multicast scouting off; connect there)",
+            f"feeds in   {os.cpu_count() or 1} worker process(es)",  # the default: one per core
             "raw        stillpoint/demo/raw",
             "stabilized stillpoint/demo/stabilized",
             "meta       stillpoint/demo/meta",
