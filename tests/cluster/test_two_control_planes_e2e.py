@@ -124,9 +124,12 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
                 t_patch = time.time()
 
                 def patched() -> bool:
+                    # the owner applies the patch a moment after the registry has it: frames
+                    # it processed before may still arrive after t_patch, so judge the
+                    # latest three
                     with lock:
-                        ms = [m for r, m in metas if r > t_patch]
-                    return len(ms) >= 3 and all(np.allclose(m.warp, np.eye(3)) for m in ms)
+                        ms = [m for r, m in metas if r > t_patch][-3:]
+                    return len(ms) == 3 and all(np.allclose(m.warp, np.eye(3)) for m in ms)
 
                 assert wait_until(patched, 20.0)
                 # reference reset through the second control plane reaches the owner
