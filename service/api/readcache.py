@@ -92,8 +92,7 @@ class ReadCache:
         return answer
 
     def _revalidate(self, key: Hashable, compute: Callable[[], Answer], revision: object) -> None:
-        running = self._refreshing.get(key)
-        if running is not None and not running.done():
+        if key in self._refreshing:  # one refresh at a time (it removes itself when done)
             return
 
         async def refresh() -> None:
@@ -111,7 +110,7 @@ class ReadCache:
     def invalidate(self, match: Callable[[Hashable], bool] | None = None) -> None:
         """Forget the entries whose key ``match``es (all without ``match``); computations of
         them already running are not stored."""
-        keys = set(self._entries) | set(self._refreshing) | set(self._generation)
-        for key in [k for k in keys if match is None or match(k)]:
+        # every key ever computed has a generation (entries and refreshes among them)
+        for key in [k for k in self._generation if match is None or match(k)]:
             self._entries.pop(key, None)
             self._generation[key] = self._generation.get(key, 0) + 1

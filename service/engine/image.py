@@ -72,6 +72,12 @@ def downsize(frame: U8, size: tuple[int, int]) -> Gray:
     return np.asarray(cv2.resize(gray, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
 
 
+def grey_std(gray: Gray) -> float:
+    """Standard deviation of the grey levels (cv2.meanStdDev: 0.01 ms at 576x324, where
+    numpy's ``std`` takes 0.4 ms: it is asked on every frame)."""
+    return float(cv2.meanStdDev(gray)[1][0, 0])
+
+
 def normalize_local(gray: Gray, sigma: float, floor: float) -> Gray:
     """Local contrast normalisation: ``128 + 40 (g - mu) / (sd + floor)``, clipped to uint8.
 

@@ -43,7 +43,7 @@ from service.engine.geometry import (
     identity_warp,
     max_corner_distance,
 )
-from service.engine.image import Gray, normalize_local, prepare, proc_size
+from service.engine.image import Gray, grey_std, normalize_local, prepare, proc_size
 from service.engine.inertial import GyroFrame, Inertial
 from service.engine.lens import Lens
 from service.engine.modes import Combiner, make_combiner
@@ -465,7 +465,7 @@ class Stabilizer:
         needs_reg = self._combiner.uses_registration
         few = self._reg.reference_corners < self._config.loss.min_inliers
         # a texture-poor reference is usable when the direct fallback can register to it
-        blank = self._direct is None or float(prep.gray.std()) < MIN_DIRECT_STD
+        blank = self._direct is None or grey_std(prep.gray) < MIN_DIRECT_STD
         weak = needs_reg and (not self._usable or (few and blank))
         if weak_retry and not weak:
             counted = True  # a featureless reference was replaced by a usable frame
@@ -623,7 +623,7 @@ class Stabilizer:
         s_warp: Warp | None = None
         # a blank frame (covered lens, a dropped picture) holds no image to track: tracks
         # into it land anywhere and a few agree by chance, so nothing is estimated from it
-        seen = self._usable and float(prep.gray.std()) >= MIN_DIRECT_STD
+        seen = self._usable and grey_std(prep.gray) >= MIN_DIRECT_STD
         if self._usable and self._combiner.uses_trajectory and self._gyro_motion:
             gyro_step = None if self._gyro is None else self._gyro.step
             if gyro_step is not None:
