@@ -104,8 +104,10 @@ class Publisher:
 
     @property
     def has_subscribers(self) -> bool:
-        """Whether any subscriber matching this key is currently known (zenoh matching)."""
-        return not self._closed and bool(self._pub.matching_status)
+        """Whether any subscriber matching this key is currently known (zenoh matching).
+
+        ``MatchingStatus`` itself is always truthy: its ``matching`` field is the answer."""
+        return not self._closed and bool(self._pub.matching_status.matching)
 
     def wait_for_subscribers(self, timeout: float) -> bool:
         """Poll :attr:`has_subscribers` for up to ``timeout`` s; returns the final status."""

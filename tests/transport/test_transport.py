@@ -9,7 +9,7 @@ import zenoh
 
 from service.transport import Channel, Message, Transport, decode_frame, encode_frame
 from service.transport.wire import FrameEncoding
-from tests.fixtures import wait_until, warm_up
+from tests.fixtures import free_port, wait_until, warm_up
 
 # Tests that count deliveries publish on a channel that blocks instead of dropping: FRAMES
 # and META drop under congestion by contract, which a saturated test machine can cause.
@@ -140,3 +140,31 @@ def test_client_mode_through_a_router(port: int) -> None:
         msg = sub.take(5.0)
         assert msg is not None
         assert decode_frame(msg.payload, msg.encoding, msg.attachment).header.index == 1
+
+
+def test_has_subscribers_follows_the_subscribers(
+    service_transport: Transport, client_transport: Transport
+) -> None:
+    """Renders and encodes are skipped while nobody subscribes to a feed's frames: the
+    publisher must say False before any subscriber, True while one exists, False again
+    after it is gone (peer to peer, and between two clients of one router)."""
+    from service.transport import ZenohOptions
+
+    def check(subscriber_side: Transport, publisher_side: Transport, key: str) -> None:
+        pub = publisher_side.publisher(key, Channel.FRAMES)
+        assert not pub.has_subscribers
+        handle = subscriber_side.subscribe(key, lambda _msg: None)
+        assert wait_until(lambda: pub.has_subscribers)
+        handle.close()
+        assert wait_until(lambda: not pub.has_subscribers)
+        pub.close()
+        assert not pub.has_subscribers
+
+    check(client_transport, service_transport, "t/watched/peer")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        Transport(ZenohOptions(mode="router", listen=(endpoint,))),
+        Transport(ZenohOptions(mode="client", connect=(endpoint,))) as service,
+        Transport(ZenohOptions(mode="client", connect=(endpoint,))) as viewer,
+    ):
+        check(viewer, service, "t/watched/routed")
