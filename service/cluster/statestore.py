@@ -4,7 +4,13 @@ The owner of a feed puts a :class:`FeedState` snapshot on ``stillpoint/@state/<f
 at a bounded rate (and when its reference changes, and when it hands the feed over).
 Every :class:`StateCache` (in each worker and each control plane) subscribes to them,
 keeps the newest per feed, and answers queries on the same keys: a replicated storage,
-so the state of a feed survives its owner. Payload: zlib-compressed JSON.
+so the state of a feed survives its owner.
+
+Payload: two JSON documents separated by one newline, the header (feed, worker, t, seq,
+reason) and the engine state. Every cache reads only the header of every put; the engine
+state (about 0.8 MB at 720p, mostly base64 reference images) is parsed only by the new
+owner. Not compressed: zlib took 15 ms per snapshot to save a third of the bytes.
+Payloads of earlier versions (one zlib-compressed JSON document) are still read.
 """
 
 from __future__ import annotations
@@ -31,19 +37,30 @@ class FeedState:
     reason: str = "periodic"  # periodic, reference, handover
 
     def to_bytes(self) -> bytes:
-        body = {
+        header = {
             "feed": self.feed,
             "worker": self.worker,
             "t": self.t,
             "seq": self.seq,
             "reason": self.reason,
-            "engine": self.engine,
         }
-        return zlib.compress(json.dumps(body, separators=(",", ":")).encode(), 1)
+        compact = (",", ":")  # and no newline inside either document
+        return b"\n".join(
+            (
+                json.dumps(header, separators=compact).encode(),
+                json.dumps(self.engine, separators=compact).encode(),
+            )
+        )
 
     @classmethod
     def from_bytes(cls, data: bytes) -> FeedState:
-        body = json.loads(zlib.decompress(data))
+        if data[:1] == b"{":
+            head, sep, engine = data.partition(b"\n")
+            if not sep:
+                raise ValueError("state payload without its engine state")
+            body = dict(json.loads(head), engine=json.loads(engine))
+        else:  # an earlier version's zlib-compressed document
+            body = json.loads(zlib.decompress(data))
         return cls(
             feed=str(body["feed"]),
             worker=str(body["worker"]),
@@ -55,8 +72,11 @@ class FeedState:
 
 
 def _peek(data: bytes) -> tuple[str, float] | None:
-    """(feed, t) of a state payload without keeping it decoded; None when malformed."""
+    """(feed, t) of a state payload from its header only; None when malformed."""
     try:
+        if data[:1] == b"{":
+            head = json.loads(data.partition(b"\n")[0])
+            return str(head["feed"]), float(head["t"])
         state = FeedState.from_bytes(data)
     except (ValueError, KeyError, TypeError, zlib.error):
         return None

@@ -43,7 +43,9 @@ class DirectRegistration:
 
     def __init__(self, cfg: DirectConfig) -> None:
         self._cfg = cfg
-        self._ref: list[F32] = []
+        # uint8 (what the resize of a uint8 image gives): a quarter of the float32 bytes in
+        # an exported state (failover), converted per estimate
+        self._ref: list[U8] = []
         self._scalings: list[Scaling] = []
 
     def set_reference(self, gray: Gray) -> None:
@@ -57,7 +59,7 @@ class DirectRegistration:
             lw, lh = max(16, size[0] // f), max(16, size[1] // f)
             self._scalings.append(Scaling((w, h), (lw, lh)))
             small = cv2.resize(gray, (lw, lh), interpolation=cv2.INTER_AREA)
-            self._ref.append(small.astype(np.float32))
+            self._ref.append(np.asarray(small, np.uint8))
 
     def estimate(self, gray: Gray, guess: Matrix | None) -> DirectEstimate:
         """Register ``gray`` ((h, w) uint8, processing resolution) to the reference from
@@ -71,12 +73,13 @@ class DirectRegistration:
                 np.asarray(cv2.resize(gray, s.proc, interpolation=cv2.INTER_AREA), np.float32)
                 for s in self._scalings
             ]
+            refs = [np.asarray(ref, np.float32) for ref in self._ref]
             fine = self._scalings[-1]
             # movers first: outliers of the difference under the start, then under each
             # solution (a car covering a quarter of a low-texture view otherwise wins)
-            mask = self._movers(self._ref[-1], imgs[-1], fine.to_proc(warp))
+            mask = self._movers(refs[-1], imgs[-1], fine.to_proc(warp))
             cc = -1.0
-            for lv, (ref, img, s) in enumerate(zip(self._ref, imgs, self._scalings, strict=True)):
+            for lv, (ref, img, s) in enumerate(zip(refs, imgs, self._scalings, strict=True)):
                 level_mask = None
                 if mask is not None:
                     level_mask = np.asarray(
@@ -85,11 +88,11 @@ class DirectRegistration:
                 w_small = s.to_proc(warp).astype(np.float32)
                 cc, w_small = self._ecc(ref, img, w_small, level_mask, lv)
                 warp = s.to_full(np.asarray(w_small, dtype=np.float64))
-            refined = self._movers(self._ref[-1], imgs[-1], fine.to_proc(warp))
+            refined = self._movers(refs[-1], imgs[-1], fine.to_proc(warp))
             support = 1.0 if refined is None else float(np.count_nonzero(refined)) / refined.size
             if refined is not None:
                 w_small = fine.to_proc(warp).astype(np.float32)
-                cc, w_small = self._ecc(self._ref[-1], imgs[-1], w_small, refined, _LEVELS)
+                cc, w_small = self._ecc(refs[-1], imgs[-1], w_small, refined, _LEVELS)
                 warp = fine.to_full(np.asarray(w_small, dtype=np.float64))
             m = np.linalg.inv(warp)
         except (cv2.error, np.linalg.LinAlgError):

@@ -17,6 +17,23 @@ def test_state_round_trip() -> None:
     assert FeedState.from_bytes(state.to_bytes()) == state
 
 
+def test_state_payload_header_is_read_alone_and_earlier_payloads_still_read() -> None:
+    import json
+    import zlib
+
+    from service.cluster.statestore import _peek
+
+    state = FeedState("cam1", "w1", 12.5, 3, {"version": 1, "attrs": {"x": [1, 2]}}, "handover")
+    head, _, engine = state.to_bytes().partition(b"\n")
+    assert json.loads(engine) == state.engine
+    # every cache reads each put's header only: a broken engine part does not stop it
+    assert _peek(head + b"\n{broken") == ("cam1", 12.5)
+    assert _peek(b"not a state") is None
+    earlier = zlib.compress(json.dumps({**json.loads(head), "engine": state.engine}).encode())
+    assert FeedState.from_bytes(earlier) == state
+    assert _peek(earlier) == ("cam1", 12.5)
+
+
 def test_cache_keeps_the_newest_state_and_answers_queries(
     service_transport: Transport, client_transport: Transport
 ) -> None:
