@@ -106,8 +106,12 @@ class Publisher:
     def has_subscribers(self) -> bool:
         """Whether any subscriber matching this key is currently known (zenoh matching).
 
-        ``MatchingStatus`` itself is always truthy: its ``matching`` field is the answer."""
-        return not self._closed and bool(self._pub.matching_status.matching)
+        zenoh returns a ``MatchingStatus`` (its stubs say bool), which is always truthy: its
+        ``matching`` field is the answer."""
+        if self._closed:
+            return False
+        status = self._pub.matching_status
+        return bool(getattr(status, "matching", status))
 
     def wait_for_subscribers(self, timeout: float) -> bool:
         """Poll :attr:`has_subscribers` for up to ``timeout`` s; returns the final status."""
