@@ -11,7 +11,9 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   (dropped by latest-frame-wins), added latency p50/p99 (viewer reception of the meta -
   publish timestamp of its frame), CPU of the workers per feed (100 % = one core). With
   ``--shm`` the worker processes run twice more, with zenoh's same-host shared memory
-  off (plain loopback TCP) and on in every process (camera, router, workers).
+  off (plain loopback TCP) and on in every process (camera, router, workers). The
+  viewer takes the meta only, so the workers skip render and encode (as they do for
+  every feed nobody watches); ``--watch`` subscribes it to the stabilized frames too.
 - ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
   (stats, snapshot, health in turn; ``bench.reliability_bench``'s load) for
   ``--seconds``, feeds in the service's process (``STILLPOINT_WORKERS=0``) against a
@@ -148,7 +150,7 @@ def capacity(args: argparse.Namespace) -> None:
     clip = SyntheticClip(SceneConfig.calm(width=1280, height=720, n_frames=40, seed=3))
     frames = encoded(clip, 40)
     print("\n== capacity: 720p25 feeds, one worker process (threads) vs processes ==")
-    print(f"{'mode':<20}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
+    print(f"{'mode':<26}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
           f"{'CPU/feed %':>12}")  # fmt: skip
     # (processes, shared memory): zenoh's default, then with --shm the processes run with
     # same-host shared memory off (plain loopback TCP) and on, everywhere
@@ -177,6 +179,8 @@ def capacity(args: argparse.Namespace) -> None:
                     registry = RegistryServer(t, specs.copy)
                     viewer = Viewer()
                     t.subscribe("stillpoint/*/meta", viewer.on_meta)
+                    if args.watch:  # frames are rendered and encoded only when watched
+                        t.subscribe("stillpoint/*/stabilized", lambda _msg: None)
                     camera = Camera(t, feeds, frames, 25.0)
                     ok = wait_metas(viewer, feeds)
                     time.sleep(args.warmup)
@@ -197,8 +201,10 @@ def capacity(args: argparse.Namespace) -> None:
                 mode = "1 process" if procs == 1 else f"{procs} processes"
                 if shm is not None:
                     mode += ", shm" if shm else ", tcp"
+                if args.watch:
+                    mode += ", watched"
                 note = "" if ok else "  (feeds did not all start)"
-                print(f"{mode:<20}{n:>6}{fps:>10.1f}{max(0.0, lost):>8.1f}{p50:>8.0f}{p99:>8.0f}"
+                print(f"{mode:<26}{n:>6}{fps:>10.1f}{max(0.0, lost):>8.1f}{p50:>8.0f}{p99:>8.0f}"
                       f"{cpu:>12.0f}{note}", flush=True)  # fmt: skip
             finally:
                 for w in workers:
@@ -446,6 +452,11 @@ def main(argv: list[str] | None = None) -> int:
         "--shm",
         action="store_true",
         help="capacity: also run the worker processes with zenoh shared memory off, then on",
+    )
+    p.add_argument(
+        "--watch",
+        action="store_true",
+        help="capacity: the viewer subscribes to the stabilized frames too (rendered, encoded)",
     )
     args = p.parse_args(argv)
     print(f"cluster bench on {os.cpu_count()} cores (shared with whatever else runs)")
