@@ -4,7 +4,7 @@
 #
 #   stillpoint keygen --out deploy/secrets
 #   set -a; . deploy/secrets/keys.env; set +a
-#   export STILLPOINT_ZENOH_PASSWORD=$(cat deploy/secrets/zenoh_stillpoint_password)
+#   export STILLPOINT_ZENOH_ROUTER_PASSWORD=$(cat deploy/secrets/zenoh_router_password)
 #   docker compose -f deploy/docker-compose.cluster.yml up -d --scale worker=3
 #
 # Every process connects to both routers (a zenoh client uses one and moves to the other
@@ -29,7 +29,13 @@ services:
     image: eclipse/zenoh:1.10.2
     init: true
     restart: unless-stopped
-    command: ["-c", "/etc/zenoh/router.json5"]
+    command:
+      - -c
+      - /etc/zenoh/router.json5
+      # the id zenoh2's access control names it by (deploy/zenoh-router-cluster.json5)
+      - --id=5e11a0000000000000000000000000a1
+      - --cfg=transport/auth/usrpwd/user:"router"
+      - --cfg=transport/auth/usrpwd/password:"${STILLPOINT_ZENOH_ROUTER_PASSWORD:?export it from deploy/secrets/zenoh_router_password}"
     volumes:
       - ./zenoh-router-cluster.json5:/etc/zenoh/router.json5:ro
     secrets: [zenoh_users]
@@ -44,8 +50,9 @@ services:
       - /etc/zenoh/router.json5
       - -e
       - tcp/zenoh1:7447
-      - --cfg=transport/auth/usrpwd/user:"stillpoint"
-      - --cfg=transport/auth/usrpwd/password:"${STILLPOINT_ZENOH_PASSWORD:?export it from deploy/secrets/zenoh_stillpoint_password}"
+      # zenoh1 knows it as user `router` (deploy/zenoh-router-cluster.json5)
+      - --cfg=transport/auth/usrpwd/user:"router"
+      - --cfg=transport/auth/usrpwd/password:"${STILLPOINT_ZENOH_ROUTER_PASSWORD:?export it from deploy/secrets/zenoh_router_password}"
     volumes:
       - ./zenoh-router-cluster.json5:/etc/zenoh/router.json5:ro
     secrets: [zenoh_users]

@@ -7,7 +7,8 @@ to overwrite existing ones unless ``--force``:
 
     keys.env                    STILLPOINT_API_KEY=... and STILLPOINT_VIEWER_KEY=...
     zenoh_users                 the router's user:password dictionary
-    zenoh_<user>_password       each client's password (camera, stillpoint, viewer)
+    zenoh_<user>_password       each client's password (camera, stillpoint, viewer) and
+                                the routers' own (router: the mesh of the cluster compose)
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ from pathlib import Path
 
 from service.settings import key_weakness
 
-ZENOH_USERS = ("camera", "stillpoint", "viewer")
-"""zenoh users of the compose deployment: cameras, the service, viewers (see the ACL of
-deploy/zenoh-router.json5)."""
+ZENOH_USERS = ("camera", "stillpoint", "viewer", "router")
+"""zenoh users of the compose deployments: cameras, the service, viewers (see the ACL of
+deploy/zenoh-router.json5), and the routers of the cluster's mesh, which authenticate to
+each other (deploy/zenoh-router-cluster.json5)."""
 
 
 def new_key() -> str:

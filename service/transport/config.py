@@ -53,6 +53,12 @@ class ZenohOptions(BaseModel):
     auth_dictionary_file: Path | None = Field(
         None, description="router side: the user:password file that sessions must match"
     )
+    zid: str | None = Field(
+        None,
+        pattern=r"^[0-9a-f]{1,32}$",
+        description="this process's zenoh id (lowercase hex, at most 32 digits; default: "
+        "random): the routers of a mesh name each other by it in their access control",
+    )
 
     def resolved_password(self) -> str | None:
         """The password, read from ``password_file`` when given. Raises TransportError-free
@@ -77,6 +83,8 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
         config.insert_json5(key, json.dumps(value))
 
     put("mode", options.mode)
+    if options.zid is not None:
+        put("id", options.zid)
     if options.user is not None:
         password = options.resolved_password()
         if not password:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 import tomllib
 from importlib import metadata
+from json import loads as json_loads
 from pathlib import Path
 from typing import Any
 
@@ -210,3 +211,32 @@ def test_deploy_doc_matches_compose(compose: dict[str, Any]) -> None:
     for port in ("7447", "8000"):
         assert port in doc
     assert "eclipse/zenoh:1.10.2" in doc
+
+
+def test_cluster_routers_mesh_under_access_control() -> None:
+    """deploy/docker-compose.cluster.yml: both routers run the cluster config (deny by
+    default), authenticate to each other as user ``router``, zenoh1 has the fixed id that
+    zenoh2's access control names it by, and every Stillpoint process connects to both.
+    (The live mesh is tested in tests/transport/test_zenoh_security.py.)"""
+    cluster = yaml.safe_load((DEPLOY / "docker-compose.cluster.yml").read_text())
+    config_file = DEPLOY / "zenoh-router-cluster.json5"
+    config = zenoh.Config.from_file(str(config_file))
+    assert config.get_json("access_control/enabled") == "true"
+    assert config.get_json("access_control/default_permission") == '"deny"'
+    subjects = {s["id"]: s for s in json_loads(config.get_json("access_control/subjects"))}
+    services = cluster["services"]
+    for name in ("zenoh1", "zenoh2"):
+        command = [str(a) for a in services[name]["command"]]
+        mounts = {m.split(":")[1]: m.split(":")[0] for m in services[name]["volumes"]}
+        assert mounts[command[command.index("-c") + 1]] == "./zenoh-router-cluster.json5"
+        assert '--cfg=transport/auth/usrpwd/user:"router"' in command
+        assert any("STILLPOINT_ZENOH_ROUTER_PASSWORD" in a for a in command)
+    zid = [a.split("=", 1)[1] for a in services["zenoh1"]["command"] if a.startswith("--id=")]
+    assert zid == subjects["zenoh1"]["zids"]
+    assert subjects["routers"]["usernames"] == ["router"]
+    for name, svc in services.items():
+        if name.startswith("zenoh"):
+            continue
+        env = svc["environment"]
+        assert env["STILLPOINT_ZENOH_CONNECT"] == "tcp/zenoh1:7447,tcp/zenoh2:7447", name
+        assert env["STILLPOINT_ZENOH_USER"] == "stillpoint", name

@@ -206,3 +206,95 @@ def test_authorized_flow_end_to_end(router: Router) -> None:
         assert watch.metas and watch.frames, "stabilized frames and meta reach the viewer"
         assert watch.metas[0].feed == "secure"
         assert manager.stats("secure").frames_processed >= 1
+
+
+CLUSTER_CONFIG = ROOT / "deploy" / "zenoh-router-cluster.json5"
+CLUSTER_COMPOSE = ROOT / "deploy" / "docker-compose.cluster.yml"
+
+
+def _zenoh1_id() -> str:
+    """zenoh1's fixed zenoh id, from its command line in the cluster compose file."""
+    import yaml
+
+    command = yaml.safe_load(CLUSTER_COMPOSE.read_text())["services"]["zenoh1"]["command"]
+    (zid,) = [arg.split("=", 1)[1] for arg in command if str(arg).startswith("--id=")]
+    return str(zid)
+
+
+def test_cluster_mesh_forwards_only_what_the_rules_allow(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """The cluster compose's two routers, both on deploy/zenoh-router-cluster.json5: zenoh2
+    connects to zenoh1 as user ``router`` and knows zenoh1 by its fixed zenoh id. Frames,
+    outputs and the cluster keys cross the mesh between clients of either router; a
+    camera on the other router still sees none of the cluster keys and cannot forge them."""
+    from service.cluster import keys
+    from service.transport.cluster import Queryable, declare_token, get, live_tokens
+
+    secrets = tmp_path_factory.mktemp("mesh-secrets")
+    write_secrets(secrets, force=True)
+    users = secrets / "zenoh_users"
+    one, two = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+
+    def router(listen: str, connect: tuple[str, ...], zid: str | None) -> ZenohOptions:
+        return ZenohOptions(
+            mode="router",
+            listen=(listen,),
+            connect=connect,
+            config_file=CLUSTER_CONFIG,
+            auth_dictionary_file=users,
+            user="router",
+            password_file=secrets / "zenoh_router_password",
+            zid=zid,
+        )
+
+    def client(endpoint: str, user: str) -> ZenohOptions:
+        return Router(endpoint, secrets).client(user)
+
+    with (
+        Transport(router(one, (), _zenoh1_id())),
+        Transport(router(two, (one,), None)),
+        Transport(client(one, "stillpoint")) as worker,
+        Transport(client(two, "camera")) as camera,
+        Transport(client(two, "stillpoint")) as control,
+        Transport(client(two, "viewer")) as viewer,
+        Transport(client(two, "camera")) as outsider,
+    ):
+        # the worker on zenoh1, everyone else on zenoh2: every flow crosses the mesh
+        raw, out, states = Inbox(), Inbox(), Inbox()
+        worker.subscribe("stillpoint/cam1/raw", raw.add)
+        viewer.subscribe("stillpoint/cam1/stabilized", out.add)
+        control.subscribe(keys.state_key("*"), states.add)
+        cam_raw = camera.publisher("stillpoint/cam1/raw", Channel.CONTROL)
+        worker_out = worker.publisher("stillpoint/cam1/stabilized", Channel.CONTROL)
+        snapshot = worker.publisher(keys.state_key("cam1"), Channel.CONTROL)
+        forged = outsider.publisher(keys.state_key("cam1"), Channel.CONTROL)
+        token = declare_token(worker, keys.worker_token("w1"))
+        ctl = Queryable(worker, keys.ctl_key("cam1", "*"), lambda request: b"true")
+        try:
+            assert wait_until(lambda: snapshot.has_subscribers and cam_raw.has_subscribers)
+            assert wait_until(lambda: live_tokens(control, f"{keys.WORKERS}/*") != [])
+            # the queryable's declaration crosses the mesh on its own, after the token's
+            assert wait_until(
+                lambda: (
+                    [r.payload for r in get(control, keys.ctl_key("cam1", "alive"))] == [b"true"]
+                )
+            )
+            deadline = time.monotonic() + 30.0
+            i = 0
+            while len(states.payloads()) < 20 and time.monotonic() < deadline:
+                forged.put(b"forged", encoding="text/plain")
+                snapshot.put(b"state %d" % i, encoding="text/plain")
+                cam_raw.put(b"frame %d" % i, encoding="text/plain")
+                worker_out.put(b"output %d" % i, encoding="text/plain")
+                i += 1
+                time.sleep(0.01)
+            assert len(states.payloads()) >= 20
+            assert wait_until(lambda: raw.payloads() != [] and out.payloads() != [])
+            time.sleep(0.3)  # anything still in flight arrives now
+            assert all(p.startswith(b"state") for p in states.payloads())
+            assert live_tokens(outsider, f"{keys.WORKERS}/*") == []
+            assert get(outsider, keys.ctl_key("cam1", "alive"), timeout=1.0) == []
+        finally:
+            ctl.close()
+            token.close()
