@@ -88,6 +88,7 @@ def stats_line(s: FeedStats) -> str:
         f"frames {s.frames_processed}  dropped {s.frames_dropped}  "
         f"rejected {s.frames_rejected}  state {s.state.value}  lock {s.lock or '-'}  "
         f"correction {_fmt(s.mean_correction_px, ' px')}  mpvd {_fmt(s.mpvd, '', 2)}"
+        + (f"  worker {s.worker}" if s.worker else "")
     )
 
 

@@ -60,6 +60,10 @@ def test_demo_prints_serves_and_stops_on_ctrl_c() -> None:
         with StillpointClient(url, key) as api:
             assert api.health().status == "ok"
             assert wait_until(lambda: api.stats("demo").frames_processed >= 5)
+            # once a worker owns the feed, the lines name it as the stats do
+            owner = api.stats("demo").worker
+            assert owner, "the default runs the feed in a worker process"
+            assert "] demo " in demo.wait_for(f"  worker {owner}", timeout_s=30.0)
             jpeg = api.snapshot("demo")
             image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
             assert image is not None and image.shape == (180, 320, 3)
