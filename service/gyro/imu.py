@@ -344,7 +344,8 @@ class ImuBuffer:
         i1 = int(np.searchsorted(self._t, hi, side="left"))
         if i0 < 0 or i1 >= len(self):
             return None
-        i1 = max(i1, i0 + 1)
+        if i1 <= i0:  # lo == hi on a sample: the interval that ends (or starts) there
+            i0, i1 = (i0, i0 + 1) if i0 + 1 < len(self) else (i0 - 1, i0)
         if np.diff(self._t[i0 : i1 + 1]).max() > self.cfg.max_gap_s:
             return None
         return i0, i1

@@ -129,6 +129,22 @@ def test_empty_buffer_answers_none() -> None:
     assert buf.span is None
 
 
+def test_times_exactly_on_the_first_or_last_sample_are_covered() -> None:
+    """A frame whose rows lie just past the newest sample is clamped onto it (the
+    extrapolation allowance): every query time then equals the last sample's. That
+    interval has one end only; it raised (the max of an empty diff) and stopped the frame."""
+    t = np.arange(10) * 0.005
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0))
+    buf.push(ImuBatch(t, np.tile([0.1, 0.0, 0.0], (10, 1))))
+    bias = np.zeros(3)
+    for edge in (t[0], t[-1]):
+        assert buf.covers(edge, edge)
+        g = buf.orientations(np.array([edge, edge]), bias, float(edge))
+        assert g is not None and np.allclose(g.magnitude(), 0.0)
+    g = buf.orientations(np.array([t[-1]]), bias, float(t[0]))
+    assert g is not None and math.isclose(g.magnitude()[0], 0.1 * (t[-1] - t[0]), rel_tol=1e-9)
+
+
 def test_retention_prunes_old_samples() -> None:
     buf = ImuBuffer(ImuBufferConfig(retention_s=1.0))
     buf.push(ImuBatch(np.arange(1000) * 0.005, np.zeros((1000, 3))))
