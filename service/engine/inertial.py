@@ -117,6 +117,12 @@ class Inertial:
             self._estimate = cal.estimate()
         return self._estimate
 
+    def needed_until(self, t: float) -> float:
+        """The latest gyro-clock time the samples must reach for the frame stamped ``t``
+        to be covered: its last row's exposure (less the extrapolation allowed)."""
+        cam = self.camera
+        return float(cam.row_time(t, cam.height - 1.0)) - MAX_EXTRAPOLATION_S
+
     def advance(self, t: float, raw: Gray) -> GyroFrame:
         """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""
         cam = self.camera

@@ -162,6 +162,11 @@ class Stabilizer:
         """The feed's IMU buffer (None until the first :meth:`add_imu`)."""
         return self._imu
 
+    def imu_needed_until(self, ts: float) -> float | None:
+        """Until when (gyro clock, s) the IMU samples must reach for the frame stamped
+        ``ts`` to be covered; None while this is no IMU feed (no batch yet)."""
+        return None if self._inertial is None else self._inertial.needed_until(ts)
+
     # -- sensor input -------------------------------------------------------------------
     def add_imu(self, batch: ImuBatch) -> PushReport:
         """IMU samples of the feed: gyro clock (s), rad/s in gyro axes (docs/CONVENTIONS.md,

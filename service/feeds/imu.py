@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import Counter, deque
 from typing import Any, Protocol, runtime_checkable
 
@@ -42,6 +43,10 @@ SEQ_RESTART = 64
 of order, then followed); a smaller step back is a reordered batch (the highest kept)."""
 ORIGIN_LEAD_S = 60.0
 """The feed-local time origin lies this long before the first frame's ``ts`` (whole s)."""
+HOLD_LIVE_S = 1.0
+"""A frame waits for its IMU samples (``InputPolicy.imu_hold_ms``) only while the newest
+sample is at most this far behind what the frame needs: further behind, the IMU stream
+has stopped or lags more than any hold would mend, and the frame goes on at once."""
 
 
 @runtime_checkable
@@ -60,14 +65,21 @@ class InertialEngine(Protocol):
         self, frame: NDArray[np.uint8], prepared: Any = None, ts: float | None = None
     ) -> FrameResult: ...
 
+    def imu_needed_until(self, ts: float) -> float | None: ...
+
 
 class FeedImu:
     """The IMU input of one feed: counters, the queue, the time origin. Thread-safe."""
 
     def __init__(self, feed_id: str) -> None:
         self.feed_id = feed_id
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self._queue: deque[DecodedImu] = deque()
+        self._newest: float | None = None  # newest sample time, publisher clock
+        self._silent = False  # a hold timed out and no batch came since: do not wait
+        self.holds = 0  # frames that waited for their samples
+        self.hold_timeouts = 0  # ... and went on without them
+        self.hold_ms = 0.0
         self._log = RateLimitedLog()
         self.batches_received = 0
         self.samples_received = 0
@@ -115,6 +127,12 @@ class FeedImu:
             if len(self._queue) > MAX_QUEUED_BATCHES:
                 self._queue.popleft()
                 self.overflowed += 1
+            self._silent = False
+            if dec.count:
+                newest = float(dec.header.t0 + np.max(dec.t_rel))
+                if self._newest is None or newest > self._newest:
+                    self._newest = newest
+                    self._lock.notify_all()
 
     def _reject(self, reason: str, message: str) -> None:
         with self._lock:
@@ -131,6 +149,30 @@ class FeedImu:
         if self._origin is None:
             self._origin = float(math.floor(ts) - ORIGIN_LEAD_S) if math.isfinite(ts) else 0.0
         return ts - self._origin
+
+    def wait_covered(self, needed: float, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` until samples up to ``needed`` (feed-local clock, after
+        :meth:`frame_time`) have arrived; at once while none has, when they are already
+        in, when the stream is more than :data:`HOLD_LIVE_S` behind, or when the last hold
+        timed out and no batch came since (a stopped IMU costs one hold, not one per
+        frame). True: covered."""
+        origin = self._origin if self._origin is not None else 0.0
+        target = needed + origin
+        with self._lock:
+            newest = self._newest
+            if newest is None or newest >= target:
+                return newest is not None
+            if self._silent or target - newest > HOLD_LIVE_S or timeout_s <= 0.0:
+                return False
+            t0 = time.monotonic()
+            covered = self._lock.wait_for(
+                lambda: self._newest is not None and self._newest >= target, timeout_s
+            )
+            self.holds += 1
+            self.hold_timeouts += not covered
+            self._silent = not covered
+            self.hold_ms += (time.monotonic() - t0) * 1e3
+            return covered
 
     def drain(self, engine: InertialEngine) -> int:
         """Push the waiting batches into ``engine`` (after :meth:`frame_time` of the frame
@@ -154,6 +196,9 @@ class FeedImu:
                 "imu_batches_overflowed": self.overflowed,
                 "imu_seq_gaps": self.seq_gaps,
                 "imu_seq_out_of_order": self.seq_out_of_order,
+                "imu_holds": self.holds,
+                "imu_hold_timeouts": self.hold_timeouts,
+                "imu_hold_ms": round(self.hold_ms),
             }
             out.update({f"imu_rejected_{k}": v for k, v in self._rejected.items()})
         return out
@@ -170,6 +215,7 @@ class FeedImu:
             rejected = dict(self._rejected)
             received, samples = self.batches_received, self.samples_received
             overflowed, gaps, ooo = self.overflowed, self.seq_gaps, self.seq_out_of_order
+            held, timeouts = self.holds, self.hold_timeouts
         c = buffer.counters if buffer is not None else None
         return ImuStats(
             key=key,
@@ -187,6 +233,8 @@ class FeedImu:
             clock_resets=0 if c is None else int(c.clock_resets),
             frames_covered=covered,
             frames_uncovered=uncovered,
+            frames_held=held,
+            hold_timeouts=timeouts,
             in_use=self.in_use,
             calibration=calibration_report(calibration),
             last_error=self.last_error,

@@ -79,6 +79,14 @@ class InputPolicy(BaseModel):
         le=3600.0,
         description="a feed that processed frames and then none for this long is 'stalled'",
     )
+    imu_hold_ms: float = Field(
+        50.0,
+        ge=0.0,
+        le=500.0,
+        description="an IMU feed's frame whose gyro samples have not all arrived yet waits "
+        "up to this long for them (IMU batches may lag the frames); 0: never waits. A "
+        "frame of a feed without IMU, or whose IMU stopped, never waits",
+    )
 
     @property
     def limits(self) -> DecodeLimits:
@@ -271,6 +279,10 @@ class ImuStats(BaseModel):
     clock_resets: int = Field(0, description="IMU clock restarts accepted")
     frames_covered: int = Field(0, description="frames whose exposure the IMU covered")
     frames_uncovered: int = Field(0, description="frames of this IMU feed it did not cover")
+    frames_held: int = Field(
+        0, description="frames that waited for their samples (input.imu_hold_ms)"
+    )
+    hold_timeouts: int = Field(0, description="... of which went on without all of them")
     in_use: bool = Field(False, description="the gyro covered the last processed frame")
     calibration: CalibrationReport | None = Field(
         None, description="online camera-gyro calibration (null when gyro.calibrate is off)"

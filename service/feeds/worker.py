@@ -562,7 +562,15 @@ class FeedWorker:
         if size_changed:
             self._faults.size_changed(self._size, size)
         self._size = size
-        t0 = time.perf_counter()
+        hold_s = self._spec.input.imu_hold_ms / 1e3
+        if self._inertial is not None and hold_s > 0.0:  # its IMU may lag: wait a little
+            ts = item.frame.header.ts
+            with self._engine_lock:
+                t = self._imu.frame_time(ts if ts is not None else item.msg.received)
+                needed = self._inertial.imu_needed_until(t)
+            if needed is not None:
+                self._imu.wait_covered(needed, hold_s)
+        t0 = time.perf_counter()  # engine time: the hold is latency, not engine work
         with self._engine_lock:
             if config is not None:
                 self._engine.reconfigure(config)

@@ -254,3 +254,77 @@ def test_a_corpus_of_mutated_imu_messages_never_stops_the_feed(
         assert stats.counters["engine_errors"] == 0 == stats.counters["stage_crashes"]
     finally:
         worker.stop()
+
+
+@pytest.mark.parametrize("hold_ms", [0.0, 500.0])
+def test_frames_wait_for_late_imu_batches(
+    service_transport: Transport,
+    client_transport: Transport,
+    rs_clip: SyntheticClip,
+    rs_frames: list[NDArray[np.uint8]],
+    hold_ms: float,
+) -> None:
+    """IMU batches that arrive after their frame (a batching IMU, another route): with
+    ``input.imu_hold_ms`` the frame waits for them and uses the gyro; without, it goes on
+    with no gyro. When the IMU stops, one frame waits its hold, the next ones do not."""
+    from service.feeds.models import InputPolicy
+
+    spec = _spec(rs_clip, f"late{int(hold_ms)}").model_copy(
+        update={"input": InputPolicy(imu_hold_ms=hold_ms)}
+    )
+    worker = FeedWorker(spec, service_transport)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, spec, watch_frames=False)
+        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
+        log = rs_clip.imu()
+        stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.0)
+        base = float(math.floor(time.time()))
+        # a refused probe until the feed counts it (the zenoh routes are set up then),
+        # then the first batch, which makes it an IMU feed
+        _, payload, encoding, attachment = _malformed()[-1]
+        warm_up(
+            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
+            lambda: worker.stats().imu is not None,
+        )
+        stream.send_until(imu_pub, stream.frame_time(0), base)
+        n = 12
+        metas = []
+        for i in range(n):
+            before = len(client.metas)
+            enc = encode_frame(
+                rs_frames[i], FrameEncoding.BGR8, index=i, ts=base + rs_clip.frame_time(i)
+            )
+            client.pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+            if hold_ms == 0.0:  # the frame's samples come only after it was processed
+                assert client.wait_metas(before + 1, 30.0)
+                stream.send_until(imu_pub, stream.frame_time(i), base)
+            else:  # ... or 50 ms after the frame, while it waits
+                time.sleep(0.05)
+                stream.send_until(imu_pub, stream.frame_time(i), base)
+                assert client.wait_metas(before + 1, 30.0)
+            metas.append(client.metas[before])
+        imu = worker.stats().imu
+        assert imu is not None
+        # the clip's samples start after frame 0: frame 1's make it an IMU feed, whose
+        # engine builds its IMU path on frame 2
+        later = metas[3:]
+        if hold_ms == 0.0:
+            assert not any(m.gyro for m in later), "late samples miss their frames"
+            assert imu.frames_held == 0
+        else:
+            assert all(m.gyro for m in later), "every frame waited for its samples"
+            assert imu.frames_held >= 1 and imu.hold_timeouts == 0
+            # the IMU stops: one frame waits its hold in vain, the next go on at once
+            for i in range(n, n + 3):
+                before = len(client.metas)
+                enc = encode_frame(
+                    rs_frames[i], FrameEncoding.BGR8, index=i, ts=base + rs_clip.frame_time(i)
+                )
+                client.pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+                assert client.wait_metas(before + 1, 30.0)
+            imu = worker.stats().imu
+            assert imu is not None and imu.hold_timeouts == 1
+        assert worker.stats().counters["imu_holds"] == imu.frames_held
+    finally:
+        worker.stop()
