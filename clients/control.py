@@ -119,6 +119,10 @@ def _cmd_reset(api: StillpointClient, args: argparse.Namespace) -> None:
     _print({"id": args.feed_id, "reference": "reset requested"})
 
 
+def _cmd_calibrate(api: StillpointClient, args: argparse.Namespace) -> None:
+    _print(api.adopt_calibration(args.feed_id, freeze=args.freeze))
+
+
 def _cmd_stats(api: StillpointClient, args: argparse.Namespace) -> None:
     _print(api.stats(args.feed_id))
 
@@ -173,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_spec_flags(add("update", _cmd_update, "change a feed at runtime"))
     add("delete", _cmd_delete, "delete a feed")
     add("reset", _cmd_reset, "reset the reference to the current frame")
+    cal = add("calibrate", _cmd_calibrate, "adopt the online calibration as the camera model")
+    cal.add_argument("--freeze", action="store_true", help="and freeze the calibration")
     add("stats", _cmd_stats, "rolling statistics")
     snap = add("snapshot", _cmd_snapshot, "save the latest frame as JPEG")
     snap.add_argument("-o", "--output", help="file to write (default: <ID>.jpg)")

@@ -135,6 +135,13 @@ class StillpointClient:
     def reset_reference(self, feed_id: str) -> None:
         self._request("POST", f"/feeds/{feed_id}/reference")
 
+    def adopt_calibration(self, feed_id: str, freeze: bool = False) -> FeedOut:
+        """Make the feed's online calibration estimate its camera model (persisted); with
+        ``freeze`` also freeze the calibration. ApiError(409) while there is none."""
+        params = {"freeze": "true"} if freeze else None
+        response = self._request("POST", f"/feeds/{feed_id}/calibration", params=params)
+        return FeedOut.model_validate(response.json())
+
     def stats(self, feed_id: str) -> FeedStats:
         return FeedStats.model_validate(self._request("GET", f"/feeds/{feed_id}/stats").json())
 

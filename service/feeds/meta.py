@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.camera_model import CameraConfig
 from service.engine.result import FrameResult
 from service.gyro.calibration import CalibrationEstimate
 from service.transport import CalibrationReport, CalibrationStdReport, FrameMeta, Message
@@ -47,6 +48,22 @@ def calibration_report(est: CalibrationEstimate | None) -> CalibrationReport | N
         updates=int(est.updates),
         frozen=bool(est.frozen),
     )
+
+
+def adopted_camera(camera: CameraConfig, cal: CalibrationReport) -> CameraConfig:
+    """``camera`` with the calibrated quantities of ``cal`` (focal, principal point,
+    readout, gyro delay, bias, camera-gyro rotation); the lens and the field of view stay.
+    Validated as a new model (ValueError when an estimate is outside the model's bounds)."""
+    update = {
+        "focal_px": cal.f_px,
+        "cx": cal.cx_px,
+        "cy": cal.cy_px,
+        "readout_s": cal.readout_s,
+        "gyro_delay_s": cal.delay_s,
+        "gyro_bias": cal.gyro_bias,
+        "cam_from_gyro": cal.cam_from_gyro,
+    }
+    return CameraConfig.model_validate({**camera.model_dump(mode="json"), **update})
 
 
 def build_meta(

@@ -117,6 +117,9 @@ def test_control_cli_lifecycle(
     assert code == 0 and json.loads(out)["engine"]["border"] == "replicate"
     code, out, _ = _run(capsys, api_url, "feeds", "reset", "cli1")
     assert code == 0
+    # a feed without IMU has no calibration to adopt: the API's 409, exit status 1
+    code, _, err = _run(capsys, api_url, "feeds", "calibrate", "cli1", "--freeze")
+    assert code == 1 and "409" in err and "no calibration estimate" in err
 
     def processed() -> int:
         code, out, _ = _run(capsys, api_url, "feeds", "stats", "cli1")

@@ -24,6 +24,7 @@ from service.api.errors import responses
 from service.api.models import FeedOut, ReferenceReset
 from service.api.protocols import RevisionSource
 from service.api.readcache import Answer
+from service.feeds.meta import adopted_camera
 from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
 
 router = APIRouter(prefix="/feeds", tags=["feeds"])
@@ -131,6 +132,53 @@ def delete_feed(feed_id: FeedId, manager: ManagerDep, ctx: ContextDep) -> Respon
 def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
     manager.reset_reference(feed_id)
     return ReferenceReset(id=feed_id)
+
+
+@router.post(
+    "/{feed_id}/calibration",
+    response_model=FeedOut,
+    dependencies=[RequireApiKey],
+    responses=responses(
+        *_WRITE,
+        404,
+        409,
+        503,
+        _409="the feed has no calibration estimate yet (no IMU, engine.gyro.calibrate off, "
+        "or no update so far), or an estimate lies outside the camera model's bounds",
+        _503="the feed has failed (detail says why), or zenoh is not reachable",
+    ),
+    summary="Adopt the online calibration into the feed's camera model (persisted)",
+)
+def adopt_calibration(
+    feed_id: FeedId,
+    manager: ManagerDep,
+    ctx: ContextDep,
+    freeze: Annotated[
+        bool, Query(description="also freeze the online calibration (engine.gyro.freeze)")
+    ] = False,
+) -> FeedOut:
+    """The online calibration's current estimate (``stats.imu.calibration``: focal,
+    principal point, t_r, t_d, b_g, q_c) becomes the feed's ``engine.camera``, persisted
+    like a PATCH: a restarted or moved feed starts from it instead of the rough start."""
+    spec = manager.get(feed_id)
+    imu = manager.stats(feed_id).imu
+    cal = None if imu is None else imu.calibration
+    if cal is None or cal.updates == 0:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"feed {feed_id!r} has no calibration estimate yet"
+            + (" (no IMU received)" if imu is None else " (no update so far)" if cal else ""),
+        )
+    try:
+        camera = adopted_camera(spec.engine.camera, cal)
+    except ValueError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"cannot adopt the estimate: {exc}") from exc
+    engine: dict[str, object] = {"camera": camera.model_dump(mode="json")}
+    if freeze:
+        engine["gyro"] = {"freeze": True}
+    updated = manager.update(feed_id, FeedPatch.model_validate({"engine": engine}))
+    ctx.reads.invalidate()
+    return FeedOut.from_spec(updated)
 
 
 def _revision(ctx: ApiContext, feed_id: str) -> object:
