@@ -156,14 +156,10 @@ class FeedImu:
         in, when the stream is more than :data:`HOLD_LIVE_S` behind, or when the last hold
         timed out and no batch came since (a stopped IMU costs one hold, not one per
         frame). True: covered."""
-        origin = self._origin if self._origin is not None else 0.0
-        target = needed + origin
+        target = self._target(needed)
         with self._lock:
-            newest = self._newest
-            if newest is None or newest >= target:
-                return newest is not None
-            if self._silent or target - newest > HOLD_LIVE_S or timeout_s <= 0.0:
-                return False
+            if not self._would_wait(target, timeout_s):
+                return self._newest is not None and self._newest >= target
             t0 = time.monotonic()
             covered = self._lock.wait_for(
                 lambda: self._newest is not None and self._newest >= target, timeout_s
@@ -173,6 +169,22 @@ class FeedImu:
             self._silent = not covered
             self.hold_ms += (time.monotonic() - t0) * 1e3
             return covered
+
+    def would_wait(self, needed: float, timeout_s: float) -> bool:
+        """Whether :meth:`wait_covered` would wait now (the samples are missing, the
+        stream is live)."""
+        target = self._target(needed)
+        with self._lock:
+            return self._would_wait(target, timeout_s)
+
+    def _target(self, needed: float) -> float:
+        return needed + (self._origin if self._origin is not None else 0.0)
+
+    def _would_wait(self, target: float, timeout_s: float) -> bool:
+        newest = self._newest
+        if newest is None or newest >= target or self._silent or timeout_s <= 0.0:
+            return False
+        return target - newest <= HOLD_LIVE_S
 
     def drain(self, engine: InertialEngine) -> int:
         """Push the waiting batches into ``engine`` (after :meth:`frame_time` of the frame

@@ -535,6 +535,7 @@ class FeedWorker:
             self._busy_since["engine"] = time.monotonic()
             processed = None
             try:
+                item = self._hold_for_imu(item)
                 processed = self._estimate(item)
             except Exception as exc:  # the engine should never raise; a bug must not kill us
                 self._faults.error("engine_errors", f"engine error: {exc!r}")
@@ -553,6 +554,26 @@ class FeedWorker:
             else:
                 _release(processed.token)
 
+    def _hold_for_imu(self, item: _Decoded) -> _Decoded:
+        """An IMU feed's frame whose samples lag waits for them, up to
+        ``input.imu_hold_ms`` (docs/WIRE.md, "Samples"): without its governor token (a
+        slot is for CPU work, not for waiting), which it takes again afterwards."""
+        hold_s = self._spec.input.imu_hold_ms / 1e3
+        if self._inertial is None or hold_s <= 0.0:
+            return item
+        ts = item.frame.header.ts
+        with self._engine_lock:
+            t = self._imu.frame_time(ts if ts is not None else item.msg.received)
+            needed = self._inertial.imu_needed_until(t)
+        if needed is None or not self._imu.would_wait(needed, hold_s):
+            return item
+        _release(item.token)
+        self._imu.wait_covered(needed, hold_s)
+        token = None
+        while self._governor is not None and token is None and not self._stop.is_set():
+            token = self._governor.acquire(POLL_S)
+        return replace(item, token=token)
+
     def _estimate(self, item: _Decoded) -> _Processed:
         with self._ctl:
             config, self._pending_config = self._pending_config, None
@@ -562,15 +583,7 @@ class FeedWorker:
         if size_changed:
             self._faults.size_changed(self._size, size)
         self._size = size
-        hold_s = self._spec.input.imu_hold_ms / 1e3
-        if self._inertial is not None and hold_s > 0.0:  # its IMU may lag: wait a little
-            ts = item.frame.header.ts
-            with self._engine_lock:
-                t = self._imu.frame_time(ts if ts is not None else item.msg.received)
-                needed = self._inertial.imu_needed_until(t)
-            if needed is not None:
-                self._imu.wait_covered(needed, hold_s)
-        t0 = time.perf_counter()  # engine time: the hold is latency, not engine work
+        t0 = time.perf_counter()
         with self._engine_lock:
             if config is not None:
                 self._engine.reconfigure(config)

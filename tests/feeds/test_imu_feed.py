@@ -256,6 +256,9 @@ def test_a_corpus_of_mutated_imu_messages_never_stops_the_feed(
         worker.stop()
 
 
+LATE_S = 0.2
+
+
 @pytest.mark.parametrize("hold_ms", [0.0, 500.0])
 def test_frames_wait_for_late_imu_batches(
     service_transport: Transport,
@@ -272,7 +275,10 @@ def test_frames_wait_for_late_imu_batches(
     spec = _spec(rs_clip, f"late{int(hold_ms)}").model_copy(
         update={"input": InputPolicy(imu_hold_ms=hold_ms)}
     )
-    worker = FeedWorker(spec, service_transport)
+    from service.feeds.governor import FrameGovernor
+
+    governor = FrameGovernor(1)
+    worker = FeedWorker(spec, service_transport, governor=governor)
     worker.start()
     try:
         client = FeedClient(client_transport, spec, watch_frames=False)
@@ -299,8 +305,8 @@ def test_frames_wait_for_late_imu_batches(
             if hold_ms == 0.0:  # the frame's samples come only after it was processed
                 assert client.wait_metas(before + 1, 30.0)
                 stream.send_until(imu_pub, stream.frame_time(i), base)
-            else:  # ... or 50 ms after the frame, while it waits
-                time.sleep(0.05)
+            else:  # ... or 0.2 s after the frame, while it waits
+                time.sleep(LATE_S)
                 stream.send_until(imu_pub, stream.frame_time(i), base)
                 assert client.wait_metas(before + 1, 30.0)
             metas.append(client.metas[before])
@@ -315,6 +321,9 @@ def test_frames_wait_for_late_imu_batches(
         else:
             assert all(m.gyro for m in later), "every frame waited for its samples"
             assert imu.frames_held >= 1 and imu.hold_timeouts == 0
+            # a waiting frame gives its CPU slot back: a slot is held for the work only
+            frame_ms = governor.capacity().frame_ms
+            assert frame_ms is not None and frame_ms < LATE_S * 1e3 / 2, frame_ms
             # the IMU stops: one frame waits its hold in vain, the next go on at once
             for i in range(n, n + 3):
                 before = len(client.metas)
