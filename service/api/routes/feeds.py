@@ -37,6 +37,7 @@ FeedId = Annotated[
 _READ = (401, 422, 429)
 _WRITE = (401, 403, 413, 422, 429)
 _BODY = (400,)  # a body that is not UTF-8 JSON at all
+_UNAVAILABLE = "the feed has failed (detail says why), or zenoh is not reachable"
 
 
 @router.get(
@@ -95,7 +96,7 @@ def get_feed(feed_id: FeedId, manager: ManagerDep) -> FeedOut:
         409,
         503,
         _409="the new output prefix is taken or the input key overlaps a feed's outputs",
-        _503="the feed has failed (detail says why), or zenoh is not reachable",
+        _503=_UNAVAILABLE,
     ),
     summary="Update a feed at runtime (engine, output and input are deep-merged)",
 )
@@ -145,7 +146,7 @@ def reset_reference(feed_id: FeedId, manager: ManagerDep) -> ReferenceReset:
         503,
         _409="the feed has no calibration estimate yet (no IMU, engine.gyro.calibrate off, "
         "or no update so far), or an estimate lies outside the camera model's bounds",
-        _503="the feed has failed (detail says why), or zenoh is not reachable",
+        _503=_UNAVAILABLE,
     ),
     summary="Adopt the online calibration into the feed's camera model (persisted)",
 )
@@ -164,10 +165,9 @@ def adopt_calibration(
     imu = manager.stats(feed_id).imu
     cal = None if imu is None else imu.calibration
     if cal is None or cal.updates == 0:
+        why = "no IMU received" if imu is None else "no update so far" if cal else "calibrate off"
         raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"feed {feed_id!r} has no calibration estimate yet"
-            + (" (no IMU received)" if imu is None else " (no update so far)" if cal else ""),
+            status.HTTP_409_CONFLICT, f"feed {feed_id!r} has no calibration estimate yet ({why})"
         )
     try:
         camera = adopted_camera(spec.engine.camera, cal)
