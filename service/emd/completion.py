@@ -233,8 +233,8 @@ class Completer:
             field = np.clip(push_pull_field(full, mask.reshape(h, w)), 0, 255).astype(np.uint8)
             lost = idx[~known]
             # full px -> field px, the same pixel-centre map as cv2.resize samples
-            at = np.stack([lost % w, lost // w], axis=1).astype(np.float32)
-            at = (at + 0.5) / np.float32(_PP_SCALE) - 0.5
+            xy = np.stack([lost % w, lost // w], axis=1).astype(np.float64)
+            at = ((xy + 0.5) / _PP_SCALE - 0.5).astype(np.float32)
             hard[~known] = _read(field, at, cv2.INTER_LINEAR)
             extrapolated = n_left / n_px
         if not layers and not extrapolated:

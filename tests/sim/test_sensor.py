@@ -165,7 +165,7 @@ def test_rolling_shutter_truth_differs_from_the_homography_by_the_row_time() -> 
     def ref_at(t: float) -> np.ndarray:
         ground, _ = rays_to_plane(clip.path, rays, np.full(len(pts), t))
         r = np.column_stack([ground, np.ones(len(pts))]) @ clip.ground_to_image(0).T
-        return r[:, :2] / r[:, 2:3]
+        return np.asarray(r[:, :2] / r[:, 2:3])
 
     ahead, here, behind = ref_at(t_mid + eps), ref_at(t_mid), ref_at(t_mid - eps)
     velocity = (ahead - behind) / (2 * eps)  # ref px / s
