@@ -4,8 +4,9 @@ The emit thread hands over each processed frame's images (:meth:`Snapshots.updat
 JPEG encoding happens only when somebody asks (:meth:`Snapshots.jpeg`), at most once per
 frame version. A frame whose output was not rendered (nobody subscribes to the
 stabilized frames: the worker skips render and encode) is kept as (input, result) and
-rendered on request by the engine's ``render``. ``version`` counts updates; readers wait
-for the next one with :meth:`Snapshots.wait`.
+rendered on request by the engine's ``render``; the input may be its JPEG bytes (the worker
+decoded only the luma of an unwatched frame), decoded in colour then. ``version`` counts
+updates; readers wait for the next one with :meth:`Snapshots.wait`.
 """
 
 from __future__ import annotations
@@ -18,12 +19,15 @@ from dataclasses import dataclass
 from service.arrays import U8
 from service.engine.result import FrameResult
 from service.feeds.models import Which
-from service.transport.wire import FrameEncoding, encode_frame
+from service.transport.wire import FrameEncoding, decode_frame, encode_frame, encoding_string
 
 SNAPSHOT_JPEG_QUALITY = 85
 
 Renderer = Callable[[U8, FrameResult], FrameResult]
 """The engine's ``render(frame, result)``: ``result`` with its ``output`` rendered."""
+
+Pending = tuple[U8 | bytes, FrameResult]
+"""An output to render on request: the input frame (or its JPEG bytes) and its result."""
 
 
 @dataclass
@@ -34,7 +38,7 @@ class _Latest:
     raw_image: U8 | None = None
     stab_jpeg: bytes | None = None
     stab_image: U8 | None = None
-    pending: tuple[U8, FrameResult] | None = None  # stabilized frame not rendered yet
+    pending: Pending | None = None  # stabilized frame not rendered yet
 
 
 class Snapshots:
@@ -58,7 +62,7 @@ class Snapshots:
         raw_image: U8 | None = None,
         stab_jpeg: bytes | None = None,
         stab_image: U8 | None = None,
-        pending: tuple[U8, FrameResult] | None = None,
+        pending: Pending | None = None,
     ) -> int:
         """Replace the newest frame (give a JPEG when it exists already, else the image;
         ``pending`` for an output still to render). Returns the new version."""
@@ -97,12 +101,18 @@ class Snapshots:
                 latest.raw_jpeg = _jpeg(latest.raw_image)
             return latest.raw_jpeg
         if latest.stab_image is None and latest.pending is not None and self._render is not None:
-            image, res = latest.pending
+            source, res = latest.pending
+            image = source if not isinstance(source, bytes) else _colour(source)
             # BLACK / REPLICATE warpers are stateless: safe beside the emit thread
             latest.stab_image = self._render(image, res).output
         if latest.stab_jpeg is None and latest.stab_image is not None:
             latest.stab_jpeg = _jpeg(latest.stab_image)
         return latest.stab_jpeg
+
+
+def _colour(jpeg: bytes) -> U8:
+    """A JPEG the worker has validated already, decoded in colour (WireError if not)."""
+    return decode_frame(jpeg, encoding_string(FrameEncoding.JPEG)).image
 
 
 def _jpeg(image: U8) -> bytes:

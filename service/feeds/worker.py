@@ -162,6 +162,7 @@ class _Decoded:
     small: NDArray[np.uint8]  # (h, w) uint8 grey, for the quality meter
     token: Token | None
     new_size: bool  # the size-change rule accepted a new frame size: new reference
+    gray: bool = False  # a JPEG decoded as luma only: nobody was watching its output
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,6 +176,7 @@ class _Processed:
     small: NDArray[np.uint8]
     token: Token | None
     gyro: bool = False  # the IMU covered this frame
+    gray: bool = False  # see _Decoded.gray
 
 
 def _release(token: Token | None) -> None:
@@ -480,8 +482,11 @@ class FeedWorker:
             return False
         self._busy_since["ingest"] = time.monotonic()
         policy = self._spec.input
+        luma = self._gray_input()
         try:
-            frame = decode_frame(msg.payload, msg.encoding, msg.attachment, policy.limits)
+            frame = decode_frame(
+                msg.payload, msg.encoding, msg.attachment, policy.limits, gray=luma
+            )
             new_size = self._size_rule((frame.width, frame.height), policy.size_change_frames)
         except WireError as exc:
             self._reject(exc)
@@ -497,8 +502,26 @@ class FeedWorker:
         # the engine's processing image is already grey and small: reuse it
         gray = getattr(prepared, "gray", None)
         small = self._quality.small_gray(gray if gray is not None else frame.image)
-        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small, token, new_size))
+        luma = luma and frame.encoding is FrameEncoding.JPEG
+        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small, token, new_size, luma))
         return True
+
+    def _watched(self) -> bool:
+        """Does anybody subscribe to this feed's stabilized frames?"""
+        pub = self._frame_pub
+        return self._spec.output.publish_frames and pub is not None and pub.has_subscribers
+
+    def _gray_input(self) -> bool:
+        """May ingest decode the next JPEG as grey? When nothing will render it in colour:
+        a staged engine estimates on grey anyway, and nobody watches the output (the
+        emit thread skips render and encode, and decodes again in colour for a viewer who
+        subscribes in between; snapshots do the same on request). KEEP borders draw
+        every output over the previous one, so they need every frame in colour."""
+        return (
+            self._staged is not None
+            and self._spec.engine.border is not BorderMode.KEEP
+            and not self._watched()
+        )
 
     def _size_rule(self, size: tuple[int, int], needed: int) -> bool:
         """Accept a frame of ``size``? True when it starts a new size (new reference);
@@ -614,6 +637,7 @@ class FeedWorker:
             small=item.small,
             token=item.token,
             gyro=gyro,
+            gray=item.gray,
         )
 
     def _emit_loop(self) -> None:
@@ -636,9 +660,8 @@ class FeedWorker:
         and stats, publish the meta. State first, meta last: whoever receives the meta
         finds stats and snapshot current."""
         spec = self._spec
-        frame, msg = item.frame, item.msg
-        frame_pub = self._frame_pub
-        watched = spec.output.publish_frames and frame_pub is not None and frame_pub.has_subscribers
+        msg = item.msg
+        watched = self._watched()
         # Nobody subscribes to the frames: skip render + encode (the costliest stages after
         # decoding) and render only if a snapshot is asked for. KEEP borders render every
         # frame: each output is drawn over the previous one.
@@ -648,6 +671,9 @@ class FeedWorker:
             and self._staged is not None
             and spec.engine.border is not BorderMode.KEEP
         )
+        if item.gray and not lazy:  # a viewer subscribed after ingest: render in colour
+            item = replace(item, frame=self._in_colour(item.frame, msg))
+        frame = item.frame
         res, render_ms = (item.result, 0.0) if lazy else self._render(item)
         engine_ms = item.engine_ms + render_ms
         output = res.output if res.output is not None else frame.image
@@ -676,7 +702,8 @@ class FeedWorker:
             stab_jpeg=stab_jpeg,
             # engine outputs are fresh arrays (never reused), safe to keep
             stab_image=None if stab_jpeg is not None or lazy else output,
-            pending=(frame.image, res) if lazy else None,
+            # a grey-decoded input is rendered from its JPEG, decoded in colour on request
+            pending=((msg.payload if item.gray else frame.image), res) if lazy else None,
         )
         self._processed += 1
         self._stats.record(
@@ -694,6 +721,15 @@ class FeedWorker:
             )
         )
         self._put(False, meta.to_json_bytes(), META_ENCODING, None)
+
+    def _in_colour(self, frame: DecodedFrame, msg: Message) -> DecodedFrame:
+        """A grey-decoded JPEG ``frame`` decoded again in colour (itself if that fails)."""
+        try:
+            limits = self._spec.input.limits
+            return decode_frame(msg.payload, msg.encoding, msg.attachment, limits)
+        except WireError as exc:  # it decoded a moment ago: not expected
+            self._faults.error("engine_errors", f"colour decode for render failed: {exc}")
+            return frame
 
     def _render(self, item: _Processed) -> tuple[FrameResult, float]:
         """The result with its output rendered (staged engines render here), and the ms."""

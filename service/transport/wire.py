@@ -120,7 +120,8 @@ class FrameHeader:
 class DecodedFrame:
     """A validated frame.
 
-    image: (H, W, 3) uint8 BGR, or (H, W) uint8 gray for GRAY8. I420 arrives as BGR.
+    image: (H, W, 3) uint8 BGR, or (H, W) uint8 gray for GRAY8 and for a JPEG decoded with
+    ``gray=True``. I420 arrives as BGR.
     encoding: the payload's encoding on the wire.
     header: the parsed attachment (an empty header for plain JPEG).
     """
@@ -324,7 +325,7 @@ def jpeg_dimensions(data: bytes | memoryview) -> tuple[int, int]:
 
 
 def _decode_jpeg(
-    payload: bytes | memoryview, header: FrameHeader, limits: DecodeLimits
+    payload: bytes | memoryview, header: FrameHeader, limits: DecodeLimits, gray: bool = False
 ) -> DecodedFrame:
     width, height = jpeg_dimensions(payload)
     _check_dims(width, height, limits)
@@ -338,7 +339,7 @@ def _decode_jpeg(
     if not tail.endswith(b"\xff\xd9"):
         raise WireError(RejectReason.TRUNCATED_JPEG, "JPEG has no end-of-image marker")
     array = np.frombuffer(payload, dtype=np.uint8)
-    image = cv2.imdecode(array, cv2.IMREAD_COLOR)
+    image = cv2.imdecode(array, cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
     if image is None:
         raise WireError(RejectReason.UNDECODABLE, "the JPEG decoder refused the payload")
     if image.shape[1] != width or image.shape[0] != height:
@@ -409,11 +410,17 @@ def decode_frame(
     encoding: str,
     attachment: bytes | None = None,
     limits: DecodeLimits = DEFAULT_LIMITS,
+    *,
+    gray: bool = False,
 ) -> DecodedFrame:
     """Validate and decode one frame message.
 
     payload: the sample's bytes; encoding: its zenoh encoding string; attachment: its
-    attachment bytes or None; limits: the feed's cost limits, checked before decoding.
+    attachment bytes or None; limits: the feed's cost limits, checked before decoding;
+    gray: decode a JPEG as its luma plane only, (H, W) uint8 (a third of the colour
+    decode's cost is the chroma upsampling and colour conversion that a grey consumer
+    throws away; the result equals ``cv2.cvtColor`` of the colour decode to within
+    rounding). Raw formats decode as they are, whatever ``gray`` says.
     Raises :class:`WireError` for any bad content, never anything else (total: see
     ``tests/transport/test_wire_fuzz.py``).
     """
@@ -425,7 +432,7 @@ def decode_frame(
     header = parse_header(attachment)
     try:
         if fmt is FrameEncoding.JPEG:
-            return _decode_jpeg(payload, header, limits)
+            return _decode_jpeg(payload, header, limits, gray)
         return _decode_raw(payload, fmt, header, limits)
     except cv2.error as exc:  # defensive: OpenCV refusing an input is bad content too
         raise WireError(RejectReason.UNDECODABLE, f"OpenCV: {exc.msg}") from None

@@ -8,11 +8,13 @@ import time
 from collections.abc import Iterator
 from functools import partial
 
+import cv2
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.engine import EngineConfig, FrameResult, LockState, Method
+from service.engine import EngineConfig, FrameResult, LockState, Method, Stabilizer
+from service.engine.stabilizer import Prepared
 from service.feeds.faults import FeedFaults
 from service.feeds.meta import build_meta, correction_px
 from service.feeds.models import FeedSpec
@@ -201,6 +203,107 @@ def test_an_engine_fault_is_counted_and_the_feed_goes_on(
         assert worker.stats().last_error is not None
         assert "injected engine fault" in (worker.stats().last_error or "")
         assert worker.stats().frames_processed >= 6
+    finally:
+        worker.stop()
+
+
+class _SeesFrames(Stabilizer):
+    """A real Stabilizer that records the rank of every frame it prepares, and whose
+    estimate waits at a gate while ``go`` is clear (``waiting`` says it is there)."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        super().__init__(config)
+        self.ranks: list[int] = []
+        self.go, self.waiting = threading.Event(), threading.Event()
+        self.go.set()
+
+    def prepare(self, frame: NDArray[np.uint8]) -> Prepared:
+        self.ranks.append(frame.ndim)
+        return super().prepare(frame)
+
+    def estimate(
+        self, frame: NDArray[np.uint8], prepared: Prepared | None = None, ts: float | None = None
+    ) -> FrameResult:
+        if not self.go.is_set():
+            self.waiting.set()
+            self.go.wait(20.0)
+        return super().estimate(frame, prepared, ts)
+
+
+def _tinted(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """``frame`` with a strong colour cast: a grey rendering of it is easy to tell apart."""
+    out = frame.astype(np.int16)
+    out[..., 0] -= 60
+    out[..., 2] += 60
+    return np.asarray(np.clip(out, 0, 255), dtype=np.uint8)
+
+
+def _colourful(image: NDArray[np.uint8]) -> bool:
+    return bool(image.ndim == 3 and np.abs(image[..., 2].astype(int) - image[..., 0]).mean() > 40)
+
+
+def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
+    service_transport: Transport, client_transport: Transport, frames: list[NDArray[np.uint8]]
+) -> None:
+    """Nobody watches: ingest decodes JPEG inputs as grey (the engine never sees colour),
+    yet the snapshot is the colour render. A viewer who subscribes while a grey-decoded
+    frame is in the engine gets that frame in colour, and the next ones are decoded in
+    colour."""
+    engines: list[_SeesFrames] = []
+
+    def factory(config: EngineConfig) -> Engine:
+        engines.append(_SeesFrames(config))
+        return engines[-1]
+
+    jpegs = [encode_frame(_tinted(f), FrameEncoding.JPEG, index=i) for i, f in enumerate(frames)]
+    worker = FeedWorker(FeedSpec(id="luma"), service_transport, factory)
+    worker.start()
+    try:
+        (engine,) = engines
+        client = FeedClient(client_transport, worker.spec, watch_frames=False)
+
+        def send(i: int) -> None:
+            client.put_raw(jpegs[i].payload, jpegs[i].encoding, jpegs[i].attachment)
+
+        while not client.metas:  # the first frame goes out until the subscription matches
+            send(0)
+            client.wait_metas(1, 0.3)
+        time.sleep(0.3)
+        for i in range(1, 5):
+            before = len(client.metas)
+            send(i)
+            assert client.wait_metas(before + 1)
+        assert set(engine.ranks) == {2}, "unwatched JPEG frames are decoded as grey"
+        local = Stabilizer(worker.spec.engine)
+        expected = None
+        for meta in sorted(client.metas, key=lambda m: m.index):
+            assert meta.source_index is not None
+            enc = jpegs[meta.source_index]
+            grey = decode_frame(enc.payload, enc.encoding, enc.attachment, gray=True).image
+            res = local.estimate(grey)
+            expected = local.render(decode_frame(enc.payload, enc.encoding).image, res)
+        assert expected is not None and expected.output is not None and _colourful(expected.output)
+        snapshot = worker.snapshot_jpeg()
+        ok, same = cv2.imencode(".jpg", expected.output, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        assert ok and snapshot == same.tobytes(), "the colour render of the grey estimate"
+
+        engine.go.clear()  # frame 5 is decoded unwatched, then held in the engine
+        send(5)
+        assert engine.waiting.wait(20.0) and engine.ranks[-1] == 2
+        seen: list[NDArray[np.uint8]] = []
+
+        def on_frame(msg: Message) -> None:
+            seen.append(decode_frame(msg.payload, msg.encoding, msg.attachment).image)
+
+        client_transport.subscribe(worker.spec.stabilized_key, on_frame)
+        assert wait_until(worker._watched, 20.0)
+        engine.go.set()
+        assert wait_until(lambda: len(seen) >= 1, 20.0)
+        assert all(_colourful(img) for img in seen), "a watched output is in colour"
+        before = len(client.metas)
+        send(6)
+        assert client.wait_metas(before + 1) and engine.ranks[-1] == 3
+        assert worker.stats().counters["engine_errors"] == 0
     finally:
         worker.stop()
 

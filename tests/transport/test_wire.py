@@ -52,6 +52,21 @@ def test_jpeg_round_trip_carries_header(image: NDArray[np.uint8]) -> None:
     assert (out.header.index, out.header.ts) == (7, 12.5)
 
 
+def test_jpeg_decodes_as_luma_when_asked(image: NDArray[np.uint8]) -> None:
+    """``gray=True``: the grey image a colour decode would give after BGR2GRAY (to within
+    one level), at the same size and with the same header; raw formats ignore it."""
+    enc = encode_frame(image, FrameEncoding.JPEG, jpeg_quality=95, index=3, ts=1.5)
+    colour = decode_frame(enc.payload, enc.encoding, enc.attachment)
+    luma = decode_frame(enc.payload, enc.encoding, enc.attachment, gray=True)
+    assert luma.image.shape == (48, 64) and luma.image.dtype == np.uint8
+    assert (luma.width, luma.height, luma.header) == (64, 48, colour.header)
+    expected = cv2.cvtColor(colour.image, cv2.COLOR_BGR2GRAY).astype(int)
+    assert np.abs(luma.image.astype(int) - expected).max() <= 1
+    raw = encode_frame(image, FrameEncoding.BGR8)
+    same = decode_frame(raw.payload, raw.encoding, raw.attachment, gray=True)
+    np.testing.assert_array_equal(same.image, image)
+
+
 @pytest.mark.parametrize("encoding", ["zenoh/bytes", "application/octet-stream", "image/jpeg"])
 def test_plain_jpeg_without_attachment_is_accepted(image: NDArray[np.uint8], encoding: str) -> None:
     out = decode_frame(_jpeg(image), encoding, None)
