@@ -14,6 +14,9 @@ any decoding (each replacement counted as a drop).
 The stage split uses the engine's ``prepare`` / ``estimate`` / ``render`` when it has
 them (:class:`StagedEngine`), else ``process`` runs whole in the engine thread.
 
+Unwatched feeds (nobody subscribes to the stabilized frames; docs/WIRE.md): ingest decodes
+JPEG inputs as grey, and emit neither renders nor encodes; snapshots render on request.
+
 A slow stage makes the stages before it wait, so latency never accumulates. Bad
 payloads are rejected in ingest (counted by reason, logged rate-limited); engine or
 publish failures are counted too (:mod:`service.feeds.faults`); nothing stops the feed
