@@ -4,6 +4,8 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 # optional groups installed with the package (CI adds eval,browser)
 EXTRAS ?= dev
+# test processes side by side (pytest-xdist): the e2e tests mostly wait on real processes
+TEST_JOBS ?= 2
 comma  := ,
 STAMP  := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 
@@ -20,8 +22,8 @@ install: $(STAMP)
 demo: $(STAMP)  ## run the embedded demo: service + synthetic drone feed + API on 127.0.0.1:8000
 	$(BIN)/stillpoint demo
 
-test: $(STAMP)  ## run the whole test suite
-	$(BIN)/python -m pytest
+test: $(STAMP)  ## run the whole test suite (TEST_JOBS pytest-xdist workers; 0: one process)
+	$(BIN)/python -m pytest -n $(TEST_JOBS)
 
 check: lint typecheck  ## what CI checks before the tests (also a pre-commit hook set)
 
