@@ -3,11 +3,12 @@ generator (the engine benchmark's published numbers depend on them).
 
 The frame hashes were captured from the generator of commit a7acd79, before any change:
 sha256 (first 16 hex digits) of a few frames and their car masks. The homographies were
-hashed the same way until a CI machine with other SIMD code paths in numpy's
-transcendental functions changed their last bits (the frames stayed bit-identical): they
-are now checked by a weighted sum of every normalised homography, to 1e-10 relative, which
-any real change of the path moves by far more (a 0.01 px shift of one frame moves the
-calm clip's by 6e-6 relative).
+hashed the same way until, on a machine of 2026-12-22, their last bits differed while the
+frames stayed bit-identical, with the same hashes under numpy 2.3.5 and 2.4.6 and scipy
+1.16 and 1.17 (so most likely the CPU: numpy dispatches its SIMD code by CPU features).
+They are now checked by a weighted sum of every normalised homography, to 1e-10 relative,
+which any real change of the path moves by far more (a 0.01 px shift of one frame moves
+the calm clip's by 6e-6 relative).
 """
 
 from __future__ import annotations
