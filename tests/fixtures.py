@@ -175,7 +175,12 @@ class FeedClient:
             return True
 
     def connect(
-        self, image: NDArray[np.uint8], index: int = 0, timeout: float = 20.0, frames: bool = True
+        self,
+        image: NDArray[np.uint8],
+        index: int = 0,
+        timeout: float = 20.0,
+        frames: bool = True,
+        encoding: FrameEncoding = FrameEncoding.BGR8,
     ) -> None:
         """Send ``image`` every 0.3 s until its meta (and, with ``frames``, a stabilized
         frame: the service publishes frames once it sees our subscriber) comes back."""
@@ -183,7 +188,7 @@ class FeedClient:
         while not self.metas or (frames and not self.frames):
             if time.monotonic() > deadline:
                 raise AssertionError("the feed produced no output within the warm-up bound")
-            self.send(image, index)
+            self.send(image, index, encoding)
             self.wait_metas(len(self.metas) + 1, 0.3)
         # a probe still in flight would race the next frame: let it settle
         time.sleep(0.3)

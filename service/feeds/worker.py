@@ -514,17 +514,18 @@ class FeedWorker:
         pub = self._frame_pub
         return self._spec.output.publish_frames and pub is not None and pub.has_subscribers
 
+    def _renders_on_request(self) -> bool:
+        """Can an unwatched output wait until a snapshot asks for it? Only a staged engine
+        renders apart from estimating, and KEEP borders draw every output over the
+        previous one, so they render every frame."""
+        return self._staged is not None and self._spec.engine.border is not BorderMode.KEEP
+
     def _gray_input(self) -> bool:
         """May ingest decode the next JPEG as grey? When nothing will render it in colour:
-        a staged engine estimates on grey anyway, and nobody watches the output (the
-        emit thread skips render and encode, and decodes again in colour for a viewer who
-        subscribes in between; snapshots do the same on request). KEEP borders draw
-        every output over the previous one, so they need every frame in colour."""
-        return (
-            self._staged is not None
-            and self._spec.engine.border is not BorderMode.KEEP
-            and not self._watched()
-        )
+        the engine estimates on grey anyway, and the unwatched output is rendered only on
+        request (from the JPEG decoded in colour then; the emit thread decodes it again
+        in colour for a viewer who subscribes in between)."""
+        return self._renders_on_request() and not self._watched()
 
     def _size_rule(self, size: tuple[int, int], needed: int) -> bool:
         """Accept a frame of ``size``? True when it starts a new size (new reference);
@@ -668,12 +669,7 @@ class FeedWorker:
         # Nobody subscribes to the frames: skip render + encode (the costliest stages after
         # decoding) and render only if a snapshot is asked for. KEEP borders render every
         # frame: each output is drawn over the previous one.
-        lazy = (
-            not watched
-            and item.result.output is None
-            and self._staged is not None
-            and spec.engine.border is not BorderMode.KEEP
-        )
+        lazy = not watched and item.result.output is None and self._renders_on_request()
         if item.gray and not lazy:  # a viewer subscribed after ingest: render in colour
             item = replace(item, frame=self._in_colour(item.frame, msg))
         frame = item.frame

@@ -255,7 +255,7 @@ def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
         engines.append(_SeesFrames(config))
         return engines[-1]
 
-    jpegs = [encode_frame(_tinted(f), FrameEncoding.JPEG, index=i) for i, f in enumerate(frames)]
+    tinted = [_tinted(f) for f in frames]
     worker = FeedWorker(FeedSpec(id="luma"), service_transport, factory)
     worker.start()
     try:
@@ -263,12 +263,9 @@ def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
         client = FeedClient(client_transport, worker.spec, watch_frames=False)
 
         def send(i: int) -> None:
-            client.put_raw(jpegs[i].payload, jpegs[i].encoding, jpegs[i].attachment)
+            client.send(tinted[i], i, FrameEncoding.JPEG)
 
-        while not client.metas:  # the first frame goes out until the subscription matches
-            send(0)
-            client.wait_metas(1, 0.3)
-        time.sleep(0.3)
+        client.connect(tinted[0], 0, frames=False, encoding=FrameEncoding.JPEG)
         for i in range(1, 5):
             before = len(client.metas)
             send(i)
@@ -278,10 +275,11 @@ def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
         expected = None
         for meta in sorted(client.metas, key=lambda m: m.index):
             assert meta.source_index is not None
-            enc = jpegs[meta.source_index]
-            grey = decode_frame(enc.payload, enc.encoding, enc.attachment, gray=True).image
+            # the JPEG the client sent (libjpeg encodes the same image to the same bytes)
+            jpeg = encode_frame(tinted[meta.source_index], FrameEncoding.JPEG, jpeg_quality=95)
+            grey = decode_frame(jpeg.payload, jpeg.encoding, gray=True).image
             res = local.estimate(grey)
-            expected = local.render(decode_frame(enc.payload, enc.encoding).image, res)
+            expected = local.render(decode_frame(jpeg.payload, jpeg.encoding).image, res)
         assert expected is not None and expected.output is not None and _colourful(expected.output)
         snapshot = worker.snapshot_jpeg()
         ok, same = cv2.imencode(".jpg", expected.output, [cv2.IMWRITE_JPEG_QUALITY, 85])
