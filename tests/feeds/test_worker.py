@@ -265,11 +265,13 @@ def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
         def send(i: int) -> None:
             client.send(tinted[i], i, FrameEncoding.JPEG)
 
+        def meta_of(i: int) -> bool:
+            return any(m.source_index == i for m in client.metas)
+
         client.connect(tinted[0], 0, frames=False, encoding=FrameEncoding.JPEG)
-        for i in range(1, 5):
-            before = len(client.metas)
+        for i in range(1, 5):  # lock-step by source index: a late probe's meta is no answer
             send(i)
-            assert client.wait_metas(before + 1)
+            assert wait_until(partial(meta_of, i), 20.0)
         assert set(engine.ranks) == {2}, "unwatched JPEG frames are decoded as grey"
         local = Stabilizer(worker.spec.engine)
         expected = None
@@ -298,9 +300,9 @@ def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
         engine.go.set()
         assert wait_until(lambda: len(seen) >= 1, 20.0)
         assert all(_colourful(img) for img in seen), "a watched output is in colour"
-        before = len(client.metas)
+        assert wait_until(partial(meta_of, 5), 20.0)  # its meta may follow its frame
         send(6)
-        assert client.wait_metas(before + 1) and engine.ranks[-1] == 3
+        assert wait_until(partial(meta_of, 6), 20.0) and engine.ranks[-1] == 3
         assert worker.stats().counters["engine_errors"] == 0
     finally:
         worker.stop()
