@@ -8,7 +8,12 @@ procedural texture), scored against the clips' exact ground truth
 (``service.evaluation.stress``). Prints per clip and setting the mean, p95, max, drift,
 jitter and lock share, then the sweep's aggregates: mean over clips, the worst clip max,
 the share of clips where combi-per is worse than reglpos-per by more than 0.05 px, and
-the lock share on the real top-down parking-lot clip. Each engine gets the clip's camera
+the lock share on the real top-down parking-lot clip. Compressed clips are scored against
+the decoded content too (``service.evaluation.stress``: how far the output shows the
+ground from its reference place, when the codec itself has moved the content): columns
+``c.mean``, ``c.max``, ``c.jitter`` and ``codec`` (the codec's own displacement). The named
+30 s clip of the low-light target (``SceneConfig.low_light``: gain 0.35, noise, 20 ms
+blur, H.264 crf 30) follows the sweep (``--no-named`` skips it). Each engine gets the clip's camera
 model (intrinsics, lens, readout time; ``--no-camera``: the default model), as an operator
 would configure it; the gyro settings also get the clip's IMU. All figures are from SYNTHETIC
 clips except the parking-lot line. Numbers are printed, never asserted.
@@ -30,9 +35,11 @@ import numpy as np
 
 from service.arrays import U8
 from service.engine import EngineConfig, Method, Stabilizer
+from service.evaluation.clips import Source
 from service.evaluation.stress import ClipScore, score_clip, sweep_source
 from service.media.shared import find_shared_dir, load_texture
 from service.media.video import read_frames
+from service.sim import SceneConfig, SyntheticClip
 from service.sim.sweep import stress_sweep
 
 TEXTURES = (
@@ -67,11 +74,40 @@ def parking_lock_share(path: Path, method: Method) -> tuple[float, int]:
     return (locked / n if n else math.nan), n
 
 
-def _row(s: ClipScore) -> str:
+def _row(s: ClipScore, compressed: bool) -> str:
+    content = (
+        f" {s.content_mean_px:7.3f} {s.content_max_px:7.2f} {s.content_jitter_rms_px:8.3f} "
+        f"{s.codec_px:6.3f}"
+        if compressed
+        else f" {'':7} {'':7} {'':8} {'':6}"
+    )
     return (
         f"{s.clip:<34} {s.method:<12} {s.mean_px:8.3f} {s.p95_px:8.3f} {s.max_px:8.2f} "
         f"{s.drift_px_per_min:9.3f} {s.jitter_rms_px:8.3f} {100 * s.lock_share:6.1f} "
-        f"{s.observable:4d}/{s.frames:<4d} {s.fps:6.0f}"
+        f"{s.observable:4d}/{s.frames:<4d} {s.fps:6.0f}{content}"
+    )
+
+
+HEADER = (
+    f"{'clip':<34} {'setting':<12} {'mean':>8} {'p95':>8} {'max':>8} {'drift/min':>9} "
+    f"{'jitter':>8} {'lock%':>6} {'obs/frames':>9} {'fps':>6} {'c.mean':>7} {'c.max':>7} "
+    f"{'c.jitter':>8} {'codec':>6}"
+)
+
+
+def named_low_light(texture: U8 | None, seconds: float) -> Source:
+    """The low-light target's clip: ``SceneConfig.low_light`` at 720p for ``seconds``."""
+    cfg = SceneConfig.low_light(n_frames=max(2, round(25.0 * seconds)), texture=texture)
+    clip = SyntheticClip(cfg)
+    return Source(
+        "named-low_light (gain 0.35, crf 30)",
+        "synthetic",
+        cfg.width,
+        cfg.height,
+        cfg.fps,
+        cfg.n_frames,
+        clip=clip,
+        reference=clip.background(0),
     )
 
 
@@ -91,6 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="engines with the default camera model, not the clip's (intrinsics, lens, readout)",
     )
+    p.add_argument("--no-named", action="store_true", help="skip the named 30 s low-light clip")
+    p.add_argument("--named-seconds", type=float, default=30.0, help="its length, s (30)")
     p.add_argument(
         "--only",
         default="",
@@ -114,29 +152,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         else "procedural",
         flush=True,
     )
-    print(
-        f"{'clip':<34} {'setting':<12} {'mean':>8} {'p95':>8} {'max':>8} {'drift/min':>9} "
-        f"{'jitter':>8} {'lock%':>6} {'obs/frames':>9} {'fps':>6}"
-    )
+    print(HEADER)
     scores: list[ClipScore] = []
     t0 = time.perf_counter()
+    squeezed = {item.name for item in sweep if item.config.compressed}
     for k, item in enumerate(sweep):
         tex = textures[k % len(textures)] if textures else None
         for s in score_clip(sweep_source(item, tex), methods, camera=not args.no_camera):
             scores.append(s)
-            print(_row(s), flush=True)
+            print(_row(s, item.name in squeezed), flush=True)
     by = {(s.clip, s.method): s for s in scores}
     wall = time.perf_counter() - t0
     print(f"\n== aggregates over {len(sweep)} clips (sweep wall time {wall:.0f} s)")
     for m in methods:
         mine = [s for s in scores if s.method == m.value]
+        if not mine:
+            continue
         worst = max(mine, key=lambda s: s.max_px)
         print(
             f"{m.value:<12} mean of clip means {np.mean([s.mean_px for s in mine]):.3f} px, "
             f"worst max {worst.max_px:.2f} px ({worst.clip}), "
             f"mean lock {100 * np.mean([s.lock_share for s in mine]):.1f} %"
         )
-    if Method.COMBI_PER in methods and Method.REGLPOS_PER in methods:
+        coded = [s for s in mine if s.clip in squeezed]
+        if coded:
+            felt = max(coded, key=lambda s: s.content_max_px)
+            print(
+                f"{'':<12} on the {len(coded)} compressed clips: mean jitter "
+                f"{np.mean([s.jitter_rms_px for s in coded]):.3f} px against the ground truth, "
+                f"{np.mean([s.content_jitter_rms_px for s in coded]):.3f} px against the "
+                f"decoded content; worst content max {felt.content_max_px:.2f} px "
+                f"({felt.clip}); the codec moved the content by "
+                f"{np.mean([s.codec_px for s in coded]):.3f} px on average"
+            )
+    if Method.COMBI_PER in methods and Method.REGLPOS_PER in methods and sweep:
         clips = [item.name for item in sweep]
         worse = [
             c
@@ -147,6 +196,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"clips where combi-per is worse than reglpos-per by > {WORSE_PX} px: "
             f"{len(worse)}/{len(clips)} ({100 * len(worse) / len(clips):.0f} %) {worse}"
         )
+    named: list[ClipScore] = []
+    if not args.no_named:
+        tex = textures[0] if textures else None
+        source = named_low_light(tex, args.named_seconds)
+        print(f"\n== named clip: {source.name}, {source.n_frames} SYNTHETIC frames at 720p")
+        print(HEADER)
+        for s in score_clip(source, methods, camera=not args.no_camera):
+            named.append(s)
+            print(_row(s, True), flush=True)
     parking: dict[str, Any] = {}
     if shared is not None and (shared / PARKING).is_file():
         for m in methods:
@@ -156,7 +214,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         print("REAL parking-lot clip: skipped (../shared not found)")
     if args.json is not None:
-        rows = [{k: v for k, v in asdict(s).items() if k != "per_frame"} for s in scores]
+        rows = [
+            {k: v for k, v in asdict(s).items() if k not in ("per_frame", "per_row", "row_ys")}
+            for s in scores + named
+        ]
         args.json.write_text(
             json.dumps(
                 {"args": vars(args) | {"json": str(args.json)}, "scores": rows, "parking": parking},
