@@ -32,13 +32,16 @@ services:
     command:
       - -c
       - /etc/zenoh/router.json5
-      # the id zenoh2's access control names it by (deploy/zenoh-router-cluster.json5)
-      - --id=5e11a0000000000000000000000000a1
       - --cfg=transport/auth/usrpwd/user:"router"
       - --cfg=transport/auth/usrpwd/password:"${STILLPOINT_ZENOH_ROUTER_PASSWORD:?export it from deploy/secrets/zenoh_router_password}"
     volumes:
       - ./zenoh-router-cluster.json5:/etc/zenoh/router.json5:ro
-    secrets: [zenoh_users]
+    # its mesh identity (mutual TLS, deploy/zenoh-router-cluster.json5): certificate CN zenoh1
+    secrets:
+      - zenoh_users
+      - { source: mesh_ca, target: mesh_ca.pem }
+      - { source: zenoh1_cert, target: router.pem }
+      - { source: zenoh1_key, target: router.key }
     ports: ["7447:7447/tcp"]
 
   zenoh2:
@@ -48,14 +51,20 @@ services:
     command:
       - -c
       - /etc/zenoh/router.json5
+      # the mesh link: mutual TLS to zenoh1's mesh port (zenoh1 checks its certificate)
       - -e
-      - tcp/zenoh1:7447
-      # zenoh1 knows it as user `router` (deploy/zenoh-router-cluster.json5)
+      - tls/zenoh1:7448
+      # zenoh1's user/password check, as for every session
       - --cfg=transport/auth/usrpwd/user:"router"
       - --cfg=transport/auth/usrpwd/password:"${STILLPOINT_ZENOH_ROUTER_PASSWORD:?export it from deploy/secrets/zenoh_router_password}"
     volumes:
       - ./zenoh-router-cluster.json5:/etc/zenoh/router.json5:ro
-    secrets: [zenoh_users]
+    # its mesh identity: certificate CN zenoh2
+    secrets:
+      - zenoh_users
+      - { source: mesh_ca, target: mesh_ca.pem }
+      - { source: zenoh2_cert, target: router.pem }
+      - { source: zenoh2_key, target: router.key }
     ports: ["7448:7447/tcp"]
 
   control:
@@ -126,5 +135,15 @@ volumes:
 secrets:
   zenoh_users:
     file: ./secrets/zenoh_users
+  mesh_ca:
+    file: ./secrets/mesh_ca.pem
+  zenoh1_cert:
+    file: ./secrets/zenoh1.pem
+  zenoh1_key:
+    file: ./secrets/zenoh1.key
+  zenoh2_cert:
+    file: ./secrets/zenoh2.pem
+  zenoh2_key:
+    file: ./secrets/zenoh2.key
   zenoh_stillpoint_password:
     file: ./secrets/zenoh_stillpoint_password

@@ -9,15 +9,29 @@ to overwrite existing ones unless ``--force``:
     zenoh_users                 the router's user:password dictionary
     zenoh_<user>_password       each client's password (camera, stillpoint, viewer) and
                                 the routers' own (router: the mesh of the cluster compose)
+    mesh_ca.pem                 the CA of the cluster's router mesh (its key is not kept)
+    <router>.pem, <router>.key  each mesh router's certificate and key (zenoh1, zenoh2):
+                                mutual TLS between the routers, which name each other by
+                                the certificate's common name (deploy/zenoh-router-cluster.json5)
+
+The CA signs the routers' certificates and is then forgotten: nobody can issue another
+router identity from these files. Adding a router means ``--force`` (new secrets for all).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import ipaddress
 import os
 import secrets
 import sys
 from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from service.settings import key_weakness
 
@@ -27,11 +41,95 @@ deploy/zenoh-router.json5), and the routers of the cluster's mesh, which authent
 each other (deploy/zenoh-router-cluster.json5)."""
 
 
+MESH_ROUTERS = ("zenoh1", "zenoh2")
+"""The routers of the cluster compose's mesh: each gets a certificate whose common name
+(and DNS name) is its compose service name."""
+
+CERT_DAYS = 3650
+
+
 def new_key() -> str:
     """A fresh API key: 32 random bytes, URL-safe base64 (43 characters)."""
     key = secrets.token_urlsafe(32)
     assert key_weakness(key) is None
     return key
+
+
+def _name(common_name: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+
+
+def _pem_key(key: ec.EllipticCurvePrivateKey) -> str:
+    return key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    ).decode()
+
+
+def mesh_certificates(routers: tuple[str, ...] = MESH_ROUTERS) -> dict[str, str]:
+    """File name -> PEM of a fresh mesh CA (``mesh_ca.pem``) and, per router, a certificate
+    (``<router>.pem``: common name and DNS name the router's, also ``localhost`` and
+    127.0.0.1 for a mesh on one host; server and client use) and its key
+    (``<router>.key``), all ECDSA P-256. The CA's key is dropped."""
+    now = datetime.datetime.now(datetime.UTC)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=CERT_DAYS)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = _name("stillpoint mesh CA")
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    files = {"mesh_ca.pem": ca.public_bytes(serialization.Encoding.PEM).decode()}
+    for router in routers:
+        key = ec.generate_private_key(ec.SECP256R1())
+        names: list[x509.GeneralName] = [
+            x509.DNSName(router),
+            x509.DNSName("localhost"),
+            x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+        ]
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(_name(router))
+            .issuer_name(ca_name)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(names), critical=False)
+            .add_extension(
+                x509.ExtendedKeyUsage(
+                    [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+                ),
+                critical=False,
+            )
+            .sign(ca_key, hashes.SHA256())
+        )
+        files[f"{router}.pem"] = cert.public_bytes(serialization.Encoding.PEM).decode()
+        files[f"{router}.key"] = _pem_key(key)
+    return files
 
 
 def secret_files() -> dict[str, str]:
@@ -42,6 +140,7 @@ def secret_files() -> dict[str, str]:
         "zenoh_users": "".join(f"{user}:{pw}\n" for user, pw in passwords.items()),
     }
     files.update({f"zenoh_{user}_password": f"{pw}\n" for user, pw in passwords.items()})
+    files.update(mesh_certificates())
     return files
 
 

@@ -38,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help="user:password file for user/password authentication (overrides the config's)",
     )
+    tls = parser.add_argument_group(
+        "mutual TLS on tls/ endpoints (the cluster's router mesh; stillpoint keygen writes them)"
+    )
+    tls.add_argument("--tls-ca", type=Path, help="the mesh CA (mesh_ca.pem)")
+    tls.add_argument("--tls-cert", type=Path, help="this router's certificate (zenoh1.pem)")
+    tls.add_argument("--tls-key", type=Path, help="its private key (zenoh1.key)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,6 +54,9 @@ def run(args: argparse.Namespace) -> int:
         multicast_scouting=args.multicast,
         auth_dictionary_file=args.auth_dictionary,
         shared_memory=args.shared_memory,
+        tls_root_ca=args.tls_ca,
+        tls_certificate=args.tls_cert,
+        tls_private_key=args.tls_key,
     )
     with StopSignal() as stop:
         try:

@@ -53,12 +53,13 @@ class ZenohOptions(BaseModel):
     auth_dictionary_file: Path | None = Field(
         None, description="router side: the user:password file that sessions must match"
     )
-    zid: str | None = Field(
-        None,
-        pattern=r"^[0-9a-f]{1,32}$",
-        description="this process's zenoh id (lowercase hex, at most 32 digits; default: "
-        "random): the routers of a mesh name each other by it in their access control",
+    tls_root_ca: Path | None = Field(
+        None, description="mutual TLS on tls/ endpoints: the CA both sides' certificates chain to"
     )
+    tls_certificate: Path | None = Field(
+        None, description="this process's certificate (PEM), presented listening and connecting"
+    )
+    tls_private_key: Path | None = Field(None, description="its private key (PEM)")
 
     def resolved_password(self) -> str | None:
         """The password, read from ``password_file`` when given. Raises TransportError-free
@@ -83,8 +84,25 @@ def build_config(options: ZenohOptions) -> zenoh.Config:
         config.insert_json5(key, json.dumps(value))
 
     put("mode", options.mode)
-    if options.zid is not None:
-        put("id", options.zid)
+    tls = (options.tls_root_ca, options.tls_certificate, options.tls_private_key)
+    if any(p is not None for p in tls):
+        if any(p is None for p in tls):
+            raise ValueError("mutual TLS needs a root CA, a certificate and its private key")
+        # mutual TLS: both ends present a certificate of the CA, and access control can name
+        # the other end by its certificate's common name (the mesh of the cluster routers)
+        ca, cert, key = (str(p) for p in tls)
+        put(
+            "transport/link/tls",
+            {
+                "root_ca_certificate": ca,
+                "listen_certificate": cert,
+                "listen_private_key": key,
+                "connect_certificate": cert,
+                "connect_private_key": key,
+                "enable_mtls": True,
+                "verify_name_on_connect": True,
+            },
+        )
     if options.user is not None:
         password = options.resolved_password()
         if not password:

@@ -215,25 +215,50 @@ def test_deploy_doc_matches_compose(compose: dict[str, Any]) -> None:
 
 def test_cluster_routers_mesh_under_access_control() -> None:
     """deploy/docker-compose.cluster.yml: both routers run the cluster config (deny by
-    default), authenticate to each other as user ``router``, zenoh1 has the fixed id that
-    zenoh2's access control names it by, and every Stillpoint process connects to both.
+    default), authenticate to each other as user ``router``, link over mutual TLS with
+    the certificates keygen issues (each mounted where the config reads it) and name each
+    other by the certificates' common names; every Stillpoint process connects to both.
     (The live mesh is tested in tests/transport/test_zenoh_security.py.)"""
+    from service.runtime.keygen import MESH_ROUTERS, secret_files
+
     cluster = yaml.safe_load((DEPLOY / "docker-compose.cluster.yml").read_text())
     config_file = DEPLOY / "zenoh-router-cluster.json5"
     config = zenoh.Config.from_file(str(config_file))
     assert config.get_json("access_control/enabled") == "true"
     assert config.get_json("access_control/default_permission") == '"deny"'
     subjects = {s["id"]: s for s in json_loads(config.get_json("access_control/subjects"))}
+    routers = {k: v for k, v in subjects["routers"].items() if v is not None}
+    assert routers == {"id": "routers", "cert_common_names": list(MESH_ROUTERS)}
+    policies = json_loads(config.get_json("access_control/policies"))
+    (mesh,) = [p for p in policies if "mesh" in p["rules"]]
+    assert mesh["subjects"] == ["routers"], "only a router's certificate opens the mesh"
+    tls = json_loads(config.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
+    assert json_loads(config.get_json("listen/endpoints")) == ["tcp/[::]:7447", "tls/[::]:7448"]
     services = cluster["services"]
-    for name in ("zenoh1", "zenoh2"):
+    written = secret_files()
+    for name in MESH_ROUTERS:
         command = [str(a) for a in services[name]["command"]]
         mounts = {m.split(":")[1]: m.split(":")[0] for m in services[name]["volumes"]}
         assert mounts[command[command.index("-c") + 1]] == "./zenoh-router-cluster.json5"
         assert '--cfg=transport/auth/usrpwd/user:"router"' in command
         assert any("STILLPOINT_ZENOH_ROUTER_PASSWORD" in a for a in command)
-    zid = [a.split("=", 1)[1] for a in services["zenoh1"]["command"] if a.startswith("--id=")]
-    assert zid == subjects["zenoh1"]["zids"]
-    assert subjects["routers"]["usernames"] == ["router"]
+        assert not any(a.startswith("--id") for a in command), "an id proves nothing"
+        # each router's own certificate and key, where the shared config reads them
+        targets = {}
+        for entry in services[name]["secrets"]:
+            source, target = (entry, entry) if isinstance(entry, str) else entry.values()
+            targets["/run/secrets/" + target] = cluster["secrets"][source]["file"]
+        assert targets[tls["root_ca_certificate"]] == "./secrets/mesh_ca.pem"
+        for key in ("listen_certificate", "connect_certificate"):
+            assert targets[tls[key]] == f"./secrets/{name}.pem"
+        for key in ("listen_private_key", "connect_private_key"):
+            assert targets[tls[key]] == f"./secrets/{name}.key"
+        for path in targets.values():
+            assert path.removeprefix("./secrets/") in written, f"keygen writes {path}"
+    assert services["zenoh2"]["command"][services["zenoh2"]["command"].index("-e") + 1] == (
+        "tls/zenoh1:7448"
+    )
     for name, svc in services.items():
         if name.startswith("zenoh"):
             continue

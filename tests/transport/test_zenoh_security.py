@@ -209,51 +209,49 @@ def test_authorized_flow_end_to_end(router: Router) -> None:
 
 
 CLUSTER_CONFIG = ROOT / "deploy" / "zenoh-router-cluster.json5"
-CLUSTER_COMPOSE = ROOT / "deploy" / "docker-compose.cluster.yml"
 
 
-def _zenoh1_id() -> str:
-    """zenoh1's fixed zenoh id, from its command line in the cluster compose file."""
-    import yaml
-
-    command = yaml.safe_load(CLUSTER_COMPOSE.read_text())["services"]["zenoh1"]["command"]
-    (zid,) = [arg.split("=", 1)[1] for arg in command if str(arg).startswith("--id=")]
-    return str(zid)
+def _mesh_router(
+    secrets: Path, name: str, listen: tuple[str, ...], connect: tuple[str, ...] = ()
+) -> ZenohOptions:
+    """A router of the cluster compose on deploy/zenoh-router-cluster.json5, with the
+    identity ``secrets`` holds for ``name`` (keygen's mesh CA, certificate and key)."""
+    return ZenohOptions(
+        mode="router",
+        listen=listen,
+        connect=connect,
+        config_file=CLUSTER_CONFIG,
+        auth_dictionary_file=secrets / "zenoh_users",
+        user="router",
+        password_file=secrets / "zenoh_router_password",
+        tls_root_ca=secrets / "mesh_ca.pem",
+        tls_certificate=secrets / f"{name}.pem",
+        tls_private_key=secrets / f"{name}.key",
+    )
 
 
 def test_cluster_mesh_forwards_only_what_the_rules_allow(
     tmp_path_factory: pytest.TempPathFactory,
 ) -> None:
     """The cluster compose's two routers, both on deploy/zenoh-router-cluster.json5: zenoh2
-    connects to zenoh1 as user ``router`` and knows zenoh1 by its fixed zenoh id. Frames,
-    outputs and the cluster keys cross the mesh between clients of either router; a
-    camera on the other router still sees none of the cluster keys and cannot forge them."""
+    connects to zenoh1 over mutual TLS as user ``router``, and each knows the other by its
+    certificate's common name. Frames, outputs and the cluster keys cross the mesh between
+    clients of either router; a camera on the other router still sees none of the cluster
+    keys and cannot forge them."""
     from service.cluster import keys
     from service.transport.cluster import Queryable, declare_token, get, live_tokens
 
     secrets = tmp_path_factory.mktemp("mesh-secrets")
     write_secrets(secrets, force=True)
-    users = secrets / "zenoh_users"
     one, two = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-
-    def router(listen: str, connect: tuple[str, ...], zid: str | None) -> ZenohOptions:
-        return ZenohOptions(
-            mode="router",
-            listen=(listen,),
-            connect=connect,
-            config_file=CLUSTER_CONFIG,
-            auth_dictionary_file=users,
-            user="router",
-            password_file=secrets / "zenoh_router_password",
-            zid=zid,
-        )
+    mesh = f"tls/127.0.0.1:{free_port()}"
 
     def client(endpoint: str, user: str) -> ZenohOptions:
         return Router(endpoint, secrets).client(user)
 
     with (
-        Transport(router(one, (), _zenoh1_id())),
-        Transport(router(two, (one,), None)),
+        Transport(_mesh_router(secrets, "zenoh1", (one, mesh))),
+        Transport(_mesh_router(secrets, "zenoh2", (two,), (mesh,))),
         Transport(client(one, "stillpoint")) as worker,
         Transport(client(two, "camera")) as camera,
         Transport(client(two, "stillpoint")) as control,
@@ -298,3 +296,43 @@ def test_cluster_mesh_forwards_only_what_the_rules_allow(
         finally:
             ctl.close()
             token.close()
+
+
+def test_the_mesh_opens_to_a_router_certificate_only(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """What the mutual TLS of the mesh closes: neither a router's password without its
+    certificate (a session on the client port as user ``router``) nor a certificate with
+    a router's name from another CA (a third router joining the mesh port) gets anything
+    across. Before, the user ``router`` alone carried the mesh's rights, and zenoh2 knew
+    zenoh1 by a zenoh id that any session may claim."""
+    from service.cluster import keys
+
+    secrets = tmp_path_factory.mktemp("mesh-secrets")
+    write_secrets(secrets, force=True)
+    other = tmp_path_factory.mktemp("impostor-secrets")
+    write_secrets(other, force=True)  # another CA: a "zenoh2" certificate zenoh1 must refuse
+    for path in secrets.glob("zenoh_*"):
+        (other / path.name).write_text(path.read_text())  # even with every password
+    one, mesh = f"tcp/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
+    three = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        Transport(_mesh_router(secrets, "zenoh1", (one, mesh))),
+        Transport(_mesh_router(other, "zenoh2", (three,), (mesh,))),
+        Transport(Router(one, secrets).client("stillpoint")) as worker,
+        Transport(Router(one, secrets).client("router")) as password_only,
+        Transport(Router(three, other).client("camera")) as impostor_camera,
+    ):
+        raw, states = Inbox(), Inbox()
+        worker.subscribe("stillpoint/cam1/raw", raw.add)
+        worker.subscribe(keys.state_key("*"), states.add)
+        forged_state = password_only.publisher(keys.state_key("cam1"), Channel.CONTROL)
+        forged_raw = impostor_camera.publisher("stillpoint/cam1/raw", Channel.CONTROL)
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            forged_state.put(b"forged", encoding="text/plain")
+            forged_raw.put(b"forged frame", encoding="text/plain")
+            time.sleep(0.05)
+        assert states.payloads() == [], "a router's password alone opens nothing"
+        assert raw.payloads() == [], "a router certificate of another CA joins no mesh"
+        assert not forged_state.has_subscribers and not forged_raw.has_subscribers
