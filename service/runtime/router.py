@@ -2,7 +2,8 @@
 
 The same role as the ``eclipse/zenoh`` container of ``deploy/docker-compose.yml`` (zenohd),
 for machines without Docker and for the end-to-end topology test: clients and the
-service connect to it on ``--listen`` (default ``tcp/127.0.0.1:7447``). Multicast
+service connect to it on ``--listen`` (default ``tcp/127.0.0.1:7447``); ``--connect`` joins
+it to other routers (the cluster's mesh: ``--tls-*`` for its mutual TLS). Multicast
 scouting is off unless ``--multicast`` is given. Prints one ``router ready`` line with its
 zenoh id, then runs until SIGINT/SIGTERM.
 """
@@ -25,6 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
     )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="another router to connect to (repeatable): a mesh, e.g. tls/zenoh1:7448",
+    )
     parser.add_argument("--config", type=Path, help="zenoh JSON5 config applied first")
     parser.add_argument("--multicast", action="store_true", help="enable multicast scouting")
     parser.add_argument(
@@ -38,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help="user:password file for user/password authentication (overrides the config's)",
     )
+    parser.add_argument("--user", help="user/password authentication to the routers it connects to")
+    parser.add_argument("--password-file", type=Path, help="that user's password (first line)")
     tls = parser.add_argument_group(
         "mutual TLS on tls/ endpoints (the cluster's router mesh; stillpoint keygen writes them)"
     )
@@ -50,9 +59,12 @@ def run(args: argparse.Namespace) -> int:
     options = ZenohOptions(
         mode="router",
         listen=tuple(args.listen or (DEFAULT_ENDPOINT,)),
+        connect=tuple(args.connect or ()),
         config_file=args.config,
         multicast_scouting=args.multicast,
         auth_dictionary_file=args.auth_dictionary,
+        user=args.user,
+        password_file=args.password_file,
         shared_memory=args.shared_memory,
         tls_root_ca=args.tls_ca,
         tls_certificate=args.tls_cert,
