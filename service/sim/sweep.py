@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from service.sim.synthetic import SceneConfig
+from service.sim.synthetic import DRIFT_RESPONSE_S, SceneConfig
 
 DISTURBANCES = (
     "gust",
@@ -138,6 +138,7 @@ def stress_sweep(
             "n_frames": max(round(seconds * fps), 2),
             "seed": seed * 1000 + k,
             "n_cars": int(rng.integers(10, 41)),
+            "drift_response_s": DRIFT_RESPONSE_S,
         }
         for d in family:
             fields.update(_fields(d, rng, seconds))

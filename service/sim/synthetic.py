@@ -30,6 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import gaussian_filter1d
 
 from service.arrays import F64, U8
 from service.sim.imu import Calibration, ImuLog
@@ -80,8 +81,14 @@ class SceneConfig:
     The sky-hard effects (all off by default, so the presets above render what they always
     did; units px, s, m, Hz; the truth they come with is in docs/CONVENTIONS.md):
 
-    - Motion: ``gust_px`` / ``gust_tilt_px`` (> 0) give the gusts' push and lean as image
-      displacement at the reference view instead of ``gust_m`` / ``gust_tilt_deg``;
+    - Motion: ``drift_response_s`` (> 0) low-passes the wind drift's position and altitude
+      (a Gaussian of that std, s): the drone's mass and position control answer the wind
+      within about that time. The raw OU path (0) jumps its velocity by about 2 m/s from
+      frame to frame, which the IMU reports as about 11 g on the accelerometer and the
+      gyro cannot see at all; at 0.5 s the velocity is at most about 0.4 m/s and the
+      acceleration about 0.5 m/s^2 RMS. ``gust_px`` / ``gust_tilt_px`` (> 0) give the
+      gusts' push and lean as image displacement at the reference view instead of
+      ``gust_m`` / ``gust_tilt_deg``;
       ``heading_drift_deg`` and ``altitude_drift_frac``: one slow drift over the whole clip
       (random sign); ``vibration_px``: (min, max) amplitude of the analytic vibration
       (``vibration_tones`` sinusoids per axis in ``vibration_hz``, slowly varying amplitude).
@@ -127,6 +134,7 @@ class SceneConfig:
     flicker: float = 0.0
     drift_m: float = 1.0
     drift_tau_s: float = 10.0
+    drift_response_s: float = 0.0
     altitude_std_m: float = 0.3
     sway_deg: float = 0.25
     sway_tau_s: float = 3.0
@@ -425,7 +433,17 @@ class SceneConfig:
         return cls(**{**base, **overrides})
 
 
-_HARD_BASE: dict[str, Any] = {"width": 1280, "height": 720, "n_frames": 750, "fps": 25.0}
+DRIFT_RESPONSE_S = 0.5
+"""The sky-hard clips' ``drift_response_s``: a position that answers the wind within about
+half a second, as a hovering multirotor's does."""
+
+_HARD_BASE: dict[str, Any] = {
+    "width": 1280,
+    "height": 720,
+    "n_frames": 750,
+    "fps": 25.0,
+    "drift_response_s": DRIFT_RESPONSE_S,
+}
 _REAL_IMU: dict[str, Any] = {
     "imu_rate_hz": 400.0,
     "gyro_delay_s": 0.004,
@@ -469,6 +487,7 @@ def _validate_effects(c: SceneConfig) -> None:
         (c.exposure_steps >= 0 and 0.0 <= c.exposure_step_gain < 0.9, "exposure steps"),
         (c.exposure_step_recover_s >= 0.0, "exposure_step_recover_s must be >= 0"),
         (0.0 <= c.h264_crf <= 51.0 and c.h264_bitrate_kbps >= 0.0, "h264 crf/bitrate"),
+        (0.0 <= c.drift_response_s <= 60.0, "drift_response_s in [0, 60]"),
         (not (c.h264_crf > 0.0 and c.h264_bitrate_kbps > 0.0), "h264: crf or bitrate, not both"),
         (c.h264_gop >= 1, "h264_gop must be >= 1"),
         (c.imu_rate_hz > 0.0 and abs(c.gyro_delay_s) < 1.0, "imu rate > 0, |delay| < 1 s"),
@@ -483,6 +502,14 @@ def _validate_effects(c: SceneConfig) -> None:
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
+
+
+def _respond(path: F64, response_s: float, dt: float) -> F64:
+    """``path`` (n, dims) low-passed along time by a Gaussian of std ``response_s`` (s; 0:
+    unchanged), its ends held (``SceneConfig.drift_response_s``)."""
+    if response_s <= 0.0:
+        return path
+    return np.asarray(gaussian_filter1d(path, response_s / dt, axis=0, mode="nearest"), np.float64)
 
 
 def _ou(rng: np.random.Generator, n: int, dt: float, tau: float, std: float, dims: int) -> F64:
@@ -789,8 +816,13 @@ class SyntheticClip:
         t = np.arange(n) * dt
         # one independent stream per component: changing e.g. jitter_deg keeps the wind path
         r_pos, r_alt, r_sway, r_jit, r_yaw = rng.spawn(5)
-        pos = _ou(r_pos, n, dt, cfg.drift_tau_s, cfg.drift_m, 2)
-        alt = self.altitude_m + _ou(r_alt, n, dt, cfg.drift_tau_s, cfg.altitude_std_m, 1)[:, 0]
+        pos = _respond(_ou(r_pos, n, dt, cfg.drift_tau_s, cfg.drift_m, 2), cfg.drift_response_s, dt)
+        alt = (
+            self.altitude_m
+            + _respond(
+                _ou(r_alt, n, dt, cfg.drift_tau_s, cfg.altitude_std_m, 1), cfg.drift_response_s, dt
+            )[:, 0]
+        )
         sway = np.radians(_ou(r_sway, n, dt, cfg.sway_tau_s, cfg.sway_deg, 2))
         jit = np.radians(_ou(r_jit, n, dt, cfg.jitter_tau_s, cfg.jitter_deg, 3))
         yaw = (
