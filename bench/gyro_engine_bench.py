@@ -238,7 +238,8 @@ def throughput(clip: SyntheticClip, n: int) -> None:
     print(
         f"(machine load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; each setting "
         "alternates with a bare warpPerspective frame by frame; process() = estimate + render, "
-        "one thread; calibration every 3rd frame pair on the same thread)"
+        "one thread; the calibration on the same thread, on every frame pair until it "
+        "converges (the whole run here), then every 3rd; mean and median per frame)"
     )
     for label, make in cases.items():
         stab = make()
@@ -259,9 +260,9 @@ def throughput(clip: SyntheticClip, n: int) -> None:
             tb.append(t1 - t0)
         mb, mg = float(np.median(tb)), float(np.median(tg))
         print(
-            f"{label:48s}: {1 / mg:6.1f} frames/s ({mg * 1e3:6.2f} ms, median); bare "
-            f"warpPerspective {1 / mb:6.1f} frames/s ({mb * 1e3:5.2f} ms); ratio "
-            f"{mg / mb:5.2f} x bare"
+            f"{label:48s}: {1 / float(np.mean(tg)):6.1f} frames/s mean, {1 / mg:6.1f} median "
+            f"({mg * 1e3:6.2f} ms); bare warpPerspective {1 / mb:6.1f} frames/s "
+            f"({mb * 1e3:5.2f} ms); ratio {mg / mb:5.2f} x bare (medians)"
         )
         med = np.median(np.asarray(stages), axis=0) / (mb * 1e3)
         names = ("prepare", "track", "register", "filter", "sensor", "render")

@@ -332,7 +332,11 @@ class GyroConfig(_Frozen):
         False, description="keep the calibration's current estimate (stop updating it)"
     )
     calibrate_every: int = Field(
-        3, ge=1, le=1000, description="one calibration update every N frame pairs"
+        3,
+        ge=1,
+        le=1000,
+        description="once converged, one calibration update every N frame pairs (until then "
+        "every pair: service.engine.inertial.CONVERGED)",
     )
     calibration_tracks: int = Field(
         120, ge=8, le=2000, description="corners tracked per calibration pair"

@@ -168,7 +168,7 @@ class Inertial:
         if cal is None or cal.frozen or prev is None or t0 is None or prev.shape != raw.shape:
             return
         self._pairs += 1
-        if self._pairs % self._cfg.calibrate_every:
+        if self._pairs % self._cfg.calibrate_every and _converged(cal.estimate()):
             return
         t_start = cv2.getTickCount()
         pair = self._track(prev, raw, t0, t)
@@ -195,6 +195,23 @@ class Inertial:
         full0 = _to_full(s, p0.reshape(-1, 2)[ok])
         full1 = _to_full(s, p1.reshape(-1, 2)[ok])
         return TrackPair(ta, tb, full0, full1)
+
+
+CONVERGED = {"f_rel": 1e-3, "delay_s": 1e-4, "readout_s": 2e-4, "rot_deg": 0.1}
+"""The calibration's own standard deviations below which it counts as converged and runs
+on every ``calibrate_every``-th frame pair only; until then it takes every pair. On the
+1080p rolling-shutter clip (bench.gyro_engine_bench, section 3) every pair instead of
+every third brought q_c from 0.83 to 0.38 deg and t_d from 0.19 to 0.01 ms after 20 s."""
+
+
+def _converged(estimate: CalibrationEstimate) -> bool:
+    std, cam = estimate.std, estimate.camera
+    return (
+        std.f_px <= CONVERGED["f_rel"] * cam.f
+        and std.delay_s <= CONVERGED["delay_s"]
+        and std.readout_s <= CONVERGED["readout_s"]
+        and max(std.rot_deg) <= CONVERGED["rot_deg"]
+    )
 
 
 def _to_full(s: Scaling, pts: np.ndarray) -> F64:

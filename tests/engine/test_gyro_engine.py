@@ -147,15 +147,21 @@ def test_combi_gyro_registers_a_rolling_shutter_clip() -> None:
 
 @pytest.mark.slow
 def test_online_calibration_converges_from_a_rough_start() -> None:
-    """720p rolling-shutter clip (30 ms readout, 4 ms delay, 5 deg mounting, a consumer
-    MEMS gyro: 2.4e-4 rad/s/sqrt(Hz), bias 0.01 rad/s), 15 s, from t_r = t_d = 0, a
-    nominal 70 deg field of view (true 60 deg: f 19 % off), no bias, q_c = identity.
-
-    Tolerances from what moves the image by half a pixel at this clip's rotation rate
-    (vibration ~0.25 rad/s, f ~1100 px): a time error dt moves rows by ~|w| f dt, so
-    0.5 px / (0.25 * 1100) = 1.8 ms for t_d and t_r; f within 1.5 % (three times the
-    target of 0.5 %: the estimate still wanders by about 1 % over seconds on this clip)."""
-    clip = SyntheticClip(SceneConfig.rolling_shutter(n_frames=400, gyro_noise=2.4e-4))
+    """The issue's calibration targets on the image path: a rolling-shutter clip (640x360,
+    30 ms readout, 4 ms delay, 5 deg mounting, a consumer MEMS gyro: 2.4e-4 rad/s/sqrt(Hz),
+    bias 0.01 rad/s walking, cars, the drone drifting in the wind), 20 s, from t_r = t_d =
+    0, a nominal 70 deg field of view (true 60 deg: f 19 % off), no bias, q_c = identity:
+    t_d within 0.5 ms, t_r within 1 ms, f within 0.5 %, q_c within 0.3 deg. What earns it:
+    the calibration takes every frame pair until its own uncertainty says it converged
+    (``inertial.CONVERGED``): on every third pair this clip ends at q_c 0.36 deg, and with
+    the drift's position as jerky as a raw OU path (``drift_response_s=0``) at 0.63 deg.
+    Seeds 0-3 of this clip ended at f 0.00-0.30 %, t_r 0.02-0.08 ms, t_d 0.01-0.05 ms,
+    q_c 0.07-0.16 deg."""
+    clip = SyntheticClip(
+        SceneConfig.rolling_shutter(
+            width=640, height=360, n_frames=500, gyro_noise=2.4e-4, n_cars=15, seed=2
+        )
+    )
     cal = clip.calibration
     rough = CameraConfig(fov_deg=70.0)
     stab = Stabilizer(EngineConfig(method=Method.COMBI_PER_GYRO, camera=rough))
@@ -164,18 +170,17 @@ def test_online_calibration_converges_from_a_rough_start() -> None:
     buf.push(ImuBatch(log.t, log.gyro))
     stab.attach_imu(buf)
     res = None
-    for i in range(375):
+    for i in range(len(clip)):
         res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
     assert res is not None and res.calibration is not None
     est = res.calibration.camera
-    tol_t = 0.5 / (0.25 * cal.k[0, 0])
-    assert abs(est.gyro_delay_s - cal.gyro_delay_s) < tol_t
-    assert abs(est.readout_s - cal.readout_s) < tol_t
-    assert abs(est.f / cal.k[0, 0] - 1.0) < 0.015
+    assert abs(est.gyro_delay_s - cal.gyro_delay_s) < 0.5e-3
+    assert abs(est.readout_s - cal.readout_s) < 1e-3
+    assert abs(est.f / cal.k[0, 0] - 1.0) < 0.005
     w, x, y, z = cal.cam_from_gyro_wxyz
     q_err = (est.r_cg * Rotation.from_quat([x, y, z, w]).inv()).magnitude()
-    assert math.degrees(q_err) < 5.0  # started 5 deg off: it moved towards the truth
-    assert res.calibration.updates > 50
+    assert math.degrees(q_err) < 0.3
+    assert res.calibration.updates > 400  # every pair while converging
     assert stab.counters.calibration_updates == res.calibration.updates
 
 
