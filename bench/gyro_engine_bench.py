@@ -238,8 +238,9 @@ def throughput(clip: SyntheticClip, n: int) -> None:
     print(
         f"(machine load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; each setting "
         "alternates with a bare warpPerspective frame by frame; process() = estimate + render, "
-        "one thread; the calibration on the same thread, on every frame pair until it "
-        "converges (the whole run here), then every 3rd; mean and median per frame)"
+        "one thread; the calibration on the same thread: every frame pair in its burst "
+        "(gyro.calibration_burst: the whole run here), then every 3rd; mean and median per "
+        "frame)"
     )
     for label, make in cases.items():
         stab = make()

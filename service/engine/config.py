@@ -335,8 +335,16 @@ class GyroConfig(_Frozen):
         3,
         ge=1,
         le=1000,
-        description="once converged, one calibration update every N frame pairs (until then "
-        "every pair: service.engine.inertial.CONVERGED)",
+        description="one calibration update every N frame pairs (after the burst)",
+    )
+    calibration_burst: int = Field(
+        250,
+        ge=0,
+        le=100_000,
+        description="the first frame pairs (of a feed, or after a size change) are all "
+        "calibrated while the estimate has not converged (service.engine.inertial.CONVERGED), "
+        "then every calibrate_every-th: about 10 s at 25 fps from a rough start, at about 3x "
+        "the engine's per-frame CPU meanwhile on a 1080p gyro feed",
     )
     calibration_tracks: int = Field(
         120, ge=8, le=2000, description="corners tracked per calibration pair"

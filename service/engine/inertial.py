@@ -168,7 +168,8 @@ class Inertial:
         if cal is None or cal.frozen or prev is None or t0 is None or prev.shape != raw.shape:
             return
         self._pairs += 1
-        if self._pairs % self._cfg.calibrate_every and _converged(cal.estimate()):
+        burst = self._pairs <= self._cfg.calibration_burst and not _converged(cal.estimate())
+        if self._pairs % self._cfg.calibrate_every and not burst:
             return
         t_start = cv2.getTickCount()
         pair = self._track(prev, raw, t0, t)
@@ -198,10 +199,11 @@ class Inertial:
 
 
 CONVERGED = {"f_rel": 1e-3, "delay_s": 1e-4, "readout_s": 2e-4, "rot_deg": 0.1}
-"""The calibration's own standard deviations below which it counts as converged and runs
-on every ``calibrate_every``-th frame pair only; until then it takes every pair. On the
-1080p rolling-shutter clip (bench.gyro_engine_bench, section 3) every pair instead of
-every third brought q_c from 0.83 to 0.38 deg and t_d from 0.19 to 0.01 ms after 20 s."""
+"""The calibration's own standard deviations below which it counts as converged: the
+burst (``gyro.calibration_burst``, every frame pair) ends early, and later pairs are
+taken every ``calibrate_every``-th. On the 1080p rolling-shutter clip
+(bench.gyro_engine_bench, section 3) every pair instead of every third brought q_c from
+0.83 to 0.38 deg and t_d from 0.19 to 0.01 ms after 20 s (0.27 deg after 10 s)."""
 
 
 def _converged(estimate: CalibrationEstimate) -> bool:

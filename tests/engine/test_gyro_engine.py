@@ -152,11 +152,12 @@ def test_online_calibration_converges_from_a_rough_start() -> None:
     bias 0.01 rad/s walking, cars, the drone drifting in the wind), 20 s, from t_r = t_d =
     0, a nominal 70 deg field of view (true 60 deg: f 19 % off), no bias, q_c = identity:
     t_d within 0.5 ms, t_r within 1 ms, f within 0.5 %, q_c within 0.3 deg. What earns it:
-    the calibration takes every frame pair until its own uncertainty says it converged
-    (``inertial.CONVERGED``): on every third pair this clip ends at q_c 0.36 deg, and with
+    the calibration takes every one of the first 250 frame pairs (``gyro.calibration_burst``,
+    while its own uncertainty says it has not converged), then every third: on every third
+    pair from the start (``calibration_burst=0``) this clip ends at q_c 0.36 deg, and with
     the drift's position as jerky as a raw OU path (``drift_response_s=0``) at 0.63 deg.
-    Seeds 0-3 of this clip ended at f 0.00-0.30 %, t_r 0.02-0.08 ms, t_d 0.01-0.05 ms,
-    q_c 0.07-0.16 deg."""
+    Seeds 0-3 of this clip ended at f 0.03-0.46 %, t_r 0.01-0.08 ms, t_d 0.01-0.05 ms,
+    q_c 0.11-0.24 deg."""
     clip = SyntheticClip(
         SceneConfig.rolling_shutter(
             width=640, height=360, n_frames=500, gyro_noise=2.4e-4, n_cars=15, seed=2
@@ -180,7 +181,7 @@ def test_online_calibration_converges_from_a_rough_start() -> None:
     w, x, y, z = cal.cam_from_gyro_wxyz
     q_err = (est.r_cg * Rotation.from_quat([x, y, z, w]).inv()).magnitude()
     assert math.degrees(q_err) < 0.3
-    assert res.calibration.updates > 400  # every pair while converging
+    assert res.calibration.updates > 300  # the burst: every pair of the first 250
     assert stab.counters.calibration_updates == res.calibration.updates
 
 
