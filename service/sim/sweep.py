@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from service.sim.synthetic import DRIFT_RESPONSE_S, SceneConfig
+from service.sim.synthetic import SceneConfig
 
 DISTURBANCES = (
     "gust",
@@ -124,7 +124,15 @@ def stress_sweep(
     fps: float = 25.0,
 ) -> list[SweepClip]:
     """``n`` seeded short clips (``seconds`` long at ``fps``) across all disturbances and
-    their combinations; clip k has seed ``seed * 1000 + k``."""
+    their combinations; clip k has seed ``seed * 1000 + k``.
+
+    The sweep keeps the raw OU wind drift (``drift_response_s`` 0, unlike the sky-hard
+    presets), so its figures stay comparable from stop to stop. Its 2D settings barely
+    notice (the jerky translation is about a pixel per frame); the gyro cannot see it.
+    Drawn with the presets' 0.5 s response instead, the clips change and the sweep's
+    aggregates with them: combi-per's mean of clip means 0.150 -> 0.155 px, and 2 of 50
+    clips where combi-per is more than 0.05 px worse than reglpos-per (s19 by 0.085 px,
+    s42 by 0.060 px) where the raw drift has none."""
     if n < 1 or seconds <= 0.0:
         raise ValueError("n >= 1 and seconds > 0")
     out = []
@@ -138,7 +146,6 @@ def stress_sweep(
             "n_frames": max(round(seconds * fps), 2),
             "seed": seed * 1000 + k,
             "n_cars": int(rng.integers(10, 41)),
-            "drift_response_s": DRIFT_RESPONSE_S,
         }
         for d in family:
             fields.update(_fields(d, rng, seconds))
