@@ -202,8 +202,9 @@ CONVERGED = {"f_rel": 1e-3, "delay_s": 1e-4, "readout_s": 2e-4, "rot_deg": 0.1}
 """The calibration's own standard deviations below which it counts as converged: the
 burst (``gyro.calibration_burst``, every frame pair) ends early, and later pairs are
 taken every ``calibrate_every``-th. On the 1080p rolling-shutter clip
-(bench.gyro_engine_bench, section 3) every pair instead of every third brought q_c from
-0.83 to 0.38 deg and t_d from 0.19 to 0.01 ms after 20 s (0.27 deg after 10 s)."""
+(bench.gyro_engine_bench, section 3, from a rough start) every third pair from the start
+left q_c at 0.83 deg and t_d at 0.19 ms after 20 s; the burst reaches 0.27 deg and
+0.03 ms after 10 s (q_c then wanders to 0.56 deg by 20 s)."""
 
 
 def _converged(estimate: CalibrationEstimate) -> bool:
