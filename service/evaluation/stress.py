@@ -16,8 +16,8 @@ On a compressed clip the decoded frame does not show the ground where the camera
 a starved or coarsely quantised P-frame copies blocks from the previous frame with motion
 vectors that only approximate the motion, so its content sits a fraction of a pixel (at
 low bitrates several pixels) off its true place. An image-only engine registers what the
-image shows, and the output a viewer sees is still exactly when it follows the decoded
-content. So compressed clips are also scored *against the content*: ``D_i``, the codec's
+image shows, and the output a viewer sees stands still exactly when it follows the
+decoded content. So compressed clips are also scored *against the content*: ``D_i``, the codec's
 displacement (:func:`codec_displacement`, the homography from the uncompressed render to
 the decoded frame), carries each grid point to where the decoded frame shows it, and the
 content error is ``|M_i(D_i(p)) - G_i(p)|``: how far the output shows the ground from its
