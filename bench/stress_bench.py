@@ -35,11 +35,11 @@ import numpy as np
 
 from service.arrays import U8
 from service.engine import EngineConfig, Method, Stabilizer
-from service.evaluation.clips import Source
+from service.evaluation.clips import Source, synthetic_source
 from service.evaluation.stress import ClipScore, score_clip, sweep_source
 from service.media.shared import find_shared_dir, load_texture
 from service.media.video import read_frames
-from service.sim import SceneConfig, SyntheticClip
+from service.sim import SceneConfig
 from service.sim.sweep import stress_sweep
 
 TEXTURES = (
@@ -98,17 +98,7 @@ HEADER = (
 def named_low_light(texture: U8 | None, seconds: float) -> Source:
     """The low-light target's clip: ``SceneConfig.low_light`` at 720p for ``seconds``."""
     cfg = SceneConfig.low_light(n_frames=max(2, round(25.0 * seconds)), texture=texture)
-    clip = SyntheticClip(cfg)
-    return Source(
-        "named-low_light (gain 0.35, crf 30)",
-        "synthetic",
-        cfg.width,
-        cfg.height,
-        cfg.fps,
-        cfg.n_frames,
-        clip=clip,
-        reference=clip.background(0),
-    )
+    return synthetic_source("named-low_light (gain 0.35, crf 30)", cfg)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -191,23 +191,27 @@ def open_source(spec: ClipSpec, shared: Path | None) -> Source:
     (``shared`` None: only procedural synthetic clips and explicit paths can be opened)."""
     if isinstance(spec, SyntheticSpec):
         tex = None if spec.texture is None else load_texture(texture_path(spec.texture, shared))
-        clip = SyntheticClip(spec.config(tex))
-        # The clip uses a caller texture unchanged, so frame 0's texture warp re-renders the
-        # reference view without the per-frame additions (cars, noise, flicker).
-        ref = clip.background(0)
-        return Source(
-            spec.name,
-            "synthetic",
-            spec.width,
-            spec.height,
-            spec.fps,
-            spec.n_frames,
-            clip=clip,
-            reference=ref,
-        )
+        return synthetic_source(spec.name, spec.config(tex))
     if shared is None:
         raise FileNotFoundError(f"{spec.file}: shared materials not found")
     return video_source(spec.name, shared / "media" / spec.file, spec.max_frames)
+
+
+def synthetic_source(name: str, config: SceneConfig) -> Source:
+    """The :class:`Source` of a synthetic clip of ``config``. The clip uses a caller texture
+    unchanged, so frame 0's texture warp re-renders the reference view without the
+    per-frame additions (cars, noise, flicker)."""
+    clip = SyntheticClip(config)
+    return Source(
+        name,
+        "synthetic",
+        config.width,
+        config.height,
+        config.fps,
+        config.n_frames,
+        clip=clip,
+        reference=clip.background(0),
+    )
 
 
 def video_source(name: str, path: Path, max_frames: int | None = None) -> Source:

@@ -38,7 +38,7 @@ from service.camera_model import CameraConfig
 from service.engine import EngineConfig, FrameResult, Method, Stabilizer
 from service.engine.image import to_gray
 from service.engine.warps import apply_matrix
-from service.evaluation.clips import Source
+from service.evaluation.clips import Source, synthetic_source
 from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep
 from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
@@ -135,17 +135,7 @@ def codec_displacement(clean: U8, decoded: U8, scale: float | None = None) -> F6
 def sweep_source(item: SweepClip, texture: U8 | None = None) -> Source:
     """A :class:`Source` of a sweep clip, over ``texture`` (None: procedural)."""
     cfg = item.config if texture is None else replace(item.config, texture=texture)
-    clip = SyntheticClip(cfg)
-    return Source(
-        item.name,
-        "synthetic",
-        cfg.width,
-        cfg.height,
-        cfg.fps,
-        cfg.n_frames,
-        clip=clip,
-        reference=clip.background(0),
-    )
+    return synthetic_source(item.name, cfg)
 
 
 def camera_config(cal: Calibration, gyro: bool = False) -> CameraConfig:

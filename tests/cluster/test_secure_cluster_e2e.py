@@ -22,8 +22,7 @@ from service.feeds.models import FeedPatch, FeedSpec
 from service.runtime.keygen import write_secrets
 from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import FrameMeta, Message, Transport, ZenohOptions, encode_frame
-from service.transport.session import Channel
-from tests.fixtures import ROOT, Proc, free_port, processes, wait_until
+from tests.fixtures import ROOT, FramePump, Proc, free_port, processes, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -113,20 +112,8 @@ def test_the_cluster_runs_across_a_secured_mesh(tmp_path: Path) -> None:
         ):
             api.create_feed(FeedSpec(id="mast"))
             viewer.subscribe("stillpoint/mast/meta", on_meta)
-            pub = camera.publisher("stillpoint/mast/raw", Channel.FRAMES)
-            stop = threading.Event()
-
-            def stream() -> None:
-                i = 0
-                while not stop.is_set():
-                    enc = encode_frame(clip.frame(i % len(clip)), index=i)
-                    pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
-                    i += 1
-                    stop.wait(1 / 12)
-
-            cam = threading.Thread(target=stream, daemon=True)
-            cam.start()
-            try:
+            frames = [encode_frame(clip.frame(i)).payload for i in range(len(clip))]
+            with FramePump(camera, "stillpoint/mast/raw", frames, fps=12.0):
                 # frames cross the mesh to a worker, its meta crosses back to the viewer
                 assert wait_until(lambda: bool(metas), 40.0), control.output[-3000:]
                 # stats through the control plane: a control call to the owner over the mesh
@@ -152,6 +139,3 @@ def test_the_cluster_runs_across_a_secured_mesh(tmp_path: Path) -> None:
                 with pytest.raises(ApiError) as exc:
                     api.create_feed(FeedSpec(id="mast"))
                 assert exc.value.status == 409
-            finally:
-                stop.set()
-                cam.join(5.0)
