@@ -352,6 +352,15 @@ class GyroConfig(_Frozen):
     track_sigma_px: float = Field(
         0.5, gt=0.0, le=20.0, description="calibration track noise per coordinate, full-res px"
     )
+    bias_walk: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="the calibration's random walk of b_g, rad/s/sqrt(s): b_g is the apparent "
+        "rotation rate the gyro misses, its bias plus the image motion of the camera's "
+        "translation that no rotation-only pair can tell from it (a hovering camera's "
+        "velocity over its altitude); a slower walk pushes that motion into q_c",
+    )
     calibration_form: str = Field(
         "auto",
         pattern="^(auto|common|rotation|triplets)$",

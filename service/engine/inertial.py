@@ -78,7 +78,11 @@ class Inertial:
             form = Constraint(cfg.gyro.calibration_form)
             self._calibrator = OnlineCalibrator(
                 self._configured,
-                CalibrationConfig(sigma_px=cfg.gyro.track_sigma_px, constraint=form),
+                CalibrationConfig(
+                    sigma_px=cfg.gyro.track_sigma_px,
+                    constraint=form,
+                    bias_walk=cfg.gyro.bias_walk,
+                ),
             )
             if cfg.gyro.freeze:
                 self._calibrator.freeze()
@@ -203,8 +207,8 @@ CONVERGED = {"f_rel": 1e-3, "delay_s": 1e-4, "readout_s": 2e-4, "rot_deg": 0.1}
 burst (``gyro.calibration_burst``, every frame pair) ends early, and later pairs are
 taken every ``calibrate_every``-th. On the 1080p rolling-shutter clip
 (bench.gyro_engine_bench, section 3, from a rough start) every third pair from the start
-left q_c at 0.83 deg and t_d at 0.19 ms after 20 s; the burst reaches 0.27 deg and
-0.03 ms after 10 s (q_c then wanders to 0.56 deg by 20 s)."""
+left q_c at 0.83 deg and t_d at 0.19 ms after 20 s; the burst reaches 0.21 deg and
+0.02 ms after 10 s (with ``gyro.bias_walk``: docs/CONVENTIONS.md, "Gyro in the engine")."""
 
 
 def _converged(estimate: CalibrationEstimate) -> bool:

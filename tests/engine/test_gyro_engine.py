@@ -147,22 +147,17 @@ def test_combi_gyro_registers_a_rolling_shutter_clip() -> None:
 
 @pytest.mark.slow
 def test_online_calibration_converges_from_a_rough_start() -> None:
-    """The issue's calibration targets on the image path: a rolling-shutter clip (640x360,
-    30 ms readout, 4 ms delay, 5 deg mounting, a consumer MEMS gyro: 2.4e-4 rad/s/sqrt(Hz),
-    bias 0.01 rad/s walking, cars, the drone drifting in the wind), 20 s, from t_r = t_d =
-    0, a nominal 70 deg field of view (true 60 deg: f 19 % off), no bias, q_c = identity:
-    t_d within 0.5 ms, t_r within 1 ms, f within 0.5 %, q_c within 0.3 deg. What earns it:
-    the calibration takes every one of the first 250 frame pairs (``gyro.calibration_burst``,
-    while its own uncertainty says it has not converged), then every third: on every third
-    pair from the start (``calibration_burst=0``) this clip ends at q_c 0.36 deg, and with
-    the drift's position as jerky as a raw OU path (``drift_response_s=0``) at 0.63 deg.
-    Seeds 0-3 of this clip ended at f 0.03-0.46 %, t_r 0.01-0.08 ms, t_d 0.01-0.05 ms,
-    q_c 0.11-0.24 deg."""
-    clip = SyntheticClip(
-        SceneConfig.rolling_shutter(
-            width=640, height=360, n_frames=500, gyro_noise=2.4e-4, n_cars=15, seed=2
-        )
-    )
+    """The issue's calibration targets on the image path, on the 1080p clip of
+    ``bench.gyro_engine_bench`` (30 ms readout, 4 ms delay, 5 deg mounting, a consumer MEMS
+    gyro: 2.4e-4 rad/s/sqrt(Hz), bias 0.01 rad/s walking, cars, the drone drifting in the
+    wind), 20 s, from t_r = t_d = 0, a nominal 70 deg field of view (true 60 deg: f 19 %
+    off), no bias, q_c = identity: t_d within 0.5 ms, t_r within 1 ms, f within 0.5 %, q_c
+    within 0.3 deg. What earns it: every one of the first 250 frame pairs is calibrated
+    (``gyro.calibration_burst``, while the EKF's own uncertainty says it has not converged;
+    every third pair from the start ends at q_c 0.83 deg), and ``b_g`` walks fast enough
+    to carry the image motion of the drift (``gyro.bias_walk``; with the gyro's own walk,
+    2e-4, q_c ends at 0.56 deg: docs/CONVENTIONS.md, "Gyro in the engine")."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter(width=1920, height=1080, gyro_noise=2.4e-4))
     cal = clip.calibration
     rough = CameraConfig(fov_deg=70.0)
     stab = Stabilizer(EngineConfig(method=Method.COMBI_PER_GYRO, camera=rough))
@@ -171,7 +166,7 @@ def test_online_calibration_converges_from_a_rough_start() -> None:
     buf.push(ImuBatch(log.t, log.gyro))
     stab.attach_imu(buf)
     res = None
-    for i in range(len(clip)):
+    for i in range(500):
         res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
     assert res is not None and res.calibration is not None
     est = res.calibration.camera
