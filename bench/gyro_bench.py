@@ -21,7 +21,9 @@ asserted. Sections:
    cars; over the roundabout orthophoto when present): the error of every grid row (16 x 54
    points) against its own true pose (``service.evaluation.stress.score_clip``), for the 2D
    settings and the gyro ones, each given the clip's camera model, against the issue's
-   targets (at most 1/3 of the best 2D setting, at most 0.3 px).
+   targets (at most 1/3 of the best 2D setting, at most 0.3 px); the gyro settings twice:
+   with the preset's gyro (4e-3 rad/s/sqrt(Hz), a vibrating mount) and with a consumer
+   MEMS gyro's datasheet noise (2.4e-4), on the same frames.
 6. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
    from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
    nominal mounting), compared with T_BS.
@@ -463,55 +465,72 @@ def euroc(quick: bool) -> None:
 
 PER_ROW_2D = ("combi-per", "reglpos-per")
 PER_ROW_GYRO = ("combi-per-gyro", "regkal-per-gyro", "gyro-slerp", "gyro-ukf")
+CONSUMER_GYRO = 2.4e-4
+"""rad/s/sqrt(Hz): a consumer MEMS gyro's datasheet noise (0.014 deg/s/sqrt(Hz)); the
+preset's 4e-3 (``sim.synthetic._REAL_IMU``) is 17 times that, a gyro on a vibrating mount."""
 
 
 def per_row(quick: bool) -> None:
     from service.engine import Method
     from service.evaluation.clips import SyntheticSpec, open_source
-    from service.evaluation.stress import score_clip
+    from service.evaluation.stress import ClipScore, score_clip
     from service.media.shared import find_shared_dir
 
     frames = 60 if quick else 250
-    spec = SyntheticSpec(
-        "syn-rolling-shutter-1080p",
-        "rolling_shutter",
-        1920,
-        1080,
-        frames,
-        "campus_roundabout_orthophoto_cropped_2612x3940.jpg",
-        seed=6,
-    )
-    source = open_source(spec, find_shared_dir())
-    methods = [Method(m) for m in PER_ROW_2D + PER_ROW_GYRO]
+    real = False
+
+    def scored(
+        methods: tuple[str, ...], scene: tuple[tuple[str, float], ...]
+    ) -> dict[str, ClipScore]:
+        spec = SyntheticSpec(
+            "syn-rolling-shutter-1080p",
+            "rolling_shutter",
+            1920,
+            1080,
+            frames,
+            "campus_roundabout_orthophoto_cropped_2612x3940.jpg",
+            seed=6,
+            scene=scene,
+        )
+        source = open_source(spec, find_shared_dir())
+        nonlocal real
+        real = source.clip is not None and source.clip.config.texture is not None
+        scores = score_clip(source, [Method(m) for m in methods], rows=54)
+        return {s.method: s for s in scores}
+
     t0 = time.perf_counter()
-    scores = {s.method: s for s in score_clip(source, methods, rows=54)}
-    real = source.clip is not None and source.clip.config.texture is not None
+    scores = scored(PER_ROW_2D + PER_ROW_GYRO, ())
+    consumer = scored(PER_ROW_GYRO, (("gyro_noise", CONSUMER_GYRO),))  # same frames
+    texture = "orthophoto" if real else "procedural"
     print(
         f"\n== per-row error: SYNTHETIC 1920x1080 rolling-shutter clip, {frames} frames "
-        f"({'orthophoto' if real else 'procedural'} texture), 16 x 54 grid, full-res px, "
-        f"{time.perf_counter() - t0:.0f} s"
+        f"({texture} texture), 16 x 54 grid, full-res px, {time.perf_counter() - t0:.0f} s"
     )
     cols = f"{'row mean':>9}{'worst row':>10}{'frame p95':>10}{'lock %':>8}{'fps':>7}"
-    print(f"   {'setting':<18}{cols}")
-    for name, s in scores.items():
+    print(f"   {'setting':<34}{cols}")
+    rows = [(name, s) for name, s in scores.items()]
+    rows += [(f"{name}, consumer gyro", s) for name, s in consumer.items()]
+    for name, s in rows:
         print(
-            f"   {name:<18}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
+            f"   {name:<34}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
             f"{100 * s.lock_share:8.1f}{s.fps:7.1f}"
         )
     best_2d = min(scores[m].per_row.mean() for m in PER_ROW_2D)
+    print(f"   best 2D {best_2d:.3f} px (target: a gyro setting <= 0.33 x that and <= 0.3 px)")
+    for label, table in (("the preset's gyro (4e-3)", scores), ("a consumer gyro", consumer)):
+        best = min(PER_ROW_GYRO, key=lambda m: table[m].per_row.mean())
+        g = table[best].per_row.mean()
+        print(f"   {label}: best {best} {g:.3f} px = {g / best_2d:.2f} x best 2D")
     best_gyro = min(PER_ROW_GYRO, key=lambda m: scores[m].per_row.mean())
-    g = scores[best_gyro].per_row.mean()
-    print(
-        f"   best 2D {best_2d:.3f} px; best gyro setting {best_gyro} {g:.3f} px = "
-        f"{g / best_2d:.2f} x best 2D (target <= 0.33 and <= 0.3 px)"
-    )
     ys = scores[best_gyro].row_ys
     picks = np.linspace(0, len(ys) - 1, 7).round().astype(int)
     head = "".join(f"{ys[k]:>8.0f}" for k in picks)
     print(f"   per-row profile, sensor y: {head}")
-    for name in (*PER_ROW_2D[:1], best_gyro):
-        row = "".join(f"{scores[name].per_row[k]:8.3f}" for k in picks)
+    for name, s in ((PER_ROW_2D[0], scores[PER_ROW_2D[0]]), (best_gyro, scores[best_gyro])):
+        row = "".join(f"{s.per_row[k]:8.3f}" for k in picks)
         print(f"   {name:<26}{row}")
+    row = "".join(f"{consumer[best_gyro].per_row[k]:8.3f}" for k in picks)
+    print(f"   {best_gyro + ', consumer':<26}{row}")
 
 
 def main() -> None:
