@@ -68,6 +68,9 @@ _MIN_PROC_SIDE = 32
 MIN_DIRECT_STD = 2.0
 # render-side memory, rebuilt from the config on restore (see Stabilizer.export_state)
 _NOT_EXPORTED = frozenset({"_warper"})
+# per-frame values rebuilt before their next use, exported as None (the rectified images of
+# the last frame: half a megabyte of a gyro feed's state)
+_TRANSIENT = frozenset({"_seen"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,8 +243,10 @@ class Stabilizer:
         Kalman filter, lock, counters. An engine given it by :meth:`restore_state`
         continues exactly as this one would. The border's render memory (KEEP) is not part
         of it. Raises StateError when the state holds something that cannot be exported
-        (e.g. an offline gyro-regression plan)."""
-        return encode_attrs({k: v for k, v in vars(self).items() if k not in _NOT_EXPORTED})
+        (e.g. an offline gyro-regression plan). An IMU feed's state also holds its
+        calibration filter and its buffered IMU samples (``ImuBufferConfig.retention_s``)."""
+        attrs = {k: v for k, v in vars(self).items() if k not in _NOT_EXPORTED}
+        return encode_attrs({k: None if k in _TRANSIENT else v for k, v in attrs.items()})
 
     def restore_state(self, state: dict[str, Any]) -> None:
         """Continue from an :meth:`export_state` (of any process). Raises StateError when

@@ -20,6 +20,8 @@ Encoding of a node:
   ``{"$n": value, "dtype": str}``;
 - an enum member: ``{"$e": "module:Class", "v": value}``; a pydantic model:
   ``{"$m": "module:Class", "v": model_dump(mode="json")}``;
+- a scipy ``Rotation``: ``{"$rot": quaternions (x, y, z, w) array, "single": bool}``; a
+  numpy ``Generator`` (PCG64): ``{"$rng": its bit generator's state}``;
 - a function: ``{"$fn": "module:name"}``; a bound method: ``{"$bm": node, "name": str}``;
 - any other object (of an allowed module): ``{"$o": "module:Class", "id": n, "v":
   {attr: node}}`` the first time, ``{"$r": n}`` where the same object appears again
@@ -37,11 +39,15 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel
+from scipy.spatial.transform import Rotation
 
 STATE_VERSION = 1
 
 _ALLOWED_PREFIXES = ("service.engine.", "service.camera_model", "service.gyro.")
-_ALLOWED_EXACT = {"filterpy.kalman.kalman_filter:KalmanFilter"}
+_ALLOWED_EXACT = {
+    "filterpy.kalman.kalman_filter:KalmanFilter",
+    "filterpy.kalman.EKF:ExtendedKalmanFilter",
+}
 _ALLOWED_FUNCTION_MODULES = ("numpy", "numpy.linalg", "service.engine.", "service.gyro.")
 
 
@@ -124,6 +130,12 @@ class _Encoder:
             return {"$s": [self.node(x) for x in sorted(v, key=repr)]}
         if isinstance(v, dict):
             return {"$d": [[self.node(k), self.node(x)] for k, x in v.items()]}
+        if isinstance(v, Rotation):
+            return {"$rot": self.node(np.asarray(v.as_quat())), "single": bool(v.single)}
+        if isinstance(v, np.random.Generator):
+            if not isinstance(v.bit_generator, np.random.PCG64):
+                raise StateError(f"cannot export a {type(v.bit_generator).__name__} generator")
+            return {"$rng": self.node(v.bit_generator.state)}
         if isinstance(v, BaseModel):
             path = _name(type(v))
             if not _allowed_class(path):
@@ -185,6 +197,18 @@ class _Decoder:
             return {self.node(k): self.node(x) for k, x in v["$d"]}
         if "$e" in v:
             return self._class(v["$e"])(v["v"])
+        if "$rot" in v:
+            quat = np.asarray(self.node(v["$rot"]), dtype=np.float64)
+            if quat.shape != ((4,) if v["single"] else (quat.shape[0], 4)):
+                raise StateError(f"a rotation of shape {quat.shape}")
+            return Rotation.from_quat(quat)
+        if "$rng" in v:
+            state = self.node(v["$rng"])
+            if not isinstance(state, dict) or state.get("bit_generator") != "PCG64":
+                raise StateError("only PCG64 generators can be restored")
+            gen = np.random.PCG64()
+            gen.state = state  # type: ignore[assignment]  # checked: a PCG64 state dict
+            return np.random.Generator(gen)
         if "$m" in v:
             cls = self._class(v["$m"])
             if not (isinstance(cls, type) and issubclass(cls, BaseModel)):

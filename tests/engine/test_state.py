@@ -7,10 +7,13 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from service.engine import Stabilizer
-from service.engine.config import EngineConfig
-from service.engine.state import StateError
+from service.engine.config import EngineConfig, Method
+from service.engine.state import StateError, decode_attrs, encode_attrs
+from service.evaluation.stress import camera_config
+from service.gyro.imu import ImuBatch
 from service.sim import SceneConfig, SyntheticClip
 
 W, H = 320, 240
@@ -85,3 +88,54 @@ def test_the_state_exports_after_the_pose_free_registration_ran(clip: SyntheticC
         a = original.process(clip.frame(i), render=False)
         b = restored.process(clip.frame(i), render=False)
         np.testing.assert_allclose(b.corners, a.corners, atol=1e-6)
+
+
+def test_an_imu_feed_restores_and_continues_identically() -> None:
+    """A gyro feed's state (orientation chain, row maps, the calibration EKF with its
+    sampling generator, the buffered samples) crosses a process as JSON: the restored
+    engine goes on with the same warps and the same calibration, fed the same samples."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter(width=W, height=180, n_frames=40, seed=1))
+    log = clip.imu()
+    config = EngineConfig(method=Method.COMBI_PER_GYRO, camera=camera_config(clip.calibration))
+
+    def samples(i: int) -> ImuBatch:  # what the feed's IMU key brings before frame i
+        t = clip.frame_time(i)
+        k = (log.t <= t + 0.05) & (log.t > (t - 0.04 + 0.05 if i else -1.0))
+        return ImuBatch(log.t[k], log.gyro[k], log.accel[k])
+
+    original = Stabilizer(config)
+    for i in range(20):
+        original.add_imu(samples(i))
+        original.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    state = json.loads(json.dumps(original.export_state()))
+    restored = Stabilizer()
+    restored.restore_state(state)
+    for i in range(20, 40):
+        for engine in (original, restored):
+            engine.add_imu(samples(i))
+        a = original.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        b = restored.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        assert a.lock == b.lock and a.index == b.index
+        np.testing.assert_allclose(b.corners, a.corners, atol=1e-9)
+        assert a.calibration is not None and b.calibration is not None
+        assert b.calibration.updates == a.calibration.updates
+        assert b.calibration.camera == a.calibration.camera
+    assert restored.counters == original.counters
+    assert original.counters.imu_frames == 40
+
+
+def test_rotations_and_generators_round_trip_and_bad_ones_are_refused() -> None:
+    rot = Rotation.from_rotvec([[0.1, 0.2, 0.3], [0.0, -0.4, 0.05]])
+    gen = np.random.default_rng(7)
+    gen.random(3)
+    out = decode_attrs(json.loads(json.dumps(encode_attrs({"r": rot, "one": rot[0], "g": gen}))))
+    np.testing.assert_allclose(out["r"].as_quat(), rot.as_quat())
+    assert out["one"].single and np.allclose(out["one"].as_quat(), rot[0].as_quat())
+    assert out["g"].random() == gen.random()
+    with pytest.raises(StateError):
+        encode_attrs({"g": np.random.Generator(np.random.MT19937(1))})
+    bad_rot = {"$rot": encode_attrs({"q": np.zeros(3)})["attrs"]["q"], "single": True}
+    bad_rng = {"$rng": {"$d": [["bit_generator", "MT19937"]]}}
+    for node in (bad_rot, bad_rng):
+        with pytest.raises(StateError):
+            decode_attrs({"version": 1, "attrs": {"x": node}})
