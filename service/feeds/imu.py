@@ -11,6 +11,8 @@ Times: frames' ``ts`` and IMU ``t`` share the publisher's clock (typically secon
 the Unix epoch). Before they reach the engine both are moved to a feed-local origin (a
 whole second one minute before the first frame's ``ts``), so the engine's time arithmetic
 (row times, the calibration's delay derivatives) works on small numbers, not on 1.7e9 s.
+The origin travels with the engine's registration state (``FeedWorker.
+export_engine_state``): a worker that takes the feed over continues on it.
 """
 
 from __future__ import annotations
@@ -144,6 +146,18 @@ class FeedImu:
             log.warning("feed %s: rejected an IMU message: %s%s", self.feed_id, message, more)
 
     # ---- engine thread ---------------------------------------------------------------
+    @property
+    def origin(self) -> float | None:
+        """The feed-local time origin (publisher clock, s), None before the first frame."""
+        return self._origin
+
+    def adopt_origin(self, origin: float) -> None:
+        """Continue on another worker's origin (a restored engine state keeps its times on
+        it: samples and frames on a new origin would land seconds off). Before the first
+        frame only; a non-finite origin is ignored."""
+        if self._origin is None and math.isfinite(origin):
+            self._origin = float(origin)
+
     def frame_time(self, ts: float) -> float:
         """A frame's ``ts`` on the feed-local clock (fixes the origin on the first call)."""
         if self._origin is None:

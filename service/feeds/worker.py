@@ -101,6 +101,10 @@ from service.transport.wire import (
 
 log = logging.getLogger(__name__)
 
+TIME_ORIGIN_KEY = "feed_time_origin"
+"""The key of an exported engine state that carries the feed-local time origin (the
+engine's own part is ``version`` and ``attrs``)."""
+
 POLL_S = 0.2
 """How often idle threads check for stop, seconds."""
 MPVD_EMA = 0.05
@@ -799,6 +803,9 @@ class FeedWorker:
             except (ValueError, RuntimeError) as exc:  # StateError; a set resized by render
                 log.debug("feed %s: no engine state now: %s", self._spec.id, exc)
                 return None
+            origin = self._imu.origin
+        if origin is not None:  # the engine's times are on it (an IMU feed's samples)
+            state = {**state, TIME_ORIGIN_KEY: origin}
         return state
 
     def restore_engine_state(self, state: dict[str, Any]) -> bool:
@@ -813,6 +820,9 @@ class FeedWorker:
             except ValueError as exc:  # StateError
                 log.warning("feed %s: engine state not restored: %s", self._spec.id, exc)
                 return False
+            origin = state.get(TIME_ORIGIN_KEY)
+            if isinstance(origin, int | float) and not isinstance(origin, bool):
+                self._imu.adopt_origin(float(origin))
             if self._engine_config() != self._spec.engine:  # changed since the snapshot
                 self._engine.reconfigure(self._spec.engine)
         return True

@@ -6,6 +6,7 @@ feed that receives no IMU produces exactly what the engine alone produces."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import struct
@@ -337,3 +338,66 @@ def test_frames_wait_for_late_imu_batches(
         assert worker.stats().counters["imu_holds"] == imu.frames_held
     finally:
         worker.stop()
+
+
+def test_a_gyro_feed_taken_over_by_another_worker_goes_on_with_its_gyro(
+    service_transport: Transport, client_transport: Transport
+) -> None:
+    """Failover of an IMU feed (the cluster's path: export the registration state on one
+    worker, restore it on another before it starts): the second worker continues on the
+    first one's feed-local clock, so its samples join the restored buffer (none dropped as
+    late or duplicated), every frame is rectified by the gyro, the reference and the
+    calibration carry on, and the output does not jump. 2 s of video: past the whole
+    second where the second worker's own clock origin would differ from the first one's."""
+    n, half = 50, 30
+    clip = SyntheticClip(
+        SceneConfig.rolling_shutter(width=320, height=240, n_frames=n, fps=FPS, n_cars=2, seed=3)
+    )
+    spec = _spec(clip, "handover")
+    log = clip.imu()
+    stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
+    base = float(math.floor(time.time())) + 0.9  # frame 30 (1.2 s) is in the next second
+    first = FeedWorker(spec, service_transport)
+    first.start()
+    client = FeedClient(client_transport, spec, watch_frames=False)
+    imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
+    metas: list[FrameMeta] = []
+    try:
+        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
+        warm_up(
+            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
+            lambda: first.stats().imu is not None,
+        )
+        for i in range(half):
+            stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
+            metas.append(_send(client, clip.frame(i), i, base + clip.frame_time(i)))
+        state = first.export_engine_state()
+        before = first.stats().imu
+    finally:
+        first.stop()
+    assert state is not None, "an IMU feed's registration state exports"
+    assert before is not None and before.calibration is not None
+    second = FeedWorker(spec, service_transport)
+    assert second.restore_engine_state(json.loads(json.dumps(state)))
+    second.start()
+    try:
+        for i in range(half, n):
+            stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
+            metas.append(_send(client, clip.frame(i), i, base + clip.frame_time(i)))
+        after = second.stats().imu
+    finally:
+        second.stop()
+    assert [m.source_index for m in metas] == list(range(n))
+    taken = metas[half:]
+    assert all(m.gyro for m in taken), "the gyro covers every frame after the handover"
+    assert not any(m.reference_reset for m in taken)
+    assert {m.reference_index for m in taken} == {metas[half - 1].reference_index}
+    assert after is not None and after.calibration is not None
+    assert after.calibration.updates > before.calibration.updates
+    assert sum(after.samples_dropped.values()) == 0, after.samples_dropped
+    jump = np.abs(np.asarray(taken[0].corners) - np.asarray(metas[half - 1].corners)).max()
+    steps = [
+        np.abs(np.asarray(b.corners) - np.asarray(a.corners)).max()
+        for a, b in itertools.pairwise(metas[:half])
+    ]
+    assert jump <= max(steps) + 1.0, (jump, max(steps))
