@@ -16,8 +16,9 @@ Encoding of a node:
 - ``None``, ``bool``, ``int``, ``float`` (``{"$f": "nan"|"inf"|"-inf"}`` when not finite),
   ``str``: themselves; ``list``: a list; ``tuple`` / ``set`` / ``dict``: ``{"$t": [...]}``,
   ``{"$s": [...]}``, ``{"$d": [[key, value], ...]}``;
-- a numpy array: ``{"$a": base64, "dtype": str, "shape": [...]}``; a numpy scalar:
-  ``{"$n": value, "dtype": str}``;
+- a numpy array: ``{"$a": base64, "dtype": str, "shape": [...]}`` (an object array of
+  ``None`` only, filterpy's measurement after a coasting update: ``{"$nones": shape}``); a
+  numpy scalar: ``{"$n": value, "dtype": str}``;
 - an enum member: ``{"$e": "module:Class", "v": value}``; a pydantic model:
   ``{"$m": "module:Class", "v": model_dump(mode="json")}``;
 - a scipy ``Rotation``: ``{"$rot": quaternions (x, y, z, w) array, "single": bool}``; a
@@ -47,8 +48,16 @@ _ALLOWED_PREFIXES = ("service.engine.", "service.camera_model", "service.gyro.")
 _ALLOWED_EXACT = {
     "filterpy.kalman.kalman_filter:KalmanFilter",
     "filterpy.kalman.EKF:ExtendedKalmanFilter",
+    "filterpy.kalman.UKF:UnscentedKalmanFilter",
+    "filterpy.kalman.sigma_points:MerweScaledSigmaPoints",
 }
-_ALLOWED_FUNCTION_MODULES = ("numpy", "numpy.linalg", "service.engine.", "service.gyro.")
+_ALLOWED_FUNCTION_MODULES = (
+    "numpy",
+    "numpy.linalg",
+    "scipy.linalg.",
+    "service.engine.",
+    "service.gyro.",
+)
 
 
 class StateError(ValueError):
@@ -113,6 +122,8 @@ class _Encoder:
             return v if math.isfinite(v) else {"$f": repr(v)}
         if isinstance(v, np.ndarray):
             if v.dtype == object:
+                if all(x is None for x in v.flat):  # filterpy's z after update(None)
+                    return {"$nones": list(v.shape)}
                 raise StateError("object arrays cannot be exported")
             arr = np.ascontiguousarray(v)
             return {
@@ -187,6 +198,11 @@ class _Decoder:
         if "$a" in v:
             arr = np.frombuffer(base64.b64decode(v["$a"]), dtype=np.dtype(v["dtype"]))
             return arr.reshape(tuple(int(s) for s in v["shape"])).copy()
+        if "$nones" in v:
+            shape = tuple(int(d) for d in v["$nones"])
+            if len(shape) > 4 or math.prod(shape) > 4096:
+                raise StateError(f"an array of None of shape {shape}")
+            return np.full(shape, None, dtype=object)
         if "$n" in v:
             return np.dtype(v["dtype"]).type(self.node(v["$n"]))
         if "$t" in v:

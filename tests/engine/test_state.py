@@ -124,11 +124,56 @@ def test_an_imu_feed_restores_and_continues_identically() -> None:
     assert original.counters.imu_frames == 40
 
 
+LIVE_METHODS = [m for m in Method if m is not Method.GYRO_REGRESSION]
+
+
+@pytest.mark.parametrize("method", LIVE_METHODS, ids=[m.value for m in LIVE_METHODS])
+def test_every_live_setting_of_an_imu_feed_restores(method: Method) -> None:
+    """Every setting a live feed can run, on a rolling-shutter IMU feed (2D settings with
+    the gyro's rows, the gyro settings with their smoothers): exported through JSON,
+    restored, the same warps."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter(width=W, height=180, n_frames=20, seed=2))
+    log = clip.imu()
+    cam = camera_config(clip.calibration, gyro=True)
+    original = Stabilizer(EngineConfig(method=method, camera=cam))
+    original.add_imu(ImuBatch(log.t, log.gyro, log.accel))
+    for i in range(12):
+        original.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    restored = Stabilizer()
+    restored.restore_state(json.loads(json.dumps(original.export_state())))
+    for i in range(12, 20):
+        a = original.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        b = restored.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        assert a.lock == b.lock
+        np.testing.assert_allclose(b.corners, a.corners, atol=1e-9)
+
+
+def test_a_regkal_feed_exports_before_its_first_measurement(clip: SyntheticClip) -> None:
+    """RegKal on its reference frame (a new feed, or right after a reference reset): its
+    Kalman filter has no measurement yet, and filterpy keeps ``z`` as an array of None;
+    the state still hands over."""
+    original = Stabilizer(EngineConfig(method=Method.REGKAL_PER))
+    original.process(clip.frame(0), render=False)
+    restored = Stabilizer()
+    restored.restore_state(json.loads(json.dumps(original.export_state())))
+    for i in range(1, 12):
+        a = original.process(clip.frame(i), render=False)
+        b = restored.process(clip.frame(i), render=False)
+        assert a.lock == b.lock
+        np.testing.assert_allclose(b.corners, a.corners, atol=1e-9)
+
+
 def test_rotations_and_generators_round_trip_and_bad_ones_are_refused() -> None:
     rot = Rotation.from_rotvec([[0.1, 0.2, 0.3], [0.0, -0.4, 0.05]])
     gen = np.random.default_rng(7)
     gen.random(3)
-    out = decode_attrs(json.loads(json.dumps(encode_attrs({"r": rot, "one": rot[0], "g": gen}))))
+    nones = np.full((3, 1), None, dtype=object)
+    values = {"r": rot, "one": rot[0], "g": gen, "z": nones}
+    out = decode_attrs(json.loads(json.dumps(encode_attrs(values))))
+    assert out["z"].dtype == object and out["z"].shape == (3, 1)
+    assert all(x is None for x in out["z"].flat)
+    with pytest.raises(StateError):
+        encode_attrs({"z": np.array([None, 1.0], dtype=object)})
     np.testing.assert_allclose(out["r"].as_quat(), rot.as_quat())
     assert out["one"].single and np.allclose(out["one"].as_quat(), rot[0].as_quat())
     assert out["g"].random() == gen.random()
@@ -136,6 +181,7 @@ def test_rotations_and_generators_round_trip_and_bad_ones_are_refused() -> None:
         encode_attrs({"g": np.random.Generator(np.random.MT19937(1))})
     bad_rot = {"$rot": encode_attrs({"q": np.zeros(3)})["attrs"]["q"], "single": True}
     bad_rng = {"$rng": {"$d": [["bit_generator", "MT19937"]]}}
-    for node in (bad_rot, bad_rng):
+    too_many = {"$nones": [10**6, 10**6]}
+    for node in (bad_rot, bad_rng, too_many):
         with pytest.raises(StateError):
             decode_attrs({"version": 1, "attrs": {"x": node}})
