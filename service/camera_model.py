@@ -21,6 +21,25 @@ NOMINAL_FOV_DEG = 60.0
 """The one default horizontal field of view of a camera whose focal length is not set."""
 
 
+class CalibrationPrior(BaseModel):
+    """How well the calibrated values of a camera model are known: one standard deviation
+    each, as the online calibration reported them when they were adopted (``POST
+    /feeds/{id}/calibration``). A restarted or moved feed's calibration starts from them
+    (above small floors, and without the rough start's warm-up) instead of a rough start's
+    uncertainties. Set it to null after entering calibrated values by hand."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    f_px: float = Field(..., gt=0.0, le=1e5, description="focal length, px")
+    c_px: float = Field(..., gt=0.0, le=1e4, description="principal point (the larger axis), px")
+    readout_s: float = Field(..., gt=0.0, le=0.2, description="readout time t_r, s")
+    delay_s: float = Field(..., gt=0.0, le=2.0, description="gyro delay t_d, s")
+    bias: float = Field(..., gt=0.0, le=35.0, description="gyro bias (the largest axis), rad/s")
+    rot_deg: float = Field(
+        ..., gt=0.0, le=90.0, description="camera-gyro rotation q_c (the largest axis), degrees"
+    )
+
+
 class CameraConfig(BaseModel):
     """The feed's camera, the one camera model of the engine and the gyro system, at the
     feed's full resolution (docs/CONVENTIONS.md, "Camera model"): pinhole intrinsics,
@@ -78,6 +97,12 @@ class CameraConfig(BaseModel):
         json_schema_extra={
             "not": {"items": {"type": "number", "exclusiveMinimum": -0.5, "exclusiveMaximum": 0.5}}
         },
+    )
+
+    calibration_std: CalibrationPrior | None = Field(
+        None,
+        description="uncertainties of the calibrated values (f, c, t_r, t_d, b_g, q_c) when "
+        "they came from the online calibration; null: a rough start",
     )
 
     @field_validator("distortion", "gyro_bias")

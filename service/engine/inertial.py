@@ -77,12 +77,7 @@ class Inertial:
         if cfg.gyro.calibrate:
             form = Constraint(cfg.gyro.calibration_form)
             self._calibrator = OnlineCalibrator(
-                self._configured,
-                CalibrationConfig(
-                    sigma_px=cfg.gyro.track_sigma_px,
-                    constraint=form,
-                    bias_walk=cfg.gyro.bias_walk,
-                ),
+                self._configured, calibration_config(cfg, form, self._configured)
             )
             if cfg.gyro.freeze:
                 self._calibrator.freeze()
@@ -209,6 +204,38 @@ taken every ``calibrate_every``-th. On the 1080p rolling-shutter clip
 (bench.gyro_engine_bench, section 3, from a rough start) every third pair from the start
 left q_c at 0.83 deg and t_d at 0.19 ms after 20 s; the burst reaches 0.21 deg and
 0.02 ms after 10 s (with ``gyro.bias_walk``: docs/CONVENTIONS.md, "Gyro in the engine")."""
+
+
+PRIOR_SCALE = 1.0
+"""A calibrated camera model's start: its calibration's reported uncertainties times this.
+Restarted from an adopted estimate (10 s of the 1080p bench clip), 1.0 kept f within
+0.06 %, t_r within 0.06 ms, t_d within 0.05 ms and q_c within 0.30 deg over the next 6 s;
+2.0 let q_c swing to 0.56 deg, and the rough start's uncertainties took f to 1.3 % and t_r
+to 0.9 ms off within half a second."""
+
+
+def calibration_config(cfg: EngineConfig, form: Constraint, cam: CameraModel) -> CalibrationConfig:
+    """The calibration EKF of a feed: the track noise, form and bias walk of ``cfg.gyro``;
+    from a rough start's uncertainties, or with ``camera.calibration_std`` (an adopted
+    calibration) from those, above small floors and without the warm-up."""
+    base = CalibrationConfig(
+        sigma_px=cfg.gyro.track_sigma_px, constraint=form, bias_walk=cfg.gyro.bias_walk
+    )
+    prior = cam.calibration_std
+    if prior is None:
+        return base
+    k = PRIOR_SCALE
+    return base.model_copy(
+        update={
+            "init_f_rel": min(max(k * prior.f_px / cam.f, 1e-3), 1.0),
+            "init_c_px": min(max(k * prior.c_px, 1.0), 1e3),
+            "init_readout_s": min(max(k * prior.readout_s, 1e-4), 0.2),
+            "init_delay_s": min(max(k * prior.delay_s, 1e-4), 1.0),
+            "init_bias": min(max(k * prior.bias, 1e-3), 1.0),
+            "init_rot_deg": min(max(k * prior.rot_deg, 0.05), 90.0),
+            "warmup_updates": 0,
+        }
+    )
 
 
 def _converged(estimate: CalibrationEstimate) -> bool:

@@ -52,8 +52,11 @@ def calibration_report(est: CalibrationEstimate | None) -> CalibrationReport | N
 
 def adopted_camera(camera: CameraConfig, cal: CalibrationReport) -> CameraConfig:
     """``camera`` with the calibrated quantities of ``cal`` (focal, principal point,
-    readout, gyro delay, bias, camera-gyro rotation); the lens and the field of view stay.
+    readout, gyro delay, bias, camera-gyro rotation) and their uncertainties
+    (``calibration_std``: the next calibration starts from them); the lens and the field of
+    view stay.
     Validated as a new model (ValueError when an estimate is outside the model's bounds)."""
+    sd, tiny = cal.std, 1e-9
     update = {
         "focal_px": cal.f_px,
         "cx": cal.cx_px,
@@ -62,6 +65,14 @@ def adopted_camera(camera: CameraConfig, cal: CalibrationReport) -> CameraConfig
         "gyro_delay_s": cal.delay_s,
         "gyro_bias": cal.gyro_bias,
         "cam_from_gyro": cal.cam_from_gyro,
+        "calibration_std": {
+            "f_px": max(sd.f_px, tiny),
+            "c_px": max(sd.cx_px, sd.cy_px, tiny),
+            "readout_s": max(sd.readout_s, tiny),
+            "delay_s": max(sd.delay_s, tiny),
+            "bias": max(*sd.gyro_bias, tiny),
+            "rot_deg": max(*sd.rot_deg, tiny),
+        },
     }
     return CameraConfig.model_validate({**camera.model_dump(mode="json"), **update})
 

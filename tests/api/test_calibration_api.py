@@ -64,6 +64,9 @@ def test_adopt_the_online_calibration(app_service: AppService, camera: Transport
     assert tuple(cam["gyro_bias"]) == cal.gyro_bias
     assert tuple(cam["cam_from_gyro"]) == cal.cam_from_gyro
     assert cam["distortion"] == list(start.distortion), "the lens is not calibrated: kept"
+    sd = cam["calibration_std"]  # the next calibration starts from these
+    assert sd["f_px"] == cal.std.f_px and sd["readout_s"] == cal.std.readout_s
+    assert sd["rot_deg"] == max(cal.std.rot_deg) and sd["bias"] == max(cal.std.gyro_bias)
     assert adopted["gyro"]["freeze"] is True and adopted["gyro"]["calibrate"] is True
     # persisted as a PATCH is: the definition the feed restarts from
     assert c.get("/feeds/cal").json()["engine"] == adopted

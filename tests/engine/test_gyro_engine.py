@@ -13,6 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from service.arrays import F64
+from service.camera_model import CalibrationPrior
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import (
     CameraConfig,
@@ -22,9 +23,12 @@ from service.engine.config import (
     RollingShutterConfig,
     RollingShutterSource,
 )
+from service.engine.inertial import calibration_config
 from service.evaluation.stress import camera_config
+from service.gyro.calibration import CalibrationConfig
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
+from service.gyro.measurement import Constraint
 from service.quality.registration import grid_points
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
@@ -46,8 +50,9 @@ def engine(
     method: Method,
     calibrate: bool = False,
     rows: RollingShutterSource = RollingShutterSource.AUTO,
+    camera: CameraConfig | None = None,
 ) -> Stabilizer:
-    cam = camera_config(clip.calibration, gyro=True)
+    cam = camera if camera is not None else camera_config(clip.calibration, gyro=True)
     cfg = EngineConfig(
         method=method,
         camera=cam,
@@ -235,3 +240,27 @@ def test_gyro_methods_without_imu_never_raise() -> None:
         for i in range(5):
             res = stab.process(clip.frame(i))
             assert np.isfinite(res.warp).all() and res.output is not None
+
+
+def test_an_adopted_calibration_starts_from_its_uncertainties() -> None:
+    """A camera model with ``calibration_std`` (what adopting the online calibration
+    stores) starts the EKF from those uncertainties and without the rough start's warm-up;
+    without it, from the rough start's."""
+    clip = rs_clip(4)
+    cam = camera_config(clip.calibration, gyro=True)
+    prior = CalibrationPrior(
+        f_px=3.0, c_px=5.0, readout_s=3e-4, delay_s=4e-5, bias=2e-3, rot_deg=0.25
+    )
+    rough = calibration_config(EngineConfig(), Constraint.AUTO, CameraModel.of(cam, 640, 360))
+    assert rough == CalibrationConfig(bias_walk=GyroConfig().bias_walk)
+    model = CameraModel.of(cam.model_copy(update={"calibration_std": prior}), 640, 360)
+    adopted = calibration_config(EngineConfig(), Constraint.AUTO, model)
+    assert adopted.warmup_updates == 0
+    assert math.isclose(adopted.init_f_rel * model.f, 3.0)
+    assert (adopted.init_readout_s, adopted.init_delay_s) == (3e-4, 1e-4)  # t_d: a floor
+    assert (adopted.init_rot_deg, adopted.init_bias) == (0.25, 2e-3)
+    stab = engine(clip, Method.COMBI_PER_GYRO, calibrate=True, camera=model.config)
+    res = stab.process(clip.frame(0), render=False, ts=clip.frame_time(0))
+    assert res.calibration is not None
+    assert math.isclose(res.calibration.std.f_px, 3.0, rel_tol=1e-6)
+    assert math.isclose(max(res.calibration.std.rot_deg), 0.25, rel_tol=1e-6)
