@@ -26,7 +26,8 @@ class CalibrationPrior(BaseModel):
     each, as the online calibration reported them when they were adopted (``POST
     /feeds/{id}/calibration``). A restarted or moved feed's calibration starts from them
     (above small floors, and without the rough start's warm-up) instead of a rough start's
-    uncertainties. Set it to null after entering calibrated values by hand."""
+    uncertainties. A feed PATCH that changes a calibrated value without giving these
+    clears them (they described other values)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 

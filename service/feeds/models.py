@@ -227,14 +227,35 @@ def deep_merge(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
+CALIBRATED_FIELDS = (
+    "focal_px",
+    "fov_deg",
+    "cx",
+    "cy",
+    "readout_s",
+    "gyro_delay_s",
+    "gyro_bias",
+    "cam_from_gyro",
+)
+"""The camera model's fields whose uncertainties ``calibration_std`` describes."""
+
+
 def apply_patch(spec: FeedSpec, patch: FeedPatch) -> FeedSpec:
-    """Return ``spec`` updated by ``patch``; raises pydantic.ValidationError on bad values."""
+    """Return ``spec`` updated by ``patch``; raises pydantic.ValidationError on bad values.
+    A patch that changes a calibrated value of the camera model without giving its
+    ``calibration_std`` clears the old one (it described other values)."""
     data = spec.model_dump(mode="json")
     changes = patch.model_dump(mode="json", exclude_unset=True)
     for section in ("engine", "output", "input"):  # null: leave the section unchanged
         if changes.get(section, ...) is None:
             del changes[section]
-    return FeedSpec.model_validate(deep_merge(data, changes))
+    merged = deep_merge(data, changes)
+    camera = (changes.get("engine") or {}).get("camera") or {}
+    if "calibration_std" not in camera:
+        old, new = data["engine"]["camera"], merged["engine"]["camera"]
+        if any(old.get(k) != new.get(k) for k in CALIBRATED_FIELDS):
+            new["calibration_std"] = None
+    return FeedSpec.model_validate(merged)
 
 
 class FeedState(StrEnum):
