@@ -215,15 +215,22 @@ class _Decoder:
             return self._class(v["$e"])(v["v"])
         if "$rot" in v:
             quat = np.asarray(self.node(v["$rot"]), dtype=np.float64)
-            if quat.shape != ((4,) if v["single"] else (quat.shape[0], 4)):
+            single = v["single"] is True
+            ok = quat.shape == (4,) if single else (quat.ndim == 2 and quat.shape[1] == 4)
+            if not ok:
                 raise StateError(f"a rotation of shape {quat.shape}")
-            return Rotation.from_quat(quat)
+            if not np.isfinite(quat).all():
+                raise StateError("a rotation with a non-finite quaternion")
+            return Rotation.from_quat(quat)  # ValueError (a zero quaternion): malformed
         if "$rng" in v:
             state = self.node(v["$rng"])
             if not isinstance(state, dict) or state.get("bit_generator") != "PCG64":
                 raise StateError("only PCG64 generators can be restored")
             gen = np.random.PCG64()
-            gen.state = state  # type: ignore[assignment]  # checked: a PCG64 state dict
+            try:
+                gen.state = state  # type: ignore[assignment]  # a PCG64 state dict
+            except (ArithmeticError, KeyError, TypeError, ValueError) as exc:
+                raise StateError(f"a malformed generator state: {exc!r}") from exc
             return np.random.Generator(gen)
         if "$m" in v:
             cls = self._class(v["$m"])

@@ -182,6 +182,10 @@ def test_rotations_and_generators_round_trip_and_bad_ones_are_refused() -> None:
     bad_rot = {"$rot": encode_attrs({"q": np.zeros(3)})["attrs"]["q"], "single": True}
     bad_rng = {"$rng": {"$d": [["bit_generator", "MT19937"]]}}
     too_many = {"$nones": [10**6, 10**6]}
-    for node in (bad_rot, bad_rng, too_many):
+    scalar_rot = {"$rot": 1.0, "single": False}
+    zero_rot = {"$rot": encode_attrs({"q": np.zeros(4)})["attrs"]["q"], "single": True}
+    pcg = {"$d": [["state", -1], ["inc", 2**200]]}
+    bad_state = {"$rng": {"$d": [["bit_generator", "PCG64"], ["state", pcg]]}}
+    for node in (bad_rot, bad_rng, too_many, scalar_rot, zero_rot, bad_state):
         with pytest.raises(StateError):
             decode_attrs({"version": 1, "attrs": {"x": node}})
