@@ -377,10 +377,13 @@ def test_a_gyro_feed_taken_over_by_another_worker_goes_on_with_its_gyro(
         first.stop()
     assert state is not None, "an IMU feed's registration state exports"
     assert before is not None and before.calibration is not None
+    # the first worker's subscriptions gone, the second's known: no frame or batch is lost
+    assert wait_until(lambda: not (client.pub.has_subscribers or imu_pub.has_subscribers))
     second = FeedWorker(spec, service_transport)
     assert second.restore_engine_state(json.loads(json.dumps(state)))
     second.start()
     try:
+        assert wait_until(lambda: client.pub.has_subscribers and imu_pub.has_subscribers)
         for i in range(half, n):
             stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
             metas.append(_send(client, clip.frame(i), i, base + clip.frame_time(i)))
