@@ -364,6 +364,10 @@ class MetaLog:
         with self.lock:
             return list(self.messages)
 
+    def received(self) -> list[tuple[float, FrameMeta]]:
+        """(``Message.received``, parsed meta) of every message so far, in arrival order."""
+        return [(m.received, FrameMeta.from_json_bytes(m.payload)) for m in self.snapshot()]
+
 
 @pytest.fixture
 def subscribe_meta(camera: Transport) -> Iterator[Callable[[str], MetaLog]]:

@@ -20,9 +20,9 @@ from clients.sdk import ApiError, StillpointClient
 from service.cluster.ownership import owner
 from service.feeds.models import FeedPatch, FeedSpec
 from service.sim.synthetic import SceneConfig, SyntheticClip
-from service.transport import FrameMeta, Message, Transport, ZenohOptions, encode_frame
+from service.transport import FrameMeta, Transport, ZenohOptions, encode_frame
 from service.transport.session import Channel
-from tests.fixtures import Proc, free_port, processes, wait_until
+from tests.fixtures import MetaLog, Proc, free_port, processes, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -65,16 +65,10 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
         "STILLPOINT_LOG_LEVEL": "INFO",
     }
     clip = SyntheticClip(SceneConfig.windy(width=W, height=H, n_frames=2000, seed=5))
-    metas: list[tuple[float, FrameMeta]] = []
-    lock = threading.Lock()
-
-    def on_meta(msg: Message) -> None:
-        with lock:
-            metas.append((msg.received, FrameMeta.from_json_bytes(msg.payload)))
+    metas = MetaLog()
 
     def since(t: float, feed: str) -> list[FrameMeta]:
-        with lock:
-            return [m for r, m in metas if r >= t and m.feed == feed]
+        return [m for r, m in metas.received() if r >= t and m.feed == feed]
 
     with processes() as procs:
         serve = Proc("serve", ["-m", "service.cli", "serve"], env)
@@ -86,7 +80,7 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
             Transport(options) as t,
         ):
             assert wait_until(lambda: serve.output.count(" running") >= 2, 60.0), serve.output
-            t.subscribe("stillpoint/*/meta", on_meta)
+            t.subscribe("stillpoint/*/meta", metas.add)
             camera = Camera(t, clip)  # before the feeds exist: they start on creation
             t_create = time.time()
             for f in FEEDS:
@@ -97,8 +91,7 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
             # a new feed starts at once on its owner (nobody owes it a hand-over)
             assert wait_until(lambda: all(since(0, f) for f in FEEDS), 20.0)
             for f in FEEDS:
-                with lock:
-                    first = min(r for r, m in metas if m.feed == f)
+                first = min(r for r, m in metas.received() if m.feed == f)
                 print(f"control plane: {f} first output {first - t_create:.2f} s after creation")
                 assert first - t_create < 4.5, f
             # the same errors as in one process, answered by the registry

@@ -10,7 +10,6 @@ viewer gets the owner's meta."""
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
@@ -21,8 +20,8 @@ from clients.sdk import ApiError, StillpointClient
 from service.feeds.models import FeedPatch, FeedSpec
 from service.runtime.keygen import write_secrets
 from service.sim.synthetic import SceneConfig, SyntheticClip
-from service.transport import FrameMeta, Message, Transport, ZenohOptions, encode_frame
-from tests.fixtures import ROOT, FramePump, Proc, free_port, processes, wait_until
+from service.transport import Transport, ZenohOptions, encode_frame
+from tests.fixtures import ROOT, FramePump, MetaLog, Proc, free_port, processes, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -70,12 +69,7 @@ def test_the_cluster_runs_across_a_secured_mesh(tmp_path: Path) -> None:
     write_secrets(secrets)
     one, mesh, two, api_port = free_port(), free_port(), free_port(), free_port()
     clip = SyntheticClip(SceneConfig.calm(width=W, height=H, n_frames=600, seed=3))
-    metas: list[tuple[float, FrameMeta]] = []
-    lock = threading.Lock()
-
-    def on_meta(msg: Message) -> None:
-        with lock:
-            metas.append((msg.received, FrameMeta.from_json_bytes(msg.payload)))
+    metas = MetaLog()
 
     with processes() as procs:
         r1 = _router("zenoh1", secrets, [f"tcp/127.0.0.1:{one}", f"tls/127.0.0.1:{mesh}"], [])
@@ -111,24 +105,22 @@ def test_the_cluster_runs_across_a_secured_mesh(tmp_path: Path) -> None:
             Transport(_client(secrets, one, "viewer")) as viewer,
         ):
             api.create_feed(FeedSpec(id="mast"))
-            viewer.subscribe("stillpoint/mast/meta", on_meta)
+            viewer.subscribe("stillpoint/mast/meta", metas.add)
             frames = [encode_frame(clip.frame(i)).payload for i in range(len(clip))]
             with FramePump(camera, "stillpoint/mast/raw", frames, fps=12.0):
                 # frames cross the mesh to a worker, its meta crosses back to the viewer
-                assert wait_until(lambda: bool(metas), 40.0), control.output[-3000:]
+                assert wait_until(lambda: bool(metas.snapshot()), 40.0), control.output[-3000:]
                 # stats through the control plane: a control call to the owner over the mesh
                 assert wait_until(lambda: api.stats("mast").frames_processed >= 5, 40.0)
                 owner = api.stats("mast").worker
                 assert owner in {"wa", "wb"}
-                with lock:
-                    assert {m.worker for _, m in metas[-3:]} == {owner}
+                assert {m.worker for _, m in metas.received()[-3:]} == {owner}
                 # PATCH reaches the owner: the output becomes the identity (method raw)
                 api.update_feed("mast", FeedPatch(engine={"method": "raw"}))
                 t_patch = time.time()
 
                 def patched() -> bool:
-                    with lock:
-                        ms = [m for r, m in metas if r > t_patch][-3:]
+                    ms = [m for r, m in metas.received() if r > t_patch][-3:]
                     return len(ms) == 3 and all(np.allclose(m.warp, np.eye(3)) for m in ms)
 
                 assert wait_until(patched, 20.0)

@@ -15,9 +15,9 @@ import pytest
 from clients.sdk import ApiError, StillpointClient
 from service.feeds.models import FeedPatch, FeedSpec
 from service.sim.synthetic import SceneConfig, SyntheticClip
-from service.transport import FrameMeta, Message, Transport, ZenohOptions, encode_frame
+from service.transport import Transport, ZenohOptions, encode_frame
 from service.transport.session import Channel
-from tests.fixtures import Proc, free_port, processes, wait_until
+from tests.fixtures import MetaLog, Proc, free_port, processes, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -43,12 +43,7 @@ def _env(router: int, api: int, state: Path, **extra: str) -> dict[str, str]:
 def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
     router, api1, api2 = free_port(), free_port(), free_port()
     clip = SyntheticClip(SceneConfig.calm(width=W, height=H, n_frames=600, seed=2))
-    metas: list[tuple[float, FrameMeta]] = []
-    lock = threading.Lock()
-
-    def on_meta(msg: Message) -> None:
-        with lock:
-            metas.append((msg.received, FrameMeta.from_json_bytes(msg.payload)))
+    metas = MetaLog()
 
     with processes() as procs:
         r = Proc("router", ["-m", "service.runtime.router", "--listen", f"tcp/127.0.0.1:{router}"])
@@ -87,7 +82,7 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
                 c2.create_feed(FeedSpec(id="mast"))
             assert exc.value.status == 409
 
-            t.subscribe("stillpoint/mast/meta", on_meta)
+            t.subscribe("stillpoint/mast/meta", metas.add)
             pub = t.publisher("stillpoint/mast/raw", Channel.FRAMES)
             stop = threading.Event()
 
@@ -103,9 +98,8 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
             cam.start()
             try:
                 # a new feed starts at once (no hand-over wait: nobody ran it before)
-                assert wait_until(lambda: bool(metas), 20.0)
-                with lock:
-                    first = metas[0][0]
+                assert wait_until(lambda: bool(metas.snapshot()), 20.0)
+                first = metas.snapshot()[0].received
                 print(f"new feed: first output {first - t_create:.2f} s after it was created")
                 assert first - t_create < 4.5
                 assert wait_until(lambda: c2.stats("mast").frames_processed >= 5, 60.0), one.output[
@@ -114,8 +108,7 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
                 # both control planes name the same owner, the one in the meta
                 owner = c1.stats("mast").worker
                 assert owner is not None and c2.stats("mast").worker == owner
-                with lock:
-                    assert {m.worker for _, m in metas[-3:]} == {owner}
+                assert {m.worker for _, m in metas.received()[-3:]} == {owner}
 
                 # PATCH through the second control plane: the first one sees it, the
                 # owner applies it
@@ -127,8 +120,7 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
                     # the owner applies the patch a moment after the registry has it: frames
                     # it processed before may still arrive after t_patch, so judge the
                     # latest three
-                    with lock:
-                        ms = [m for r, m in metas if r > t_patch][-3:]
+                    ms = [m for r, m in metas.received() if r > t_patch][-3:]
                     return len(ms) == 3 and all(np.allclose(m.warp, np.eye(3)) for m in ms)
 
                 assert wait_until(patched, 20.0)
@@ -137,8 +129,7 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
                 c2.reset_reference("mast")
 
                 def reset_seen() -> bool:
-                    with lock:
-                        return any(m.reference_reset for r, m in metas if r > t_reset)
+                    return any(m.reference_reset for r, m in metas.received() if r > t_reset)
 
                 assert wait_until(reset_seen, 20.0)
                 assert len(c2.snapshot("mast")) > 100  # a JPEG from the owner
@@ -151,8 +142,7 @@ def test_two_control_planes_share_the_registry(tmp_path: Path) -> None:
                 time.sleep(1.5)
                 t_gone = time.time()
                 time.sleep(1.0)
-                with lock:
-                    assert not [m for r, m in metas if r > t_gone]
+                assert not [m for r, m in metas.received() if r > t_gone]
             finally:
                 stop.set()
                 cam.join(5.0)
