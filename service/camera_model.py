@@ -19,6 +19,8 @@ Rate = Annotated[float, Field(ge=-35.0, le=35.0)]  # rad/s: a MEMS gyro's range 
 
 NOMINAL_FOV_DEG = 60.0
 """The one default horizontal field of view of a camera whose focal length is not set."""
+MAX_GYRO_DELAY_S = 2.0
+"""The largest gyro delay ``|t_d|`` a camera model takes, s."""
 
 
 class CalibrationPrior(BaseModel):
@@ -80,8 +82,8 @@ class CameraConfig(BaseModel):
     )
     gyro_delay_s: float = Field(
         0.0,
-        ge=-2.0,
-        le=2.0,
+        ge=-MAX_GYRO_DELAY_S,
+        le=MAX_GYRO_DELAY_S,
         description="t_d, s: gyro-clock time of row 0 minus the frame's timestamp",
     )
     gyro_bias: tuple[Rate, Rate, Rate] = Field(

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from service.arrays import F64, Matrix
+from service.camera_model import MAX_GYRO_DELAY_S
 from service.engine.config import EngineConfig, GyroConfig
 from service.engine.geometry import Scaling
 from service.engine.image import Gray
@@ -38,6 +39,8 @@ ROW_BANDS = 16
 MAX_EXTRAPOLATION_S = 0.005
 """Rows up to this far beyond the samples held take the orientation at the nearest sample
 (the first rows of a log's first frame): at 0.5 rad/s, 2.5 mrad at most."""
+KEEP_MARGIN_S = 0.5
+"""Samples kept before the earliest time a later frame can ask for (``needed_from``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +124,15 @@ class Inertial:
         to be covered: its last row's exposure (less the extrapolation allowed)."""
         cam = self.camera
         return float(cam.row_time(t, cam.height - 1.0)) - MAX_EXTRAPOLATION_S
+
+    def needed_from(self) -> float | None:
+        """The earliest gyro-clock time a later frame can still ask for (None before the
+        first frame): the last frame's row 0 under any delay the camera model allows
+        (frames come in order; the next one integrates from the last one's rows), less
+        :data:`KEEP_MARGIN_S`. Samples before it are never read again."""
+        if self._prev_t is None:
+            return None
+        return self._prev_t - MAX_GYRO_DELAY_S - KEEP_MARGIN_S
 
     def advance(self, t: float, raw: Gray) -> GyroFrame:
         """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""

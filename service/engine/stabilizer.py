@@ -244,9 +244,16 @@ class Stabilizer:
         continues exactly as this one would. The border's render memory (KEEP) is not part
         of it. Raises StateError when the state holds something that cannot be exported
         (e.g. an offline gyro-regression plan). An IMU feed's state also holds its
-        calibration filter and its buffered IMU samples (``ImuBufferConfig.retention_s``)."""
+        calibration filter and those of its buffered IMU samples a later frame can still
+        read (``Inertial.needed_from``: about 2.5 s, of the buffer's 10 s retention)."""
         attrs = {k: v for k, v in vars(self).items() if k not in _NOT_EXPORTED}
-        return encode_attrs({k: None if k in _TRANSIENT else v for k, v in attrs.items()})
+        substitute: dict[int, object] = {}
+        start = self._inertial.needed_from() if self._inertial is not None else None
+        if self._imu is not None and start is not None:
+            substitute[id(self._imu)] = self._imu.since(start)
+        return encode_attrs(
+            {k: None if k in _TRANSIENT else v for k, v in attrs.items()}, substitute=substitute
+        )
 
     def restore_state(self, state: dict[str, Any]) -> None:
         """Continue from an :meth:`export_state` (of any process). Raises StateError when

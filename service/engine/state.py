@@ -36,6 +36,7 @@ import enum
 import importlib
 import math
 import types
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -106,12 +107,14 @@ def _attrs(obj: object) -> dict[str, Any]:
 
 
 class _Encoder:
-    def __init__(self, skip: frozenset[str]) -> None:
+    def __init__(self, skip: frozenset[str], substitute: Mapping[int, object]) -> None:
         self._ids: dict[int, int] = {}
         self._keep: list[object] = []  # ids are only unique while the objects live
         self._skip = skip
+        self._substitute = substitute
 
     def node(self, v: Any) -> Any:
+        v = self._substitute.get(id(v), v)
         if isinstance(v, enum.Enum):  # first: a StrEnum member is a str too
             return {"$e": _name(type(v)), "v": v.value}
         if v is None or isinstance(v, bool | str):
@@ -267,10 +270,16 @@ class _Decoder:
         return cls
 
 
-def encode_attrs(attrs: dict[str, Any], skip: frozenset[str] = frozenset()) -> dict[str, Any]:
+def encode_attrs(
+    attrs: dict[str, Any],
+    skip: frozenset[str] = frozenset(),
+    substitute: Mapping[int, object] | None = None,
+) -> dict[str, Any]:
     """``attrs`` (an object's attributes) as a JSON-able state; StateError when some value
-    cannot be exported. ``skip``: attribute names left out at every level."""
-    enc = _Encoder(skip)
+    cannot be exported. ``skip``: attribute names left out at every level. ``substitute``:
+    ``id(obj) -> replacement``, exported wherever ``obj`` appears (the caller keeps ``obj``
+    alive; every reference to it stays one shared object in the state)."""
+    enc = _Encoder(skip, substitute or {})
     return {"version": STATE_VERSION, "attrs": {k: enc.node(v) for k, v in attrs.items()}}
 
 

@@ -26,6 +26,7 @@ analytic trajectory.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -186,6 +187,17 @@ class ImuBuffer:
         self._t, self._g, self._a = self._t[k:], self._g[k:], self._a[k:]
         self.counters.pruned += k
         return k
+
+    def since(self, before: float) -> ImuBuffer:
+        """A copy holding the samples from ``before`` on (and the last one at or before it,
+        for interpolation), with the same configuration, counters, watermark, pending
+        samples and gaps; this buffer is unchanged."""
+        k = max(0, int(np.searchsorted(self._t, before, side="right")) - 1)
+        out = copy.copy(self)
+        out.counters = copy.deepcopy(self.counters)
+        out._gaps = list(self._gaps)
+        out._t, out._g, out._a = self._t[k:].copy(), self._g[k:].copy(), self._a[k:].copy()
+        return out
 
     def clear(self) -> None:
         """Forget every sample (counters kept)."""

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from service.camera_model import MAX_GYRO_DELAY_S
 from service.engine import Stabilizer
 from service.engine.config import EngineConfig, Method
+from service.engine.inertial import KEEP_MARGIN_S
 from service.engine.state import StateError, decode_attrs, encode_attrs
 from service.evaluation.stress import camera_config
 from service.gyro.imu import ImuBatch
@@ -122,6 +124,37 @@ def test_an_imu_feed_restores_and_continues_identically() -> None:
         assert b.calibration.camera == a.calibration.camera
     assert restored.counters == original.counters
     assert original.counters.imu_frames == 40
+
+
+def test_an_imu_feed_exports_only_the_samples_a_later_frame_can_read() -> None:
+    """The buffer keeps 10 s of samples (late frames), the state only those from the last
+    frame's row 0 under the largest allowed gyro delay, less a margin: the restored engine
+    still goes on exactly as the original, which keeps all of its own."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter(width=W, height=180, n_frames=100, seed=4))
+    log = clip.imu()
+    config = EngineConfig(method=Method.COMBI_PER_GYRO, camera=camera_config(clip.calibration))
+    original = Stabilizer(config)
+    original.add_imu(ImuBatch(log.t, log.gyro, log.accel))
+    for i in range(80):
+        original.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    held = original.imu.span if original.imu is not None else None
+    restored = Stabilizer()
+    restored.restore_state(json.loads(json.dumps(original.export_state())))
+    assert original.imu is not None and original.imu.span == held  # the original is unchanged
+    assert restored.imu is not None and restored.imu.span is not None and held is not None
+    start = clip.frame_time(79) - MAX_GYRO_DELAY_S - KEEP_MARGIN_S
+    step = float(np.diff(log.t).max())
+    assert held[0] < start - 0.5  # the clip is long enough for the trim to matter
+    assert start - step <= restored.imu.span[0] <= start
+    assert restored.imu.span[1] == held[1]
+    for i in range(80, 100):
+        a = original.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        b = restored.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+        assert a.lock == b.lock
+        np.testing.assert_allclose(b.corners, a.corners, atol=1e-9)
+        assert a.calibration is not None and b.calibration is not None
+        assert b.calibration.camera == a.calibration.camera
+    assert restored.counters == original.counters
 
 
 LIVE_METHODS = [m for m in Method if m is not Method.GYRO_REGRESSION]
