@@ -96,7 +96,10 @@ def codec_displacement(clean: U8, decoded: U8, scale: float | None = None) -> F6
     converge. Precision on a known warp: 0.006 px max over the grid at 640x360 (full
     scale), 0.06 px at 1280x720 (half scale). One homography is the content's motion only
     while the codec moves it smoothly; a starved stream (packets of a few hundred bytes,
-    nearly every block skipped) moves blocks apart, and then the fit is an average."""
+    nearly every block skipped) moves blocks apart, and then the fit is an average that
+    can be far below the blocks' own displacement: on the last frame of the sweep's s43
+    (2.7 Mbit/s after two noise blanks), 4.8 px, where a local flow (DIS, or LK with a
+    41 px window) shows the decoded ground a median 13-14 px from its true place."""
     a, b = to_gray(clean), to_gray(decoded)
     if a.shape != b.shape:
         raise ValueError("clean and decoded frames differ in size")
