@@ -16,9 +16,10 @@ Per scenario, after ``--warmup`` s: frames/s received by the viewer, frames drop
 the service (latest-frame-wins) and rejected, added latency p50/p99 = viewer reception
 of the stabilized frame - publish timestamp of its input frame, service CPU (100 % =
 one core) and RSS. ``--soak MIN`` then runs scenario 3 for MIN minutes and prints the
-service RSS every 30 s (target: flat). A cost breakdown first times, single-threaded
-in this process, 1080p JPEG decode, engine ``process`` (estimate + render) and JPEG
-encode: their sum is the serial per-frame cost the pipelined service is compared to.
+service RSS every 30 s (target: flat). A cost breakdown first times, one frame at a
+time in this process (OpenCV's own threads as the service has them), 1080p JPEG decode, engine ``process`` (estimate + render) and JPEG
+encode: their sum is the serial per-frame cost the pipelined service is compared to, and
+the loop's CPU time per frame bounds what the cores can do with that work at all.
 
 All figures come from a synthetic clip, on whatever else this machine is running.
 """
@@ -383,7 +384,10 @@ def _soak(pid: int, minutes: float) -> None:
 
 # ---- serial cost breakdown ------------------------------------------------------------
 def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
-    """Median ms per 1080p frame of decode, engine process, encode, single-threaded."""
+    """Median ms per 1080p frame of decode, engine process, encode, one frame at a time
+    (OpenCV's own threads included, as the service runs them), and the CPU time of the
+    whole loop per frame (``time.process_time``: every thread of this process), so the
+    best the 2 cores can do with that work is ``cpus * 1000 / cpu_ms`` frames/s."""
     import cv2
 
     from service.engine import Stabilizer
@@ -392,6 +396,7 @@ def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
     jpegs = _clip_jpegs(1920, 1080, n // 2 + 1, seed=1)[:n]
     stab = Stabilizer(EngineConfig(method=Method(method)))
     dec, eng, enc = [], [], []
+    c0 = time.process_time()
     for data in jpegs:
         t0 = time.perf_counter()
         img = np.asarray(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), np.uint8)
@@ -404,7 +409,9 @@ def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
         dec.append(t1 - t0)
         eng.append(t2 - t1)
         enc.append(t3 - t2)
+    cpu_ms = (time.process_time() - c0) / len(jpegs) * 1e3
     out = {
+        "cpu_ms": cpu_ms,
         "jpeg_kb": float(np.mean([len(j) for j in jpegs]) / 1024),
         "decode_ms": float(np.median(dec) * 1e3),
         "engine_ms": float(np.median(eng) * 1e3),
@@ -442,10 +449,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"e2e bench: method {args.method}, {os.cpu_count()} CPUs, synthetic clip", flush=True)
     costs = cost_breakdown(args.method)
     print(
-        f"1080p serial cost per frame (this process, 1 thread): JPEG {costs['jpeg_kb']:.0f} KB, "
-        f"decode {costs['decode_ms']:.1f} ms + engine {costs['engine_ms']:.1f} ms + "
-        f"encode {costs['encode_ms']:.1f} ms = {costs['serial_ms']:.1f} ms "
-        f"({costs['serial_fps']:.1f} fps serial)",
+        f"1080p serial cost per frame (this process, one frame at a time): JPEG "
+        f"{costs['jpeg_kb']:.0f} KB, decode {costs['decode_ms']:.1f} ms + engine "
+        f"{costs['engine_ms']:.1f} ms + encode {costs['encode_ms']:.1f} ms = "
+        f"{costs['serial_ms']:.1f} ms ({costs['serial_fps']:.1f} fps serial); CPU time "
+        f"{costs['cpu_ms']:.1f} ms per frame (OpenCV's threads included): on "
+        f"{os.cpu_count()} cores at most {(os.cpu_count() or 1) * 1e3 / costs['cpu_ms']:.1f} fps",
         flush=True,
     )
     scenarios = {
@@ -487,7 +496,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             f" fps  dropped {res.dropped:5d}  rejected {res.rejected}  added latency p50 "
             f"{_fmt(res.lat_p50_ms)} / p99 {_fmt(res.lat_p99_ms)} ms  service CPU "
             f"{res.cpu_pct:5.0f} %  RSS {res.rss_mb:6.1f} MB (peak {res.peak_rss_mb:.1f})"
-            + (f"  [{ratio:.2f}x serial]" if ratio is not None else "")
+            + (
+                f"  [{ratio:.2f}x serial; CPU {10.0 * res.cpu_pct / res.received_fps:.1f} ms "
+                f"per frame]"
+                if ratio is not None and res.received_fps > 0
+                else ""
+            )
             + f"  target: {TARGETS[name]}",
             flush=True,
         )
