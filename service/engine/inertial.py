@@ -127,12 +127,14 @@ class Inertial:
 
     def needed_from(self) -> float | None:
         """The earliest gyro-clock time a later frame can still ask for (None before the
-        first frame): the last frame's row 0 under any delay the camera model allows
-        (frames come in order; the next one integrates from the last one's rows), less
-        :data:`KEEP_MARGIN_S`. Samples before it are never read again."""
+        first frame): the last frame's row 0 under any delay the camera model allows, or
+        the calibration's current one if that is larger still (frames come in order; the
+        next one integrates from the last one's rows), less :data:`KEEP_MARGIN_S`. Samples
+        before it are never read again."""
         if self._prev_t is None:
             return None
-        return self._prev_t - MAX_GYRO_DELAY_S - KEEP_MARGIN_S
+        delay = min(-MAX_GYRO_DELAY_S, self.camera.gyro_delay_s)
+        return self._prev_t + delay - KEEP_MARGIN_S
 
     def advance(self, t: float, raw: Gray) -> GyroFrame:
         """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""
