@@ -17,9 +17,10 @@ the service (latest-frame-wins) and rejected, added latency p50/p99 = viewer rec
 of the stabilized frame - publish timestamp of its input frame, service CPU (100 % =
 one core) and RSS. ``--soak MIN`` then runs scenario 3 for MIN minutes and prints the
 service RSS every 30 s (target: flat). A cost breakdown first times, one frame at a
-time in this process (OpenCV's own threads as the service has them), 1080p JPEG decode, engine ``process`` (estimate + render) and JPEG
-encode: their sum is the serial per-frame cost the pipelined service is compared to, and
-the loop's CPU time per frame bounds what the cores can do with that work at all.
+time in this process (OpenCV's own threads as the service has them), 1080p JPEG decode,
+engine ``process`` (estimate + render) and JPEG encode: their sum is the serial per-frame
+cost the pipelined service is compared to, and the loop's CPU time per frame bounds what
+the cores can do with that work at all.
 
 All figures come from a synthetic clip, on whatever else this machine is running.
 """
