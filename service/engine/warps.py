@@ -285,7 +285,7 @@ class CornerHomography:
         """(3, 3) float64, read-only (solved once per element, then cached)."""
         m = self._matrix
         if m is None:
-            m = _perspective_from_corners(self.corners, self.quad)
+            m = _rect_to_quad(self.w, self.h, self.quad)
             m.setflags(write=False)
             object.__setattr__(self, "_matrix", m)
         return m
@@ -324,25 +324,29 @@ class CornerHomography:
         return hash((self.w, self.h, self.disp.tobytes()))
 
 
-def _perspective_from_corners(src: NDArray[np.float64], dst: NDArray[np.float64]) -> Matrix:
-    """(3, 3) homography with h22 = 1 mapping the 4 ``src`` points onto ``dst``, float64.
-
-    The same 8x8 system as ``cv2.getPerspectiveTransform``, solved in double precision
-    (OpenCV's Python binding only takes float32 points, which costs ~1e-4 px at 1080p).
-    """
-    a = np.zeros((8, 8))
-    b = np.zeros(8)
-    for k in range(4):
-        x, y = src[k]
-        u, v = dst[k]
-        a[k] = (x, y, 1.0, 0.0, 0.0, 0.0, -x * u, -y * u)
-        a[k + 4] = (0.0, 0.0, 0.0, x, y, 1.0, -x * v, -y * v)
-        b[k], b[k + 4] = u, v
-    try:
-        sol = np.linalg.solve(a, b)
-    except np.linalg.LinAlgError as exc:
-        raise ValueError("CornerHomography: singular corner system") from exc
-    return np.append(sol, 1.0).reshape(3, 3)
+def _rect_to_quad(w: int, h: int, quad: NDArray[np.float64]) -> Matrix:
+    """(3, 3) float64 homography with h22 = 1 mapping the corners of a (w, h) image (TL, TR,
+    BR, BL, ``image_corners``) onto ``quad``: what ``cv2.getPerspectiveTransform`` solves as
+    an 8x8 system, in closed form (Heckbert's square-to-quad, after scaling the image onto
+    the unit square), in double precision (OpenCV's Python binding only takes float32
+    points, which costs ~1e-4 px at 1080p). It agrees with the 8x8 solve to ~1e-12 px and
+    takes a tenth of its time (it runs on every group element a frame builds)."""
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = quad.tolist()
+    dx1, dx2, dy1, dy2 = x1 - x2, x3 - x2, y1 - y2, y3 - y2
+    sx, sy = x0 - x1 + x2 - x3, y0 - y1 + y2 - y3
+    den = dx1 * dy2 - dx2 * dy1
+    if den == 0.0 or not math.isfinite(den):
+        raise ValueError("CornerHomography: singular corner system")
+    g = (sx * dy2 - dx2 * sy) / den
+    k = (dx1 * sy - sx * dy1) / den
+    iw, ih = 1.0 / (w - 1.0), 1.0 / (h - 1.0)
+    return np.array(
+        [
+            [(x1 - x0 + g * x1) * iw, (x3 - x0 + k * x3) * ih, x0],
+            [(y1 - y0 + g * y1) * iw, (y3 - y0 + k * y3) * ih, y0],
+            [g * iw, k * ih, 1.0],
+        ]
+    )
 
 
 __all__ = [

@@ -1,12 +1,14 @@
 """Group properties of the warp value types (hypothesis on random elements).
 
 Tolerances: compositions are exact in exact arithmetic; the corner representation
-re-solves an 8x8 system per operation in float64, so errors stay below ~1e-6 px on a
-640x360 frame for the moderate warps generated here (|corner displacement| <= 40 px).
+re-solves its homography per operation in float64 (closed form), so errors stay below
+~1e-6 px on a 640x360 frame for the moderate warps generated here (|corner displacement|
+<= 40 px).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -105,6 +107,34 @@ def test_hom_round_trips(a: CornerHomography) -> None:
     # the matrix maps the corners onto the stored quad
     hom = np.c_[image_corners(W, H), np.ones(4)] @ a.to_matrix().T
     np.testing.assert_allclose(hom[:, :2] / hom[:, 2:], a.quad, atol=TOL_PX)
+
+
+strong = st.lists(st.floats(-300.0, 300.0, allow_nan=False), min_size=8, max_size=8)
+
+
+@given(strong)
+def test_hom_matrix_is_opencvs_perspective_transform(v: list[float]) -> None:
+    """Strong perspective at 1080p: the closed-form matrix is the one
+    ``cv2.getPerspectiveTransform`` solves (to its float32 input's precision) and maps the
+    image corners onto the quad exactly."""
+    w, h = 1920, 1080
+    disp = np.array(v).reshape(4, 2)
+    corners = image_corners(w, h)
+    if quad_is_degenerate(corners + disp, float((w - 1) * (h - 1))):
+        return
+    m = CornerHomography(w, h, disp).to_matrix()
+    ref = cv2.getPerspectiveTransform(
+        corners.astype(np.float32), (corners + disp).astype(np.float32)
+    )
+    pts = np.array([[x, y] for x in np.linspace(0, w - 1, 7) for y in np.linspace(0, h - 1, 5)])
+
+    def mapped(mat: np.ndarray) -> np.ndarray:
+        hom = np.c_[pts, np.ones(len(pts))] @ mat.T
+        return np.asarray(hom[:, :2] / hom[:, 2:])
+
+    np.testing.assert_allclose(mapped(m), mapped(ref), atol=2e-3)
+    hom = np.c_[corners, np.ones(4)] @ m.T
+    np.testing.assert_allclose(hom[:, :2] / hom[:, 2:], corners + disp, atol=1e-9)
 
 
 @given(homs, homs, st.floats(0.0, 1.0))
