@@ -477,11 +477,11 @@ def per_row(quick: bool) -> None:
     from service.media.shared import find_shared_dir
 
     frames = 60 if quick else 250
-    real = False
 
     def scored(
         methods: tuple[str, ...], scene: tuple[tuple[str, float], ...]
-    ) -> dict[str, ClipScore]:
+    ) -> tuple[dict[str, ClipScore], bool]:
+        """The settings' scores on the clip, and whether it has the orthophoto texture."""
         spec = SyntheticSpec(
             "syn-rolling-shutter-1080p",
             "rolling_shutter",
@@ -493,14 +493,13 @@ def per_row(quick: bool) -> None:
             scene=scene,
         )
         source = open_source(spec, find_shared_dir())
-        nonlocal real
         real = source.clip is not None and source.clip.config.texture is not None
         scores = score_clip(source, [Method(m) for m in methods], rows=54)
-        return {s.method: s for s in scores}
+        return {s.method: s for s in scores}, real
 
     t0 = time.perf_counter()
-    scores = scored(PER_ROW_2D + PER_ROW_GYRO, ())
-    consumer = scored(PER_ROW_GYRO, (("gyro_noise", CONSUMER_GYRO),))  # same frames
+    scores, real = scored(PER_ROW_2D + PER_ROW_GYRO, ())
+    consumer, _ = scored(PER_ROW_GYRO, (("gyro_noise", CONSUMER_GYRO),))  # same frames
     texture = "orthophoto" if real else "procedural"
     print(
         f"\n== per-row error: SYNTHETIC 1920x1080 rolling-shutter clip, {frames} frames "

@@ -23,6 +23,20 @@ MAX_GYRO_DELAY_S = 2.0
 """The largest gyro delay ``|t_d|`` a camera model takes, s."""
 
 
+CALIBRATED_FIELDS = (
+    "focal_px",
+    "fov_deg",
+    "cx",
+    "cy",
+    "readout_s",
+    "gyro_delay_s",
+    "gyro_bias",
+    "cam_from_gyro",
+)
+"""The fields of :class:`CameraConfig` whose uncertainties :class:`CalibrationPrior`
+describes."""
+
+
 class CalibrationPrior(BaseModel):
     """How well the calibrated values of a camera model are known: one standard deviation
     each, as the online calibration reported them when they were adopted (``POST
@@ -36,7 +50,7 @@ class CalibrationPrior(BaseModel):
     f_px: float = Field(..., gt=0.0, le=1e5, description="focal length, px")
     c_px: float = Field(..., gt=0.0, le=1e4, description="principal point (the larger axis), px")
     readout_s: float = Field(..., gt=0.0, le=0.2, description="readout time t_r, s")
-    delay_s: float = Field(..., gt=0.0, le=2.0, description="gyro delay t_d, s")
+    delay_s: float = Field(..., gt=0.0, le=MAX_GYRO_DELAY_S, description="gyro delay t_d, s")
     bias: float = Field(..., gt=0.0, le=35.0, description="gyro bias (the largest axis), rad/s")
     rot_deg: float = Field(
         ..., gt=0.0, le=90.0, description="camera-gyro rotation q_c (the largest axis), degrees"

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
+from service.camera_model import CALIBRATED_FIELDS
 from service.engine.config import EngineConfig
 from service.engine.result import LockState
 from service.transport.keys import KEY_EXPR_PATTERN, KEY_PATTERN, check_key_expr
@@ -225,19 +226,6 @@ def deep_merge(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
         else:
             merged[key] = value
     return merged
-
-
-CALIBRATED_FIELDS = (
-    "focal_px",
-    "fov_deg",
-    "cx",
-    "cy",
-    "readout_s",
-    "gyro_delay_s",
-    "gyro_bias",
-    "cam_from_gyro",
-)
-"""The camera model's fields whose uncertainties ``calibration_std`` describes."""
 
 
 def apply_patch(spec: FeedSpec, patch: FeedPatch) -> FeedSpec:

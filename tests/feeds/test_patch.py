@@ -8,9 +8,9 @@ from typing import Any
 
 import pytest
 
-from service.camera_model import CalibrationPrior, CameraConfig
+from service.camera_model import CALIBRATED_FIELDS, CalibrationPrior, CameraConfig
 from service.engine import EngineConfig, Method
-from service.feeds.models import CALIBRATED_FIELDS, FeedPatch, FeedSpec, apply_patch
+from service.feeds.models import FeedPatch, FeedSpec, apply_patch
 
 PRIOR = CalibrationPrior(f_px=3.0, c_px=5.0, readout_s=1e-4, delay_s=5e-5, bias=2e-3, rot_deg=0.2)
 ADOPTED = CameraConfig(
