@@ -108,6 +108,15 @@ class Inertial:
         """A new reference: the orientation chain restarts there (calibration kept)."""
         self._prev_orientation = None
 
+    def restart_clock(self) -> None:
+        """The frames' clock restarted: forget the last frame's times (its middle row, the
+        calibration's previous frame), so the next frame neither integrates nor pairs
+        across the reset. The orientation and the calibration are kept."""
+        self._t_mid = None
+        self._prev_orientation = None
+        self._prev_gray = None
+        self._prev_t = None
+
     @property
     def estimate(self) -> CalibrationEstimate | None:
         """The calibration's estimate and uncertainties (None without calibration), as of

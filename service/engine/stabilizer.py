@@ -184,6 +184,19 @@ class Stabilizer:
                 self._pending_reset = True
         return self._imu.push(batch)
 
+    def reset_imu_clock(self) -> None:
+        """The feed's clock restarted (frames and samples come on an earlier clock, e.g. a
+        publisher replaying a recording from its own timestamps): the IMU buffer forgets
+        every sample, counted in ``imu.counters.clock_resets``, and the gyro chain its
+        last frame's times. The reference, the trajectory, the orientation and the
+        calibration are kept; the next frame's gyro rows come from the new clock's
+        samples. A no-op before the first IMU batch."""
+        if self._imu is None:
+            return
+        self._imu.reset_clock()
+        if self._inertial is not None:
+            self._inertial.restart_clock()
+
     def attach_imu(self, buffer: ImuBuffer) -> None:
         """Use ``buffer`` as the feed's IMU (e.g. one holding a recorded clip's whole log,
         ``service.offline``); otherwise as the first :meth:`add_imu`."""

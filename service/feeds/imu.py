@@ -12,7 +12,9 @@ the Unix epoch). Before they reach the engine both are moved to a feed-local ori
 whole second one minute before the first frame's ``ts``), so the engine's time arithmetic
 (row times, the calibration's delay derivatives) works on small numbers, not on 1.7e9 s.
 The origin travels with the engine's registration state (``FeedWorker.
-export_engine_state``): a worker that takes the feed over continues on it.
+export_engine_state``): a worker that takes the feed over continues on it. A frame stamped
+more than :data:`CLOCK_BACK_S` before the previous one (a publisher restarted on an earlier
+clock) restarts the clock: a new origin, and the engine's samples of the old clock forgotten.
 """
 
 from __future__ import annotations
@@ -45,6 +47,10 @@ SEQ_RESTART = 64
 of order, then followed); a smaller step back is a reordered batch (the highest kept)."""
 ORIGIN_LEAD_S = 60.0
 """The feed-local time origin lies this long before the first frame's ``ts`` (whole s)."""
+CLOCK_BACK_S = 1.0
+"""A frame stamped this much earlier than the frame before it means the publisher's clock
+went back (a recording replayed from its own timestamps, an NTP step): the feed restarts
+its clock there (:meth:`FeedImu.frame_time`). Smaller steps back are frames out of order."""
 HOLD_LIVE_S = 1.0
 """A frame waits for its IMU samples (``InputPolicy.imu_hold_ms``) only while the newest
 sample is at most this far behind what the frame needs: further behind, the IMU stream
@@ -69,6 +75,8 @@ class InertialEngine(Protocol):
 
     def imu_needed_until(self, ts: float) -> float | None: ...
 
+    def reset_imu_clock(self) -> None: ...
+
 
 class FeedImu:
     """The IMU input of one feed: counters, the queue, the time origin. Thread-safe."""
@@ -91,6 +99,9 @@ class FeedImu:
         self._rejected: Counter[str] = Counter()
         self._last_seq: int | None = None
         self._origin: float | None = None  # engine thread only
+        self._last_ts: float | None = None  # the last frame's ts, publisher clock
+        self._clock_reset = False  # the engine's IMU clock must restart before the drain
+        self.stale_batches = 0  # queued batches of the old clock dropped at a clock reset
         self.in_use = False  # engine thread writes, readers take a snapshot
         self.last_error: str | None = None
 
@@ -131,7 +142,7 @@ class FeedImu:
                 self.overflowed += 1
             self._silent = False
             if dec.count:
-                newest = float(dec.header.t0 + np.max(dec.t_rel))
+                newest = _newest(dec)
                 if self._newest is None or newest > self._newest:
                     self._newest = newest
                     self._lock.notify_all()
@@ -159,10 +170,42 @@ class FeedImu:
             self._origin = float(origin)
 
     def frame_time(self, ts: float) -> float:
-        """A frame's ``ts`` on the feed-local clock (fixes the origin on the first call)."""
+        """A frame's ``ts`` on the feed-local clock (fixes the origin on the first call).
+
+        A frame more than :data:`CLOCK_BACK_S` earlier than the last one restarts the
+        clock: a new origin before it, the queued batches of the old clock dropped
+        (counted as ``imu_batches_stale``), and :meth:`take_clock_reset` true until the
+        engine is told (``reset_imu_clock``, before the next :meth:`drain`). Without it,
+        the new clock's samples would be refused as late, behind the old clock's newest,
+        until the new clock caught up."""
+        last = self._last_ts
+        if math.isfinite(ts):
+            self._last_ts = ts
+        if last is not None and ts < last - CLOCK_BACK_S and self._origin is not None:
+            self._origin = float(math.floor(ts) - ORIGIN_LEAD_S)
+            self._clock_reset = True
+            with self._lock:
+                horizon = ts + CLOCK_BACK_S / 2.0
+                kept = deque(d for d in self._queue if not d.count or _newest(d) <= horizon)
+                self.stale_batches += len(self._queue) - len(kept)
+                self._queue = kept
+                self._newest = max((_newest(d) for d in kept if d.count), default=None)
+                self._silent = False
+            log.warning(
+                "feed %s: frame ts %.3f is %.3f s before the last one: the publisher's clock "
+                "went back, the IMU clock restarts",
+                self.feed_id,
+                ts,
+                last - ts,
+            )
         if self._origin is None:
             self._origin = float(math.floor(ts) - ORIGIN_LEAD_S) if math.isfinite(ts) else 0.0
         return ts - self._origin
+
+    def take_clock_reset(self) -> bool:
+        """Whether the clock restarted since the last call (the engine must be told)."""
+        reset, self._clock_reset = self._clock_reset, False
+        return reset
 
     def wait_covered(self, needed: float, timeout_s: float) -> bool:
         """Wait up to ``timeout_s`` until samples up to ``needed`` (feed-local clock, after
@@ -220,6 +263,7 @@ class FeedImu:
                 "imu_samples_received": self.samples_received,
                 "imu_batches_rejected": sum(self._rejected.values()),
                 "imu_batches_overflowed": self.overflowed,
+                "imu_batches_stale": self.stale_batches,
                 "imu_seq_gaps": self.seq_gaps,
                 "imu_seq_out_of_order": self.seq_out_of_order,
                 "imu_holds": self.holds,
@@ -265,3 +309,8 @@ class FeedImu:
             calibration=calibration_report(calibration),
             last_error=self.last_error,
         )
+
+
+def _newest(dec: DecodedImu) -> float:
+    """The newest sample time of a (non-empty) batch, publisher clock."""
+    return float(dec.header.t0 + np.max(dec.t_rel))

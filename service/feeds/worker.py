@@ -624,6 +624,8 @@ class FeedWorker:
             if self._inertial is not None:  # IMU first, then the frame (rendered by emit)
                 ts = item.frame.header.ts
                 t = self._imu.frame_time(ts if ts is not None else item.msg.received)
+                if self._imu.take_clock_reset():
+                    self._inertial.reset_imu_clock()
                 self._imu.drain(self._inertial)
                 covered = self._engine.counters.imu_frames
                 result = self._inertial.estimate(item.frame.image, item.prepared, ts=t)

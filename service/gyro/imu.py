@@ -204,6 +204,13 @@ class ImuBuffer:
         self._t, self._g, self._a = _empty(0), _empty(3), _empty(3)
         self._watermark = -np.inf
 
+    def reset_clock(self) -> None:
+        """The samples' clock restarted (an IMU reboot, a publisher restarted on another
+        clock): forget every sample and jump candidate, and count a clock reset."""
+        self.clear()
+        self._pending_t, self._pending_g, self._pending_a = _empty(0), _empty(3), _empty(3)
+        self.counters.clock_resets += 1
+
     # -- input -----------------------------------------------------------------------
 
     def push(self, batch: ImuBatch) -> PushReport:
@@ -239,13 +246,7 @@ class ImuBuffer:
                 t, g, a = t[~ahead], g[~ahead], a[~ahead]
                 if self._pending_consistent() and (self._pending_t.shape[0] >= cfg.rebase_after):
                     t, g, a = self._pending_t, self._pending_g, self._pending_a
-                    self.clear()
-                    self._pending_t, self._pending_g, self._pending_a = (
-                        _empty(0),
-                        _empty(3),
-                        _empty(3),
-                    )
-                    self.counters.clock_resets += 1
+                    self.reset_clock()
                     clock_reset = True
                     newest = None
             if t.shape[0] and not clock_reset:

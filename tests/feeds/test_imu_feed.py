@@ -404,3 +404,51 @@ def test_a_gyro_feed_taken_over_by_another_worker_goes_on_with_its_gyro(
         for a, b in itertools.pairwise(metas[:half])
     ]
     assert jump <= max(steps) + 1.0, (jump, max(steps))
+
+
+@pytest.mark.parametrize("back_s", [3.0, 3600.0])
+def test_a_publisher_restarted_on_an_earlier_clock_gets_its_gyro_back(
+    service_transport: Transport,
+    client_transport: Transport,
+    rs_clip: SyntheticClip,
+    rs_frames: list[NDArray[np.uint8]],
+    back_s: float,
+) -> None:
+    """A publisher that restarts with its clock set back (a recording replayed from its
+    own timestamps, a clock corrected by NTP): frames and samples come again on the earlier
+    clock. The feed counts the clock reset, forgets the samples of the old clock, and the
+    gyro covers the frames again within two frames, on the same reference, with no engine
+    error. Without this, samples more than the retention behind the newest one held were
+    dropped as late until the new clock caught up (an hour here)."""
+    spec = _spec(rs_clip, f"clockback{int(back_s)}")
+    worker = FeedWorker(spec, service_transport)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, spec, watch_frames=False)
+        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
+        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
+        warm_up(
+            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
+            lambda: worker.stats().imu is not None,
+        )
+        log = rs_clip.imu()
+        base = float(math.floor(time.time()))
+        n = 14
+        metas = []
+        for run, start in enumerate((base, base - back_s)):
+            stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
+            for i in range(n):
+                stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, start)
+                ts = start + rs_clip.frame_time(i)
+                metas.append(_send(client, rs_frames[i], run * n + i, ts))
+        imu = worker.stats().imu
+        stats = worker.stats()
+    finally:
+        worker.stop()
+    first, second = metas[:n], metas[n:]
+    assert all(m.gyro for m in first[2:])
+    assert all(m.gyro for m in second[2:]), [m.gyro for m in second]
+    assert not any(m.reference_reset for m in second)
+    assert {m.reference_index for m in second} == {first[-1].reference_index}
+    assert imu is not None and imu.clock_resets == 1
+    assert stats.counters["engine_errors"] == 0 == stats.counters["stage_crashes"]

@@ -121,6 +121,22 @@ def test_clock_jump_rebases_after_consistent_run() -> None:
     assert span is not None and span[0] >= 1000.0
 
 
+def test_a_clock_reset_forgets_the_old_clock_and_accepts_an_earlier_one() -> None:
+    buf = ImuBuffer(ImuBufferConfig(max_jump_s=1.0))
+    buf.push(ImuBatch(100.0 + np.arange(400) * 0.005, np.zeros((400, 3))))
+    buf.push(ImuBatch(np.array([500.0]), np.zeros((1, 3))))  # a jump candidate, pending
+    # before the reset, an earlier clock is refused: more than the retention behind
+    assert buf.push(ImuBatch(np.arange(10) * 0.005, np.zeros((10, 3)))).accepted == 0
+    buf.reset_clock()
+    assert len(buf) == 0 and buf.counters.clock_resets == 1
+    rep = buf.push(ImuBatch(np.arange(10) * 0.005, np.zeros((10, 3))))
+    assert rep.accepted == 10 and buf.span == (0.0, 0.045)
+    # the candidate of the old clock is gone with it: no rebase onto 500 s later
+    buf.push(ImuBatch(0.05 + np.arange(60) * 0.005, np.zeros((60, 3))))
+    span = buf.span
+    assert span is not None and span[1] < 1.0 and buf.counters.clock_resets == 1
+
+
 def test_empty_buffer_answers_none() -> None:
     buf = ImuBuffer()
     assert buf.orientations(np.array([1.0]), np.zeros(3), 1.0) is None
