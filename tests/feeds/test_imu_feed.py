@@ -406,8 +406,8 @@ def test_a_gyro_feed_taken_over_by_another_worker_goes_on_with_its_gyro(
     assert jump <= max(steps) + 1.0, (jump, max(steps))
 
 
-@pytest.mark.parametrize("back_s", [3.0, 3600.0])
-def test_a_publisher_restarted_on_an_earlier_clock_gets_its_gyro_back(
+@pytest.mark.parametrize("back_s", [3.0, 3600.0, -3600.0])
+def test_a_publisher_restarted_on_another_clock_gets_its_gyro_back(
     service_transport: Transport,
     client_transport: Transport,
     rs_clip: SyntheticClip,
@@ -419,7 +419,8 @@ def test_a_publisher_restarted_on_an_earlier_clock_gets_its_gyro_back(
     clock. The feed counts the clock reset, forgets the samples of the old clock, and the
     gyro covers the frames again within two frames, on the same reference, with no engine
     error. Without this, samples more than the retention behind the newest one held were
-    dropped as late until the new clock caught up (an hour here)."""
+    dropped as late until the new clock caught up (an hour here). A clock set forward
+    (``back_s`` < 0) is the buffer's own clock jump: rebased after 50 consistent samples."""
     spec = _spec(rs_clip, f"clockback{int(back_s)}")
     worker = FeedWorker(spec, service_transport)
     worker.start()
