@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 QuatPart = Annotated[float, Field(ge=-1.0, le=1.0)]  # a unit quaternion's component
 LensCoef = Annotated[float, Field(ge=-10.0, le=10.0)]  # beyond any real lens of this model
 Rate = Annotated[float, Field(ge=-35.0, le=35.0)]  # rad/s: a MEMS gyro's range (2000 deg/s)
+Dimension = Annotated[int, Field(ge=1, le=16384)]  # px: a frame's width or height
 
 NOMINAL_FOV_DEG = 60.0
 """The one default horizontal field of view of a camera whose focal length is not set."""
@@ -32,9 +33,10 @@ CALIBRATED_FIELDS = (
     "gyro_delay_s",
     "gyro_bias",
     "cam_from_gyro",
+    "size",
 )
 """The fields of :class:`CameraConfig` whose uncertainties :class:`CalibrationPrior`
-describes."""
+describes, and the frame size the pixel values among them are given at."""
 
 
 class CalibrationPrior(BaseModel):
@@ -116,6 +118,12 @@ class CameraConfig(BaseModel):
         },
     )
 
+    size: tuple[Dimension, Dimension] | None = Field(
+        None,
+        description="frame size (w, h) px at which focal_px, cx and cy are given: frames of "
+        "another size scale them (a stream scaled from the same sensor), as lens profiles "
+        "do; null: they are at whatever size the frames come",
+    )
     calibration_std: CalibrationPrior | None = Field(
         None,
         description="uncertainties of the calibrated values (f, c, t_r, t_d, b_g, q_c) when "
@@ -159,16 +167,43 @@ class CameraConfig(BaseModel):
         """Whether the sensor has a rolling shutter (``readout_s`` > 0)."""
         return self.readout_s > 0.0
 
-    def focal(self, width: int) -> float:
-        """Focal length, px: ``focal_px``, else from ``fov_deg`` over ``width`` px."""
+    def at(self, width: int, height: int) -> CameraConfig:
+        """This model for frames of (width, height) px: with a ``size`` that differs,
+        ``focal_px`` scaled by the width ratio, ``cx`` and ``cy`` by the width and height
+        ratios about pixel centres (``x -> (x + 0.5) s - 0.5``), the uncertainties of
+        ``calibration_std`` in px with them, and ``size`` set to the new one; otherwise
+        itself. Distortion (in normalised coordinates), readout and gyro values do not
+        depend on the size. A crop (another aspect ratio) is scaled the same way: the
+        model cannot tell it from a scaled stream."""
+        if self.size is None or self.size == (width, height):
+            return self
+        sx, sy = width / self.size[0], height / self.size[1]
+        update: dict[str, object] = {"size": (width, height)}
         if self.focal_px is not None:
-            return self.focal_px
+            update["focal_px"] = self.focal_px * sx
+        if self.cx is not None:
+            update["cx"] = (self.cx + 0.5) * sx - 0.5
+        if self.cy is not None:
+            update["cy"] = (self.cy + 0.5) * sy - 0.5
+        if self.calibration_std is not None:
+            sd = self.calibration_std
+            update["calibration_std"] = sd.model_copy(
+                update={"f_px": sd.f_px * sx, "c_px": sd.c_px * max(sx, sy)}
+            )
+        return self.model_copy(update=update)
+
+    def focal(self, width: int) -> float:
+        """Focal length, px, for frames ``width`` px wide: ``focal_px`` (scaled from
+        ``size``), else from ``fov_deg``."""
+        if self.focal_px is not None:
+            return self.focal_px * (1.0 if self.size is None else width / self.size[0])
         return (width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
 
     def matrix(self, width: int, height: int) -> NDArray[np.float64]:
         """(3, 3) K for a (width, height) frame: focal (or from fov_deg), principal point
-        (or the image centre ``((W - 1) / 2, (H - 1) / 2)``)."""
-        f = self.focal(width)
-        cx = (width - 1) / 2.0 if self.cx is None else self.cx
-        cy = (height - 1) / 2.0 if self.cy is None else self.cy
+        (or the image centre ``((W - 1) / 2, (H - 1) / 2)``), scaled from ``size`` (:meth:`at`)."""
+        cam = self.at(width, height)
+        f = cam.focal(width)
+        cx = (width - 1) / 2.0 if cam.cx is None else cam.cx
+        cy = (height - 1) / 2.0 if cam.cy is None else cam.cy
         return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])

@@ -50,11 +50,14 @@ def calibration_report(est: CalibrationEstimate | None) -> CalibrationReport | N
     )
 
 
-def adopted_camera(camera: CameraConfig, cal: CalibrationReport) -> CameraConfig:
+def adopted_camera(
+    camera: CameraConfig, cal: CalibrationReport, size: tuple[int, int] | None
+) -> CameraConfig:
     """``camera`` with the calibrated quantities of ``cal`` (focal, principal point,
     readout, gyro delay, bias, camera-gyro rotation) and their uncertainties
-    (``calibration_std``: the next calibration starts from them); the lens and the field of
-    view stay.
+    (``calibration_std``: the next calibration starts from them), at the frame ``size``
+    (w, h) they were estimated at (None: unknown, left as it was); the lens and the field
+    of view stay.
     Validated as a new model (ValueError when an estimate is outside the model's bounds)."""
     sd, tiny = cal.std, 1e-9
     update = {
@@ -65,6 +68,7 @@ def adopted_camera(camera: CameraConfig, cal: CalibrationReport) -> CameraConfig
         "gyro_delay_s": cal.delay_s,
         "gyro_bias": cal.gyro_bias,
         "cam_from_gyro": cal.cam_from_gyro,
+        **({"size": size} if size is not None else {}),
         "calibration_std": {
             "f_px": max(sd.f_px, tiny),
             "c_px": max(sd.cx_px, sd.cy_px, tiny),

@@ -46,7 +46,8 @@ class CameraModel(CameraConfig):
     @classmethod
     def of(cls, camera: CameraConfig, width: int, height: int) -> CameraModel:
         """The feed's camera at a (width, height) frame size."""
-        return cls.model_validate({**camera.model_dump(), "width": width, "height": height})
+        sized = camera.at(width, height)
+        return cls.model_validate({**sized.model_dump(), "width": width, "height": height})
 
     @property
     def config(self) -> CameraConfig:

@@ -64,6 +64,7 @@ def test_adopt_the_online_calibration(app_service: AppService, camera: Transport
     assert tuple(cam["gyro_bias"]) == cal.gyro_bias
     assert tuple(cam["cam_from_gyro"]) == cal.cam_from_gyro
     assert cam["distortion"] == list(start.distortion), "the lens is not calibrated: kept"
+    assert cam["size"] == [320, 240], "the pixel values hold at the frames' size"
     sd = cam["calibration_std"]  # the next calibration starts from these
     assert sd["f_px"] == cal.std.f_px and sd["readout_s"] == cal.std.readout_s
     assert sd["rot_deg"] == max(cal.std.rot_deg) and sd["bias"] == max(cal.std.gyro_bias)

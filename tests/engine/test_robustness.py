@@ -138,6 +138,38 @@ def test_lens_distortion_with_the_camera_model_given() -> None:
     assert without.mean_px > 1.0, without  # the undistorted view is not a homography of it
 
 
+def test_a_camera_model_given_at_another_frame_size_is_scaled_to_the_frames() -> None:
+    """The lens clip's camera model entered at twice its frame size, with that ``size``
+    (a profile of the camera's full-size stream, as lens profiles carry their calibration
+    size): scaled to the 640x360 frames, it is the model at their size (K to 1e-9 about
+    pixel centres, the engine's warps to 1e-6 px) and recovers the ground truth; the same
+    numbers without their size are a wrong focal length and principal point."""
+    cfg = SceneConfig.barrel(width=640, height=360, n_frames=60, seed=4)
+    clip = SyntheticClip(cfg)
+    own = camera_of(clip)
+    assert own.focal_px is not None and own.cx is not None and own.cy is not None
+    big = own.model_copy(
+        update={
+            "focal_px": own.focal_px * 2.0,
+            "cx": (own.cx + 0.5) * 2.0 - 0.5,
+            "cy": (own.cy + 0.5) * 2.0 - 0.5,
+            "size": (1280, 720),
+        }
+    )
+    assert np.allclose(big.matrix(640, 360), own.matrix(640, 360), atol=1e-9, rtol=0.0)
+    assert big.at(1280, 720) is big and big.at(640, 360).size == (640, 360)
+    engines = [Stabilizer(EngineConfig(camera=c)) for c in (own, big)]
+    for i in range(12):
+        frame = clip.frame(i)
+        a, b = (e.process(frame, render=False).warp for e in engines)
+        assert np.allclose(a, b, atol=1e-6, rtol=0.0), i
+    scaled = score_clip(_source(cfg), (COMBI,), camera=False, engine=EngineConfig(camera=big))
+    assert scaled[0].mean_px <= 0.3, scaled[0]
+    unsized = big.model_copy(update={"size": None})
+    wrong = score_clip(_source(cfg), (COMBI,), camera=False, engine=EngineConfig(camera=unsized))
+    assert wrong[0].mean_px > 1.0, wrong[0]
+
+
 def test_the_rendered_output_is_the_undistorted_reference_view() -> None:
     cfg = SceneConfig.barrel(width=640, height=360, n_frames=30, seed=4, n_cars=0, noise=0.0)
     clip = SyntheticClip(cfg)

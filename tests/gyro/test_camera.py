@@ -68,3 +68,33 @@ def test_project_normalize_round_trip() -> None:
     p = np.stack([rng.uniform(0, 1919, 200), rng.uniform(0, 1079, 200)], axis=1)
     back = cam.project(cam.normalize(p))
     assert np.abs(back - p).max() < 1e-6
+
+
+def test_a_model_given_at_another_size_is_scaled_with_its_uncertainties() -> None:
+    """``CameraModel.of`` a config given at 1920x1080 for 1280x720 frames: focal, principal
+    point (about pixel centres) and the calibration's px uncertainties scaled by 2/3, the
+    size-free values kept, and the result at its own size (a calibration's later update of
+    focal_px is not scaled again)."""
+    from service.camera_model import CalibrationPrior, CameraConfig
+
+    prior = CalibrationPrior(
+        f_px=3.0, c_px=1.5, readout_s=1e-4, delay_s=1e-4, bias=1e-3, rot_deg=0.1
+    )
+    given = CameraConfig(
+        focal_px=1500.0, cx=959.5, cy=539.5, readout_s=0.03, distortion=(-0.1, 0, 0, 0, 0),
+        size=(1920, 1080), calibration_std=prior,
+    )  # fmt: skip
+    cam = CameraModel.of(given, 1280, 720)
+    s = 1280 / 1920
+    assert abs(cam.f - 1000.0) < 1e-9
+    assert np.allclose(cam.principal_point, (639.5, 359.5), atol=1e-9, rtol=0.0)
+    assert cam.size == (1280, 720) and cam.config.size == (1280, 720)
+    assert cam.readout_s == 0.03 and cam.distortion == given.distortion
+    assert cam.calibration_std is not None
+    assert abs(cam.calibration_std.f_px - 3.0 * s) < 1e-12
+    assert abs(cam.calibration_std.c_px - 1.5 * s) < 1e-12
+    moved = cam.model_copy(update={"focal_px": 1010.0})
+    assert moved.f == 1010.0
+    # without a size the values hold at whatever size comes (as before)
+    plain = CameraModel.of(given.model_copy(update={"size": None}), 1280, 720)
+    assert plain.f == 1500.0

@@ -162,7 +162,8 @@ def adopt_calibration(
     principal point, t_r, t_d, b_g, q_c) becomes the feed's ``engine.camera``, persisted
     like a PATCH: a restarted or moved feed starts from it instead of the rough start."""
     spec = manager.get(feed_id)
-    imu = manager.stats(feed_id).imu
+    stats = manager.stats(feed_id)
+    imu = stats.imu
     cal = None if imu is None else imu.calibration
     if cal is None or cal.updates == 0:
         why = "no IMU received" if imu is None else "no update so far" if cal else "calibrate off"
@@ -170,7 +171,8 @@ def adopt_calibration(
             status.HTTP_409_CONFLICT, f"feed {feed_id!r} has no calibration estimate yet ({why})"
         )
     try:
-        camera = adopted_camera(spec.engine.camera, cal)
+        size = None if stats.width is None or stats.height is None else (stats.width, stats.height)
+        camera = adopted_camera(spec.engine.camera, cal, size)
     except ValueError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, f"cannot adopt the estimate: {exc}") from exc
     engine: dict[str, object] = {"camera": camera.model_dump(mode="json")}
