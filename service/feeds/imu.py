@@ -51,6 +51,9 @@ CLOCK_BACK_S = 1.0
 """A frame stamped this much earlier than the frame before it means the publisher's clock
 went back (a recording replayed from its own timestamps, an NTP step): the feed restarts
 its clock there (:meth:`FeedImu.frame_time`). Smaller steps back are frames out of order."""
+CLOCK_MISMATCH_S = 5.0
+"""The newest sample this far from a frame's ``ts`` (behind or ahead): the IMU stopped, or
+it is not stamped on the frames' clock. Reported in ``last_error`` and logged."""
 HOLD_LIVE_S = 1.0
 """A frame waits for its IMU samples (``InputPolicy.imu_hold_ms``) only while the newest
 sample is at most this far behind what the frame needs: further behind, the IMU stream
@@ -91,6 +94,8 @@ class FeedImu:
         self.hold_timeouts = 0  # ... and went on without them
         self.hold_ms = 0.0
         self._log = RateLimitedLog()
+        self._clock_log = RateLimitedLog()
+        self._lag: float | None = None  # last frame's ts - newest sample time, s
         self.batches_received = 0
         self.samples_received = 0
         self.overflowed = 0
@@ -200,7 +205,29 @@ class FeedImu:
             )
         if self._origin is None:
             self._origin = float(math.floor(ts) - ORIGIN_LEAD_S) if math.isfinite(ts) else 0.0
+        self._check_lag(ts)
         return ts - self._origin
+
+    def _check_lag(self, ts: float) -> None:
+        """Keep how far the newest sample trails the frame stamped ``ts``; beyond
+        :data:`CLOCK_MISMATCH_S` either way, say why the frames get no gyro."""
+        with self._lock:
+            newest = self._newest
+            self._lag = None if newest is None or not math.isfinite(ts) else ts - newest
+            lag = self._lag
+            if lag is None or abs(lag) <= CLOCK_MISMATCH_S:
+                return
+            where = "behind" if lag > 0 else "ahead of"
+            why = "the IMU stopped, or it is" if lag > 0 else "it is"
+            message = (
+                f"the newest IMU sample is {abs(lag):.1f} s {where} the frame's ts: {why} not "
+                "stamped on the frames' clock (docs/WIRE.md, IMU)"
+            )
+            self.last_error = message
+        ok, suppressed = self._clock_log.allow()
+        if ok:
+            more = f" ({suppressed} more since the last report)" if suppressed else ""
+            log.warning("feed %s: %s%s", self.feed_id, message, more)
 
     def take_clock_reset(self) -> bool:
         """Whether the clock restarted since the last call (the engine must be told)."""
@@ -286,6 +313,7 @@ class FeedImu:
             received, samples = self.batches_received, self.samples_received
             overflowed, gaps, ooo = self.overflowed, self.seq_gaps, self.seq_out_of_order
             held, timeouts = self.holds, self.hold_timeouts
+            lag = self._lag
         c = buffer.counters if buffer is not None else None
         return ImuStats(
             key=key,
@@ -306,6 +334,7 @@ class FeedImu:
             frames_held=held,
             hold_timeouts=timeouts,
             in_use=self.in_use,
+            lag_s=None if lag is None else round(lag, 6),
             calibration=calibration_report(calibration),
             last_error=self.last_error,
         )

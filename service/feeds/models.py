@@ -293,10 +293,20 @@ class ImuStats(BaseModel):
     )
     hold_timeouts: int = Field(0, description="... of which went on without all of them")
     in_use: bool = Field(False, description="the gyro covered the last processed frame")
+    lag_s: float | None = Field(
+        None,
+        description="the last frame's ts minus the newest sample's time, s: how far the "
+        "samples trail the frames (negative: ahead); beyond 5 s either way the IMU stopped "
+        "or is not on the frames' clock, and last_error says so (null before both came)",
+    )
     calibration: CalibrationReport | None = Field(
         None, description="online camera-gyro calibration (null when gyro.calibrate is off)"
     )
-    last_error: str | None = Field(None, description="the last refused IMU message's reason")
+    last_error: str | None = Field(
+        None,
+        description="the last refused IMU message's reason, or the last clock problem "
+        "(samples more than 5 s from the frames' ts)",
+    )
 
 
 class FeedStats(BaseModel):

@@ -131,6 +131,8 @@ def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
     imu = stats.imu
     assert imu is not None and imu.in_use and imu.key == spec.resolved_imu_key
     assert imu.frames_covered >= N_FRAMES - 1 and imu.frames_uncovered <= 1
+    # the samples run ahead of the frames by the publisher's lead, on the frames' clock
+    assert imu.lag_s is not None and -0.2 < imu.lag_s < 0.0, imu.lag_s
     # every hostile message counted by its reason; nothing else refused
 
     def refused() -> int:
@@ -453,3 +455,44 @@ def test_a_publisher_restarted_on_another_clock_gets_its_gyro_back(
     assert {m.reference_index for m in second} == {first[-1].reference_index}
     assert imu is not None and imu.clock_resets == 1
     assert stats.counters["engine_errors"] == 0 == stats.counters["stage_crashes"]
+
+
+def test_an_imu_on_another_clock_than_the_frames_is_named_as_such(
+    service_transport: Transport,
+    client_transport: Transport,
+    rs_clip: SyntheticClip,
+    rs_frames: list[NDArray[np.uint8]],
+) -> None:
+    """Samples stamped an hour before the frames (an IMU on its own clock): no frame can use
+    them, and the stats say why (``lag_s``, ``last_error``) instead of only counting
+    uncovered frames; the frames go on."""
+    spec = _spec(rs_clip, "otherclock")
+    worker = FeedWorker(spec, service_transport)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, spec, watch_frames=False)
+        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
+        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
+        warm_up(
+            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
+            lambda: worker.stats().imu is not None,
+        )
+        log = rs_clip.imu()
+        stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
+        base = float(math.floor(time.time()))
+        n = 8
+        metas = []
+        for i in range(n):
+            stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base - 3600.0)
+            metas.append(_send(client, rs_frames[i], i, base + rs_clip.frame_time(i)))
+        stats = worker.stats()
+    finally:
+        worker.stop()
+    assert [m.source_index for m in metas] == list(range(n)) and not any(m.gyro for m in metas)
+    imu = stats.imu
+    assert imu is not None and not imu.in_use and imu.frames_covered == 0
+    assert imu.lag_s is not None and abs(imu.lag_s - 3600.0) < 1.0, imu.lag_s
+    assert imu.last_error is not None and "not stamped on the frames' clock" in imu.last_error
+    said = float(imu.last_error.split(" s ")[0].rsplit(" ", 1)[1])
+    assert abs(said - 3600.0) < 1.0 and "behind" in imu.last_error, imu.last_error
+    assert stats.last_error is None and stats.counters["engine_errors"] == 0
