@@ -87,6 +87,9 @@ class FeedStatsCollector(Collector):
             labels=["feed", "reason"],
         )
         gyro_used = gauge("gyro_in_use", "1 when the gyro covered the last processed frame")
+        imu_lag = gauge(
+            "imu_lag_seconds", "Last frame's ts minus the newest IMU sample's time (stats lag_s)"
+        )
         calib = gauge("calibration", "Online camera-gyro calibration estimate (SI, px)", ("param",))
         calib_std = gauge(
             "calibration_std", "One standard deviation of the calibration estimate", ("param",)
@@ -118,10 +121,12 @@ class FeedStatsCollector(Collector):
                     family.add_metric(f, val)
             if s.imu is not None:
                 _imu_metrics(s, imu_batches, imu_samples, imu_rejected, imu_dropped, gyro_used)
+                if s.imu.lag_s is not None:
+                    imu_lag.add_metric(f, s.imu.lag_s)
                 _calibration_metrics(s, calib, calib_std)
         yield from (received, processed, dropped, rejected, resets, engine)
         yield from (fps, latency, lock, up, feed_state, since, correction, mpvd, fd)
-        yield from (imu_batches, imu_samples, imu_rejected, imu_dropped, gyro_used)
+        yield from (imu_batches, imu_samples, imu_rejected, imu_dropped, gyro_used, imu_lag)
         yield from (calib, calib_std)
         yield from self._capacity()
 

@@ -65,6 +65,7 @@ def test_imu_feed_metrics() -> None:
         rejected={"non_finite": 2, "bad_count": 1},
         samples_dropped={"late": 4, "duplicate": 0},
         in_use=True,
+        lag_s=-0.04,
         calibration=CAL,
     )
     got = _scrape([FeedStats(id="cam", imu=imu), FeedStats(id="plain")])
@@ -80,6 +81,7 @@ def test_imu_feed_metrics() -> None:
         == 4.0
     )
     assert got["stillpoint_feed_gyro_in_use"] == {(("feed", "cam"),): 1.0}
+    assert got["stillpoint_feed_imu_lag_seconds"] == {(("feed", "cam"),): -0.04}
     est, std = got["stillpoint_feed_calibration"], got["stillpoint_feed_calibration_std"]
 
     def key(param: str) -> tuple[tuple[str, str], ...]:
