@@ -81,6 +81,23 @@ def test_page_loads_and_lists_the_feed_with_its_state(page: Any, service: Servic
     assert page.get_attribute("#d-lock", "data-lock") in {"locked", "coasting", "lost"}
 
 
+def test_an_imu_feed_shows_its_gyro_and_imu_lag(page: Any, service: Service) -> None:
+    """The synthetic camera streams its IMU with the frames: the feed's detail says whether
+    the gyro covers the frames and how far the samples trail them, as the stats do."""
+    page.wait_for_selector('#d-summary [data-stat="gyro"]', timeout=20_000)
+    page.wait_for_function(
+        """() => {
+            const el = document.querySelector('#d-summary [data-stat="IMU lag"]');
+            return el && / ms$/.test(el.textContent);
+        }""",
+        timeout=20_000,
+    )
+    imu = service.stats()["imu"]
+    assert imu is not None and imu["lag_s"] is not None and abs(imu["lag_s"]) < 1.0, imu
+    gyro = page.text_content('#d-summary [data-stat="gyro"]') or ""
+    assert gyro.split(" ", 1)[1] in {"in use", "not covering"}, gyro
+
+
 def test_both_streams_show_moving_720p_images(page: Any, service: Service) -> None:
     for canvas in ("raw-canvas", "stab-canvas"):
         page.wait_for_function(

@@ -181,6 +181,18 @@ function renderDetailStats() {
     ["mpvd", fmt(s.mpvd, 2)],
   ];
   if (s.worker) items.push(["worker", s.worker]); // the cluster worker that owns the feed
+  const imu = s.imu; // an IMU feed: is the gyro used, how far its samples trail, calibration
+  if (imu) {
+    items.push(["gyro", imu.in_use ? "in use" : "not covering"]);
+    items.push(["IMU lag", imu.lag_s == null ? "–" : fmt(imu.lag_s * 1000, 0, " ms")]);
+    const cal = imu.calibration;
+    if (cal) {
+      items.push(["f", fmt(cal.f_px, 1, " px")]);
+      items.push(["t_d", fmt(cal.delay_s * 1000, 2, " ms")]);
+      items.push(["t_r", fmt(cal.readout_s * 1000, 2, " ms")]);
+      items.push(["calibration", `${cal.updates} updates${cal.frozen ? ", frozen" : ""}`]);
+    }
+  }
   summary.replaceChildren(
     ...items.map(([k, v]) => {
       const span = document.createElement("span");
@@ -192,10 +204,16 @@ function renderDetailStats() {
       return span;
     }),
   );
-  if (s.last_error) {
+  const errors = [
+    ["last error", s.last_error],
+    ["IMU", imu && imu.last_error],
+  ];
+  for (const [label, text] of errors) {
+    if (!text) continue;
     const err = document.createElement("span");
     err.className = "stat stat-error";
-    err.textContent = `last error: ${s.last_error}`;
+    err.dataset.stat = label;
+    err.textContent = `${label}: ${text}`;
     summary.append(err);
   }
 }
