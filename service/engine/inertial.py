@@ -170,6 +170,9 @@ class Inertial:
             self._prev_orientation = None
             self.uncovered += 1
         self._calibrate(t, raw)
+        start = self.needed_from()
+        if start is not None:  # older samples can never be read: from now on they are late
+            self.imu.commit(start)
         return GyroFrame(self._r, rows, step, cam)
 
     def _clamp(self, times: F64 | float) -> F64:

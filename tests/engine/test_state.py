@@ -15,7 +15,7 @@ from service.engine.config import EngineConfig, Method
 from service.engine.inertial import KEEP_MARGIN_S
 from service.engine.state import StateError, decode_attrs, encode_attrs
 from service.evaluation.stress import camera_config
-from service.gyro.imu import ImuBatch
+from service.gyro.imu import DropReason, ImuBatch
 from service.sim import SceneConfig, SyntheticClip
 
 W, H = 320, 240
@@ -155,6 +155,27 @@ def test_an_imu_feed_exports_only_the_samples_a_later_frame_can_read() -> None:
         assert a.calibration is not None and b.calibration is not None
         assert b.calibration.camera == a.calibration.camera
     assert restored.counters == original.counters
+
+
+def test_samples_no_later_frame_can_read_are_refused_as_late() -> None:
+    """After a frame, samples older than the earliest time a later frame can ask for (the
+    state's trim point) are refused and counted as late; younger ones, even behind the
+    newest held, are merged. Before, only samples beyond the 10 s retention were late."""
+    clip = SyntheticClip(SceneConfig.rolling_shutter(width=W, height=180, n_frames=100, seed=4))
+    log = clip.imu()
+    config = EngineConfig(method=Method.COMBI_PER_GYRO, camera=camera_config(clip.calibration))
+    stab = Stabilizer(config)
+    keep = (log.t < 1.2) | (log.t > 1.8)  # a hole of 0.6 s, filled late below
+    stab.add_imu(ImuBatch(log.t[keep], log.gyro[keep], log.accel[keep]))
+    for i in range(100):
+        stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    start = clip.frame_time(99) - MAX_GYRO_DELAY_S - KEEP_MARGIN_S
+    assert 1.2 < start < 1.8  # the hole straddles what later frames can still read
+    hole = ~keep
+    report = stab.add_imu(ImuBatch(log.t[hole], log.gyro[hole], log.accel[hole]))
+    early = int((log.t[hole] <= start).sum())
+    assert early > 0 and report.dropped[DropReason.LATE] == early
+    assert report.accepted == int(hole.sum()) - early and report.reordered == report.accepted
 
 
 LIVE_METHODS = [m for m in Method if m is not Method.GYRO_REGRESSION]
