@@ -295,8 +295,9 @@ class ImuStats(BaseModel):
     in_use: bool = Field(False, description="the gyro covered the last processed frame")
     lag_s: float | None = Field(
         None,
-        description="the last frame's ts minus the newest sample's time, s: how far the "
-        "samples trail the frames (negative: ahead); beyond 5 s either way the IMU stopped "
+        description="the last processed frame's ts minus the newest sample's time when it "
+        "was processed, s: how far the samples trail the frames (negative: ahead, by the "
+        "publisher's lead and the frame's own delay); beyond 5 s either way the IMU stopped "
         "or is not on the frames' clock, and last_error says so (null before both came)",
     )
     calibration: CalibrationReport | None = Field(
