@@ -12,6 +12,7 @@ import math
 import struct
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ from service.feeds.worker import FeedWorker
 from service.gyro.imu import ImuBatch
 from service.media.publish import ImuStream
 from service.sim.synthetic import SceneConfig, SyntheticClip
-from service.transport import Channel, FrameMeta, Transport, encode_frame
+from service.transport import Channel, FrameMeta, Publisher, Transport, encode_frame
 from service.transport.imu_wire import IMU_ENCODING, encode_imu
 from service.transport.wire import FrameEncoding
 from tests.fixtures import FeedClient, camera_of, wait_until, warm_up
@@ -408,6 +409,27 @@ def test_a_gyro_feed_taken_over_by_another_worker_goes_on_with_its_gyro(
     assert jump <= max(steps) + 1.0, (jump, max(steps))
 
 
+@contextmanager
+def _imu_feed(
+    spec: FeedSpec, service_transport: Transport, client_transport: Transport
+) -> Iterator[tuple[FeedWorker, FeedClient, Publisher]]:
+    """A started worker of ``spec``, a frame client and an IMU publisher, after a refused
+    probe has been counted (the zenoh routes are set up then); the worker stops after."""
+    worker = FeedWorker(spec, service_transport)
+    worker.start()
+    try:
+        client = FeedClient(client_transport, spec, watch_frames=False)
+        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
+        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
+        warm_up(
+            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
+            lambda: worker.stats().imu is not None,
+        )
+        yield worker, client, imu_pub
+    finally:
+        worker.stop()
+
+
 @pytest.mark.parametrize("back_s", [3.0, 3600.0, -3600.0])
 def test_a_publisher_restarted_on_another_clock_gets_its_gyro_back(
     service_transport: Transport,
@@ -424,30 +446,19 @@ def test_a_publisher_restarted_on_another_clock_gets_its_gyro_back(
     dropped as late until the new clock caught up (an hour here). A clock set forward
     (``back_s`` < 0) is the buffer's own clock jump: rebased after 50 consistent samples."""
     spec = _spec(rs_clip, f"clockback{int(back_s)}")
-    worker = FeedWorker(spec, service_transport)
-    worker.start()
-    try:
-        client = FeedClient(client_transport, spec, watch_frames=False)
-        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
-        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
-        warm_up(
-            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
-            lambda: worker.stats().imu is not None,
-        )
-        log = rs_clip.imu()
-        base = float(math.floor(time.time()))
-        n = 14
-        metas = []
+    log = rs_clip.imu()
+    base = float(math.floor(time.time()))
+    n = 14
+    metas = []
+    with _imu_feed(spec, service_transport, client_transport) as (worker, client, imu_pub):
         for run, start in enumerate((base, base - back_s)):
             stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
             for i in range(n):
                 stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, start)
                 ts = start + rs_clip.frame_time(i)
                 metas.append(_send(client, rs_frames[i], run * n + i, ts))
-        imu = worker.stats().imu
         stats = worker.stats()
-    finally:
-        worker.stop()
+    imu = stats.imu
     first, second = metas[:n], metas[n:]
     assert all(m.gyro for m in first[2:])
     assert all(m.gyro for m in second[2:]), [m.gyro for m in second]
@@ -466,28 +477,17 @@ def test_an_imu_on_another_clock_than_the_frames_is_named_as_such(
     """Samples stamped an hour before the frames (an IMU on its own clock): no frame can use
     them, and the stats say why (``lag_s``, ``last_error``) instead of only counting
     uncovered frames; the frames go on."""
+    log = rs_clip.imu()
+    stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
+    base = float(math.floor(time.time()))
+    n = 8
+    metas = []
     spec = _spec(rs_clip, "otherclock")
-    worker = FeedWorker(spec, service_transport)
-    worker.start()
-    try:
-        client = FeedClient(client_transport, spec, watch_frames=False)
-        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
-        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
-        warm_up(
-            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
-            lambda: worker.stats().imu is not None,
-        )
-        log = rs_clip.imu()
-        stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
-        base = float(math.floor(time.time()))
-        n = 8
-        metas = []
+    with _imu_feed(spec, service_transport, client_transport) as (worker, client, imu_pub):
         for i in range(n):
             stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base - 3600.0)
             metas.append(_send(client, rs_frames[i], i, base + rs_clip.frame_time(i)))
         stats = worker.stats()
-    finally:
-        worker.stop()
     assert [m.source_index for m in metas] == list(range(n)) and not any(m.gyro for m in metas)
     imu = stats.imu
     assert imu is not None and not imu.in_use and imu.frames_covered == 0
