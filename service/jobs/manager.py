@@ -404,6 +404,10 @@ class JobManager:
     def _finish(self, job_id: str, outcome: tuple[str, object], run: _Running) -> None:
         kind, value = outcome
         with self._lock:
+            # no longer running, in the same step as its end state: a delete from now on
+            # finds it finished and removes its folder itself (before, one that came between
+            # the end state and the worker's cleanup left the folder behind)
+            self._running.pop(job_id, None)
             job = self._jobs.get(job_id)
             if job is None:  # deleted while it ran: its child has stopped now
                 self._remove_folder(job_id)
@@ -411,7 +415,7 @@ class JobManager:
                 return
             if kind == "cancelled" and run.shutdown:
                 # a graceful service stop: queued again, this start not counted
-                self._set(
+                job = self._set(
                     job,
                     state=JobState.QUEUED,
                     stage="queued",
@@ -420,14 +424,14 @@ class JobManager:
                     note="interrupted by a service shutdown; restarts from scratch",
                 )
             elif kind == "done" and isinstance(value, JobResult):
-                self._set(
+                job = self._set(
                     job, state=JobState.DONE, stage="done", progress=1.0, finished=now(),
                     result=value, frames=value.frames,
                 )  # fmt: skip
             elif kind == "cancelled":
-                self._set(job, state=JobState.CANCELLED, stage="cancelled", finished=now())
+                job = self._set(job, state=JobState.CANCELLED, stage="cancelled", finished=now())
             else:
-                self._set(
+                job = self._set(
                     job, state=JobState.FAILED, stage="failed", finished=now(), error=str(value)
                 )
-        log.info("job %s: %s", job_id, self._jobs[job_id].state.value)
+        log.info("job %s: %s", job_id, job.state.value)

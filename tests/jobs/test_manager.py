@@ -69,6 +69,32 @@ def test_a_corrupt_clip_fails_with_a_clear_reason(make_manager: MakeManager) -> 
     assert not list(manager.folder(job.id).glob("*"))
 
 
+def test_a_job_deleted_as_it_finishes_leaves_no_folder(
+    make_manager: MakeManager, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A delete that comes right after the job's end state (a client saw it failed and
+    deleted it) while its worker has not cleaned up yet: the folder goes too. The delete is
+    made from the end state's log line, so the order is certain. Before, that delete took
+    the job for a running one and left its folder for a cleanup that had already passed."""
+    from service.jobs import manager as jobs_manager
+
+    manager = make_manager("thread")
+    seen: list[tuple[bool, bool]] = []  # (folder there before, delete said "running")
+    real = jobs_manager.log.info
+
+    def info(msg: str, *args: object) -> None:
+        real(msg, *args)
+        if msg == "job %s: %s" and args[1] == "failed" and not seen:
+            job_id = str(args[0])
+            seen.append((manager.folder(job_id).exists(), manager.delete(job_id)))
+
+    monkeypatch.setattr(jobs_manager.log, "info", info)
+    job = manager.submit(JobRequest(input=CORRUPT))
+    assert wait_until(lambda: bool(seen), WAIT)
+    assert seen == [(True, False)]
+    assert not manager.folder(job.id).exists()
+
+
 def test_a_clip_removed_before_its_job_starts_fails(
     make_manager: MakeManager, recordings: Path
 ) -> None:
