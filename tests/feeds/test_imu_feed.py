@@ -94,6 +94,11 @@ def _malformed() -> list[tuple[str, bytes, str, bytes | None]]:
     ]  # fmt: skip
 
 
+def _received(worker: FeedWorker) -> int:
+    imu = worker.stats().imu
+    return 0 if imu is None else imu.batches_received
+
+
 def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
     gyro_worker: FeedWorker,
     client_transport: Transport,
@@ -120,6 +125,8 @@ def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
     metas = []
     for i, image in enumerate(rs_frames[:N_FRAMES]):
         stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
+        if i == 0:  # the first batch makes it an IMU feed: in before frame 0 (no hold yet)
+            assert wait_until(lambda: _received(gyro_worker) >= 1)
         if i == N_FRAMES // 2:  # the hostile messages between two frames
             for _, payload, encoding, attachment in hostile:
                 imu_pub.put(payload, encoding=encoding, attachment=attachment)
