@@ -91,6 +91,7 @@ class FeedImu:
         self._newest: float | None = None  # newest sample time, publisher clock
         self._silent = False  # a hold timed out and no batch came since: do not wait
         self.holds = 0  # frames that waited for their samples
+        self.waiting = False  # a frame waits for its samples now
         self.hold_timeouts = 0  # ... and went on without them
         self.hold_ms = 0.0
         self._log = RateLimitedLog()
@@ -245,9 +246,11 @@ class FeedImu:
             if not self._would_wait(target, timeout_s):
                 return self._newest is not None and self._newest >= target
             t0 = time.monotonic()
+            self.waiting = True
             covered = self._lock.wait_for(
                 lambda: self._newest is not None and self._newest >= target, timeout_s
             )
+            self.waiting = False
             self.holds += 1
             self.hold_timeouts += not covered
             self._silent = not covered
@@ -312,7 +315,7 @@ class FeedImu:
             rejected = dict(self._rejected)
             received, samples = self.batches_received, self.samples_received
             overflowed, gaps, ooo = self.overflowed, self.seq_gaps, self.seq_out_of_order
-            held, timeouts = self.holds, self.hold_timeouts
+            held, timeouts, waiting = self.holds, self.hold_timeouts, self.waiting
             lag = self._lag
         c = buffer.counters if buffer is not None else None
         return ImuStats(
@@ -333,6 +336,7 @@ class FeedImu:
             frames_uncovered=uncovered,
             frames_held=held,
             hold_timeouts=timeouts,
+            waiting=waiting,
             in_use=self.in_use,
             lag_s=None if lag is None else round(lag, 6),
             calibration=calibration_report(calibration),

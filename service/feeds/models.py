@@ -292,6 +292,7 @@ class ImuStats(BaseModel):
         0, description="frames that waited for their samples (input.imu_hold_ms)"
     )
     hold_timeouts: int = Field(0, description="... of which went on without all of them")
+    waiting: bool = Field(False, description="a frame is waiting for its samples now")
     in_use: bool = Field(False, description="the gyro covered the last processed frame")
     lag_s: float | None = Field(
         None,

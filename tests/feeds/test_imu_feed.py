@@ -94,6 +94,11 @@ def _malformed() -> list[tuple[str, bytes, str, bytes | None]]:
     ]  # fmt: skip
 
 
+def _waiting(worker: FeedWorker) -> bool:
+    imu = worker.stats().imu
+    return imu is not None and imu.waiting
+
+
 def _received(worker: FeedWorker) -> int:
     imu = worker.stats().imu
     return 0 if imu is None else imu.batches_received
@@ -267,9 +272,6 @@ def test_a_corpus_of_mutated_imu_messages_never_stops_the_feed(
         worker.stop()
 
 
-LATE_S = 0.2
-
-
 @pytest.mark.parametrize("hold_ms", [0.0, 500.0])
 def test_frames_wait_for_late_imu_batches(
     service_transport: Transport,
@@ -279,7 +281,8 @@ def test_frames_wait_for_late_imu_batches(
     hold_ms: float,
 ) -> None:
     """IMU batches that arrive after their frame (a batching IMU, another route): with
-    ``input.imu_hold_ms`` the frame waits for them and uses the gyro; without, it goes on
+    ``input.imu_hold_ms`` the frame waits for them (the batch is sent once it is seen
+    waiting, without its CPU slot) and uses the gyro; without, it goes on
     with no gyro. When the IMU stops, one frame waits its hold, the next ones do not."""
     from service.feeds.models import InputPolicy
 
@@ -316,8 +319,13 @@ def test_frames_wait_for_late_imu_batches(
             if hold_ms == 0.0:  # the frame's samples come only after it was processed
                 assert client.wait_metas(before + 1, 30.0)
                 stream.send_until(imu_pub, stream.frame_time(i), base)
-            else:  # ... or 0.2 s after the frame, while it waits
-                time.sleep(LATE_S)
+            else:  # ... or while it waits for them
+                if i >= 3:  # (see below)
+                    assert wait_until(lambda: _waiting(worker), 30.0)
+                    # a waiting frame gives its CPU slot back: a slot is for the work only
+                    token = governor.acquire(0.0)
+                    assert token is not None, "the waiting frame holds the only slot"
+                    token.release()
                 stream.send_until(imu_pub, stream.frame_time(i), base)
                 assert client.wait_metas(before + 1, 30.0)
             metas.append(client.metas[before])
@@ -332,9 +340,6 @@ def test_frames_wait_for_late_imu_batches(
         else:
             assert all(m.gyro for m in later), "every frame waited for its samples"
             assert imu.frames_held >= 1 and imu.hold_timeouts == 0
-            # a waiting frame gives its CPU slot back: a slot is held for the work only
-            frame_ms = governor.capacity().frame_ms
-            assert frame_ms is not None and frame_ms < LATE_S * 1e3 / 2, frame_ms
             # the IMU stops: one frame waits its hold in vain, the next go on at once
             for i in range(n, n + 3):
                 before = len(client.metas)
