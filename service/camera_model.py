@@ -58,6 +58,30 @@ class CalibrationPrior(BaseModel):
         ..., gt=0.0, le=90.0, description="camera-gyro rotation q_c (the largest axis), degrees"
     )
 
+    @classmethod
+    def of_std(
+        cls,
+        *,
+        f_px: float,
+        c_px: tuple[float, float],
+        readout_s: float,
+        delay_s: float,
+        bias: tuple[float, float, float],
+        rot_deg: tuple[float, float, float],
+    ) -> CalibrationPrior:
+        """From a calibration's standard deviations (per axis where it has axes): the
+        larger axis of each, above a tiny floor (a prior is positive). ValueError beyond
+        the fields' bounds."""
+        tiny = 1e-9
+        return cls(
+            f_px=max(f_px, tiny),
+            c_px=max(*c_px, tiny),
+            readout_s=max(readout_s, tiny),
+            delay_s=max(delay_s, tiny),
+            bias=max(*bias, tiny),
+            rot_deg=max(*rot_deg, tiny),
+        )
+
 
 class CameraConfig(BaseModel):
     """The feed's camera, the one camera model of the engine and the gyro system, at the

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from service.arrays import F64, Matrix
-from service.camera_model import MAX_GYRO_DELAY_S
+from service.camera_model import MAX_GYRO_DELAY_S, CalibrationPrior, CameraConfig
 from service.engine.config import EngineConfig, GyroConfig
 from service.engine.geometry import Scaling
 from service.engine.image import Gray
@@ -66,14 +66,24 @@ class GyroFrame:
 class Inertial:
     """Orientation chain, row rotations and online calibration of one feed at one size."""
 
+    _informed = False  # (the default of a state exported before the attribute existed)
+
     def __init__(
-        self, cfg: EngineConfig, scaling: Scaling, imu: ImuBuffer, fps: float | None = None
+        self,
+        cfg: EngineConfig,
+        scaling: Scaling,
+        imu: ImuBuffer,
+        fps: float | None = None,
+        start: CameraConfig | None = None,
     ) -> None:
+        """``start``: the camera to begin from instead of ``cfg.camera`` (a rebuilt feed's
+        calibration so far, :meth:`carried`)."""
         self._cfg = cfg.gyro
         self._scaling = scaling
         self.imu = imu
         w, h = scaling.full
-        self._configured = CameraModel.of(cfg.camera, w, h)
+        self._configured = CameraModel.of(start if start is not None else cfg.camera, w, h)
+        self._informed = self._configured.calibration_std is not None  # not a rough start
         self.camera = self._configured
         self._calibrator: OnlineCalibrator | None = None
         self._estimate: CalibrationEstimate | None = None
@@ -127,6 +137,30 @@ class Inertial:
         if self._estimate is None or self._estimate.frozen != cal.frozen:
             self._estimate = cal.estimate()
         return self._estimate
+
+    def carried(self) -> CameraConfig | None:
+        """The calibration so far, as the camera a rebuilt feed starts from: the estimate
+        at this frame size (``size`` set, so another size scales it) with its
+        uncertainties as ``calibration_std``. None without a calibration, before the first
+        update of a rough start, or when an uncertainty is beyond the model's bounds."""
+        est = self.estimate
+        if est is None or (est.updates == 0 and not self._informed):
+            return None
+        cam, sd = est.camera, est.std
+        try:
+            prior = CalibrationPrior.of_std(
+                f_px=sd.f_px,
+                c_px=(sd.cx_px, sd.cy_px),
+                readout_s=sd.readout_s,
+                delay_s=sd.delay_s,
+                bias=sd.bias,
+                rot_deg=sd.rot_deg,
+            )
+        except ValueError:
+            return None
+        return cam.config.model_copy(
+            update={"size": (cam.width, cam.height), "calibration_std": prior}
+        )
 
     def needed_until(self, t: float) -> float:
         """The latest gyro-clock time the samples must reach for the frame stamped ``t``

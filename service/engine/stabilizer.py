@@ -135,6 +135,7 @@ class Stabilizer:
         # sensor stages (inertial.py, rowbands.py): None on a plain 2D feed
         self._imu: ImuBuffer | None = None
         self._inertial: Inertial | None = None
+        self._carry_calibration = True  # a rebuild starts from the calibration so far
         self._shutter: ImageShutter | None = None
         self._rotation: RotationCombiner | None = None
         self._gyro_rows = False
@@ -229,7 +230,10 @@ class Stabilizer:
         Border and sanity-bound changes apply from the next frame and keep the state
         (the registration gate's new values apply from the next reference). Any other
         change (method, tracker, filter, camera) rebuilds the estimators and restarts the
-        reference on the next frame, as :meth:`reset_reference` describes.
+        reference on the next frame, as :meth:`reset_reference` describes. An IMU feed's
+        online calibration carries on from its estimate so far through a rebuild (as
+        through a change of the frame size, scaled to it), unless the camera model
+        changed: then it starts from the new one.
         """
         old = self._config
         self._config = config
@@ -244,6 +248,8 @@ class Stabilizer:
         ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
             self._needs_build = True
             self._pending_reset = True
+            # a new camera model is the operator's: the calibration starts from it
+            self._carry_calibration = self._carry_calibration and config.camera == old.camera
         elif self._size is not None:
             self._set_bounds(self._size)
             if self._inertial is not None:
@@ -376,12 +382,15 @@ class Stabilizer:
         """The sensor stages of this feed (module docstring); returns the lens the estimators
         must map their points through (None when they see rectified, ideal images)."""
         source = cfg.rolling_shutter.source
+        prev = self._inertial if self._carry_calibration else None
+        self._carry_calibration = True
         self._gyro = None
         self._accepted_reg = None
         self._inertial = None
         self._shutter = None
         if self._imu is not None:
-            self._inertial = Inertial(cfg, self._scaling, self._imu)
+            start = prev.carried() if prev is not None else None
+            self._inertial = Inertial(cfg, self._scaling, self._imu, start=start)
         self._gyro_rows = self._inertial is not None and source in (
             RollingShutterSource.AUTO,
             RollingShutterSource.GYRO,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.camera_model import CameraConfig
+from service.camera_model import CalibrationPrior, CameraConfig
 from service.engine.result import FrameResult
 from service.gyro.calibration import CalibrationEstimate
 from service.transport import CalibrationReport, CalibrationStdReport, FrameMeta, Message
@@ -59,7 +59,7 @@ def adopted_camera(
     (w, h) they were estimated at (None: unknown, left as it was); the lens and the field
     of view stay.
     Validated as a new model (ValueError when an estimate is outside the model's bounds)."""
-    sd, tiny = cal.std, 1e-9
+    sd = cal.std
     update = {
         "focal_px": cal.f_px,
         "cx": cal.cx_px,
@@ -69,14 +69,14 @@ def adopted_camera(
         "gyro_bias": cal.gyro_bias,
         "cam_from_gyro": cal.cam_from_gyro,
         **({"size": size} if size is not None else {}),
-        "calibration_std": {
-            "f_px": max(sd.f_px, tiny),
-            "c_px": max(sd.cx_px, sd.cy_px, tiny),
-            "readout_s": max(sd.readout_s, tiny),
-            "delay_s": max(sd.delay_s, tiny),
-            "bias": max(*sd.gyro_bias, tiny),
-            "rot_deg": max(*sd.rot_deg, tiny),
-        },
+        "calibration_std": CalibrationPrior.of_std(
+            f_px=sd.f_px,
+            c_px=(sd.cx_px, sd.cy_px),
+            readout_s=sd.readout_s,
+            delay_s=sd.delay_s,
+            bias=sd.gyro_bias,
+            rot_deg=sd.rot_deg,
+        ),
     }
     return CameraConfig.model_validate({**camera.model_dump(mode="json"), **update})
 

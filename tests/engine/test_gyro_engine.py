@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -264,3 +265,56 @@ def test_an_adopted_calibration_starts_from_its_uncertainties() -> None:
     assert res.calibration is not None
     assert math.isclose(res.calibration.std.f_px, 3.0, rel_tol=1e-6)
     assert math.isclose(max(res.calibration.std.rot_deg), 0.25, rel_tol=1e-6)
+
+
+def test_the_calibration_carries_on_through_a_size_change_and_a_rebuild() -> None:
+    """The online calibration is kept when the engine rebuilds: at another frame size
+    (the same scene, streamed at twice the size) the new EKF starts from the estimate so
+    far scaled to that size, with its uncertainties instead of a rough start's; a PATCH
+    that rebuilds (the filter) keeps it as it is; a new camera model starts from that."""
+    clip = rs_clip(16)
+    stab = engine(clip, Method.COMBI_PER_GYRO, calibrate=True)
+    for i in range(8):
+        res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+    assert res.calibration is not None and res.calibration.updates > 0
+    small = res.calibration
+
+    def big(i: int) -> np.ndarray:
+        return cv2.resize(clip.frame(i), (1280, 720), interpolation=cv2.INTER_LINEAR)
+
+    res = stab.process(big(8), render=False, ts=clip.frame_time(8))
+    assert res.calibration is not None and stab.counters.size_changes == 1
+    cam, was = res.calibration.camera, small.camera
+    assert (cam.width, cam.height) == (1280, 720)
+    assert math.isclose(cam.f, 2.0 * was.f, rel_tol=1e-9)
+    cx, cy = was.principal_point
+    assert np.allclose(cam.principal_point, ((cx + 0.5) * 2 - 0.5, (cy + 0.5) * 2 - 0.5))
+    assert (cam.readout_s, cam.gyro_delay_s) == (was.readout_s, was.gyro_delay_s)
+    assert np.allclose(cam.cam_from_gyro, was.cam_from_gyro) and cam.gyro_bias == was.gyro_bias
+    sd, was_sd = res.calibration.std, small.std  # started from what it knew, not afresh:
+    assert math.isclose(sd.f_px, 2.0 * was_sd.f_px, rel_tol=1e-3)  # (a rough start: 108)
+    assert math.isclose(sd.delay_s, was_sd.delay_s, rel_tol=1e-3)
+    assert sd.f_px < CalibrationConfig().init_f_rel * cam.f
+
+    for i in range(9, 12):
+        res = stab.process(big(i), render=False, ts=clip.frame_time(i))
+    assert res.calibration is not None
+    before = res.calibration.camera
+    tuned = stab.config.model_copy(
+        update={"filter": stab.config.filter.model_copy(update={"process_noise": 0.5})}
+    )
+    for i, noise in ((12, 0.5), (13, 0.4)):  # the second before the EKF's next update
+        tuned = stab.config.model_copy(
+            update={"filter": stab.config.filter.model_copy(update={"process_noise": noise})}
+        )
+        stab.reconfigure(tuned)
+        res = stab.process(big(i), render=False, ts=clip.frame_time(i))
+        assert res.reference_reset and res.calibration is not None
+        assert res.calibration.updates == 0
+        assert math.isclose(res.calibration.camera.f, before.f, rel_tol=1e-9)
+        assert res.calibration.camera.gyro_delay_s == before.gyro_delay_s
+
+    given = stab.config.camera.model_copy(update={"focal_px": 1000.0, "size": None})
+    stab.reconfigure(stab.config.model_copy(update={"camera": given}))
+    res = stab.process(big(14), render=False, ts=clip.frame_time(14))
+    assert res.calibration is not None and res.calibration.camera.f == 1000.0
