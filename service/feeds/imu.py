@@ -91,9 +91,9 @@ class FeedImu:
         self._newest: float | None = None  # newest sample time, publisher clock
         self._silent = False  # a hold timed out and no batch came since: do not wait
         self.holds = 0  # frames that waited for their samples
-        self.waiting = False  # a frame waits for its samples now
         self.hold_timeouts = 0  # ... and went on without them
         self.hold_ms = 0.0
+        self.waiting = False  # a frame waits for its samples now
         self._log = RateLimitedLog()
         self._clock_log = RateLimitedLog()
         self._lag: float | None = None  # last frame's ts - newest sample time, s
