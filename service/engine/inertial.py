@@ -66,7 +66,9 @@ class GyroFrame:
 class Inertial:
     """Orientation chain, row rotations and online calibration of one feed at one size."""
 
-    _informed = False  # (the default of a state exported before the attribute existed)
+    # the defaults of a state exported before these attributes existed
+    _informed = False
+    configured_camera: CameraConfig | None = None
 
     def __init__(
         self,
@@ -81,6 +83,7 @@ class Inertial:
         self._cfg = cfg.gyro
         self._scaling = scaling
         self.imu = imu
+        self.configured_camera = cfg.camera  # the feed's model (a rebuild carries on if same)
         w, h = scaling.full
         self._configured = CameraModel.of(start if start is not None else cfg.camera, w, h)
         self._informed = self._configured.calibration_std is not None  # not a rough start

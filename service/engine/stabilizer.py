@@ -135,7 +135,6 @@ class Stabilizer:
         # sensor stages (inertial.py, rowbands.py): None on a plain 2D feed
         self._imu: ImuBuffer | None = None
         self._inertial: Inertial | None = None
-        self._carry_calibration = True  # a rebuild starts from the calibration so far
         self._shutter: ImageShutter | None = None
         self._rotation: RotationCombiner | None = None
         self._gyro_rows = False
@@ -248,8 +247,6 @@ class Stabilizer:
         ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
             self._needs_build = True
             self._pending_reset = True
-            # a new camera model is the operator's: the calibration starts from it
-            self._carry_calibration = self._carry_calibration and config.camera == old.camera
         elif self._size is not None:
             self._set_bounds(self._size)
             if self._inertial is not None:
@@ -382,8 +379,9 @@ class Stabilizer:
         """The sensor stages of this feed (module docstring); returns the lens the estimators
         must map their points through (None when they see rectified, ideal images)."""
         source = cfg.rolling_shutter.source
-        prev = self._inertial if self._carry_calibration else None
-        self._carry_calibration = True
+        prev = self._inertial  # its calibration carries on, unless the camera model is new
+        if prev is not None and prev.configured_camera != cfg.camera:
+            prev = None
         self._gyro = None
         self._accepted_reg = None
         self._inertial = None
