@@ -447,7 +447,10 @@ _HARD_BASE: dict[str, Any] = {
 _REAL_IMU: dict[str, Any] = {
     "imu_rate_hz": 400.0,
     "gyro_delay_s": 0.004,
-    "gyro_noise": 0.004,  # rad/s/sqrt(Hz): a consumer MEMS gyro
+    # rad/s/sqrt(Hz), 0.23 deg/s/sqrt(Hz): about 16x the white noise of a consumer MEMS
+    # part's data sheet (BMI088: 0.014 deg/s/sqrt(Hz) = 2.4e-4, bench.gyro_engine_bench's
+    # "consumer MEMS gyro"), for a gyro on a vibrating frame: the harder case
+    "gyro_noise": 0.004,
     "gyro_bias_std": 0.01,
     "gyro_bias_walk": 0.0005,
     "cam_from_gyro_wxyz": (0.9990482, 0.0, 0.0, 0.0436194),  # 5 degrees about z
