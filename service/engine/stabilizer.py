@@ -109,6 +109,19 @@ def check_frame(frame: Frame) -> tuple[int, int]:
     return int(frame.shape[1]), int(frame.shape[0])
 
 
+@dataclass(frozen=True, slots=True)
+class _Kept:
+    """The parts of an engine that hold its reference, kept through a rebuild: the
+    registration (the reference's image, corners and ground-plane record), the short-term
+    estimator (the last frame), the direct fallback's reference and the image rolling
+    shutter's reference rows."""
+
+    reg: RegistrationEstimator
+    short: ShortTermEstimator
+    direct: DirectRegistration | None
+    shutter: ImageShutter | None
+
+
 class Stabilizer:
     """Registration + stabilization engine for one feed (frame size learned on frame 0).
 
@@ -125,6 +138,7 @@ class Stabilizer:
         self._size: tuple[int, int] | None = None
         self._pending_reset = False
         self._needs_build = False
+        self._carry = False  # the pending rebuild keeps the reference (reconfigure)
         self._weak_reference = False
         self._streak = 0
         self._last_warp: Matrix = np.eye(3)
@@ -182,6 +196,7 @@ class Stabilizer:
             if self._size is not None:
                 self._needs_build = True
                 self._pending_reset = True
+                self._carry = False
         return self._imu.push(batch)
 
     def reset_imu_clock(self) -> None:
@@ -203,6 +218,7 @@ class Stabilizer:
         if self._imu is None and self._size is not None:
             self._needs_build = True
             self._pending_reset = True
+            self._carry = False
         self._imu = buffer
 
     def set_plan(self, orientations: Rotation) -> None:
@@ -222,17 +238,24 @@ class Stabilizer:
         trajectory restart there, so the output view jumps once to the new reference view.
         """
         self._pending_reset = True
+        self._carry = False
 
     def reconfigure(self, config: EngineConfig) -> None:
         """Apply a new config without losing the feed.
 
         Border and sanity-bound changes apply from the next frame and keep the state
         (the registration gate's new values apply from the next reference). Any other
-        change (method, tracker, filter, camera) rebuilds the estimators and restarts the
-        reference on the next frame, as :meth:`reset_reference` describes. An IMU feed's
-        online calibration carries on from its estimate so far through a rebuild (as
-        through a change of the frame size, scaled to it), unless the camera model
-        changed: then it starts from the new one.
+        change rebuilds the estimators on the next frame. A change of the method or the
+        filter alone, between settings that register (every one but raw, stabkal and the
+        gyro-only ones) and in one warp space, keeps the reference: the new settings
+        register that frame to the same reference frame, their filter starting at the
+        last output's warp, so the output view does not jump (``reference_reset`` stays
+        false). Any other rebuild (tracker, camera, rolling shutter, gyro settings other
+        than freeze, direct fallback, or a switch between rigid and perspective or to or
+        from a setting that does not register) restarts the reference, as
+        :meth:`reset_reference` describes. An IMU feed's online calibration carries on from
+        its estimate so far through a rebuild (as through a change of the frame size,
+        scaled to it), unless the camera model changed: then it starts from the new one.
         """
         old = self._config
         self._config = config
@@ -245,6 +268,12 @@ class Stabilizer:
             old.filter,
             old.camera,
         ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
+            # what the reference's images and points were made with: kept, the reference is
+            basis = (config.tracker, config.camera, config.rolling_shutter, config.direct)
+            kept = live_gyro and basis == (old.tracker, old.camera, old.rolling_shutter, old.direct)
+            kept = kept and config.method.space is old.method.space
+            pending = self._needs_build or self._pending_reset
+            self._carry = kept and (self._carry if pending else True)
             self._needs_build = True
             self._pending_reset = True
         elif self._size is not None:
@@ -329,7 +358,11 @@ class Stabilizer:
         if full != self._size or self._needs_build:
             if self._size is not None and full != self._size:
                 self.counters.size_changes += 1
+            kept = self._kept_parts(full) if self._carry else None
+            self._carry = False
             self._build(full)
+            if kept is not None and self._resume(kept):
+                return self._finish(self._track(self._sense(prepared, ts)), prepared)
             self._fresh_at.add(self._index)
             first = self.reference_index < 0
             seen = self._sense(prepared, ts)
@@ -344,6 +377,28 @@ class Stabilizer:
         return self._finish(res, prepared)
 
     # -- internals ----------------------------------------------------------------------
+    def _kept_parts(self, full: tuple[int, int]) -> _Kept | None:
+        """What holds the reference, when a rebuild may keep it (:meth:`reconfigure`): a
+        reference that registers, at the same frame size."""
+        if full != self._size or self.reference_index < 0 or self._weak_reference:
+            return None
+        if not (self._usable and self._combiner.uses_registration and self._rotation is None):
+            return None
+        return _Kept(self._reg, self._short, self._direct, self._shutter)
+
+    def _resume(self, kept: _Kept) -> bool:
+        """Continue on the kept reference with the new settings: their combiner starts at
+        the last output's warp. False when the new setting does not register (the
+        reference then restarts)."""
+        if not (self._combiner.uses_registration and self._rotation is None):
+            return False
+        self._reg, self._short, self._direct = kept.reg, kept.short, kept.direct
+        if kept.shutter is not None and self._shutter is not None:
+            self._shutter = kept.shutter
+        self._pending_reset = False
+        self._resync(self._last_warp)
+        return True
+
     def _proc_shape(self, full: tuple[int, int]) -> tuple[int, int]:
         pw, ph = proc_size(*full, self._config.tracker.proc_width)
         return ph, pw

@@ -309,7 +309,8 @@ def test_the_calibration_carries_on_through_a_size_change_and_a_rebuild() -> Non
         )
         stab.reconfigure(tuned)
         res = stab.process(big(i), render=False, ts=clip.frame_time(i))
-        assert res.reference_reset and res.calibration is not None
+        # a rebuild that keeps the reference (tests/engine/test_reconfigure.py)
+        assert not res.reference_reset and res.calibration is not None
         assert res.calibration.updates == 0
         assert math.isclose(res.calibration.camera.f, before.f, rel_tol=1e-9)
         assert res.calibration.camera.gyro_delay_s == before.gyro_delay_s
