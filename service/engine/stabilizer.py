@@ -268,7 +268,7 @@ class Stabilizer:
             old.filter,
             old.camera,
         ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
-            # what the reference's images and points were made with: kept, the reference is
+            # the reference's images and points were made with these: while they stay, it can
             basis = (config.tracker, config.camera, config.rolling_shutter, config.direct)
             kept = live_gyro and basis == (old.tracker, old.camera, old.rolling_shutter, old.direct)
             kept = kept and config.method.space is old.method.space

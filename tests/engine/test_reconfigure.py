@@ -3,8 +3,8 @@ engine does): a new method or filter that registers keeps the reference, so the 
 view does not jump; a change of what the reference was made with restarts it.
 
 Ground truth: ``clip.homography(i)`` maps frame i to frame 0, the first reference; the
-error is ``registration_error``'s grid mean (full-res px). The windy clip drifts, so a
-restarted reference is tens of px from frame 0's view: a jump no tolerance here admits.
+error is ``registration_error``'s grid mean (full-res px). The windy clip drifts (frame 45
+is 23 px from frame 0's view), so a restarted reference would jump by that much.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def test_a_new_method_or_filter_keeps_the_reference_and_the_view(
     the reference stays frame 0, no reset is counted, and the output keeps registering to
     it: the switch frame within 0.3 px of the truth, the rest within combi-per's own
     tolerance (0.1 px mean, tests/engine/test_stabilizer.py), where the restarted
-    reference of before was drift_px(45) off (tens of px)."""
+    reference of before was drift_px(45) = 23 px off."""
     assert drift_px(clip, SWITCH) > 5.0  # the clip has moved: a restart would show
     then = COMBI.model_copy(update={"method": method})
     if noise is not None:
