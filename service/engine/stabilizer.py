@@ -251,8 +251,8 @@ class Stabilizer:
         register that frame to the same reference frame, their filter starting at the
         last output's warp, so the output view does not jump (``reference_reset`` stays
         false). Any other rebuild (tracker, camera, rolling shutter, gyro settings other
-        than freeze, direct fallback, or a switch between rigid and perspective or to or
-        from a setting that does not register) restarts the reference, as
+        than freeze, the direct fallback, or a switch between rigid and perspective or to
+        or from a setting that does not register) restarts the reference, as
         :meth:`reset_reference` describes. An IMU feed's online calibration carries on from
         its estimate so far through a rebuild (as through a change of the frame size,
         scaled to it), unless the camera model changed: then it starts from the new one.
@@ -262,11 +262,12 @@ class Stabilizer:
         if config.border != old.border:
             self._warper = make_warper(config.border)
         live_gyro = config.gyro.model_copy(update={"freeze": old.gyro.freeze}) == old.gyro
-        if (config.method, config.tracker, config.filter, config.camera) != (
+        if (config.method, config.tracker, config.filter, config.camera, config.direct) != (
             old.method,
             old.tracker,
             old.filter,
             old.camera,
+            old.direct,
         ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
             # the reference's images and points were made with these: while they stay, it can
             basis = (config.tracker, config.camera, config.rolling_shutter, config.direct)

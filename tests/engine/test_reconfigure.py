@@ -95,6 +95,7 @@ RESTARTS = [
     ("a new tracker", {"tracker": COMBI.tracker.model_copy(update={"proc_width": 480})}),
     ("a setting that does not register", {"method": Method.STABKAL_PER}),
     ("another warp space", {"method": Method.COMBI_RIG}),
+    ("the direct fallback off", {"direct": COMBI.direct.model_copy(update={"enabled": False})}),
 ]
 
 
