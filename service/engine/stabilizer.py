@@ -270,11 +270,16 @@ class Stabilizer:
             old.direct,
         ) or (config.rolling_shutter, live_gyro) != (old.rolling_shutter, True):
             # the reference's images and points were made with these: while they stay, it can
-            basis = (config.tracker, config.camera, config.rolling_shutter, config.direct)
-            kept = live_gyro and basis == (old.tracker, old.camera, old.rolling_shutter, old.direct)
-            kept = kept and config.method.space is old.method.space
+            made_with = (config.tracker, config.camera, config.rolling_shutter, config.direct)
+            keeps = live_gyro and (*made_with, config.method.space) == (
+                old.tracker,
+                old.camera,
+                old.rolling_shutter,
+                old.direct,
+                old.method.space,
+            )
             pending = self._needs_build or self._pending_reset
-            self._carry = kept and (self._carry if pending else True)
+            self._carry = keeps and (self._carry if pending else True)
             self._needs_build = True
             self._pending_reset = True
         elif self._size is not None:
@@ -383,7 +388,7 @@ class Stabilizer:
         reference that registers, at the same frame size."""
         if full != self._size or self.reference_index < 0 or self._weak_reference:
             return None
-        if not (self._usable and self._combiner.uses_registration and self._rotation is None):
+        if not (self._usable and self._registers()):
             return None
         return _Kept(self._reg, self._short, self._direct, self._shutter)
 
@@ -391,7 +396,7 @@ class Stabilizer:
         """Continue on the kept reference with the new settings: their combiner starts at
         the last output's warp. False when the new setting does not register (the
         reference then restarts)."""
-        if not (self._combiner.uses_registration and self._rotation is None):
+        if not self._registers():
             return False
         self._reg, self._short, self._direct = kept.reg, kept.short, kept.direct
         if kept.shutter is not None and self._shutter is not None:
@@ -399,6 +404,10 @@ class Stabilizer:
         self._pending_reset = False
         self._resync(self._last_warp)
         return True
+
+    def _registers(self) -> bool:
+        """Whether the built setting registers to a reference (not raw, stabkal, gyro-only)."""
+        return self._combiner.uses_registration and self._rotation is None
 
     def _proc_shape(self, full: tuple[int, int]) -> tuple[int, int]:
         pw, ph = proc_size(*full, self._config.tracker.proc_width)

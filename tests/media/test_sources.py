@@ -9,13 +9,13 @@ import math
 import numpy as np
 import pytest
 
+from service.camera_model import CameraConfig
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import GyroConfig
 from service.gyro.imu import ImuBuffer, ImuBufferConfig
 from service.media.sources import SYNTHETIC_PRESETS, SyntheticSource
+from service.sim.imu import GRAVITY
 from service.sim.synthetic import SceneConfig
-
-GRAVITY = 9.81
 
 
 @pytest.mark.parametrize("preset", SYNTHETIC_PRESETS)
@@ -48,7 +48,7 @@ def test_the_online_calibration_finds_the_demo_clips_camera() -> None:
     assert res is not None and res.calibration is not None
     cam = res.calibration.camera
     truth = SceneConfig.windy(width=w, height=h)
-    f_true = (w / 2.0) / math.tan(math.radians(truth.fov_deg) / 2.0)
+    f_true = CameraConfig(fov_deg=truth.fov_deg).focal(w)
     assert abs(cam.f / f_true - 1.0) < 0.02
     assert abs(cam.gyro_delay_s - truth.gyro_delay_s) < 1e-3
     assert res.calibration.updates > 200
