@@ -92,6 +92,11 @@ class ShortTermEstimator:
         self._pts = detect_corners(img, self._cfg)
         self._seeded = True
 
+    def use_lens(self, lens: Lens | None) -> None:
+        """Map points through ``lens`` from now on (the same camera at another frame size:
+        processing px, and so the last image and its corners, stay what they were)."""
+        self._ideal = lens.ideal_proc if lens is not None else _identity
+
     def reseed(self, pts: Points) -> None:
         """Track ``pts`` ((N, 2) float32, proc px in the last image) into the next frame,
         instead of this estimator's own corners (e.g. the registration's inliers: points
@@ -145,6 +150,12 @@ class RegistrationEstimator:
         self._ref_pts: Points = np.empty((0, 2), np.float32)
         self._bias: NDArray[np.float64] = np.zeros((0, 2))
         self._ref_orb: tuple[Points, NDArray[np.uint8]] | None = None  # lazily, once per ref
+
+    def use_lens(self, lens: Lens | None) -> None:
+        """Map points through ``lens`` from now on (the same camera at another frame size:
+        processing px, and so the reference's image and corners, stay what they were)."""
+        self._lens = lens
+        self._ideal = lens.ideal_proc if lens is not None else _identity
 
     @property
     def reference_corners(self) -> int:

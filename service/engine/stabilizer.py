@@ -17,6 +17,13 @@ coordinate spaces: docs/CONVENTIONS.md.
 ``process`` never raises for bad content (black, uniform, noise, covered frames, too
 few features, a frame of another size); it raises ``ValueError`` only for arrays that
 are not frames at all (wrong dtype or shape).
+
+A frame of another size rebuilds the engine at that size. When it shows the same view at
+another resolution (the same processing image, :meth:`Stabilizer._same_view`: e.g. a
+camera switching between 1080p and 720p) the reference, trajectory and lock carry on, the
+last warp scaled to the new size, so the output view does not jump; otherwise (another
+aspect ratio, a processing image of another size, a rolling-shutter readout) that frame
+starts a new reference (``reference_reset``, counted).
 """
 
 from __future__ import annotations
@@ -114,12 +121,14 @@ class _Kept:
     """The parts of an engine that hold its reference, kept through a rebuild: the
     registration (the reference's image, corners and ground-plane record), the short-term
     estimator (the last frame), the direct fallback's reference and the image rolling
-    shutter's reference rows."""
+    shutter's reference rows; ``scaling``: the frame size they were built at (all but the
+    shutter work in processing px only)."""
 
     reg: RegistrationEstimator
     short: ShortTermEstimator
     direct: DirectRegistration | None
     shutter: ImageShutter | None
+    scaling: Scaling
 
 
 class Stabilizer:
@@ -142,6 +151,8 @@ class Stabilizer:
         self._weak_reference = False
         self._streak = 0
         self._last_warp: Matrix = np.eye(3)
+        self._last_short: Matrix = np.eye(3)  # the short-term jump test's inertia reference
+        self._last_raw_short: Matrix | None = None
         self._lens: Lens | None = None
         self._direct: DirectRegistration | None = None
         self._direct_used = False
@@ -362,9 +373,11 @@ class Stabilizer:
             prepared = self.prepare(frame)
         self._index += 1
         if full != self._size or self._needs_build:
-            if self._size is not None and full != self._size:
+            resized = self._size is not None and full != self._size
+            if resized:
                 self.counters.size_changes += 1
-            kept = self._kept_parts(full) if self._carry else None
+            carry = self._carry or (resized and not self._pending_reset)
+            kept = self._kept_parts(full) if carry else None
             self._carry = False
             self._build(full)
             if kept is not None and self._resume(kept):
@@ -372,7 +385,8 @@ class Stabilizer:
             self._fresh_at.add(self._index)
             first = self.reference_index < 0
             seen = self._sense(prepared, ts)
-            res = self._start_reference(seen, counted=self._pending_reset and not first)
+            counted = (self._pending_reset or resized) and not first
+            res = self._start_reference(seen, counted=counted)
         elif self._pending_reset:
             self._fresh_at.add(self._index)
             res = self._start_reference(self._sense(prepared, ts), counted=True)
@@ -384,22 +398,45 @@ class Stabilizer:
 
     # -- internals ----------------------------------------------------------------------
     def _kept_parts(self, full: tuple[int, int]) -> _Kept | None:
-        """What holds the reference, when a rebuild may keep it (:meth:`reconfigure`): a
-        reference that registers, at the same frame size."""
-        if full != self._size or self.reference_index < 0 or self._weak_reference:
+        """What holds the reference, when a rebuild may keep it (:meth:`reconfigure`, a
+        new frame size): a reference that registers, and at a new size one seen the same
+        way, the whole view at another resolution (:meth:`_same_view`)."""
+        if self._size is None or self.reference_index < 0 or self._weak_reference:
             return None
         if not (self._usable and self._registers()):
             return None
-        return _Kept(self._reg, self._short, self._direct, self._shutter)
+        if full != self._size and not self._same_view(full):
+            return None
+        return _Kept(self._reg, self._short, self._direct, self._shutter, self._scaling)
+
+    def _same_view(self, full: tuple[int, int]) -> bool:
+        """Whether frames of size ``full`` show what the current size shows, at another
+        resolution: the same processing image (so the same aspect ratio, and both at least
+        ``tracker.proc_width`` wide: the estimators' reference and last frame stay valid as
+        they are), and no rolling-shutter rows (``ImageShutter``: the frames' rows and the
+        reference's shape are fitted in full-res px)."""
+        assert self._size is not None
+        return self._proc_shape(full) == self._proc_shape(self._size) and self._shutter is None
 
     def _resume(self, kept: _Kept) -> bool:
         """Continue on the kept reference with the new settings: their combiner starts at
-        the last output's warp. False when the new setting does not register (the
-        reference then restarts)."""
+        the last output's warp (at a new frame size, that warp at the new size). False when
+        the new setting does not register (the reference then restarts)."""
         if not self._registers():
             return False
         self._reg, self._short, self._direct = kept.reg, kept.short, kept.direct
-        if kept.shutter is not None and self._shutter is not None:
+        if kept.scaling.full != self._size:  # the same processing px, other full-res px
+            self._reg.use_lens(self._estimator_lens)
+            self._short.use_lens(self._estimator_lens)
+
+            def rescaled(m: Matrix) -> Matrix:
+                return self._scaling.to_full(kept.scaling.to_proc(m))
+
+            self._last_warp = rescaled(self._last_warp)
+            self._last_short = rescaled(self._last_short)
+            if self._last_raw_short is not None:
+                self._last_raw_short = rescaled(self._last_raw_short)
+        elif kept.shutter is not None and self._shutter is not None:
             self._shutter = kept.shutter
         self._pending_reset = False
         self._resync(self._last_warp)
@@ -472,6 +509,12 @@ class Stabilizer:
             self._shutter = ImageShutter(
                 cfg.rolling_shutter, self._scaling, None, rows=self._refine
             )
+        return self._estimator_lens
+
+    @property
+    def _estimator_lens(self) -> Lens | None:
+        """The lens the estimators map their points through: None on an IMU feed (they see
+        images rectified to ideal px, :meth:`_sense`)."""
         return None if self._inertial is not None else self._lens
 
     def _sense(self, prep: Prepared, ts: float | None) -> Prepared:
@@ -561,8 +604,8 @@ class Stabilizer:
                 self._direct.set_reference(prep.gray)
         self._combiner.reset(self._identity)
         self._last_warp = np.eye(3)
-        self._last_short: Matrix = np.eye(3)
-        self._last_raw_short: Matrix | None = None
+        self._last_short = np.eye(3)
+        self._last_raw_short = None
         self._streak = 0
         needs_reg = self._combiner.uses_registration
         few = self._reg.reference_corners < self._config.loss.min_inliers

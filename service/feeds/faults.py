@@ -86,10 +86,14 @@ class FeedFaults:
             self.last_error = reason
         log.critical("feed %s has FAILED: %s", self.feed_id, reason)
 
-    def size_changed(self, old: tuple[int, int] | None, new: tuple[int, int]) -> None:
+    def size_changed(
+        self, old: tuple[int, int] | None, new: tuple[int, int], kept: bool = False
+    ) -> None:
+        """The frames' size changed; ``kept``: the engine kept its reference through it."""
         with self._lock:
             self.counters.input_size_changes += 1
-        log.info("feed %s: frame size %s -> %s", self.feed_id, old, new)
+        reference = "reference kept" if kept else "new reference"
+        log.info("feed %s: frame size %s -> %s (%s)", self.feed_id, old, new, reference)
 
 
 def _more(suppressed: int) -> str:

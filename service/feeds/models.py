@@ -72,7 +72,8 @@ class InputPolicy(BaseModel):
         ge=1,
         le=10_000,
         description="a frame of another size is rejected (size_change) until this many "
-        "consecutive frames have the new size; that frame becomes the new reference",
+        "consecutive frames have the new size; then the same view at another resolution "
+        "keeps the reference, any other size starts a new one (docs/WIRE.md)",
     )
     stall_after_s: float = Field(
         5.0,

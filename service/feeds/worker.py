@@ -35,8 +35,9 @@ moment ingest takes it until it is published or rejected (fair FIFO sharing betw
 feeds), and the stage threads run at a lower OS priority (``nice``) than the API's.
 
 Size changes: a frame of another size than the current one is rejected (``size_change``)
-until ``FeedSpec.input.size_change_frames`` consecutive frames have the new size; that
-frame becomes the new reference (``reference_reset: true`` in its meta).
+until ``FeedSpec.input.size_change_frames`` consecutive frames have the new size; from that
+frame on the engine takes the new size (``Stabilizer``: the same view at another
+resolution keeps the reference, any other restarts it, ``reference_reset: true``).
 
 IMU: an engine that takes IMU samples (:class:`~service.feeds.imu.InertialEngine`, e.g.
 ``Stabilizer``) gets a subscription on ``FeedSpec.resolved_imu_key``; batches are decoded
@@ -168,7 +169,6 @@ class _Decoded:
     prepare_ms: float
     small: NDArray[np.uint8]  # (h, w) uint8 grey, for the quality meter
     token: Token | None
-    new_size: bool  # the size-change rule accepted a new frame size: new reference
     gray: bool = False  # a JPEG decoded as luma only: nobody was watching its output
 
 
@@ -494,7 +494,7 @@ class FeedWorker:
             frame = decode_frame(
                 msg.payload, msg.encoding, msg.attachment, policy.limits, gray=luma
             )
-            new_size = self._size_rule((frame.width, frame.height), policy.size_change_frames)
+            self._size_rule((frame.width, frame.height), policy.size_change_frames)
         except WireError as exc:
             self._reject(exc)
             return False
@@ -510,7 +510,7 @@ class FeedWorker:
         gray = getattr(prepared, "gray", None)
         small = self._quality.small_gray(gray if gray is not None else frame.image)
         luma = luma and frame.encoding is FrameEncoding.JPEG
-        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small, token, new_size, luma))
+        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small, token, luma))
         return True
 
     def _watched(self) -> bool:
@@ -531,13 +531,12 @@ class FeedWorker:
         in colour for a viewer who subscribes in between)."""
         return self._renders_on_request() and not self._watched()
 
-    def _size_rule(self, size: tuple[int, int], needed: int) -> bool:
-        """Accept a frame of ``size``? True when it starts a new size (new reference);
-        raises WireError(SIZE_CHANGE) while a new size has not persisted ``needed``
-        consecutive frames (ingest thread only)."""
+    def _size_rule(self, size: tuple[int, int], needed: int) -> None:
+        """Accept a frame of ``size``? Raises WireError(SIZE_CHANGE) while a new size has
+        not persisted ``needed`` consecutive frames (ingest thread only)."""
         if self._accepted is None or size == self._accepted:
             self._accepted, self._candidate, self._candidate_count = size, None, 0
-            return False
+            return
         if size != self._candidate:
             self._candidate, self._candidate_count = size, 0
         self._candidate_count += 1
@@ -550,7 +549,6 @@ class FeedWorker:
                 f"({self._candidate_count}/{needed} consecutive frames before it is accepted)",
             )
         self._accepted, self._candidate, self._candidate_count = size, None, 0
-        return True
 
     def _reject(self, exc: WireError) -> None:
         self._stats.reject(exc.reason.value)
@@ -609,16 +607,14 @@ class FeedWorker:
         with self._ctl:
             config, self._pending_config = self._pending_config, None
             reset, self._pending_reset = self._pending_reset, False
-        size = (item.frame.width, item.frame.height)
-        size_changed = self._size is not None and size != self._size
-        if size_changed:
-            self._faults.size_changed(self._size, size)
+        size, old_size = (item.frame.width, item.frame.height), self._size
+        size_changed = old_size is not None and size != old_size
         self._size = size
         t0 = time.perf_counter()
         with self._engine_lock:
             if config is not None:
                 self._engine.reconfigure(config)
-            if reset or item.new_size:
+            if reset:
                 self._engine.reset_reference()
             gyro = False
             if self._inertial is not None:  # IMU first, then the frame (rendered by emit)
@@ -635,8 +631,8 @@ class FeedWorker:
                 result = self._staged.estimate(item.frame.image, item.prepared)
             else:
                 result = self._engine.process(item.frame.image, render=True)
-        if item.new_size and not result.reference_reset:
-            result = replace(result, reference_reset=True)
+        if size_changed:
+            self._faults.size_changed(old_size, size, kept=not result.reference_reset)
         return _Processed(
             msg=item.msg,
             frame=item.frame,

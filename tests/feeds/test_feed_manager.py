@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from service.engine import Stabilizer
 from service.engine.config import EngineConfig, Method
+from service.engine.geometry import Scaling, max_corner_distance
 from service.feeds import FeedManager, JsonFileStore
 from service.feeds.models import (
     FeedExistsError,
@@ -192,6 +193,47 @@ def test_frame_size_change_mid_stream(
     assert stats.counters["size_changes"] == 1
     assert stats.reference_resets == 1
     assert (stats.width, stats.height) == (160, 96)
+
+
+def test_the_same_view_at_another_resolution_keeps_the_reference(
+    manager: FeedManager, client_transport: Transport, small_clip: SyntheticClip
+) -> None:
+    """The camera switches from 320x180 to 640x360 (its frames scaled up, as its scaler
+    would): with a processing width of 256 both are the same 256x144 processing image,
+    so the feed keeps its reference (no reset, frame 0 stays the reference) and the warp
+    of the new size is the truth at that size (``S H S^-1``, within 0.2 px at the
+    corners)."""
+    spec = manager.create(
+        FeedSpec(
+            id="rescaled",
+            input={"size_change_frames": 2},
+            engine={"tracker": {"proc_width": 256}},
+        )
+    )
+    client = FeedClient(client_transport, spec)
+    frames = [small_clip.frame(i) for i in range(12)]
+    client.connect(frames[0], 0)
+    for i in range(1, 6):
+        client.step(frames[i], i)
+
+    def big(i: int) -> NDArray[np.uint8]:
+        return np.asarray(cv2.resize(frames[i], (640, 360)), dtype=np.uint8)
+
+    client.send(big(6), 6)  # the first of the new size: rejected, the streak starts
+    assert wait_until(lambda: manager.stats("rescaled").frames_rejected == 1)
+    s = Scaling((320, 180), (640, 360)).a
+    for i in range(7, 12):
+        meta = client.step(big(i), i)
+        assert (meta.width, meta.height) == (640, 360)
+        assert not meta.reference_reset and meta.reference_index == 0
+        true = s @ small_clip.homography(i) @ np.linalg.inv(s)
+        got = np.asarray(meta.warp)
+        assert max_corner_distance(got, true / true[2, 2], 640, 360) < 0.2
+    stats = manager.stats("rescaled")
+    assert stats.reference_resets == 0
+    assert stats.counters["input_size_changes"] == 1
+    assert stats.counters["size_changes"] == 1
+    assert (stats.width, stats.height) == (640, 360)
 
 
 class _GatedEngine(WrappedEngine):
