@@ -187,6 +187,16 @@ class LossConfig(_Frozen):
 
     min_inliers: int = Field(12, ge=4, le=1000, description="min registration inliers to accept")
     lost_after: int = Field(25, ge=1, le=100000, description="coasting frames before 'lost'")
+    lost_search_every: int = Field(
+        5,
+        ge=1,
+        le=1000,
+        description="while lost, the whole re-acquisition search (every start pose, the "
+        "descriptor match against the reference, the direct fallback) runs on every n-th "
+        "frame, and the frames between try the prediction only: a camera that looks "
+        "elsewhere for minutes costs about what a locked one does, and re-locks at most "
+        "n - 1 frames after the reference view returns (1: the whole search every frame)",
+    )
     gate_px: float = Field(
         25.0,
         gt=0.0,

@@ -129,6 +129,7 @@ class Counters:
     rejected_motions: int = 0  # short-term estimates rejected as implausible jumps
     direct_attempts: int = 0  # frames where KLT found no registration and ECC was tried
     direct_registrations: int = 0  # registrations accepted from the direct (ECC) estimator
+    searches_skipped: int = 0  # lost frames that tried the prediction only (lost_search_every)
     imu_frames: int = 0  # frames whose exposure the IMU covered
     imu_uncovered: int = 0  # frames of an IMU feed it did not cover (no gyro rows / step)
     calibration_updates: int = 0  # accepted online calibration updates

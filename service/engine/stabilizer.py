@@ -150,6 +150,7 @@ class Stabilizer:
         self._carry = False  # the pending rebuild keeps the reference (reconfigure)
         self._weak_reference = False
         self._streak = 0
+        self._unsearched = 0  # lost frames since the last whole search (_searches)
         self._last_warp: Matrix = np.eye(3)
         self._last_short: Matrix = np.eye(3)  # the short-term jump test's inertia reference
         self._last_raw_short: Matrix | None = None
@@ -670,12 +671,15 @@ class Stabilizer:
         than ``loss.gate_px``) converged to the same registration (within half that), which
         a false optimum of a wrong initialisation (repetitive texture, a moving object)
         does not do. A strong first attempt (the normal case) costs nothing more, and
-        re-acquisition never depends on the prediction alone.
+        re-acquisition never depends on the prediction alone. While lost, that search
+        runs on every ``loss.lost_search_every``-th frame only (:meth:`_searches`); the
+        frames between try the first attempt alone.
         """
         loss = self._config.loss
         w, h = self._size_or_fail()
         poses = [g.to_matrix() for g in guesses] + [np.eye(3)]  # last: the reference pose
         starts = list(poses)  # every attempt's start (frame -> reference, full res)
+        search = self._searches()
 
         def attempts() -> Iterator[tuple[int, Matrix | None, bool]]:
             """(start index, proc-px guess or None for the reference pose, full pyramid)."""
@@ -685,8 +689,10 @@ class Stabilizer:
                 if not weak:
                     plan.append((0, True))
             plan += [(k, True) for k in range(1, len(poses))]
-            for k, full in plan:
+            for k, full in plan if search else plan[:1]:
                 yield k, None if k == len(poses) - 1 else self._scaling.to_proc(poses[k]), full
+            if not search:
+                return
             # None strong: the pose-free hypothesis (descriptor matching against the
             # reference) seeds one more attempt, so re-acquisition needs no prediction.
             seed = self._reg.global_guess(prep.features)
@@ -710,8 +716,24 @@ class Stabilizer:
             if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
                 return best[1], best[2], True
         if best is None:
-            return self._register_direct(prep, poses, reported)
+            return (
+                self._register_direct(prep, poses, reported) if search else (reported, None, False)
+            )
         return best[1], best[2], False
+
+    def _searches(self) -> bool:
+        """Does this frame get the whole re-acquisition search? Every frame while locked or
+        coasting (a gust, an occluder: re-lock at once). While lost (more than
+        ``loss.lost_after`` frames without an accepted registration: the camera looks
+        elsewhere, or the reference view is gone) every ``loss.lost_search_every``-th
+        frame that shows an image, and the first one after a blank (the view is back)."""
+        loss = self._config.loss
+        if self._streak <= loss.lost_after or self._unsearched >= loss.lost_search_every - 1:
+            self._unsearched = 0
+            return True
+        self._unsearched += 1
+        self.counters.searches_skipped += 1
+        return False
 
     def _register_direct(
         self, prep: Prepared, starts: list[Matrix], reported: Estimate
@@ -769,6 +791,8 @@ class Stabilizer:
         # a blank frame (covered lens, a dropped picture) holds no image to track: tracks
         # into it land anywhere and a few agree by chance, so nothing is estimated from it
         seen = self._usable and grey_std(prep.gray) >= MIN_DIRECT_STD
+        if not seen:
+            self._unsearched = self._config.loss.lost_search_every  # search when it is back
         if self._usable and self._combiner.uses_trajectory and self._gyro_motion:
             gyro_step = None if self._gyro is None else self._gyro.step
             if gyro_step is not None:

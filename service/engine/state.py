@@ -43,7 +43,7 @@ import numpy as np
 from pydantic import BaseModel
 from scipy.spatial.transform import Rotation
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: Counters.searches_skipped (a state of 1 would lack it: start afresh)
 
 _ALLOWED_PREFIXES = ("service.engine.", "service.camera_model", "service.gyro.")
 _ALLOWED_EXACT = {

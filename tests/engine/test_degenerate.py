@@ -92,6 +92,49 @@ def test_covered_camera_coasts_and_reacquires(
     assert after.mean_px <= 0.1, after
 
 
+def test_a_camera_that_looks_elsewhere_is_searched_for_at_a_bounded_rate(
+    clip: SyntheticClip, frames: list[np.ndarray]
+) -> None:
+    """Frames 30-69 show nothing of the reference (a fresh noise image each: the camera
+    looks elsewhere): the engine coasts, goes LOST after ``lost_after`` (5 here) frames, and
+    from then on runs the whole re-acquisition search (every start pose, the descriptor
+    match, the direct fallback) on every ``lost_search_every``-th frame only (5: the
+    other four try the prediction alone, counted in ``searches_skipped``; none with 1).
+    When the reference view returns it re-locks within 5 frames and registers as
+    before (0.15 px mean against the truth; at a processing width of 320, which keeps
+    the search on noise affordable in a test)."""
+    rng = np.random.default_rng(3)
+    elsewhere = range(30, 70)
+    shown = list(frames[:80])
+    for i in elsewhere:
+        noise = rng.integers(0, 256, (H, W), dtype=np.uint8)
+        shown[i] = np.repeat(noise[:, :, None], 3, axis=2)
+
+    def run(every: int, n: int = 80) -> tuple[list[LockState], list[np.ndarray], list[int]]:
+        cfg = EngineConfig()
+        loss = cfg.loss.model_copy(update={"lost_search_every": every, "lost_after": 5})
+        tracker = cfg.tracker.model_copy(update={"proc_width": 320})
+        stab = Stabilizer(cfg.model_copy(update={"loss": loss, "tracker": tracker}))
+        locks, warps, skipped = [], [], []
+        for f in shown[:n]:
+            res = stab.process(f, render=False)
+            locks.append(res.lock)
+            warps.append(res.warp)
+            skipped.append(stab.counters.searches_skipped)
+        return locks, warps, skipped
+
+    locks, warps, skipped = run(5)
+    lost = [i for i in elsewhere if locks[i] is LockState.LOST]
+    assert lost and lost[0] <= 30 + 7 and lost[-1] == elsewhere[-1]
+    searched = len(lost) - (skipped[lost[-1]] - skipped[lost[0] - 1])
+    assert len(lost) / 5 <= searched <= len(lost) / 5 + 1
+    assert run(1, n=lost[0] + 10)[2][-1] == 0
+    back = next(i for i in range(70, 80) if locks[i] is LockState.LOCKED)
+    assert back < 75
+    truth = [clip.homography(i) for i in range(back, 80)]
+    assert registration_error(warps[back:], truth, (W, H), 25.0).mean_px <= 0.15
+
+
 def test_featureless_first_frame_is_replaced(clip: SyntheticClip, frames: list[np.ndarray]) -> None:
     stab = Stabilizer(EngineConfig(method=Method.COMBI_PER))
     for _ in range(3):

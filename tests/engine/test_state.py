@@ -13,7 +13,7 @@ from service.camera_model import MAX_GYRO_DELAY_S
 from service.engine import Stabilizer
 from service.engine.config import EngineConfig, Method
 from service.engine.inertial import KEEP_MARGIN_S
-from service.engine.state import StateError, decode_attrs, encode_attrs
+from service.engine.state import STATE_VERSION, StateError, decode_attrs, encode_attrs
 from service.evaluation.stress import camera_config
 from service.gyro.imu import DropReason, ImuBatch
 from service.sim import SceneConfig, SyntheticClip
@@ -66,12 +66,17 @@ def test_foreign_or_malformed_states_are_refused() -> None:
     engine = Stabilizer()
     with pytest.raises(StateError):
         engine.restore_state({"version": 99, "attrs": {}})
+    old = Stabilizer().export_state() | {"version": STATE_VERSION - 1}
+    with pytest.raises(StateError):  # an older layout (e.g. without a newer counter)
+        engine.restore_state(old)
     with pytest.raises(StateError):
-        engine.restore_state({"version": 1, "attrs": {"x": {"$o": "os:system", "id": 0, "v": {}}}})
+        engine.restore_state(
+            {"version": STATE_VERSION, "attrs": {"x": {"$o": "os:system", "id": 0, "v": {}}}}
+        )
     with pytest.raises(StateError):
-        engine.restore_state({"version": 1, "attrs": {"x": {"$fn": "os:system"}}})
+        engine.restore_state({"version": STATE_VERSION, "attrs": {"x": {"$fn": "os:system"}}})
     with pytest.raises(StateError):
-        engine.restore_state({"version": 1, "attrs": {}})  # no config
+        engine.restore_state({"version": STATE_VERSION, "attrs": {}})  # no config
     assert engine.reference_index == -1
 
 
@@ -242,4 +247,4 @@ def test_rotations_and_generators_round_trip_and_bad_ones_are_refused() -> None:
     bad_state = {"$rng": {"$d": [["bit_generator", "PCG64"], ["state", pcg]]}}
     for node in (bad_rot, bad_rng, too_many, scalar_rot, zero_rot, bad_state):
         with pytest.raises(StateError):
-            decode_attrs({"version": 1, "attrs": {"x": node}})
+            decode_attrs({"version": STATE_VERSION, "attrs": {"x": node}})
