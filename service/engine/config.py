@@ -186,6 +186,22 @@ class LossConfig(_Frozen):
     """When a registration is rejected and the engine coasts on the short-term trajectory."""
 
     min_inliers: int = Field(12, ge=4, le=1000, description="min registration inliers to accept")
+    min_ratio: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="share of a registration's tracked points that must be its inliers "
+        "for it to count at all (fewer: the frame shows nothing of the reference)",
+    )
+    max_spread_px: float = Field(
+        1.5,
+        gt=0.0,
+        le=100.0,
+        description="a registration whose inliers lie farther than this from it (median, "
+        "processing px) is no registration: the frame shows nothing of the reference "
+        "(its LK tracks stay near where they start, and a loose fit through some of them "
+        "would follow the prediction wherever it drifts)",
+    )
     lost_after: int = Field(25, ge=1, le=100000, description="coasting frames before 'lost'")
     lost_search_every: int = Field(
         5,

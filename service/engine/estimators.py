@@ -62,6 +62,12 @@ class Estimate:
     residuals: tuple[NDArray[np.intp], NDArray[np.float64]] | None = None
     """registration only: (reference corner index, residual vector (proc px, reference
     ideal coordinates) under this fit) of every tracked corner, for :meth:`learn`."""
+    spread: float | None = None
+    """registration only: median distance (proc px, reference ideal coordinates) of the
+    fit's inliers from it. The same ground fits within a few tenths of a px (0.03-0.6 on
+    the synthetic clips, median 0.18 on the real parking lot); the LK tracks of a frame
+    that shows nothing of the reference converge near wherever they start, and a loose
+    homography through a share of them leaves them 1-3.6 px off (median 2.3)."""
 
 
 def _identity(pts: Points) -> Points:
@@ -237,6 +243,17 @@ class RegistrationEstimator:
             used = tracks.select(~off)
         return self._fitter.fit(self._ideal(used.dst), self._ideal(used.src)), used
 
+    def _spread(self, fit: Fit, used: Tracks) -> float | None:
+        """:attr:`Estimate.spread` of ``fit`` (tracked -> reference) on the tracks it used."""
+        inl = used.select(fit.inliers)
+        if len(inl) == 0:
+            return None
+        try:
+            r = apply_matrix(fit.matrix, self._ideal(inl.dst)) - self._ideal(inl.src)
+        except ValueError:
+            return None
+        return float(np.median(np.hypot(r[:, 0], r[:, 1])))
+
     def _residuals(
         self, m: NDArray[np.float64], tracks: Tracks
     ) -> tuple[NDArray[np.intp], NDArray[np.float64]] | None:
@@ -291,6 +308,7 @@ class RegistrationEstimator:
             fit.n_inliers,
             used.dst[fit.inliers],
             self._residuals(fit.matrix, tracks),
+            self._spread(fit, used),
         )
 
     def _estimate_prewarped(
@@ -337,5 +355,10 @@ class RegistrationEstimator:
         except (ValueError, np.linalg.LinAlgError):
             pts = None
         return Estimate(
-            m / m[2, 2], len(used), fit.n_inliers, pts, self._residuals(fit.matrix, tracks)
+            m / m[2, 2],
+            len(used),
+            fit.n_inliers,
+            pts,
+            self._residuals(fit.matrix, tracks),
+            self._spread(fit, used),
         )

@@ -646,6 +646,23 @@ class Stabilizer:
         assert self._size is not None
         return self._size
 
+    def _enough(self, est: Estimate) -> bool:
+        """Does ``est`` have enough inliers (``loss.min_inliers``) to be a registration?"""
+        return est.matrix is not None and est.inliers >= self._config.loss.min_inliers
+
+    def _tight(self, est: Estimate) -> bool:
+        """Is ``est`` (with enough inliers) a registration at all, before the gate and
+        strength: a share of its tracked points among them (``loss.min_ratio``), fitting
+        it tightly (``loss.max_spread_px``)? A frame that shows nothing of the reference
+        fails: its tracks stay near where they start, so a few of them always agree,
+        loosely, with a fit near the start pose (the prediction, the last accepted
+        registration), which the gate would then accept, and the view would follow
+        wherever the prediction drifts."""
+        loss = self._config.loss
+        if est.inliers < loss.min_ratio * est.tracked:
+            return False
+        return est.spread is None or est.spread <= loss.max_spread_px
+
     def _strong(self, est: Estimate) -> bool:
         """The registration's own support outweighs the trajectory (LossConfig)."""
         loss = self._config.loss
@@ -675,7 +692,6 @@ class Stabilizer:
         runs on every ``loss.lost_search_every``-th frame only (:meth:`_searches`); the
         frames between try the first attempt alone.
         """
-        loss = self._config.loss
         w, h = self._size_or_fail()
         poses = [g.to_matrix() for g in guesses] + [np.eye(3)]  # last: the reference pose
         starts = list(poses)  # every attempt's start (frame -> reference, full res)
@@ -703,11 +719,17 @@ class Stabilizer:
         found: list[tuple[int, Estimate, Warp]] = []
         best: tuple[int, Estimate, Warp] | None = None
         reported = Estimate(None, 0, 0)  # the counts of the best attempt, for the result
+        loose = False  # an attempt had the inliers but not the fit (not the ground: no ECC)
         for k, guess, full in attempts():
             est = self._reg.estimate(prep.features, guess, full_pyramid=full)
             if est.inliers > reported.inliers or reported.matrix is None:
                 reported = est
-            warp = self._to_warp(est.matrix) if est.inliers >= loss.min_inliers else None
+            if not self._enough(est):
+                continue
+            if not self._tight(est):
+                loose = True
+                continue
+            warp = self._to_warp(est.matrix)
             if warp is None:
                 continue
             found.append((k, est, warp))
@@ -715,10 +737,10 @@ class Stabilizer:
                 best = (k, est, warp)
             if self._strong(best[1]) or self._corroborated(best, found, starts, w, h):
                 return best[1], best[2], True
+        if best is None and search and not loose:
+            return self._register_direct(prep, poses, reported)
         if best is None:
-            return (
-                self._register_direct(prep, poses, reported) if search else (reported, None, False)
-            )
+            return reported, None, False
         return best[1], best[2], False
 
     def _searches(self) -> bool:
@@ -738,10 +760,12 @@ class Stabilizer:
     def _register_direct(
         self, prep: Prepared, starts: list[Matrix], reported: Estimate
     ) -> tuple[Estimate, Warp | None, bool]:
-        """No KLT registration: the direct (ECC) fallback, on the raw grey processing image
-        (ECC is invariant to gain and offset), from each of ``starts`` (frame -> reference,
-        full res: prediction, last accepted, reference pose) until one reaches the strong
-        correlation; the best correlation wins."""
+        """No KLT registration, and no attempt that had the inliers but fit loosely (that
+        frame shows some other view, not texture-poor ground): the direct (ECC)
+        fallback, on the raw grey processing image (ECC is invariant to gain and offset),
+        from each of ``starts`` (frame -> reference, full res: prediction, last accepted,
+        reference pose) until one reaches the strong correlation; the best correlation
+        wins."""
         if self._direct is None:
             return reported, None, False
         cfg = self._config.direct

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
 from service.engine import BorderMode, EngineConfig, LockState, Method, Stabilizer
+from service.engine.geometry import max_corner_distance
 from service.quality import registration_error
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
@@ -133,6 +135,40 @@ def test_a_camera_that_looks_elsewhere_is_searched_for_at_a_bounded_rate(
     assert back < 75
     truth = [clip.homography(i) for i in range(back, 80)]
     assert registration_error(warps[back:], truth, (W, H), 25.0).mean_px <= 0.15
+
+
+def test_another_scene_is_never_taken_for_the_reference(
+    clip: SyntheticClip, frames: list[np.ndarray]
+) -> None:
+    """Frames 20-79 show another textured ground (the camera looks elsewhere; cars
+    drive there too): not one of them is taken for the reference, and the output holds
+    still on the trajectory (within 20 px of where it was; 8.6 measured) instead of
+    following a drifting prediction. Before, about half of their tracks always agreed
+    loosely with a fit near the start pose (1-3.6 px off it, where the same ground fits
+    within 0.6): the engine reported them LOCKED and the output wandered 115 px. The
+    reference view back at frame 80: locked at once, registered as before (0.1 px
+    mean)."""
+    rng = np.random.default_rng(11)
+    noise = cv2.GaussianBlur(rng.uniform(0, 255, (600, 800)).astype(np.float32), (0, 0), 2.0)
+    ground = cv2.normalize(cv2.resize(noise, (2400, 1800)), None, 0, 255, cv2.NORM_MINMAX)
+    texture = cv2.cvtColor(ground.astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    other = SyntheticClip(
+        SceneConfig.calm(width=W, height=H, n_frames=60, seed=7, texture=texture, n_cars=10)
+    )
+    shown = frames[:20] + [other.frame(i) for i in range(60)] + frames[20:40]
+    stab = Stabilizer(EngineConfig())
+    locks, warps = [], []
+    for f in shown:
+        res = stab.process(f, render=False)
+        locks.append(res.lock)
+        warps.append(res.warp)
+    assert all(lock is LockState.LOCKED for lock in locks[:20])
+    assert not any(lock is LockState.LOCKED for lock in locks[20:80])
+    held = max(max_corner_distance(w, warps[19], W, H) for w in warps[20:80])
+    assert held < 20.0, held  # 8.6 px: the trajectory over the other ground
+    assert all(lock is LockState.LOCKED for lock in locks[80:])
+    truth = [clip.homography(i) for i in range(20, 40)]
+    assert registration_error(warps[80:], truth, (W, H), 25.0).mean_px <= 0.1
 
 
 def test_featureless_first_frame_is_replaced(clip: SyntheticClip, frames: list[np.ndarray]) -> None:

@@ -21,6 +21,8 @@ from service.quality.registration import grid_points
 from service.sim import SceneConfig, SyntheticClip
 from tests.fixtures import CapturedTracker, camera_of
 
+COMBI_CONFIG = EngineConfig(method=Method.COMBI_PER)
+
 COMBI, REGLPOS = Method.COMBI_PER, Method.REGLPOS_PER
 
 
@@ -83,19 +85,25 @@ def test_relocks_on_the_first_frame_after_a_blank_during_a_fast_gust(
     occluders): the trajectory breaks, the camera moves by more than the gate while nothing
     is seen, and every registration started from a pose (prediction, last accepted,
     reference) is weak. The pose-free hypothesis (ORB against the reference) seeds KLT, so
-    the first visible frame is registered again. Without it the view stayed ~80 px off for
-    30 frames (16.9 px mean, 44 px max on this clip)."""
+    the first visible frame is registered again, whether loose registrations (a minority
+    of the tracks, or a spread fit) count or not (``loss.min_ratio`` 0 and
+    ``loss.max_spread_px`` 100: as before they were introduced). Without it the view
+    stayed ~80 px off for 30 frames (16.9 px mean, 44 px max on this clip)."""
     from service.engine.estimators import RegistrationEstimator
     from service.evaluation.stress import sweep_source
     from service.sim.sweep import stress_sweep
 
     item = stress_sweep(50, 0, 640, 360, 4.0)[13]
     assert {"gust", "blank"} <= set(item.disturbances)
-    (score,) = score_clip(sweep_source(item), (COMBI,))
-    assert score.max_px <= 0.5 and score.mean_px <= 0.05, score
+    loss = COMBI_CONFIG.loss.model_copy(update={"min_ratio": 0.0, "max_spread_px": 100.0})
+    loose = COMBI_CONFIG.model_copy(update={"loss": loss})
+    for engine in (COMBI_CONFIG, loose):
+        (score,) = score_clip(sweep_source(item), (COMBI,), engine=engine)
+        assert score.max_px <= 0.5 and score.mean_px <= 0.05, score
     monkeypatch.setattr(RegistrationEstimator, "global_guess", lambda self, img: None)
-    (without,) = score_clip(sweep_source(item), (COMBI,))
-    assert without.max_px > 10.0, without  # the mechanism is what holds the bound
+    for engine in (COMBI_CONFIG, loose):
+        (without,) = score_clip(sweep_source(item), (COMBI,), engine=engine)
+        assert without.max_px > 10.0, without  # the mechanism is what holds the bound
 
 
 def test_roofs_do_not_pull_the_registration() -> None:
