@@ -7,6 +7,7 @@ on with the same reference."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import threading
 import time
@@ -79,7 +80,13 @@ def test_serve_with_local_workers(tmp_path: Path) -> None:
             StillpointClient(f"http://127.0.0.1:{aport}", KEY) as api,
             Transport(options) as t,
         ):
-            assert wait_until(lambda: serve.output.count(" running") >= 2, 60.0), serve.output
+            # both local workers up: on a loaded machine one can take many seconds to
+            # start (CI once saw only one of them by the ownership check); " running"
+            # alone also matches Uvicorn's start line, so it passed with one worker
+            def workers_up() -> bool:
+                return len(re.findall(r"stillpoint worker \S+ running", serve.output)) >= 2
+
+            assert wait_until(workers_up, 60.0), serve.output
             t.subscribe("stillpoint/*/meta", metas.add)
             camera = Camera(t, clip)  # before the feeds exist: they start on creation
             t_create = time.time()
