@@ -243,15 +243,14 @@ class RegistrationEstimator:
             used = tracks.select(~off)
         return self._fitter.fit(self._ideal(used.dst), self._ideal(used.src)), used
 
-    def _spread(self, fit: Fit, used: Tracks) -> float | None:
-        """:attr:`Estimate.spread` of ``fit`` (tracked -> reference) on the tracks it used."""
-        inl = used.select(fit.inliers)
-        if len(inl) == 0:
+    @staticmethod
+    def _spread(
+        residuals: tuple[NDArray[np.intp], NDArray[np.float64]] | None, fit: Fit
+    ) -> float | None:
+        """:attr:`Estimate.spread` from the fit's residuals over the tracks it used."""
+        if residuals is None or len(residuals[1]) != len(fit.inliers) or not fit.inliers.any():
             return None
-        try:
-            r = apply_matrix(fit.matrix, self._ideal(inl.dst)) - self._ideal(inl.src)
-        except ValueError:
-            return None
+        r = residuals[1][fit.inliers]
         return float(np.median(np.hypot(r[:, 0], r[:, 1])))
 
     def _residuals(
@@ -302,13 +301,14 @@ class RegistrationEstimator:
             if fit.inliers.shape[0] == len(tracks)
             else tracks.select(~self._off_plane(tracks.index))
         )
+        residuals = self._residuals(fit.matrix, tracks)
         return Estimate(
             fit.matrix,
             len(tracks),
             fit.n_inliers,
             used.dst[fit.inliers],
-            self._residuals(fit.matrix, tracks),
-            self._spread(fit, used),
+            residuals,
+            self._spread(residuals, fit),
         )
 
     def _estimate_prewarped(
@@ -354,11 +354,7 @@ class RegistrationEstimator:
             pts = (lens.sensor_proc(ideal) if lens else ideal).astype(np.float32)
         except (ValueError, np.linalg.LinAlgError):
             pts = None
+        residuals = self._residuals(fit.matrix, tracks)
         return Estimate(
-            m / m[2, 2],
-            len(used),
-            fit.n_inliers,
-            pts,
-            self._residuals(fit.matrix, tracks),
-            self._spread(fit, used),
+            m / m[2, 2], len(used), fit.n_inliers, pts, residuals, self._spread(residuals, fit)
         )
