@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from PyEMD import EMD
 from scipy.optimize import linprog
 
 from service.arrays import F64
@@ -39,6 +38,10 @@ def decompose(signal: Signal, cfg: SignalConfig) -> NDArray[np.float64]:
     n = s.shape[0]
     if n < _MIN_EMD_SAMPLES or float(np.ptp(s)) < 1e-12:
         return s[None].copy()
+    # imported here: PyEMD's package imports matplotlib's pylab (0.7 s), which a service
+    # that never runs an EMD job should not pay at start-up
+    from PyEMD import EMD
+
     emd = EMD(MAX_ITERATION=cfg.max_sifting)
     emd.emd(s, np.arange(n, dtype=np.float64), max_imf=cfg.max_imfs)
     imfs, residue = emd.get_imfs_and_residue()

@@ -160,14 +160,15 @@ def run(args: argparse.Namespace) -> int:
     deadline = None if args.duration is None else time.monotonic() + args.duration
     with StopSignal() as stop:
         try:
+            # the source first: a missing --input is reported before anything starts
+            publisher = DemoPublisher.from_args(
+                args, endpoint=settings.zenoh_listen[0], key=spec.resolved_input_key
+            )
             with running_service(settings) as svc:
                 svc.manager.create(spec)
                 if not _wait_running(svc, spec.id, stop):
                     print("stillpoint demo: no feed worker started in time", file=sys.stderr)
                     return 1
-                publisher = DemoPublisher.from_args(
-                    args, endpoint=settings.zenoh_listen[0], key=spec.resolved_input_key
-                )
                 with publisher:
                     print(banner(svc, spec, api_key, publisher.describe()), flush=True)
                     next_line = time.monotonic() + args.stats_every

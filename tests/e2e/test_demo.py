@@ -122,6 +122,8 @@ def test_demo_missing_input_file() -> None:
         procs.append(demo)
         assert demo.wait(60.0) == 1
         assert "no such file" in demo.output and "Traceback" not in demo.output
+        # reported before the service or any worker started
+        assert "worker" not in demo.output and "feed demo" not in demo.output, demo.output
 
 
 @pytest.mark.media
