@@ -138,8 +138,11 @@ class ClusterFeedService:
             self._entries_q = Queryable(
                 self._transport, f"{keys.REGISTRY_SPECS}/*", self._answer_entries
             )
-            try:  # what the other control planes know (newer entries win)
-                replies = get(self._transport, f"{keys.REGISTRY_SPECS}/*", all_replies=True)
+            try:  # what the other control planes know (newer entries win); not our own
+                # queryable: it waits for the lock this start holds (the query timed out)
+                replies = get(
+                    self._transport, f"{keys.REGISTRY_SPECS}/*", all_replies=True, remote_only=True
+                )
             except (TransportError, QueryFailed) as exc:
                 log.warning("registry: other control planes not asked: %s", exc)
                 replies = []

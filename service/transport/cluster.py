@@ -185,10 +185,13 @@ def get(
     *,
     timeout: float = 2.0,
     all_replies: bool = False,
+    remote_only: bool = False,
 ) -> list[Reply]:
     """Query ``selector``; the OK replies (raises QueryFailed when only errors came).
-    ``all_replies``: every matching queryable answers (else zenoh's best match)."""
+    ``all_replies``: every matching queryable answers (else zenoh's best match);
+    ``remote_only``: not this session's own queryables (what the others know)."""
     target = zenoh.QueryTarget.ALL if all_replies else zenoh.QueryTarget.BEST_MATCHING
+    where = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
     try:
         replies = transport.session.get(
             selector,
@@ -196,6 +199,7 @@ def get(
             payload=payload,
             timeout=timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
+            allowed_destination=where,
         )
     except zenoh.ZError as exc:
         raise TransportError(f"cannot query {selector!r}: {exc}") from exc
