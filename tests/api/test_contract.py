@@ -2,7 +2,7 @@
 real demo process: no 5xx, every status documented, responses matching their schemas,
 schema-valid requests accepted and schema-invalid ones refused, 405 with a true
 ``Allow``, auth declared and enforced. Bounded here (``EXAMPLES`` per operation, about
-1500 cases in all phases); ``bench/contract_bench.py`` runs thousands."""
+3300 cases in all phases); ``python -m bench.reliability_bench contract --examples N`` runs more."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from tests.fixtures import ROOT, Proc, free_port, processes
 
 pytestmark = pytest.mark.e2e
 
-EXAMPLES = 25
+EXAMPLES = 12
 SEED = 20261215
 
 

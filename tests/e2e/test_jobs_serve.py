@@ -29,6 +29,7 @@ def test_a_job_survives_a_killed_service(tmp_path: Path) -> None:
         "STILLPOINT_STATE_FILE": str(tmp_path / "state.json"),
         "STILLPOINT_RECORDINGS_DIR": str(tmp_path / "rec"),
         "STILLPOINT_RESULTS_DIR": str(tmp_path / "results"),
+        "STILLPOINT_WORKERS": "0",  # no feeds here: no feed worker processes to start
     }
     url = f"http://127.0.0.1:{port}"
     with processes() as procs, httpx.Client(base_url=url, headers={"X-API-Key": KEY}) as c:

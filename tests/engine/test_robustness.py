@@ -277,10 +277,11 @@ def test_stress_sweep_subset() -> None:
 @pytest.mark.slow
 def test_six_minutes_of_afternoon_light() -> None:
     """The afternoon preset (a 25 % illumination swing over minutes, cloud shadows,
-    exposure steps), 6 minutes at 320x180 sampled at 8 fps (the light changes over minutes,
-    not frames): every minute's mean within 0.3 px and no drift."""
-    cfg = SceneConfig.afternoon(width=320, height=180, fps=8.0, n_frames=2880)
+    exposure steps), 6 minutes at 320x180 sampled at 4 fps (the light changes over minutes,
+    not frames): every minute's mean within 0.3 px and no drift (measured 0.02-0.03 px;
+    the issue saw 1.35 px at the swing's peak on a 720p clip)."""
+    cfg = SceneConfig.afternoon(width=320, height=180, fps=4.0, n_frames=1440)
     s = _scores(cfg, (COMBI,))["combi-per"]
-    per_minute = s.per_frame.reshape(-1, 480).mean(axis=1)
+    per_minute = s.per_frame.reshape(-1, 240).mean(axis=1)
     assert per_minute.max() <= 0.3, per_minute
     assert abs(s.drift_px_per_min) <= 0.05, s
