@@ -109,13 +109,46 @@ class BandFit:
         ys = np.linspace(0.0, height - 1.0, samples)
         return RowMaps(ys, to_pixels(perturbation(sign * self.params(ys)), self.centre, self.scale))
 
+    def rescaled(self, s: Matrix, size: tuple[int, int]) -> BandFit:
+        """The same mixture on frames of ``size``, the same view scaled by ``s`` (px -> px,
+        an axis-aligned scaling: a camera's scaler)."""
+        w, h = size
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        scale = w / 2.0
+        a = _normalised(s, (self.centre, self.scale), (centre, scale))
+        centres = s[1, 1] * self.centres + s[1, 2]
+        return BandFit(centres, conjugated(self.delta, a), centre, scale, self.inliers)
+
+
+def _norm(centre: F64, scale: float) -> F64:
+    """``N``: frame px -> the normalised frame."""
+    return np.array(
+        [[1.0 / scale, 0.0, -centre[0] / scale], [0.0, 1.0 / scale, -centre[1] / scale], [0, 0, 1]]
+    )
+
 
 def to_pixels(p: F64, centre: F64, scale: float) -> F64:
     """(M, 3, 3) normalised-frame homographies -> px: ``N^-1 P N``."""
-    n = np.array([[1.0 / scale, 0.0, -centre[0] / scale], [0.0, 1.0 / scale, -centre[1] / scale]])
-    n = np.vstack([n, [0.0, 0.0, 1.0]])
+    n = _norm(centre, scale)
     out = np.einsum("ij,njk,kl->nil", np.linalg.inv(n), p, n)
     return np.asarray(out / out[:, 2:3, 2:3], dtype=np.float64)
+
+
+def _normalised(s: Matrix, old: tuple[F64, float], new: tuple[F64, float]) -> F64:
+    """``A = N' s N^-1``: the scaling ``s`` (px -> px) between two normalised frames. The
+    identity for a uniform pixel-centre scaling (``Scaling``): the normalised frame (centre
+    ``(w - 1) / 2``, half-width ``w / 2``) does not depend on the resolution."""
+    return np.asarray(_norm(*new) @ s @ np.linalg.inv(_norm(*old)), dtype=np.float64)
+
+
+def conjugated(delta: F64, a: F64) -> F64:
+    """(..., 8) the parameters of ``A P(delta) A^-1`` for an affine ``A`` (exact when ``A``
+    has no offset, the identity for ``A = I``): linear in ``delta``, so running sums of
+    parameters convert alike."""
+    d = np.asarray(delta, np.float64)
+    c = a @ (perturbation(d) - np.eye(3)) @ np.linalg.inv(a)
+    out = np.concatenate([c[:, 0, :], c[:, 1, :], c[:, 2, :2]], axis=1)
+    return np.asarray(out.reshape(d.shape), dtype=np.float64)
 
 
 def fit_bands(
@@ -275,6 +308,21 @@ class ReferenceShape:
         self._lin = self._lin + np.asarray(anisotropy(reg, self._size))
         self._n += 1
 
+    def rescaled(self, s: Matrix, size: tuple[int, int]) -> ReferenceShape:
+        """The same reference's shape on frames of ``size``, the same view scaled by ``s``
+        (px -> px, axis-aligned): the band parameters live in the normalised frame; the
+        skew scales with the axes' ratio (to first order), the stretch does not."""
+        out = ReferenceShape(size)
+        out._n = self._n
+        out._lin = self._lin * np.array([s[0, 0] / s[1, 1], 1.0])
+        if self._fit is not None:
+            f = self._fit
+            out._fit = f.rescaled(s, size)
+            if self._sum is not None:
+                a = _normalised(s, (f.centre, f.scale), (out._fit.centre, out._fit.scale))
+                out._sum = conjugated(self._sum, a)
+        return out
+
     def post(self, samples: int = 33) -> RowMaps | None:
         """``post(y)`` (reference rows -> ideal reference view), None before any frame."""
         if self._n == 0:
@@ -316,6 +364,18 @@ class ImageShutter:
         if self._tracker is not None:
             self._tracker.set_reference(raw)
         self._shape = ReferenceShape(self._size)
+
+    def adopt(self, kept: ImageShutter, s: Matrix) -> None:
+        """Go on with the reference of ``kept``, the same feed's shutter on frames of
+        another resolution showing the same view (``s``: their px -> this one's px; the
+        same processing image, ``Stabilizer._same_view``): the reference's processing
+        image and corners carry over as they are, its shape is scaled to this size."""
+        if (self._tracker is None) != (kept._tracker is None):
+            return  # another kind of shutter: it starts on the next reference
+        if self._tracker is not None and kept._tracker is not None:
+            self._tracker.adopt(kept._tracker)
+        self._shape = kept._shape.rescaled(s, self._size)
+        self.fits = kept.fits
 
     def frame_rows(self, raw: Gray, reg: Matrix, applied: Matrix | None = None) -> RowMaps | None:
         """The rows of the frame ``raw`` (proc) whose registration (full-res ideal px, frame
@@ -364,8 +424,17 @@ class BandTracker:
         self._ref_pts = (
             np.empty((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
         )
-        full = apply_matrix(self._s.a_inv, self._ref_pts.astype(np.float64))
-        self._ref_ideal = full if self._lens is None else self._lens.ideal(full)
+        self._ref_ideal = self._ideal(self._ref_pts)
+
+    def adopt(self, kept: BandTracker) -> None:
+        """The reference of ``kept`` (the same processing image at another full size)."""
+        self._ref, self._ref_pts = kept._ref, kept._ref_pts
+        self._ref_ideal = self._ideal(self._ref_pts)
+
+    def _ideal(self, pts: Points) -> F64:
+        """Processing px -> full-res ideal px."""
+        full = apply_matrix(self._s.a_inv, pts.astype(np.float64))
+        return full if self._lens is None else self._lens.ideal(full)
 
     def correspondences(self, gray: Gray, reg: Matrix) -> tuple[F64, F64, F64] | None:
         """(frame ideal px, frame sensor rows, reference ideal px) full res, for the frame

@@ -21,9 +21,9 @@ are not frames at all (wrong dtype or shape).
 A frame of another size rebuilds the engine at that size. When it shows the same view at
 another resolution (the same processing image, :meth:`Stabilizer._same_view`: e.g. a
 camera switching between 1080p and 720p) the reference, trajectory and lock carry on, the
-last warp scaled to the new size, so the output view does not jump; otherwise (another
-aspect ratio, a processing image of another size, a rolling-shutter readout) that frame
-starts a new reference (``reference_reset``, counted).
+last warp (and a rolling-shutter reference's shape) scaled to the new size, so the output
+view does not jump; otherwise (another aspect ratio, a processing image of another size)
+that frame starts a new reference (``reference_reset``, counted).
 """
 
 from __future__ import annotations
@@ -414,10 +414,10 @@ class Stabilizer:
         """Whether frames of size ``full`` show what the current size shows, at another
         resolution: the same processing image (so the same aspect ratio, and both at least
         ``tracker.proc_width`` wide: the estimators' reference and last frame stay valid as
-        they are), and no rolling-shutter rows (``ImageShutter``: the frames' rows and the
-        reference's shape are fitted in full-res px)."""
+        they are; so do the rolling-shutter rows' reference corners, and the reference's
+        shape is scaled, ``ImageShutter.adopt``)."""
         assert self._size is not None
-        return self._proc_shape(full) == self._proc_shape(self._size) and self._shutter is None
+        return self._proc_shape(full) == self._proc_shape(self._size)
 
     def _resume(self, kept: _Kept) -> bool:
         """Continue on the kept reference with the new settings: their combiner starts at
@@ -437,6 +437,8 @@ class Stabilizer:
             self._last_short = rescaled(self._last_short)
             if self._last_raw_short is not None:
                 self._last_raw_short = rescaled(self._last_raw_short)
+            if kept.shutter is not None and self._shutter is not None:
+                self._shutter.adopt(kept.shutter, self._scaling.a_inv @ kept.scaling.a)
         elif kept.shutter is not None and self._shutter is not None:
             self._shutter = kept.shutter
         self._pending_reset = False

@@ -1,7 +1,7 @@
 """A change of the frame size mid-stream (a camera or encoder switching resolution): the
 same view at another resolution keeps the reference, so the output view does not jump;
-a view that is not the same (another aspect ratio, a processing image of another size, a
-camera model with a rolling-shutter readout) restarts it, and says so.
+a view that is not the same (another aspect ratio, a processing image of another size)
+restarts it, and says so.
 
 Ground truth: the clip is rendered at 960x540 and ``clip.homography(i)`` maps its frame i
 to frame 0, the reference. A frame shown at (w, h) is that frame resized as a camera's
@@ -19,8 +19,10 @@ import pytest
 
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.geometry import Scaling
+from service.engine.warps import apply_matrix
 from service.evaluation.stress import camera_config
 from service.quality import registration_error
+from service.quality.registration import grid_points
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, FPS = 960, 540, 25.0
@@ -133,12 +135,29 @@ def test_another_view_restarts_the_reference(
     assert np.allclose(warps[25], np.eye(3))
 
 
-def test_image_rolling_shutter_rows_restart_the_reference() -> None:
-    """With the readout given and no IMU the rows are fitted in full-res px
-    (service/engine/rowbands.py): a new size restarts the reference, and the rows."""
-    clip = SyntheticClip(SceneConfig.rolling_shutter(width=W, height=H, n_frames=20))
+def test_the_same_view_with_image_rolling_shutter_rows_keeps_the_reference() -> None:
+    """With the readout given and no IMU the rows are fitted from the image
+    (service/engine/rowbands.py) around the reference's own rolling-shutter shape: at
+    1280x720 the reference's corners carry over (processing px) and its shape is scaled,
+    so every frame keeps registering, row by row, to the same reference. Error against
+    the clip's per-row truth, in 960x540 px: measured 0.31 before the switch, 0.27 at it
+    and 0.22 after, as without a switch (0.22); the restart this replaced jumped to 4.4 px
+    and stayed at 3.75."""
+    n = 50
+    clip = SyntheticClip(SceneConfig.rolling_shutter(width=W, height=H, n_frames=n, seed=2))
     cfg = COMBI.model_copy(update={"camera": camera_config(clip.calibration)})
-    sizes = [(W, H)] * 10 + [(1280, 720)] * 10
-    stab, _, resets = run([clip.frame(i) for i in range(20)], sizes, cfg)
-    assert resets[10] and stab.reference_index == 10
-    assert stab.counters.rolling_fits >= 8  # fitted again on the new reference
+    sizes = [(W, H)] * 25 + [(1280, 720)] * 25
+    stab = Stabilizer(cfg)
+    errors, resets = [], []
+    for i, size in enumerate(sizes):
+        res = stab.process(shown(clip.frame(i), size), render=False)
+        resets.append(res.reference_reset)
+        s = Scaling((W, H), size).a  # 960x540 px -> size px
+        pts = grid_points(*size)
+        want = apply_matrix(s, clip.true_points(i, apply_matrix(np.linalg.inv(s), pts)))
+        err = np.linalg.norm(res.map_points(pts) - want, axis=1).mean()
+        errors.append(float(err) * W / size[0])
+    assert stab.reference_index == 0 and not any(resets)
+    assert stab.counters.rolling_fits >= n - 3  # the rows fitted on every frame
+    e = np.array(errors)
+    assert e[25] < 0.5 and e[26:].mean() < 0.35, e
