@@ -21,6 +21,7 @@ from pydantic import BaseModel, ValidationError
 from clients.sdk import DEFAULT_URL, ApiError, ApiUnavailableError, StillpointClient
 from service.engine.config import BorderMode, Method
 from service.feeds.models import FeedPatch, FeedSpec, deep_merge
+from service.feeds.store import one_line
 
 
 class UsageError(Exception):
@@ -196,7 +197,10 @@ def main(argv: Sequence[str] | None = None, *, client: StillpointClient | None =
     api = client or StillpointClient(args.url, args.api_key, timeout=args.timeout)
     try:
         args.handler(api, args)
-    except (UsageError, ValidationError, OSError) as exc:
+    except ValidationError as exc:  # refused locally, by the same models the API uses
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except (UsageError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ApiError as exc:

@@ -12,7 +12,7 @@ import pytest
 
 from service.cli import main
 from service.evaluation.stress import camera_config
-from service.media.imu_log import ImuLogError, read_imu_log
+from service.media.imu_log import ImuLogError, read_imu_log, read_timestamps
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 W, H, N = 320, 180, 30
@@ -78,3 +78,9 @@ def test_imu_log_parsing(tmp_path: Path) -> None:
     bad.write_text("1 2 3 4\nx y z w\n")
     with pytest.raises(ImuLogError):
         read_imu_log(bad)
+    binary = tmp_path / "clip.mp4"  # a video given as the log
+    binary.write_bytes(b"\x00\x00\x00\x18ftypmp42\x98\xff" * 40)
+    with pytest.raises(ImuLogError, match="not a text table"):
+        read_imu_log(binary)
+    with pytest.raises(ImuLogError, match="not a text table"):
+        read_timestamps(binary)

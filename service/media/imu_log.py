@@ -25,7 +25,11 @@ class ImuLogError(ValueError):
 
 def _table(path: Path, min_cols: int, max_cols: int | None = None) -> F64:
     rows: list[list[float]] = []
-    for n, line in enumerate(Path(path).read_text().splitlines()):
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as exc:  # a video or a binary log given by mistake
+        raise ImuLogError(f"{path}: not a text table (byte {exc.start} is not text)") from None
+    for n, line in enumerate(text.splitlines()):
         text = line.split("#", 1)[0].strip()
         if not text:
             continue

@@ -151,6 +151,12 @@ def test_control_cli_errors(
     assert code == 2 and "nothing to update" in err
     code, _, err = _run(capsys, api_url, "feeds", "update", "x", "--set", "novalue")
     assert code == 2 and "KEY.PATH=VALUE" in err
+    # a value the models refuse: one line naming the field and the rule
+    code, _, err = _run(
+        capsys, api_url, "feeds", "update", "x", "--set", "engine.tracker.proc_width=5"
+    )
+    assert code == 2 and err.count("\n") == 1, err
+    assert "engine.tracker.proc_width" in err and "greater than or equal to 128" in err, err
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     code, _, err = _run(capsys, api_url, "feeds", "create", "fromfile", "--file", str(bad))
