@@ -32,8 +32,14 @@ def test_every_sweep_clip_builds_and_renders_small() -> None:
 
 @pytest.mark.slow
 def test_sweep_subset_at_720p_renders_and_truth_is_finite() -> None:
+    """Every 7th clip at 720p: frames from the start, the middle and the end render (a
+    compressed clip encodes the whole group of pictures around each one), and the truth
+    is finite on every 10th frame."""
+    probe = np.array([[10.0, 10.0], [600.0, 400.0]])
     for c in stress_sweep(n=50, seed=0)[::7]:
         clip = SyntheticClip(c.config)
+        for i in (0, len(clip) // 2, len(clip) - 1):
+            frame = clip.frame(i)
+            assert frame.dtype == np.uint8 and frame.shape == (720, 1280, 3)
         for i in range(0, len(clip), 10):
-            assert clip.frame(i).dtype == np.uint8
-            assert np.isfinite(clip.true_points(i, np.array([[10.0, 10.0], [600.0, 400.0]]))).all()
+            assert np.isfinite(clip.true_points(i, probe)).all()
