@@ -365,17 +365,19 @@ class ImageShutter:
             self._tracker.set_reference(raw)
         self._shape = ReferenceShape(self._size)
 
-    def adopt(self, kept: ImageShutter, s: Matrix) -> None:
+    def adopt(self, kept: ImageShutter, s: Matrix) -> bool:
         """Go on with the reference of ``kept``, the same feed's shutter on frames of
         another resolution showing the same view (``s``: their px -> this one's px; the
         same processing image, ``Stabilizer._same_view``): the reference's processing
-        image and corners carry over as they are, its shape is scaled to this size."""
+        image and corners carry over as they are, its shape is scaled to this size.
+        False (nothing adopted) when one of them fits rows and the other does not."""
         if (self._tracker is None) != (kept._tracker is None):
-            return  # another kind of shutter: it starts on the next reference
+            return False
         if self._tracker is not None and kept._tracker is not None:
             self._tracker.adopt(kept._tracker)
         self._shape = kept._shape.rescaled(s, self._size)
         self.fits = kept.fits
+        return True
 
     def frame_rows(self, raw: Gray, reg: Matrix, applied: Matrix | None = None) -> RowMaps | None:
         """The rows of the frame ``raw`` (proc) whose registration (full-res ideal px, frame

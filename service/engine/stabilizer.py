@@ -425,8 +425,11 @@ class Stabilizer:
         the new setting does not register (the reference then restarts)."""
         if not self._registers():
             return False
+        resized = kept.scaling.full != self._size
+        if resized and not self._adopt_shutter(kept):
+            return False
         self._reg, self._short, self._direct = kept.reg, kept.short, kept.direct
-        if kept.scaling.full != self._size:  # the same processing px, other full-res px
+        if resized:  # the same processing px, other full-res px
             self._reg.use_lens(self._estimator_lens)
             self._short.use_lens(self._estimator_lens)
 
@@ -437,13 +440,18 @@ class Stabilizer:
             self._last_short = rescaled(self._last_short)
             if self._last_raw_short is not None:
                 self._last_raw_short = rescaled(self._last_raw_short)
-            if kept.shutter is not None and self._shutter is not None:
-                self._shutter.adopt(kept.shutter, self._scaling.a_inv @ kept.scaling.a)
         elif kept.shutter is not None and self._shutter is not None:
             self._shutter = kept.shutter
         self._pending_reset = False
         self._resync(self._last_warp)
         return True
+
+    def _adopt_shutter(self, kept: _Kept) -> bool:
+        """At a new frame size: the new rolling-shutter rows go on with the kept ones'
+        reference (scaled to the new size); False when they cannot (one side has none)."""
+        if kept.shutter is None or self._shutter is None:
+            return kept.shutter is None and self._shutter is None
+        return self._shutter.adopt(kept.shutter, self._scaling.a_inv @ kept.scaling.a)
 
     def _registers(self) -> bool:
         """Whether the built setting registers to a reference (not raw, stabkal, gyro-only)."""

@@ -13,7 +13,13 @@ from service.arrays import F64
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import RollingShutterConfig
 from service.engine.geometry import Scaling
-from service.engine.rowbands import ReferenceShape, fit_bands, perturbation, to_pixels
+from service.engine.rowbands import (
+    ImageShutter,
+    ReferenceShape,
+    fit_bands,
+    perturbation,
+    to_pixels,
+)
 from service.engine.warps import apply_matrix
 from service.evaluation.stress import camera_config
 from service.quality.registration import grid_points
@@ -90,6 +96,19 @@ def test_the_reference_shape_at_another_resolution_is_the_same_shape(
     moved = np.linalg.norm(before.apply(p) - p, axis=1)
     assert moved.mean() * size[0] / W > 1.0  # the shape moves points by px
     assert err.max() < 0.002 * size[0] / W, err.max()
+
+
+def test_rows_from_the_image_do_not_adopt_a_shutter_that_fitted_none() -> None:
+    """A shutter that fits rows cannot go on with one that only kept the reference's
+    linear shape (rows corrected by the gyro): it has no reference corners to track, so
+    the engine starts a new reference instead."""
+    cfg = RollingShutterConfig()
+    old, new = Scaling((W, H), (576, 324)), Scaling((1920, 1080), (576, 324))
+    s = new.a_inv @ old.a
+    linear_only = ImageShutter(cfg, old, None, rows=False)
+    assert not ImageShutter(cfg, new, None).adopt(linear_only, s)
+    assert not ImageShutter(cfg, new, None, rows=False).adopt(ImageShutter(cfg, old, None), s)
+    assert ImageShutter(cfg, new, None, rows=False).adopt(linear_only, s)
 
 
 def single_homography_bound(clip: SyntheticClip, frames: range) -> float:
