@@ -14,7 +14,15 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.transport.config import DEFAULT_ENDPOINT, ZenohOptions
+from service.transport.config import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
+
+
+def endpoint(text: str) -> str:
+    """An argparse type: a zenoh endpoint (a usage error names what zenoh refuses)."""
+    try:
+        return check_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,11 +34,16 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--connect",
         action="append",
+        type=endpoint,
         metavar="ENDPOINT",
         help=f"endpoint to connect to, repeatable (default {DEFAULT_ENDPOINT} unless --listen)",
     )
     group.add_argument(
-        "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable"
+        "--listen",
+        action="append",
+        type=endpoint,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable",
     )
     group.add_argument("--multicast", action="store_true", help="enable multicast scouting")
     group.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config applied first")

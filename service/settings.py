@@ -19,7 +19,7 @@ from typing import Annotated, Literal, Self
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.transport.config import DEFAULT_ENDPOINT, ZenohMode, ZenohOptions
+from service.transport.config import DEFAULT_ENDPOINT, ZenohMode, ZenohOptions, check_endpoint
 
 MIN_API_KEY_LENGTH = 16
 MIN_KEY_GUESSES_LOG10 = 12.0
@@ -174,6 +174,11 @@ class Settings(BaseSettings):
                 return tuple(json.loads(text))
             return tuple(part.strip() for part in text.split(",") if part.strip())
         return value
+
+    @field_validator("zenoh_listen", "zenoh_connect")
+    @classmethod
+    def _zenoh_endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(check_endpoint(e) for e in value)
 
     @field_validator(
         "state_file", "feeds_file", "zenoh_config_file", "zenoh_password_file", mode="before"

@@ -96,3 +96,33 @@ def test_config_file_is_applied_first(tmp_path: Path) -> None:
     cfg = build_config(ZenohOptions(mode="peer", config_file=path))
     assert json.loads(cfg.get_json("mode")) == "peer"  # explicit options win
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7990"]
+
+
+@pytest.mark.parametrize("bad", ["nonsense", "udp", "127.0.0.1:7447"])
+def test_a_malformed_zenoh_endpoint_is_refused_with_zenohs_reason(
+    monkeypatch: pytest.MonkeyPatch, bad: str
+) -> None:
+    """A typo in an endpoint is an invalid setting (exit 2 with the reason), not a zenoh
+    traceback at the session's start; only the form is checked (a host that does not
+    resolve shows when the session opens)."""
+    monkeypatch.setenv("STILLPOINT_API_KEY", KEY)
+    monkeypatch.setenv("STILLPOINT_ZENOH_CONNECT", f"tcp/router:7447,{bad}")
+    with pytest.raises(ValidationError, match=f"'{bad}' is not a zenoh endpoint") as err:
+        Settings()
+    assert "<protocol>/<address>" in str(err.value) and "/root/.cargo" not in str(err.value)
+    monkeypatch.delenv("STILLPOINT_ZENOH_CONNECT")
+    monkeypatch.setenv("STILLPOINT_ZENOH_LISTEN", bad)
+    with pytest.raises(ValidationError, match="not a zenoh endpoint"):
+        Settings()
+    with pytest.raises(ValidationError, match="not a zenoh endpoint"):
+        ZenohOptions(connect=(bad,))
+    assert ZenohOptions(connect=("tcp/no-such-host:7447", "tls/[::1]:7447")).connect[0]
+
+
+def test_a_config_file_value_zenoh_refuses_is_a_transport_error(tmp_path: Path) -> None:
+    from service.transport import Transport, TransportError
+
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ connect: { endpoints: ["nonsense"] } }')
+    with pytest.raises(TransportError, match="invalid zenoh options"):
+        Transport(ZenohOptions(config_file=path)).open()

@@ -9,15 +9,34 @@ explicit options are applied on top of it.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 ZenohMode = Literal["peer", "client", "router"]
+
+
+def zenoh_reason(exc: Exception) -> str:
+    """zenoh's own message of an error, without its Rust source locations."""
+    text = str(exc)
+    m = re.search(r'msg: "(.*?)"', text)
+    return (m.group(1) if m else text).split(" at /")[0]
+
+
+def check_endpoint(endpoint: str) -> str:
+    """``endpoint`` when zenoh reads it as one (``<protocol>/<address>``, e.g.
+    ``tcp/127.0.0.1:7447``); else ValueError with zenoh's reason. Only the form is checked:
+    whether the address resolves or listens shows when the session opens."""
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([endpoint]))
+    except zenoh.ZError as exc:
+        raise ValueError(f"{endpoint!r} is not a zenoh endpoint ({zenoh_reason(exc)})") from None
+    return endpoint
 
 
 class ZenohOptions(BaseModel):
@@ -60,6 +79,11 @@ class ZenohOptions(BaseModel):
         None, description="this process's certificate (PEM), presented listening and connecting"
     )
     tls_private_key: Path | None = Field(None, description="its private key (PEM)")
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(check_endpoint(e) for e in value)
 
     def resolved_password(self) -> str | None:
         """The password, read from ``password_file`` when given. Raises TransportError-free

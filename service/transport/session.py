@@ -21,7 +21,7 @@ from typing import Any, Self, TypeVar
 
 import zenoh
 
-from service.transport.config import ZenohOptions, build_config
+from service.transport.config import ZenohOptions, build_config, zenoh_reason
 from service.transport.mailbox import LatestMailbox
 
 log = logging.getLogger(__name__)
@@ -227,10 +227,12 @@ class Transport:
                     config = build_config(self.options)
                 except (OSError, ValueError) as exc:  # e.g. an unreadable password file
                     raise TransportError(f"invalid zenoh options: {exc}") from exc
+                except zenoh.ZError as exc:  # e.g. a config file's value zenoh refuses
+                    raise TransportError(f"invalid zenoh options: {zenoh_reason(exc)}") from exc
                 try:
                     self._session = zenoh.open(config)
                 except zenoh.ZError as exc:
-                    detail = str(exc).split(" at /")[0]
+                    detail = zenoh_reason(exc)
                     hint = (
                         " (wrong zenoh user/password, or the router is down)"
                         if self.options.user is not None

@@ -32,6 +32,15 @@ def test_publisher_cli_reports_a_missing_source(capsys: pytest.CaptureFixture[st
     assert "cannot open" in capsys.readouterr().err
 
 
+def test_publisher_cli_refuses_a_malformed_endpoint(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exited:
+        publisher.main(["synthetic", "--connect", "nonsense"])
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --connect: 'nonsense' is not a zenoh endpoint" in err, err
+    assert "Traceback" not in err
+
+
 def test_clients_as_processes(manager: FeedManager, port: int, tmp_path: Path) -> None:
     """``python -m clients.publisher`` and ``python -m clients.recorder`` as real processes."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
