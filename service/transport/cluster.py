@@ -20,6 +20,7 @@ from typing import Any
 
 import zenoh
 
+from service.transport.config import zenoh_reason
 from service.transport.session import Transport, TransportError
 
 log = logging.getLogger(__name__)
@@ -100,7 +101,9 @@ class Queryable:
                 key, self._on_query
             )
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare queryable on {key!r}: {exc}") from exc
+            raise TransportError(
+                f"cannot declare queryable on {key!r}: {zenoh_reason(exc)}"
+            ) from exc
         self._thread = threading.Thread(target=self._serve, name=f"queryable-{key}", daemon=True)
         self._thread.start()
 
@@ -159,7 +162,9 @@ def declare_token(transport: Transport, key: str) -> Token:
     try:
         return Token(transport.session.liveliness().declare_token(key), key)
     except zenoh.ZError as exc:
-        raise TransportError(f"cannot declare liveliness token {key!r}: {exc}") from exc
+        raise TransportError(
+            f"cannot declare liveliness token {key!r}: {zenoh_reason(exc)}"
+        ) from exc
 
 
 def watch_liveliness(
@@ -202,7 +207,7 @@ def get(
             allowed_destination=where,
         )
     except zenoh.ZError as exc:
-        raise TransportError(f"cannot query {selector!r}: {exc}") from exc
+        raise TransportError(f"cannot query {selector!r}: {zenoh_reason(exc)}") from exc
     ok: list[Reply] = []
     errors: list[str] = []
     for reply in replies:
@@ -221,7 +226,7 @@ def put(transport: Transport, key: str, payload: bytes) -> None:
     try:
         transport.session.put(key, payload, encoding=JSON)
     except zenoh.ZError as exc:
-        raise TransportError(f"cannot put on {key!r}: {exc}") from exc
+        raise TransportError(f"cannot put on {key!r}: {zenoh_reason(exc)}") from exc
 
 
 def live_tokens(transport: Transport, key: str, timeout: float = 1.0) -> list[str]:
@@ -229,5 +234,5 @@ def live_tokens(transport: Transport, key: str, timeout: float = 1.0) -> list[st
     try:
         replies = transport.session.liveliness().get(key, timeout=timeout)
     except zenoh.ZError as exc:
-        raise TransportError(f"cannot query liveliness of {key!r}: {exc}") from exc
+        raise TransportError(f"cannot query liveliness of {key!r}: {zenoh_reason(exc)}") from exc
     return [str(r.ok.key_expr) for r in replies if r.ok is not None]

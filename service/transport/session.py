@@ -260,7 +260,9 @@ class Transport:
                 key, congestion_control=congestion, priority=priority, express=express
             )
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare publisher on {key!r}: {exc}") from exc
+            raise TransportError(
+                f"cannot declare publisher on {key!r}: {zenoh_reason(exc)}"
+            ) from exc
         return self._track(Publisher(pub, channel))
 
     def subscribe_latest(self, key: str) -> LatestSubscription:
@@ -299,7 +301,7 @@ class Transport:
         try:
             return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample))
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot subscribe to {key!r}: {exc}") from exc
+            raise TransportError(f"cannot subscribe to {key!r}: {zenoh_reason(exc)}") from exc
 
     def _track(self, entity: _E) -> _E:
         with self._lock:
