@@ -3,32 +3,56 @@
 Subscribes to ``<prefix>/stabilized`` and ``<prefix>/meta`` (prefix ``stillpoint/<FEED>``
 unless ``--prefix``), writes the frames to an mp4 and one CSV row per meta message
 (columns and format: :mod:`service.media.record`). Stops at ``--max-frames``,
-``--duration`` or Ctrl-C.
+``--duration`` or Ctrl-C. Exit status 1 when nothing arrived (no such feed running, or
+zenoh not reachable: a peer does not fail to connect), 2 for bad arguments.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from clients.common import add_zenoh_arguments, stop_on_signals, zenoh_options
+from service.feeds.models import FEED_ID_PATTERN
 from service.media.record import RecorderConfig, record
 from service.transport import TransportError
 
 
+def _feed_id(text: str) -> str:
+    if re.fullmatch(FEED_ID_PATTERN, text) is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a feed id ({FEED_ID_PATTERN})")
+    return text
+
+
+def _positive(kind: type[float] | type[int]) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m clients.recorder", description=__doc__)
-    parser.add_argument("feed", help="feed id")
+    parser.add_argument("feed", type=_feed_id, help="feed id")
     parser.add_argument("output", type=Path, help="mp4 file to write")
     parser.add_argument("--prefix", help="output prefix (default stillpoint/<feed>)")
     parser.add_argument("--csv", type=Path, help="meta CSV (default: OUTPUT with .csv)")
-    parser.add_argument("--fps", type=float, default=25.0, help="mp4 frame rate (default 25)")
-    parser.add_argument("--max-frames", type=int, help="stop after N frames")
-    parser.add_argument("--duration", type=float, help="stop after S seconds")
+    parser.add_argument(
+        "--fps", type=_positive(float), default=25.0, help="mp4 frame rate (default 25)"
+    )
+    parser.add_argument("--max-frames", type=_positive(int), help="stop after N frames")
+    parser.add_argument("--duration", type=_positive(float), help="stop after S seconds")
     add_zenoh_arguments(parser)
     return parser
 
@@ -59,6 +83,14 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
         f"rejected {report.rejected})",
         flush=True,
     )
+    if report.frames == 0 and report.metas == 0:
+        where = ", ".join(config.zenoh.connect or config.zenoh.listen) or "the zenoh config"
+        print(
+            f"recorder: nothing arrived on {config.resolved_prefix}/stabilized or /meta "
+            f"(is the feed running, and zenoh reachable at {where}?)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import pytest
 
-from clients import publisher
+from clients import publisher, recorder
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedManager
 from service.feeds.models import FeedSpec
 from service.transport import Transport
 from tests.fixtures import ROOT as REPO
+from tests.fixtures import free_port
 
 
 @pytest.fixture()
@@ -39,6 +40,35 @@ def test_publisher_cli_refuses_a_malformed_endpoint(capsys: pytest.CaptureFixtur
     err = capsys.readouterr().err
     assert "argument --connect: 'nonsense' is not a zenoh endpoint" in err, err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["Bad!", "out.mp4"], "argument feed: 'Bad!' is not a feed id"),
+        (["demo", "out.mp4", "--duration", "-1"], "argument --duration: must be positive"),
+        (["demo", "out.mp4", "--max-frames", "0"], "argument --max-frames: must be positive"),
+    ],
+)
+def test_recorder_cli_refuses_bad_arguments(
+    capsys: pytest.CaptureFixture[str], argv: list[str], says: str
+) -> None:
+    with pytest.raises(SystemExit) as exited:
+        recorder.main(argv)
+    assert exited.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_recorder_cli_that_records_nothing_says_so(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """No service at the endpoint (a peer does not fail to connect): the recording is
+    empty, and the exit status and the message say so instead of a plain success."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = ["demo", str(tmp_path / "o.mp4"), "--duration", "0.5", "--connect", endpoint]
+    assert recorder.main(argv) == 1
+    out, err = capsys.readouterr()
+    assert "recorded 0 frames" in out
+    assert "nothing arrived on stillpoint/demo/stabilized" in err and endpoint in err, err
 
 
 def test_clients_as_processes(manager: FeedManager, port: int, tmp_path: Path) -> None:
