@@ -232,6 +232,14 @@ def _run_suite(
         payload["clips"].append(evaluate_clip(source, peers, opts))
         payload["run"]["seconds"] = time.perf_counter() - t0
         write_json(out / "results.json", payload)  # partial results survive an interruption
+    if not payload["clips"]:
+        write_json(out / "results.json", payload)
+        print(
+            f"stillpoint evaluate: none of the {len(suite)} clip(s) could be read (the "
+            f"orthophotos and media are looked for in {shared}: --shared or STILLPOINT_SHARED)",
+            file=sys.stderr,
+        )
+        return 2
     payload["targets"] = {
         "registration": registration_targets(payload["clips"]),
         "throughput": throughput_targets(payload["clips"]),

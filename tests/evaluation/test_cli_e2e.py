@@ -65,3 +65,20 @@ def test_missing_ffmpeg_skips_peers_cleanly(
 def test_bad_arguments_are_reported(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["evaluate", "--quick", "--methods", "combi-per,nonsense"]) == 2
     assert "unknown method" in capsys.readouterr().err
+
+
+def test_an_evaluation_of_no_readable_clip_fails(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A shared folder without the materials (another folder given by mistake): no clip
+    opens (the synthetic ones render over the orthophotos), an error naming where they
+    were looked for, not an empty report."""
+    (tmp_path / "other").mkdir()
+    argv = ["evaluate", "--quick", "--methods", "raw", "--max-frames", "5", "--no-progress"]
+    argv += ["--shared", str(tmp_path / "other"), "--out", str(tmp_path / "eval")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "none of the 8 clip(s) could be read" in err and str(tmp_path / "other") in err
+    assert not (tmp_path / "eval" / "report.md").exists()
+    missing = json.loads((tmp_path / "eval" / "results.json").read_text())["missing_clips"]
+    assert len(missing) == 8
