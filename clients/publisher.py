@@ -120,9 +120,10 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
         if report.imu_batches
         else ""
     )
+    unheard = f", {report.unheard} while no subscriber matched" if report.unheard else ""
     print(
         f"published {report.frames} frames to {config.key} in {report.seconds:.1f} s "
-        f"({report.fps:.1f} fps){imu}",
+        f"({report.fps:.1f} fps){imu}{unheard}",
         flush=True,
     )
     return 0

@@ -81,6 +81,7 @@ class PublishReport:
     seconds: float
     imu_batches: int = 0
     imu_samples: int = 0
+    unheard: int = 0  # frames put while no subscriber matched the key (zenoh matching)
 
     @property
     def fps(self) -> float:
@@ -209,7 +210,8 @@ def publish(
         start = time.perf_counter()
         base = time.time()  # the IMU clock's origin (frame 0), continued across loops
         next_due = start
-        sent = i = imu_batches = imu_samples = 0
+        sent = i = imu_batches = imu_samples = unheard = 0
+        heard: bool | None = None  # whether a subscriber matched, as last logged
         while not stop.is_set():
             if config.max_frames is not None and sent >= config.max_frames:
                 break
@@ -236,6 +238,20 @@ def publish(
                 ts=ts,
             )
             pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+            matched = pub.has_subscribers
+            if matched != heard:  # said once per change, not per frame
+                if matched:
+                    log.info("a subscriber matches %s: the frames are received", config.key)
+                else:
+                    log.warning(
+                        "no subscriber matches %s%s: the frames go nowhere (is the service "
+                        "running, and zenoh reachable at %s?)",
+                        config.key,
+                        "" if heard is None else " any more",
+                        ", ".join(t.options.connect or t.options.listen) or "its config",
+                    )
+                heard = matched
+            unheard += not matched
             sent += 1
             i += 1
             if not source.live:
@@ -245,7 +261,8 @@ def publish(
                     stop.wait(delay)
                 elif delay < -1.0:  # far behind (slow source): do not burst to catch up
                     next_due = time.perf_counter()
-        return PublishReport(sent, time.perf_counter() - start, imu_batches, imu_samples)
+        seconds = time.perf_counter() - start
+        return PublishReport(sent, seconds, imu_batches, imu_samples, unheard)
     finally:
         source.close()
         if own:

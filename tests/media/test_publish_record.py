@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import logging
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,7 +17,7 @@ from service.feeds import FeedManager
 from service.feeds.models import FeedSpec
 from service.media.publish import PublisherConfig, publish
 from service.media.record import CSV_COLUMNS, RecorderConfig, RecordReport, record
-from service.transport import Transport
+from service.transport import Channel, Transport
 from tests.fixtures import wait_until
 
 
@@ -110,3 +111,39 @@ def test_publisher_reads_a_video_file(
     stats = manager.stats("demo")
     assert (stats.width, stats.height) == (128, 96)
     assert stats.frames_rejected == 0
+
+
+def test_the_publisher_counts_and_says_the_frames_no_subscriber_matched(
+    service_transport: Transport,
+    client_transport: Transport,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Frames put while nothing subscribes to the key go nowhere: counted in the report,
+    and logged once per change (a service not running, or not reachable), then the
+    subscriber that appears is said too."""
+    cfg = _synthetic(loop=False, max_frames=8, key="stillpoint/nobody/raw", send_imu=False)
+    with caplog.at_level(logging.INFO, logger="service.media.publish"):
+        alone = publish(cfg, transport=client_transport)
+    assert alone.frames == 8 and alone.unheard == 8
+    warned = [r for r in caplog.records if "no subscriber matches" in r.getMessage()]
+    assert len(warned) == 1 and "stillpoint/nobody/raw" in warned[0].getMessage()
+
+    caplog.clear()
+    sub = service_transport.subscribe("stillpoint/nobody/raw", lambda *_: None)
+    try:
+        assert wait_until(lambda: _matched(client_transport, "stillpoint/nobody/raw"), 10.0)
+        with caplog.at_level(logging.INFO, logger="service.media.publish"):
+            heard = publish(cfg, transport=client_transport)
+    finally:
+        sub.close()
+    assert heard.frames == 8 and heard.unheard == 0, heard
+    assert any("a subscriber matches" in r.getMessage() for r in caplog.records)
+    assert not any("no subscriber" in r.getMessage() for r in caplog.records)
+
+
+def _matched(t: Transport, key: str) -> bool:
+    pub = t.publisher(key, Channel.FRAMES)
+    try:
+        return pub.has_subscribers
+    finally:
+        pub.close()
