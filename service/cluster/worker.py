@@ -63,6 +63,10 @@ owner releases a feed on its next reconcile step, one feed at a time; on a satur
 machine that took longer than 5 s in a test run, so the wait is generous: a planned move
 must not run a feed twice."""
 TICK_S = 0.05
+NO_CONTROL_PLANE_S = 10.0
+"""How long a worker reads no registry (no control plane answers) before it says so: it
+runs nothing meanwhile, which a wrong endpoint or a control plane that is down looks
+like from outside."""
 PUBLISH_CHECK_S = 0.2
 """How often the owner checks its feeds for a state to publish (reference changes)."""
 
@@ -95,6 +99,7 @@ class ClusterWorker:
         handover_wait_s: float = HANDOVER_WAIT_S,
         max_feeds: int = 64,
         feed_nice: int = 10,
+        no_control_plane_s: float = NO_CONTROL_PLANE_S,
     ) -> None:
         self.id = worker_id or new_worker_id()
         self._transport = transport
@@ -121,6 +126,9 @@ class ClusterWorker:
         self._prev_live: set[str] = set()  # the live set of the previous reconcile step
         self._known: set[str] | None = None  # the feeds of the registry read before
         self._registry_ok = False  # a registry was read at least once
+        self._no_control_plane_s = no_control_plane_s
+        self._answered = time.monotonic()  # when a control plane last answered (or start)
+        self._unanswered_said = False
 
     # ---- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -195,6 +203,26 @@ class ClusterWorker:
                 log.exception("worker %s: reconcile step failed", self.id)
                 self._stop.wait(0.5)
 
+    def _say_control_plane(self, answered: bool, now: float) -> None:
+        """Log once when no control plane has answered for ``no_control_plane_s``, and
+        once when one answers again."""
+        if answered:
+            self._answered = now
+            if self._unanswered_said:
+                self._unanswered_said = False
+                log.info("worker %s: a control plane answers again", self.id)
+        elif not self._unanswered_said and now - self._answered >= self._no_control_plane_s:
+            self._unanswered_said = True
+            options = self._transport.options
+            where = ", ".join(options.connect or options.listen) or "its zenoh config"
+            log.warning(
+                "worker %s: no control plane has answered for %.0f s, so it runs no feed "
+                "(is one running, and zenoh reachable at %s?)",
+                self.id,
+                now - self._answered,
+                where,
+            )
+
     def _step(self) -> None:
         now = time.monotonic()
         if self._registry_dirty or now - self._registry_read >= self._registry_period:
@@ -205,6 +233,7 @@ class ClusterWorker:
             except (TransportError, QueryFailed, ValueError) as exc:
                 log.warning("worker %s: registry unreadable: %s", self.id, exc)
                 specs = None
+            self._say_control_plane(specs is not None, now)
             if specs is not None:  # no control plane answered: keep what we know
                 self._specs = specs
                 self._registry_ok = True

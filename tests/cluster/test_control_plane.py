@@ -1,5 +1,6 @@
-"""The control plane's registry start-up over real zenoh sessions on loopback: a control
-plane asks the others what they know, and only the others."""
+"""The control plane's registry start-up, and a worker without a control plane, over real
+zenoh sessions on loopback: a control plane asks the others what they know, and only the
+others; a worker says when no control plane answers."""
 
 from __future__ import annotations
 
@@ -32,3 +33,26 @@ def test_a_control_plane_learns_the_others_feeds_at_start_and_never_waits_for_it
         assert [s.id for s in first.list()] == ["mast1"]
     assert not [r for r in caplog.records if "not asked" in r.getMessage()], caplog.text
     print(f"second control plane started in {started_s * 1000:.0f} ms")
+
+
+def test_a_worker_says_when_no_control_plane_answers_and_when_one_does(
+    service_transport: Transport, client_transport: Transport, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A worker that reads no registry runs nothing: from outside that looks like a wrong
+    endpoint or a control plane that is down, so it says so (once), and says when a
+    control plane answers again."""
+    from service.cluster.worker import ClusterWorker
+    from tests.fixtures import wait_until
+
+    def said(text: str) -> int:
+        return sum(text in r.getMessage() for r in caplog.records)
+
+    with (
+        caplog.at_level(logging.INFO, logger="service.cluster.worker"),
+        ClusterWorker(client_transport, "w1", no_control_plane_s=0.3),
+    ):
+        assert wait_until(lambda: said("no control plane has answered") == 1, 10.0)
+        time.sleep(1.5)  # a registry read or two later: said once, not per read
+        assert said("no control plane has answered") == 1
+        with ClusterFeedService(service_transport):
+            assert wait_until(lambda: said("a control plane answers again") == 1, 10.0)
