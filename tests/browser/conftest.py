@@ -5,8 +5,9 @@
   temporary directory) with one feed, ``cam1``, and a recordings folder holding the
   small synthetic clip ``tests.fixtures.CLIP`` for the batch jobs.
 - ``camera``: the project's publisher (``python -m clients.publisher synthetic:calm``), a
-  process streaming a synthetic hovering-drone clip (1280x720 JPEG, looping) on zenoh to
-  ``stillpoint/cam1/raw`` at 15 frames/s, connected to the service's endpoint.
+  process streaming a synthetic hovering-drone clip (1280x720 JPEG, looping; a module's
+  ``CAMERA_SIZE`` overrides the size) on zenoh to ``stillpoint/cam1/raw`` at 15 frames/s,
+  connected to the service's endpoint.
 - ``browser``: Debian's Chromium driven by Playwright (headless; browsers cannot be downloaded
   here, so its executable path is given). Tests skip cleanly, with the reason, when Chromium
   or the ``playwright`` package (``pip install -e '.[browser]'``) is missing.
@@ -157,8 +158,10 @@ def _stop(proc: subprocess.Popen[bytes], timeout_s: float) -> None:
 
 
 @pytest.fixture(scope="module")
-def camera(service: Service, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Camera]:
-    width, height = FRAME_SIZE
+def camera(
+    service: Service, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+) -> Iterator[Camera]:
+    width, height = getattr(request.module, "CAMERA_SIZE", FRAME_SIZE)  # a module may say
     cmd = [
         sys.executable,
         "-m",

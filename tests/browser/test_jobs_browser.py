@@ -16,6 +16,9 @@ from tests.fixtures import CLIP, wait_until
 pytestmark = pytest.mark.browser
 
 JOB_WAIT_MS = 300_000  # bound on one job of the small clip on a loaded machine
+# the live feed beside the job: smaller than the dashboard's 720p target, so that the job
+# (at the lowest CPU priority by design) is not starved for a minute on a loaded machine
+CAMERA_SIZE = (640, 360)
 
 
 def test_start_a_job_watch_its_progress_and_play_the_result(
