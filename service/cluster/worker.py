@@ -215,11 +215,17 @@ class ClusterWorker:
             self._unanswered_said = True
             options = self._transport.options
             where = ", ".join(options.connect or options.listen) or "its zenoh config"
+            doing = (
+                f"it keeps running the {len(self._owned)} feed(s) it owns"
+                if self._registry_ok
+                else "so it runs no feed"
+            )
             log.warning(
-                "worker %s: no control plane has answered for %.0f s, so it runs no feed "
-                "(is one running, and zenoh reachable at %s?)",
+                "worker %s: no control plane has answered for %.0f s, %s (is one running, "
+                "and zenoh reachable at %s?)",
                 self.id,
                 now - self._answered,
+                doing,
                 where,
             )
 

@@ -52,6 +52,7 @@ def test_a_worker_says_when_no_control_plane_answers_and_when_one_does(
         ClusterWorker(client_transport, "w1", no_control_plane_s=0.3),
     ):
         assert wait_until(lambda: said("no control plane has answered") == 1, 10.0)
+        assert said("so it runs no feed") == 1  # it never read a registry
         time.sleep(1.5)  # a registry read or two later: said once, not per read
         assert said("no control plane has answered") == 1
         with ClusterFeedService(service_transport):
