@@ -14,15 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.transport.config import DEFAULT_ENDPOINT, ZenohOptions, check_endpoint
-
-
-def endpoint(text: str) -> str:
-    """An argparse type: a zenoh endpoint (a usage error names what zenoh refuses)."""
-    try:
-        return check_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+from service.argtypes import endpoint
+from service.transport.config import DEFAULT_ENDPOINT, ZenohOptions
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:

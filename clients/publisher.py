@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from clients.common import add_zenoh_arguments, stop_on_signals, zenoh_options
+from service.argtypes import at_least, between, positive
 from service.media.publish import DEFAULT_KEY, PublisherConfig, publish
 from service.transport import TransportError
 from service.transport.wire import FrameEncoding
@@ -49,18 +50,26 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--key", default=DEFAULT_KEY, help=f"key expression (default {DEFAULT_KEY})"
     )
-    parser.add_argument("--fps", type=float, help="publish rate (default: the source's)")
+    parser.add_argument("--fps", type=positive(float), help="publish rate (default: the source's)")
     parser.add_argument("--loop", action="store_true", help="restart at the end of the source")
     parser.add_argument(
         "--encoding", choices=[e.value for e in FrameEncoding], default=FrameEncoding.JPEG.value
     )
-    parser.add_argument("--jpeg-quality", type=int, default=85, choices=range(10, 101), metavar="Q")
-    parser.add_argument("--max-frames", type=int, help="stop after N frames")
+    parser.add_argument(
+        "--jpeg-quality", type=between(int, 10, 100), default=85, metavar="Q", help="10 to 100"
+    )
+    parser.add_argument("--max-frames", type=positive(int), help="stop after N frames")
     parser.add_argument("--size", type=_size, default=(1280, 720), help="synthetic WxH")
-    parser.add_argument("--clip-frames", type=int, default=750, help="synthetic clip length")
+    parser.add_argument(
+        "--clip-frames", type=positive(int), default=750, help="synthetic clip length"
+    )
     parser.add_argument("--seed", type=int, default=0, help="synthetic clip seed")
     parser.add_argument(
-        "--wait-subscriber", type=float, default=0.0, metavar="S", help="wait for a subscriber"
+        "--wait-subscriber",
+        type=at_least(float, 0.0),
+        default=0.0,
+        metavar="S",
+        help="wait for a subscriber",
     )
     parser.add_argument(
         "--imu", type=Path, default=None, help="IMU log: t, gx, gy, gz[, ax, ay, az] per line"
@@ -70,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--time-scale",
-        type=float,
+        type=positive(float),
         default=1.0,
         help="unit of the IMU log and timestamp clocks in s (1e-9: nanoseconds, EuRoC)",
     )

@@ -14,10 +14,11 @@ import logging
 import re
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from clients.common import add_zenoh_arguments, stop_on_signals, zenoh_options
+from service.argtypes import positive
 from service.feeds.models import FEED_ID_PATTERN
 from service.media.record import RecorderConfig, record
 from service.transport import TransportError
@@ -29,20 +30,6 @@ def _feed_id(text: str) -> str:
     return text
 
 
-def _positive(kind: type[float] | type[int]) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = kind(text)
-        except ValueError:
-            what = "a whole number" if kind is int else "a number"
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return value
-
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m clients.recorder", description=__doc__)
     parser.add_argument("feed", type=_feed_id, help="feed id")
@@ -50,10 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--prefix", help="output prefix (default stillpoint/<feed>)")
     parser.add_argument("--csv", type=Path, help="meta CSV (default: OUTPUT with .csv)")
     parser.add_argument(
-        "--fps", type=_positive(float), default=25.0, help="mp4 frame rate (default 25)"
+        "--fps", type=positive(float), default=25.0, help="mp4 frame rate (default 25)"
     )
-    parser.add_argument("--max-frames", type=_positive(int), help="stop after N frames")
-    parser.add_argument("--duration", type=_positive(float), help="stop after S seconds")
+    parser.add_argument("--max-frames", type=positive(int), help="stop after N frames")
+    parser.add_argument("--duration", type=positive(float), help="stop after S seconds")
     add_zenoh_arguments(parser)
     return parser
 

@@ -48,6 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
+from service.argtypes import positive
 from service.emd import EmdConfig, EmdError
 from service.engine import (
     BorderMode,
@@ -99,7 +100,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", type=Path, default=None, help="EngineConfig (emd: EmdConfig) as JSON file"
     )
-    parser.add_argument("--max-frames", type=int, default=None, help="stop after N frames")
+    parser.add_argument(
+        "--max-frames", type=positive(int), default=None, help="stop after N frames"
+    )
     parser.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads")
     parser.add_argument("--no-metrics", action="store_true", help="skip fd / mpvd")
     parser.add_argument("--fgr", action="store_true", help="also compute fgr (ViBe, slower)")
@@ -112,7 +115,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--time-scale",
-        type=float,
+        type=positive(float),
         default=1.0,
         help="unit of the IMU and timestamp clocks in s (1e-9: nanoseconds)",
     )

@@ -23,6 +23,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from service.api.protocols import ProblemSource, WorkerHealthSource
+from service.argtypes import at_least, positive
 from service.engine.config import EngineConfig, Method
 from service.feeds import FeedNotFoundError, FeedSpec, FeedStats, FeedStoreError
 from service.runtime.demo_source import DemoPublisher, PublisherError
@@ -30,6 +31,7 @@ from service.runtime.serve import configure_logging, settings_error
 from service.runtime.server import ServerStartError, StopSignal
 from service.runtime.service import RunningService, running_service
 from service.settings import Settings
+from service.sim.synthetic import MIN_SIDE
 from service.transport import TransportError
 
 DEMO_FEED = "demo"
@@ -37,20 +39,27 @@ PRESETS = ("calm", "windy", "heavy_traffic")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--port", type=int, default=8000, help="REST API port (127.0.0.1)")
-    parser.add_argument("--zenoh-port", type=int, default=7447, help="zenoh port (127.0.0.1)")
+    port, side = at_least(int, 1), at_least(int, MIN_SIDE)
+    parser.add_argument("--port", type=port, default=8000, help="REST API port (127.0.0.1)")
+    parser.add_argument("--zenoh-port", type=port, default=7447, help="zenoh port (127.0.0.1)")
     parser.add_argument("--input", type=Path, help="stream this video file instead")
     parser.add_argument("--loop", action="store_true", help="loop --input at its end")
-    parser.add_argument("--width", type=int, default=1280, help="synthetic clip width, px")
-    parser.add_argument("--height", type=int, default=720, help="synthetic clip height, px")
-    parser.add_argument("--fps", type=float, default=25.0, help="synthetic clip frame rate")
+    parser.add_argument("--width", type=side, default=1280, help="synthetic clip width, px")
+    parser.add_argument("--height", type=side, default=720, help="synthetic clip height, px")
+    parser.add_argument(
+        "--fps", type=positive(float), default=25.0, help="synthetic clip frame rate"
+    )
     parser.add_argument("--preset", choices=PRESETS, default="windy", help="synthetic scene")
     parser.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
     parser.add_argument(
         "--method", choices=[m.value for m in Method], default=Method.COMBI_PER.value
     )
-    parser.add_argument("--stats-every", type=float, default=2.0, help="seconds between lines")
-    parser.add_argument("--duration", type=float, help="stop by itself after this many seconds")
+    parser.add_argument(
+        "--stats-every", type=positive(float), default=2.0, help="seconds between lines"
+    )
+    parser.add_argument(
+        "--duration", type=positive(float), help="stop by itself after this many seconds"
+    )
     parser.add_argument("--log-level", default="WARNING", help="service log level")
 
 

@@ -55,6 +55,8 @@ _CAR_COLOURS = np.array(
 _SHADOW = (28.0, 30.0, 34.0)
 _NOISE_BANKS = 4
 _NOISE_PAD = 32
+MIN_SIDE = 16
+"""The smallest frame side the simulator renders (px)."""
 
 
 @dataclass(frozen=True)
@@ -208,8 +210,10 @@ class SceneConfig:
     accel_bias_walk: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.width < 16 or self.height < 16:
-            raise ValueError(f"frame size must be at least 16x16, got {self.width}x{self.height}")
+        if min(self.width, self.height) < MIN_SIDE:
+            raise ValueError(
+                f"frame size must be at least {MIN_SIDE}x{MIN_SIDE}, got {self.width}x{self.height}"
+            )
         if self.n_frames < 1 or self.fps <= 0.0:
             raise ValueError("n_frames must be >= 1 and fps > 0")
         if not 10.0 <= self.fov_deg <= 120.0:
