@@ -72,10 +72,9 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
         flush=True,
     )
     if report.frames == 0 and report.metas == 0:
-        where = ", ".join(config.zenoh.connect or config.zenoh.listen) or "the zenoh config"
         print(
             f"recorder: nothing arrived on {config.resolved_prefix}/stabilized or /meta "
-            f"(is the feed running, and zenoh reachable at {where}?)",
+            f"(is the feed running, and zenoh reachable at {config.zenoh.where}?)",
             file=sys.stderr,
         )
         return 1

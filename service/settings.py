@@ -19,7 +19,7 @@ from typing import Annotated, Literal, Self
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.transport.config import DEFAULT_ENDPOINT, ZenohMode, ZenohOptions, check_endpoint
+from service.transport.config import DEFAULT_ENDPOINT, Endpoints, ZenohMode, ZenohOptions
 
 MIN_API_KEY_LENGTH = 16
 MIN_KEY_GUESSES_LOG10 = 12.0
@@ -45,7 +45,7 @@ def key_weakness(key: str) -> str | None:
     return None
 
 
-Endpoints = Annotated[tuple[str, ...], NoDecode]
+SettingEndpoints = Annotated[Endpoints, NoDecode]
 
 
 class InsecureSettingsError(ValueError):
@@ -61,10 +61,12 @@ class Settings(BaseSettings):
 
     # zenoh
     zenoh_mode: ZenohMode = Field("peer", description="peer (embedded), client, router")
-    zenoh_listen: Endpoints = Field(
+    zenoh_listen: SettingEndpoints = Field(
         (DEFAULT_ENDPOINT,), description="endpoints the service listens on"
     )
-    zenoh_connect: Endpoints = Field((), description="endpoints to connect to (routers/peers)")
+    zenoh_connect: SettingEndpoints = Field(
+        (), description="endpoints to connect to (routers/peers)"
+    )
     zenoh_config_file: Path | None = Field(None, description="zenoh JSON5 config, applied first")
     zenoh_multicast_scouting: bool = Field(False, description="multicast discovery")
     zenoh_shared_memory: bool | None = Field(None, description="same-host shared memory")
@@ -174,11 +176,6 @@ class Settings(BaseSettings):
                 return tuple(json.loads(text))
             return tuple(part.strip() for part in text.split(",") if part.strip())
         return value
-
-    @field_validator("zenoh_listen", "zenoh_connect")
-    @classmethod
-    def _zenoh_endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        return tuple(check_endpoint(e) for e in value)
 
     @field_validator(
         "state_file", "feeds_file", "zenoh_config_file", "zenoh_password_file", mode="before"

@@ -213,8 +213,6 @@ class ClusterWorker:
                 log.info("worker %s: a control plane answers again", self.id)
         elif not self._unanswered_said and now - self._answered >= self._no_control_plane_s:
             self._unanswered_said = True
-            options = self._transport.options
-            where = ", ".join(options.connect or options.listen) or "its zenoh config"
             doing = (
                 f"it keeps running the {len(self._owned)} feed(s) it owns"
                 if self._registry_ok
@@ -226,7 +224,7 @@ class ClusterWorker:
                 self.id,
                 now - self._answered,
                 doing,
-                where,
+                self._transport.options.where,
             )
 
     def _step(self) -> None:

@@ -248,7 +248,7 @@ def publish(
                         "running, and zenoh reachable at %s?)",
                         config.key,
                         "" if heard is None else " any more",
-                        ", ".join(t.options.connect or t.options.listen) or "its config",
+                        t.options.where,
                     )
                 heard = matched
             unheard += not matched

@@ -11,10 +11,10 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -39,14 +39,20 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+Endpoints = Annotated[
+    tuple[str, ...], AfterValidator(lambda v: tuple(check_endpoint(e) for e in v))
+]
+"""zenoh endpoints, each checked by :func:`check_endpoint`."""
+
+
 class ZenohOptions(BaseModel):
     """How a process joins zenoh. ``None`` leaves zenoh's (or the config file's) value."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mode: ZenohMode = Field("peer", description="peer (embedded), client (via a router), router")
-    listen: tuple[str, ...] = Field((), description="endpoints to listen on, tcp/127.0.0.1:7447")
-    connect: tuple[str, ...] = Field((), description="endpoints to connect to, e.g. tcp/zenoh:7447")
+    listen: Endpoints = Field((), description="endpoints to listen on, tcp/127.0.0.1:7447")
+    connect: Endpoints = Field((), description="endpoints to connect to, e.g. tcp/zenoh:7447")
     multicast_scouting: bool = Field(False, description="discover peers/routers by multicast")
     config_file: Path | None = Field(None, description="zenoh JSON5 config applied first")
     shared_memory: bool | None = Field(
@@ -80,10 +86,11 @@ class ZenohOptions(BaseModel):
     )
     tls_private_key: Path | None = Field(None, description="its private key (PEM)")
 
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        return tuple(check_endpoint(e) for e in value)
+    @property
+    def where(self) -> str:
+        """Where this process joins zenoh, for messages: its connect (else listen)
+        endpoints."""
+        return ", ".join(self.connect or self.listen) or "the endpoints of its zenoh config"
 
     def resolved_password(self) -> str | None:
         """The password, read from ``password_file`` when given. Raises TransportError-free
