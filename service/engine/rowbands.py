@@ -112,12 +112,16 @@ class BandFit:
     def rescaled(self, s: Matrix, size: tuple[int, int]) -> BandFit:
         """The same mixture on frames of ``size``, the same view scaled by ``s`` (px -> px,
         an axis-aligned scaling: a camera's scaler)."""
-        w, h = size
-        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-        scale = w / 2.0
+        centre, scale = frame_normalisation(size)
         a = _normalised(s, (self.centre, self.scale), (centre, scale))
         centres = s[1, 1] * self.centres + s[1, 2]
         return BandFit(centres, conjugated(self.delta, a), centre, scale, self.inliers)
+
+
+def frame_normalisation(size: tuple[int, int]) -> tuple[F64, float]:
+    """``N`` of frames of ``size``: (centre ``((w - 1) / 2, (h - 1) / 2)``, half-width)."""
+    w, h = size
+    return np.array([(w - 1) / 2.0, (h - 1) / 2.0]), w / 2.0
 
 
 def _norm(centre: F64, scale: float) -> F64:
@@ -167,8 +171,7 @@ def fit_bands(
     the prior holds them)."""
     w, h = size
     centres = np.linspace(0.0, h - 1.0, cfg.bands)
-    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    scale = w / 2.0
+    centre, scale = frame_normalisation(size)
     ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1) & np.isfinite(rows)
     src, dst, rows = src[ok], dst[ok], rows[ok]
     if src.shape[0] < _MIN_POINTS:
@@ -316,10 +319,9 @@ class ReferenceShape:
         out._n = self._n
         out._lin = self._lin * np.array([s[0, 0] / s[1, 1], 1.0])
         if self._fit is not None:
-            f = self._fit
-            out._fit = f.rescaled(s, size)
-            if self._sum is not None:
-                a = _normalised(s, (f.centre, f.scale), (out._fit.centre, out._fit.scale))
+            out._fit = self._fit.rescaled(s, size)
+            if self._sum is not None:  # the same frames' parameters, converted alike
+                a = _normalised(s, (self._fit.centre, self._fit.scale), frame_normalisation(size))
                 out._sum = conjugated(self._sum, a)
         return out
 
