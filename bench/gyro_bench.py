@@ -23,7 +23,9 @@ asserted. Sections:
    settings and the gyro ones, each given the clip's camera model, against the issue's
    targets (at most 1/3 of the best 2D setting, at most 0.3 px); the gyro settings twice:
    with the preset's gyro (4e-3 rad/s/sqrt(Hz), a vibrating mount) and with a consumer
-   MEMS gyro's datasheet noise (2.4e-4), on the same frames.
+   MEMS gyro's datasheet noise (2.4e-4), on the same frames; then the engine settings with
+   the gyro low-passed at 30 Hz (``gyro.lowpass_hz``, above the 8-20 Hz vibration) with
+   each gyro: when the filter pays.
 6. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
    from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
    nominal mounting), compared with T_BS.
@@ -465,13 +467,15 @@ def euroc(quick: bool) -> None:
 
 PER_ROW_2D = ("combi-per", "reglpos-per")
 PER_ROW_GYRO = ("combi-per-gyro", "regkal-per-gyro", "gyro-slerp", "gyro-ukf")
+PER_ROW_LOWPASS = ("combi-per-gyro", "regkal-per-gyro")
+LOWPASS_HZ = 30.0
 CONSUMER_GYRO = 2.4e-4
 """rad/s/sqrt(Hz): a consumer MEMS gyro's datasheet noise (0.014 deg/s/sqrt(Hz)); the
 preset's 4e-3 (``sim.synthetic._REAL_IMU``) is 17 times that, a gyro on a vibrating mount."""
 
 
 def per_row(quick: bool) -> None:
-    from service.engine import Method
+    from service.engine import EngineConfig, GyroConfig, Method
     from service.evaluation.clips import SyntheticSpec, open_source
     from service.evaluation.stress import ClipScore, score_clip
     from service.media.shared import find_shared_dir
@@ -479,7 +483,9 @@ def per_row(quick: bool) -> None:
     frames = 60 if quick else 250
 
     def scored(
-        methods: tuple[str, ...], scene: tuple[tuple[str, float], ...]
+        methods: tuple[str, ...],
+        scene: tuple[tuple[str, float], ...],
+        engine: EngineConfig | None = None,
     ) -> tuple[dict[str, ClipScore], bool]:
         """The settings' scores on the clip, and whether it has the orthophoto texture."""
         spec = SyntheticSpec(
@@ -494,30 +500,41 @@ def per_row(quick: bool) -> None:
         )
         source = open_source(spec, find_shared_dir())
         real = source.clip is not None and source.clip.config.texture is not None
-        scores = score_clip(source, [Method(m) for m in methods], rows=54)
+        scores = score_clip(source, [Method(m) for m in methods], engine=engine, rows=54)
         return {s.method: s for s in scores}, real
 
     t0 = time.perf_counter()
     scores, real = scored(PER_ROW_2D + PER_ROW_GYRO, ())
-    consumer, _ = scored(PER_ROW_GYRO, (("gyro_noise", CONSUMER_GYRO),))  # same frames
+    consumer_noise = (("gyro_noise", CONSUMER_GYRO),)
+    consumer, _ = scored(PER_ROW_GYRO, consumer_noise)  # same frames
+    low = EngineConfig(gyro=GyroConfig(lowpass_hz=LOWPASS_HZ))
+    lowpassed, _ = scored(PER_ROW_LOWPASS, (), low)
+    consumer_low, _ = scored(PER_ROW_LOWPASS, consumer_noise, low)
     texture = "orthophoto" if real else "procedural"
     print(
         f"\n== per-row error: SYNTHETIC 1920x1080 rolling-shutter clip, {frames} frames "
         f"({texture} texture), 16 x 54 grid, full-res px, {time.perf_counter() - t0:.0f} s"
     )
     cols = f"{'row mean':>9}{'worst row':>10}{'frame p95':>10}{'lock %':>8}{'fps':>7}"
-    print(f"   {'setting':<34}{cols}")
+    print(f"   {'setting':<37}{cols}")
     rows = [(name, s) for name, s in scores.items()]
     rows += [(f"{name}, consumer gyro", s) for name, s in consumer.items()]
+    rows += [(f"{name}, low-pass", s) for name, s in lowpassed.items()]
+    rows += [(f"{name}, consumer, low-pass", s) for name, s in consumer_low.items()]
     for name, s in rows:
         print(
-            f"   {name:<34}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
+            f"   {name:<37}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
             f"{100 * s.lock_share:8.1f}{s.fps:7.1f}"
         )
     best_2d = min(scores[m].per_row.mean() for m in PER_ROW_2D)
     print(f"   best 2D {best_2d:.3f} px (target: a gyro setting <= 0.33 x that and <= 0.3 px)")
-    for label, table in (("the preset's gyro (4e-3)", scores), ("a consumer gyro", consumer)):
-        best = min(PER_ROW_GYRO, key=lambda m: table[m].per_row.mean())
+    for label, table in (
+        ("the preset's gyro (4e-3)", scores),
+        ("a consumer gyro", consumer),
+        (f"the preset's gyro, low-pass {LOWPASS_HZ:.0f} Hz", lowpassed),
+        (f"a consumer gyro, low-pass {LOWPASS_HZ:.0f} Hz", consumer_low),
+    ):
+        best = min(table, key=lambda m: table[m].per_row.mean())
         g = table[best].per_row.mean()
         print(f"   {label}: best {best} {g:.3f} px = {g / best_2d:.2f} x best 2D")
     best_gyro = min(PER_ROW_GYRO, key=lambda m: scores[m].per_row.mean())
@@ -528,6 +545,9 @@ def per_row(quick: bool) -> None:
     for name, s in ((PER_ROW_2D[0], scores[PER_ROW_2D[0]]), (best_gyro, scores[best_gyro])):
         row = "".join(f"{s.per_row[k]:8.3f}" for k in picks)
         print(f"   {name:<26}{row}")
+    best_low = min(lowpassed, key=lambda m: lowpassed[m].per_row.mean())
+    row = "".join(f"{lowpassed[best_low].per_row[k]:8.3f}" for k in picks)
+    print(f"   {best_low + ', low-pass':<26}{row}")
     row = "".join(f"{consumer[best_gyro].per_row[k]:8.3f}" for k in picks)
     print(f"   {best_gyro + ', consumer':<26}{row}")
 

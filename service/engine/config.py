@@ -357,6 +357,15 @@ class GyroConfig(_Frozen):
     freeze: bool = Field(
         False, description="keep the calibration's current estimate (stop updating it)"
     )
+    lowpass_hz: float = Field(
+        0.0,
+        ge=0.0,
+        le=1000.0,
+        description="low-pass cutoff of the gyro rate before its rotations are integrated, Hz "
+        "(0: off; live): for a gyro on a vibrating mount, set above the camera's vibration "
+        "(30 for 8-20 Hz) to remove most of the white noise; each frame then waits 1.5 / "
+        "cutoff s longer for its samples (50 ms at 30 Hz)",
+    )
     calibrate_every: int = Field(
         3,
         ge=1,
@@ -414,6 +423,10 @@ class GyroConfig(_Frozen):
     fps: float = Field(
         25.0, gt=0.0, le=1e4, description="frame rate when frames carry no timestamps"
     )
+
+
+LIVE_GYRO = ("freeze", "lowpass_hz")
+"""The gyro settings a running feed takes without a rebuild (the reference stays)."""
 
 
 class EngineConfig(_Frozen):

@@ -30,7 +30,7 @@ from service.gyro.calibration import (
     TrackPair,
 )
 from service.gyro.camera import CameraModel
-from service.gyro.imu import ImuBuffer
+from service.gyro.imu import ImuBuffer, lowpass_reach_s
 from service.gyro.measurement import Constraint
 from service.gyro.motion import camera_rotations
 
@@ -109,7 +109,7 @@ class Inertial:
         self.calibration_ms = 0.0
 
     def reconfigure(self, cfg: GyroConfig) -> None:
-        """The live switches: ``freeze`` (the rest needs a rebuild)."""
+        """The live switches: ``freeze`` and ``lowpass_hz`` (the rest needs a rebuild)."""
         self._cfg = cfg
         if self._calibrator is not None:
             if cfg.freeze:
@@ -167,9 +167,11 @@ class Inertial:
 
     def needed_until(self, t: float) -> float:
         """The latest gyro-clock time the samples must reach for the frame stamped ``t``
-        to be covered: its last row's exposure (less the extrapolation allowed)."""
+        to be covered: its last row's exposure (less the extrapolation allowed), and with
+        the gyro low-pass (``gyro.lowpass_hz``) the samples its filter reads after it."""
         cam = self.camera
-        return float(cam.row_time(t, cam.height - 1.0)) - MAX_EXTRAPOLATION_S
+        last = float(cam.row_time(t, cam.height - 1.0)) - MAX_EXTRAPOLATION_S
+        return last + lowpass_reach_s(self._cfg.lowpass_hz)
 
     def needed_from(self) -> float | None:
         """The earliest gyro-clock time a later frame can still ask for (None before the
@@ -180,7 +182,7 @@ class Inertial:
         if self._prev_t is None:
             return None
         delay = min(-MAX_GYRO_DELAY_S, self.camera.gyro_delay_s)
-        return self._prev_t + delay - KEEP_MARGIN_S
+        return self._prev_t + delay - KEEP_MARGIN_S - lowpass_reach_s(self._cfg.lowpass_hz)
 
     def advance(self, t: float, raw: Gray) -> GyroFrame:
         """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""
@@ -190,7 +192,9 @@ class Inertial:
         times = cam.row_time(t, ys)
         prev_mid = self._t_mid
         query = times if prev_mid is None else np.concatenate([times, [prev_mid]])
-        c = camera_rotations(self.imu, cam, self._clamp(query), float(self._clamp(t_mid)))
+        c = camera_rotations(
+            self.imu, cam, self._clamp(query), float(self._clamp(t_mid)), self._cfg.lowpass_hz
+        )
         self._t_mid = t_mid
         rows: RowMaps | None = None
         step: Matrix | None = None

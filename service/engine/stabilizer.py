@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from service.arrays import U8, Matrix
-from service.engine.config import EngineConfig, Motion, RollingShutterSource
+from service.engine.config import LIVE_GYRO, EngineConfig, Motion, RollingShutterSource
 from service.engine.direct import DirectRegistration
 from service.engine.estimators import Estimate, RegistrationEstimator, ShortTermEstimator
 from service.engine.fitting import fitters_for
@@ -263,7 +263,7 @@ class Stabilizer:
         register that frame to the same reference frame, their filter starting at the
         last output's warp, so the output view does not jump (``reference_reset`` stays
         false). Any other rebuild (tracker, camera, rolling shutter, gyro settings other
-        than freeze, the direct fallback, or a switch between rigid and perspective or to
+        than :data:`LIVE_GYRO`, the direct fallback, or a switch between rigid and perspective or to
         or from a setting that does not register) restarts the reference, as
         :meth:`reset_reference` describes. An IMU feed's online calibration carries on from
         its estimate so far through a rebuild (as through a change of the frame size,
@@ -273,7 +273,8 @@ class Stabilizer:
         self._config = config
         if config.border != old.border:
             self._warper = make_warper(config.border)
-        live_gyro = config.gyro.model_copy(update={"freeze": old.gyro.freeze}) == old.gyro
+        live = {k: getattr(old.gyro, k) for k in LIVE_GYRO}
+        live_gyro = config.gyro.model_copy(update=live) == old.gyro
         if (config.method, config.tracker, config.filter, config.camera, config.direct) != (
             old.method,
             old.tracker,

@@ -22,6 +22,17 @@ correction), bounded, not accumulating: 4e-7 rad at 400 Hz for the synthetic rig
 ``h^2 / 12 (w'(b) - w'(a))`` = 3e-5 rad and biases the focal estimate by ~0.3 % (it
 shrinks the vibration's amplitude). ``tests/gyro/test_imu.py`` measures both against an
 analytic trajectory.
+
+Low-pass (``orientations(..., lowpass_hz=f)``, the feed's ``gyro.lowpass_hz``): before the
+integration the rates are filtered by a zero-phase windowed-sinc FIR (``scipy.signal.
+firwin``, Hamming) whose window spans :data:`LOWPASS_CYCLES` periods of the cutoff, so the
+transition band is about as wide as the cutoff. A gyro's white noise integrates into a
+random walk of the rows' rotations (0.27 px per 2.5 ms sample at 1080p for the
+simulator's vibrating-mount gyro, 4e-3 rad/s/sqrt(Hz)); the camera's own vibration sits
+below some tens of Hz, so a cutoff above it keeps the motion and removes most of the
+noise. Each sample's filtered rate reads the samples up to :func:`lowpass_reach_s` on
+either side, never across a gap; where the block ends (the newest samples, before later
+ones arrive) the taps that fall outside are dropped and the rest renormalised.
 """
 
 from __future__ import annotations
@@ -29,13 +40,18 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.signal import firwin
 from scipy.spatial.transform import Rotation
 
 from service.arrays import F64
+
+LOWPASS_CYCLES = 3.0
+"""The gyro low-pass's window, in periods of its cutoff (41 taps for 30 Hz at 400 Hz)."""
 
 
 class DropReason(StrEnum):
@@ -363,13 +379,16 @@ class ImuBuffer:
             return None
         return i0, i1
 
-    def orientations(self, times: F64, bias: F64, t_ref: float) -> Rotation | None:
+    def orientations(
+        self, times: F64, bias: F64, t_ref: float, lowpass_hz: float = 0.0
+    ) -> Rotation | None:
         """Gyro-frame rotations ``G[k] = R(t_ref)^-1 R(times[k])`` (M of them).
 
         ``R(t)`` is the gyro's orientation (gyro axes -> a fixed world frame); so ``G[k]``
         maps a gyro-frame vector at ``times[k]`` to the gyro frame at ``t_ref``.
         times: (M,) float64 s, gyro clock; bias: (3,) rad/s subtracted from every reading;
-        t_ref: s, gyro clock. None when the span is not covered or crosses a gap.
+        t_ref: s, gyro clock; lowpass_hz: the rates' low-pass cutoff (0: none; module
+        docstring). None when the span is not covered or crosses a gap.
         """
         times = np.asarray(times, dtype=np.float64).reshape(-1)
         if times.shape[0] == 0:
@@ -384,7 +403,8 @@ class ImuBuffer:
         if j1 >= len(self) or self._t[j1] - self._t[i1] > self.cfg.max_gap_s:
             j1 = i1
         ts_ext = self._t[j0 : j1 + 1]
-        w_ext = self._g[j0 : j1 + 1] - np.asarray(bias, dtype=np.float64).reshape(1, 3)
+        g_ext = self._g[j0 : j1 + 1] if lowpass_hz <= 0.0 else self._lowpassed(j0, j1, lowpass_hz)
+        w_ext = g_ext - np.asarray(bias, dtype=np.float64).reshape(1, 3)
         if self.cfg.cubic:
             dw_ext = np.asarray(np.gradient(w_ext, ts_ext, axis=0), dtype=np.float64)
         else:
@@ -396,10 +416,49 @@ class ImuBuffer:
         r = _interpolate(ts, w, dw, prefix, q)
         return r[-1].inv() * r[:-1]
 
+    def _lowpassed(self, j0: int, j1: int, cutoff_hz: float) -> F64:
+        """(j1 - j0 + 1, 3) the rates of samples j0..j1 low-passed (module docstring); as
+        read when the cutoff is not below 0.45 x the samples' rate (nothing to remove)."""
+        t = self._t
+        rate = 1.0 / float(np.median(np.diff(t[j0 : j1 + 1])))
+        taps = _lowpass_taps(float(cutoff_hz), round(rate))
+        if taps is None:
+            return self._g[j0 : j1 + 1]
+        half = taps.shape[0] // 2
+        lo, hi = max(0, j0 - half), min(len(self) - 1, j1 + half)
+        gaps = np.flatnonzero(np.diff(t[lo : hi + 1]) > self.cfg.max_gap_s) + lo  # k: k -> k+1
+        before, after = gaps[gaps < j0], gaps[gaps >= j1]
+        lo = int(before[-1]) + 1 if before.shape[0] else lo
+        hi = int(after[0]) if after.shape[0] else hi
+        block = self._g[lo : hi + 1]
+        n = block.shape[0]
+        weight = np.convolve(np.ones(n), taps)[half : half + n]
+        out = np.stack(
+            [np.convolve(block[:, k], taps)[half : half + n] / weight for k in range(3)], axis=1
+        )
+        return np.asarray(out[j0 - lo : j1 - lo + 1], dtype=np.float64)
+
     def rotation_between(self, t0: float, t1: float, bias: F64) -> Rotation | None:
         """``R(t0)^-1 R(t1)``: gyro frame at t1 -> gyro frame at t0 (None if not covered)."""
         g = self.orientations(np.array([t1]), bias, t0)
         return None if g is None else g[0]
+
+
+def lowpass_reach_s(cutoff_hz: float) -> float:
+    """How far (s) on either side of a sample its low-passed rate reads (0: no filter)."""
+    return 0.5 * LOWPASS_CYCLES / cutoff_hz if cutoff_hz > 0.0 else 0.0
+
+
+@lru_cache(maxsize=16)
+def _lowpass_taps(cutoff_hz: float, rate_hz: float) -> F64 | None:
+    """The low-pass's taps (odd, symmetric, unit DC gain) at a sample rate; None when the
+    cutoff is not below 0.45 x the rate."""
+    if rate_hz <= 0.0 or cutoff_hz >= 0.45 * rate_hz:
+        return None
+    half = max(1, round(lowpass_reach_s(cutoff_hz) * rate_hz))
+    taps = np.asarray(firwin(2 * half + 1, cutoff_hz, fs=rate_hz), dtype=np.float64)
+    taps.setflags(write=False)
+    return taps
 
 
 def _hermite(w0: F64, w1: F64, d0: F64, d1: F64, h: F64, u: F64) -> tuple[F64, F64]:

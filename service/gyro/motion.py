@@ -49,11 +49,13 @@ class RowRotations:
 
 
 def camera_rotations(
-    imu: ImuBuffer, camera: CameraModel, times: F64, t_ref: float
+    imu: ImuBuffer, camera: CameraModel, times: F64, t_ref: float, lowpass_hz: float = 0.0
 ) -> Rotation | None:
     """Camera rotations ``R_c(t_ref)^-1 R_c(t)`` for gyro-clock times (M,): camera frame
-    at ``times[k]`` -> camera frame at ``t_ref``. None when the IMU does not cover them."""
-    g = imu.orientations(times, camera.bias, t_ref)
+    at ``times[k]`` -> camera frame at ``t_ref``, from the rates low-passed at
+    ``lowpass_hz`` (0: as read; ``ImuBuffer.orientations``). None when the IMU does not
+    cover them."""
+    g = imu.orientations(times, camera.bias, t_ref, lowpass_hz)
     if g is None:
         return None
     r_cg = camera.r_cg

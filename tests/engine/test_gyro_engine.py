@@ -319,3 +319,42 @@ def test_the_calibration_carries_on_through_a_size_change_and_a_rebuild() -> Non
     stab.reconfigure(stab.config.model_copy(update={"camera": given}))
     res = stab.process(big(14), render=False, ts=clip.frame_time(14))
     assert res.calibration is not None and res.calibration.camera.f == 1000.0
+
+
+def test_gyro_lowpass_lowers_the_row_error_of_a_noisy_gyro_and_switches_live() -> None:
+    """The rolling-shutter preset's vibrating-mount gyro (4e-3 rad/s/sqrt(Hz), 8-20 Hz
+    vibration): low-passed at 30 Hz, the error of every grid point (each row against its
+    own true pose) is lower than unfiltered on the same frames; the cutoff switches on a
+    running feed without a new reference, and its frames then wait for the samples the
+    filter reads after their last row (1.5 / 30 s)."""
+    n = 40
+    clip = rs_clip(n + 1, width=960, height=540)  # at 640x360 the noise is 0.09 px per sample
+    pts = grid_points(clip.config.width, clip.config.height, 16, 12)
+    errors = {}
+    for cutoff in (0.0, 30.0):
+        stab = engine(clip, Method.REGKAL_PER_GYRO)
+        stab.reconfigure(
+            stab.config.model_copy(
+                update={"gyro": stab.config.gyro.model_copy(update={"lowpass_hz": cutoff})}
+            )
+        )
+        errs = []
+        for i in range(n):
+            res = stab.process(clip.frame(i), render=False, ts=clip.frame_time(i))
+            assert i == 0 or not res.reference_reset
+            if i >= 10:
+                errs.append(np.linalg.norm(res.map_points(pts) - clip.true_points(i, pts), axis=1))
+        errors[cutoff] = float(np.mean(errs))
+    assert errors[30.0] < 0.9 * errors[0.0], errors  # 0.087 against 0.109 px
+
+    t = clip.frame_time(n)
+    off = stab.config.model_copy(
+        update={"gyro": stab.config.gyro.model_copy(update={"lowpass_hz": 0.0})}
+    )
+    on_until = stab.imu_needed_until(t)
+    stab.reconfigure(off)
+    res = stab.process(clip.frame(n), render=False, ts=t)
+    assert not res.reference_reset  # live: the reference stays
+    off_until = stab.imu_needed_until(t)
+    assert on_until is not None and off_until is not None
+    assert on_until - off_until == pytest.approx(0.05)

@@ -11,7 +11,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from service.gyro.imu import DropReason, ImuBatch, ImuBuffer, ImuBufferConfig
+from service.arrays import F64
+from service.gyro.imu import (
+    DropReason,
+    ImuBatch,
+    ImuBuffer,
+    ImuBufferConfig,
+    _lowpass_taps,
+    lowpass_reach_s,
+)
 from service.gyro.synthetic import RigSpec, SyntheticRig
 
 
@@ -198,3 +206,82 @@ def test_fuzzed_batches_never_raise(batches: list[tuple[list[float], list[list[f
         buf.orientations(np.array([100.0, 100.5]), np.zeros(3), 100.2)
     c = buf.counters
     assert c.received >= c.accepted + sum(c.dropped.values())
+
+
+BAND_S = 0.005
+"""The rows' rotation across 5 ms (a band of a 30 ms readout; two gyro samples at 400 Hz):
+what the image's row bands cannot fit (they take the smooth part across the frame)."""
+
+
+def _band_rotation_errors(buf: ImuBuffer, rig: SyntheticRig, lowpass_hz: float) -> F64:
+    """(n,) error (rad) of the rotation across :data:`BAND_S`, G(t0)^-1 G(t0 + BAND_S), at
+    400 start times, against the rig's truth."""
+    cam = rig.spec.camera
+    starts = np.linspace(0.6, 2.2, 400)
+    errs = []
+    for t0 in starts:
+        g = buf.orientations(np.array([t0 + BAND_S]), cam.bias, float(t0), lowpass_hz)
+        assert g is not None
+        r = rig.orientation(np.array([t0, t0 + BAND_S])) * cam.r_cg
+        truth = r[0].inv() * r[1]
+        errs.append((truth.inv() * g[0]).magnitude())
+    return np.asarray(errs)
+
+
+def test_lowpass_keeps_the_vibration_and_removes_white_noise() -> None:
+    """The gyro low-pass at 30 Hz over the rig's 9-17.5 Hz vibration: on a clean gyro it
+    costs at most what its frequency response says (a component of amplitude A at f errs
+    across a window T by at most |1 - H(f)| A 2 pi f T, x 1.5); on the vibrating-mount
+    gyro's noise (4e-3 rad/s/sqrt(Hz)) the rotation across a band errs at most 0.7 x as
+    much as unfiltered (a 30 Hz band out of 200 leaves about sqrt(30 / 200) = 0.39 of the
+    white noise; over a whole 30 ms readout the integral is itself a low-pass, with its
+    first zero at 33 Hz, and the filter gains little there: the image's bands fit that)."""
+    cutoff = 30.0
+    clean = _clean_rig()
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0))
+    buf.push(clean.all_imu())
+    taps = _lowpass_taps(cutoff, clean.spec.gyro_rate_hz)
+    assert taps is not None and abs(taps.sum() - 1.0) < 1e-9
+    lags = (np.arange(taps.shape[0]) - taps.shape[0] // 2) / clean.spec.gyro_rate_hz
+
+    def gain(f: float) -> float:  # the zero-phase response (the taps are centred)
+        return float(np.sum(taps * np.cos(2.0 * math.pi * f * lags)))
+
+    tol = 1.5 * sum(
+        abs(1.0 - gain(f)) * math.radians(a) * 2.0 * math.pi * f * BAND_S
+        for f, a in clean.spec.vibration
+    )
+    assert _band_rotation_errors(buf, clean, cutoff).max() < tol
+    assert _band_rotation_errors(buf, clean, 0.0).max() < 1e-5  # unfiltered: the quadrature
+
+    noisy = SyntheticRig(RigSpec(gyro_noise_density=4e-3, bias_walk=0.0, duration_s=3.0))
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0))
+    buf.push(noisy.all_imu())
+    raw = float(np.sqrt(np.mean(_band_rotation_errors(buf, noisy, 0.0) ** 2)))
+    low = float(np.sqrt(np.mean(_band_rotation_errors(buf, noisy, cutoff) ** 2)))
+    assert low < 0.7 * raw, (low, raw)  # 0.54 measured
+
+
+def test_lowpass_never_reads_across_a_gap_and_keeps_a_constant_rate_at_the_ends() -> None:
+    """A zero rate, a gap, then 1 rad/s about z: the filtered rates before the gap stay
+    zero; up to the newest sample (where half the taps fall outside) a constant rate is
+    kept exactly (the taps left are renormalised)."""
+    ts = np.concatenate([np.arange(0.0, 1.0, 0.0025), np.arange(1.1, 2.0, 0.0025)])
+    rates = np.zeros((ts.shape[0], 3))
+    rates[ts > 1.05, 2] = 1.0
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0, max_gap_s=0.05))
+    buf.push(ImuBatch(ts, rates))
+    before = buf.orientations(np.array([0.9975]), np.zeros(3), 0.5, 30.0)
+    assert before is not None and before[0].magnitude() < 1e-12
+    last = float(ts[-1])
+    after = buf.orientations(np.array([last]), np.zeros(3), 1.2, 30.0)
+    assert after is not None
+    assert abs(after[0].as_rotvec()[2] - (last - 1.2)) < 1e-9
+    assert buf.orientations(np.array([1.05]), np.zeros(3), 0.5, 30.0) is None  # the gap
+
+
+def test_lowpass_off_above_the_band() -> None:
+    """A cutoff at or above 0.45 x the sample rate has nothing to remove: rates as read."""
+    assert _lowpass_taps(180.0, 400.0) is None
+    assert lowpass_reach_s(0.0) == 0.0
+    assert lowpass_reach_s(30.0) == pytest.approx(0.05)
