@@ -10,8 +10,6 @@ in one process), run-time calls (stats, snapshot, reference reset) by a query to
 feed's owner over ``stillpoint/@ctl/<feed>/<op>``. With no live owner yet, stats say
 ``waiting`` and the other calls answer 503 (FeedUnavailableError).
 
-:class:`LocalWorkers` starts and supervises the local ``stillpoint worker`` processes.
-
 Several control planes share one registry: every change is an *entry* (the definition,
 or a deletion) with a version (wall clock of the change, then the control plane's id),
 put on ``stillpoint/@registry/spec/<feed>``; every control plane applies entries newer
@@ -26,10 +24,7 @@ import builtins
 import json
 import logging
 import os
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -450,77 +445,3 @@ class ClusterFeedService:
             if feed_id in out:
                 out[feed_id] = out[feed_id] or bool(json.loads(reply.payload))
         return out
-
-
-class LocalWorkers:
-    """``count`` local ``stillpoint worker`` processes, restarted when one exits."""
-
-    def __init__(self, count: int, argv: Sequence[str], env: dict[str, str] | None = None) -> None:
-        self._count = count
-        self._argv = list(argv)
-        self._env = {**os.environ, **(env or {})}
-        host = socket.gethostname().split(".")[0] or "host"
-        self._ids = [
-            "".join(c if c.isalnum() or c in "-_" else "-" for c in f"{host}-{os.getpid()}-{i}")
-            for i in range(count)
-        ]
-        self._procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.restarts = 0
-
-    @property
-    def ids(self) -> builtins.list[str]:
-        return list(self._ids)
-
-    def _spawn(self, wid: str) -> None:
-        self._procs[wid] = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service.cli",
-                "worker",
-                "--id",
-                wid,
-                "--parent-pid",
-                str(os.getpid()),
-                *self._argv,
-            ],
-            env=self._env,
-            stdin=subprocess.DEVNULL,
-        )
-
-    def start(self) -> None:
-        for wid in self._ids:
-            self._spawn(wid)
-        self._thread = threading.Thread(target=self._supervise, name="local-workers", daemon=True)
-        self._thread.start()
-        log.info("started %d local worker(s): %s", self._count, ", ".join(self._ids))
-
-    def _supervise(self) -> None:
-        backoff: dict[str, float] = {}
-        while not self._stop.wait(0.5):
-            for wid, proc in list(self._procs.items()):
-                if proc.poll() is None or self._stop.is_set():
-                    continue
-                now = time.monotonic()
-                if now < backoff.get(wid, 0.0):
-                    continue
-                log.warning("local worker %s exited (%s): restarting", wid, proc.returncode)
-                backoff[wid] = now + 2.0
-                self.restarts += 1
-                self._spawn(wid)
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-        for proc in self._procs.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self._procs.values():
-            try:
-                proc.wait(15.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)

@@ -18,34 +18,25 @@ import os
 from collections.abc import Sequence
 from contextlib import ExitStack
 
-from service.cluster.control import ClusterFeedService, LocalWorkers
+from service.cluster.control import ClusterFeedService
+from service.cluster.local import LocalWorkers, control_plane_options, start_local_workers
 from service.feeds.models import FeedSpec
 from service.feeds.store import FeedStore
 from service.settings import Settings
-from service.transport import Transport, ZenohOptions
+from service.transport import Transport
 
 log = logging.getLogger(__name__)
 
 
-def control_plane_options(settings: Settings) -> ZenohOptions:
-    options = settings.zenoh_options()
-    if options.mode == "peer" and options.listen:
-        return options.model_copy(update={"mode": "router"})
-    return options
-
-
-def local_endpoints(options: ZenohOptions) -> tuple[str, ...]:
-    """Where local workers connect: the routers the control plane connects to, else its
-    own listen endpoints (a wildcard address on loopback)."""
-    if options.mode == "client" or not options.listen:
-        return options.connect
-    return tuple(e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for e in options.listen)
-
-
 def start_control_plane(
-    settings: Settings, store: FeedStore, predefined: Sequence[FeedSpec], stack: ExitStack
+    settings: Settings,
+    store: FeedStore,
+    predefined: Sequence[FeedSpec],
+    stack: ExitStack,
+    workers: LocalWorkers | None = None,
 ) -> tuple[Transport, ClusterFeedService]:
-    """Open the transport, start the registry and the local workers; everything is
+    """Open the transport, start the registry and the local workers (``workers``: those
+    already started, :func:`service.cluster.local.start_local_workers`); everything is
     stopped by ``stack`` (workers first, then the registry, then zenoh)."""
     options = control_plane_options(settings)
     transport = Transport(options)
@@ -55,18 +46,11 @@ def start_control_plane(
     )
     stack.callback(service.close)
     service.start()
-    if settings.local_workers:
-        connect = [a for e in local_endpoints(options) for a in ("--connect", e)]
-        workers = LocalWorkers(
-            settings.workers,
-            ["--zenoh-mode", "client", *connect],
-            # the workers share the control plane's environment (zenoh user, password
-            # file, log level) but never its listen endpoints or its own worker count
-            {"STILLPOINT_ZENOH_LISTEN": "", "STILLPOINT_WORKERS": "0"},
-        )
+    if workers is None:
+        workers = start_local_workers(settings)
+    if workers is not None:
         stack.callback(workers.close)
-        service.expect_workers(settings.workers)
-        workers.start()
+        service.expect_workers(workers.count)
     log.info(
         "control plane: zenoh %s listen=%s connect=%s, %d local worker(s), pid %d",
         options.mode,

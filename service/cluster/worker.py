@@ -436,7 +436,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.runtime.serve import configure_logging, settings_error, settings_from
-    from service.runtime.server import StopSignal
+    from service.runtime.signals import StopSignal
 
     try:
         # a worker serves no REST API: the API key rules do not apply to it
@@ -446,6 +446,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     configure_logging(settings.log_level)
     transport = Transport(settings.zenoh_options())
+    try:
+        # before the stop signal's handlers: a SIGTERM while the session still waits for
+        # its router (a local worker starts before its control plane listens) ends it
+        transport.open()
+    except TransportError as exc:
+        print(f"stillpoint worker: {exc}", file=sys.stderr)
+        return 1
     worker = ClusterWorker(
         transport,
         args.id,

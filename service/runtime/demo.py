@@ -28,8 +28,9 @@ from service.engine.config import EngineConfig, Method
 from service.feeds import FeedNotFoundError, FeedSpec, FeedStats, FeedStoreError
 from service.runtime.demo_source import DemoPublisher, PublisherError
 from service.runtime.serve import configure_logging, settings_error
-from service.runtime.server import ServerStartError, StopSignal
+from service.runtime.server import ServerStartError
 from service.runtime.service import RunningService, running_service
+from service.runtime.signals import StopSignal
 from service.settings import Settings
 from service.sim.synthetic import MIN_SIDE
 from service.transport import TransportError

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from service.runtime.server import StopSignal
+from service.runtime.signals import StopSignal
 from service.transport import DEFAULT_ENDPOINT, Transport, TransportError, ZenohOptions
 
 

@@ -3,6 +3,9 @@
 Settings come from the environment (``STILLPOINT_*``, see docs/DEPLOY.md); the flags
 below override single values. Runs until SIGINT/SIGTERM, then closes the API server,
 the feed workers and the zenoh session in that order.
+
+Light to import (the settings helpers serve ``stillpoint worker`` too): the API and
+engine stack is imported in :func:`run`, after the local workers have been started.
 """
 
 from __future__ import annotations
@@ -15,9 +18,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from service.feeds import FeedStoreError
-from service.runtime.server import ServerStartError, StopSignal
-from service.runtime.service import running_service
+from service.runtime.signals import StopSignal
 from service.settings import Settings
 from service.transport import TransportError
 
@@ -84,9 +85,21 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
+    from service.cluster.local import start_local_workers
+
     with StopSignal() as stop:
+        # the local workers first: their imports overlap the API stack's, just below
+        workers = start_local_workers(settings)
         try:
-            with running_service(settings) as svc:
+            from service.feeds import FeedStoreError
+            from service.runtime.server import ServerStartError
+            from service.runtime.service import running_service
+        except BaseException:
+            if workers is not None:
+                workers.close()
+            raise
+        try:
+            with running_service(settings, workers=workers) as svc:
                 opts = settings.zenoh_options()
                 print(
                     f"stillpoint serving: API {svc.api_url} (docs {svc.api_url}/docs), "
@@ -102,5 +115,8 @@ def run(args: argparse.Namespace) -> int:
         except (TransportError, FeedStoreError, ServerStartError) as exc:
             print(f"stillpoint serve: {exc}", file=sys.stderr)
             return 1
+        finally:
+            if workers is not None:  # closed with the service, unless it never started
+                workers.close()
     print("stillpoint stopped", flush=True)
     return 0

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from service.api import create_app
 from service.cluster.control import ClusterFeedService
+from service.cluster.local import LocalWorkers
 from service.cluster.runtime import start_control_plane
 from service.feeds import FeedManager, FeedStore, JsonFileStore, MemoryStore, load_feeds_file
 from service.feeds.governor import FrameGovernor
@@ -57,8 +58,11 @@ def job_manager(settings: Settings) -> JobManager:
 
 
 @contextmanager
-def running_service(settings: Settings) -> Iterator[RunningService]:
+def running_service(
+    settings: Settings, workers: LocalWorkers | None = None
+) -> Iterator[RunningService]:
     """Start transport, feeds and API; stop them in reverse order when the block exits.
+    ``workers``: a control plane's local workers, already started (else it starts them).
 
     Raises TransportError (zenoh session cannot open, e.g. endpoint in use),
     FeedStoreError (unreadable state or feeds file), ServerStartError (API port).
@@ -67,7 +71,9 @@ def running_service(settings: Settings) -> Iterator[RunningService]:
     with ExitStack() as stack:
         manager: FeedManager | ClusterFeedService
         if settings.workers > 0:  # a cluster control plane (issue 13)
-            transport, manager = start_control_plane(settings, _store(settings), predefined, stack)
+            transport, manager = start_control_plane(
+                settings, _store(settings), predefined, stack, workers
+            )
         else:
             transport = Transport(settings.zenoh_options())
             stack.callback(transport.close)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import signal
 import threading
 
-from service.runtime.server import StopSignal
+from service.runtime.signals import StopSignal
 
 
 def test_a_signal_during_the_events_critical_section_does_not_deadlock() -> None:
