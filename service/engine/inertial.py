@@ -170,8 +170,13 @@ class Inertial:
         to be covered: its last row's exposure (less the extrapolation allowed), and with
         the gyro low-pass (``gyro.lowpass_hz``) the samples its filter reads after it."""
         cam = self.camera
-        last = float(cam.row_time(t, cam.height - 1.0)) - MAX_EXTRAPOLATION_S
-        return last + lowpass_reach_s(self._cfg.lowpass_hz)
+        return float(cam.row_time(t, cam.height - 1.0)) - MAX_EXTRAPOLATION_S + self.lead_s
+
+    @property
+    def lead_s(self) -> float:
+        """How far past a frame's last row (s) its rotations read samples: the gyro
+        low-pass's reach (0 without it)."""
+        return lowpass_reach_s(self._cfg.lowpass_hz)
 
     def needed_from(self) -> float | None:
         """The earliest gyro-clock time a later frame can still ask for (None before the
@@ -182,7 +187,7 @@ class Inertial:
         if self._prev_t is None:
             return None
         delay = min(-MAX_GYRO_DELAY_S, self.camera.gyro_delay_s)
-        return self._prev_t + delay - KEEP_MARGIN_S - lowpass_reach_s(self._cfg.lowpass_hz)
+        return self._prev_t + delay - KEEP_MARGIN_S - self.lead_s
 
     def advance(self, t: float, raw: Gray) -> GyroFrame:
         """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""

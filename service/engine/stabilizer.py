@@ -196,6 +196,12 @@ class Stabilizer:
         ``ts`` to be covered; None while this is no IMU feed (no batch yet)."""
         return None if self._inertial is None else self._inertial.needed_until(ts)
 
+    def imu_lead_s(self) -> float:
+        """How far past a frame's last row (s) the engine reads IMU samples: the gyro
+        low-pass's reach (``gyro.lowpass_hz``; 0 without it, or while this is no IMU feed).
+        A live feed's hold for lagging samples adds it to ``input.imu_hold_ms``."""
+        return 0.0 if self._inertial is None else self._inertial.lead_s
+
     # -- sensor input -------------------------------------------------------------------
     def add_imu(self, batch: ImuBatch) -> PushReport:
         """IMU samples of the feed: gyro clock (s), rad/s in gyro axes (docs/CONVENTIONS.md,

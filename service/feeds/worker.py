@@ -585,8 +585,10 @@ class FeedWorker:
 
     def _hold_for_imu(self, item: _Decoded) -> _Decoded:
         """An IMU feed's frame whose samples lag waits for them, up to
-        ``input.imu_hold_ms`` (docs/WIRE.md, "Samples"): without its governor token (a
-        slot is for CPU work, not for waiting), which it takes again afterwards."""
+        ``input.imu_hold_ms`` past when the last one it reads is due (the gyro low-pass
+        reads samples after the frame's last row: ``imu_lead_s``; docs/WIRE.md,
+        "Samples"): without its governor token (a slot is for CPU work, not for
+        waiting), which it takes again afterwards."""
         hold_s = self._spec.input.imu_hold_ms / 1e3
         if self._inertial is None or hold_s <= 0.0:
             return item
@@ -594,6 +596,7 @@ class FeedWorker:
         with self._engine_lock:
             t = self._imu.frame_time(ts if ts is not None else item.msg.received)
             needed = self._inertial.imu_needed_until(t)
+            hold_s += self._inertial.imu_lead_s()
         if needed is None or not self._imu.would_wait(needed, hold_s):
             return item
         _release(item.token)

@@ -326,7 +326,8 @@ def test_gyro_lowpass_lowers_the_row_error_of_a_noisy_gyro_and_switches_live() -
     vibration): low-passed at 30 Hz, the error of every grid point (each row against its
     own true pose) is lower than unfiltered on the same frames; the cutoff switches on a
     running feed without a new reference, and its frames then wait for the samples the
-    filter reads after their last row (1.5 / 30 s)."""
+    filter reads after their last row (1.5 / 30 s), which a live feed's hold for lagging
+    samples adds to its ``input.imu_hold_ms``."""
     n = 40
     clip = rs_clip(n + 1, width=960, height=540)  # at 640x360 the noise is 0.09 px per sample
     pts = grid_points(clip.config.width, clip.config.height, 16, 12)
@@ -352,9 +353,11 @@ def test_gyro_lowpass_lowers_the_row_error_of_a_noisy_gyro_and_switches_live() -
         update={"gyro": stab.config.gyro.model_copy(update={"lowpass_hz": 0.0})}
     )
     on_until = stab.imu_needed_until(t)
+    assert stab.imu_lead_s() == pytest.approx(0.05)  # a live feed's hold adds it
     stab.reconfigure(off)
     res = stab.process(clip.frame(n), render=False, ts=t)
     assert not res.reference_reset  # live: the reference stays
     off_until = stab.imu_needed_until(t)
     assert on_until is not None and off_until is not None
     assert on_until - off_until == pytest.approx(0.05)
+    assert stab.imu_lead_s() == 0.0
