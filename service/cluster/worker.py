@@ -48,6 +48,7 @@ from service.transport.cluster import (
     Token,
     Watcher,
     declare_token,
+    get,
     live_tokens,
     watch_liveliness,
 )
@@ -62,6 +63,10 @@ from the newest state there is, logged as a warning: the two may overlap briefly
 owner releases a feed on its next reconcile step, one feed at a time; on a saturated
 machine that took longer than 5 s in a test run, so the wait is generous: a planned move
 must not run a feed twice."""
+RELEASE_GRACE_S = 1.0
+"""How long a new owner waits for the hand-over state of an old owner that runs the feed
+no longer (or never did: workers that started before any control plane): it may be in
+the middle of its release, which closes the feed's queryable before the final state."""
 TICK_S = 0.05
 NO_CONTROL_PLANE_S = 10.0
 """How long a worker reads no registry (no control plane answers) before it says so: it
@@ -320,23 +325,46 @@ class ClusterWorker:
 
     def _wait_handover(self, feed_id: str, previous: str, t0: float) -> FeedState | None:
         """The old owner's hand-over state, waited for while it is alive (at most
-        ``handover_wait_s``); then the newest state there is."""
+        ``handover_wait_s``, or :data:`RELEASE_GRACE_S` when no worker runs the feed);
+        then the newest state there is."""
         assert self._cache is not None
-        deadline = time.monotonic() + self._handover_wait
+        idle = self._runs_feed(feed_id) is False
+        wait = min(self._handover_wait, RELEASE_GRACE_S) if idle else self._handover_wait
+        deadline = time.monotonic() + wait
         while True:
             left = deadline - time.monotonic()
             state = self._cache.wait_handover(feed_id, previous, t0 - 2.0, min(0.1, left))
             done = state is not None and state.reason == "handover" and state.worker == previous
             if done or left <= 0 or self._stop.is_set():
-                if not done and left <= 0:
+                if not done and left <= 0 and idle:
+                    log.info(
+                        "worker %s: feed %s runs nowhere (the live %s does not run it); "
+                        "starting from the newest state",
+                        self.id, feed_id, previous,
+                    )  # fmt: skip
+                elif not done and left <= 0:
                     log.warning(
                         "worker %s: no hand-over of feed %s from the live %s within %.0f s; "
                         "starting from the newest state",
-                        self.id, feed_id, previous, self._handover_wait,
+                        self.id, feed_id, previous, wait,
                     )  # fmt: skip
                 return state
             if previous not in self.live():  # it died meanwhile: take what there is
                 return self._cache.fetch(feed_id)
+
+    def _runs_feed(self, feed_id: str) -> bool | None:
+        """Whether a worker runs ``feed_id`` now: its owner answers the feed's ``alive``
+        query (True); nobody serves it, the query ends at once without a reply (False);
+        None when the query timed out (a loaded owner may answer late: unknown)."""
+        t0 = time.monotonic()
+        timeout = 2.0
+        try:
+            replies = get(self._transport, keys.ctl_key(feed_id, "alive"), timeout=timeout)
+        except (TransportError, QueryFailed):
+            return None
+        if replies:
+            return True
+        return False if time.monotonic() - t0 < 0.5 * timeout else None
 
     def _release(self, feed_id: str, reason: str) -> None:
         owned = self._owned.pop(feed_id, None)

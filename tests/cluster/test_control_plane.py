@@ -57,3 +57,33 @@ def test_a_worker_says_when_no_control_plane_answers_and_when_one_does(
         assert said("no control plane has answered") == 1
         with ClusterFeedService(service_transport):
             assert wait_until(lambda: said("a control plane answers again") == 1, 10.0)
+
+
+def test_workers_started_before_any_control_plane_take_their_feeds_at_once(
+    service_transport: Transport, client_transport: Transport, caplog: pytest.LogCaptureFixture
+) -> None:
+    """``stillpoint serve`` starts its workers before its control plane, so they know each
+    other before any registry: the later one takes the cluster as it found it (the first
+    worker) for the feeds' previous owners. The feed's owner must not wait for a hand-over
+    from a worker that never ran the feed (it waited ``handover_wait_s``: 15 s on every
+    start): nobody answers the feed's ``alive`` query, so it waits the short release grace
+    only."""
+    from service.cluster.ownership import owner
+    from service.cluster.worker import ClusterWorker
+    from tests.fixtures import wait_until
+
+    feed_id = next(f"mast{i}" for i in range(100) if owner(f"mast{i}", {"w0", "w1"}) == "w1")
+    spec = FeedSpec.model_validate({"id": feed_id, "engine": {"method": "raw"}})
+    with (
+        caplog.at_level(logging.INFO, logger="service.cluster.worker"),
+        ClusterWorker(client_transport, "w0", handover_wait_s=60.0) as w0,
+    ):
+        assert wait_until(lambda: w0.live() == {"w0"}, 10.0)
+        with ClusterWorker(client_transport, "w1", handover_wait_s=60.0) as w1:
+            assert wait_until(lambda: w0.live() == w1.live() == {"w0", "w1"}, 10.0)
+            with ClusterFeedService(service_transport, MemoryStore([spec])):
+                # 60 s without the fix: the bound only keeps it from hanging
+                assert wait_until(lambda: w1.owned() == [feed_id], 30.0), caplog.text
+                assert w0.owned() == []
+    assert "runs nowhere" in caplog.text
+    assert "no hand-over" not in caplog.text
