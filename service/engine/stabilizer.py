@@ -269,11 +269,12 @@ class Stabilizer:
         register that frame to the same reference frame, their filter starting at the
         last output's warp, so the output view does not jump (``reference_reset`` stays
         false). Any other rebuild (tracker, camera, rolling shutter, gyro settings other
-        than :data:`LIVE_GYRO`, the direct fallback, or a switch between rigid and perspective or to
-        or from a setting that does not register) restarts the reference, as
-        :meth:`reset_reference` describes. An IMU feed's online calibration carries on from
-        its estimate so far through a rebuild (as through a change of the frame size,
-        scaled to it), unless the camera model changed: then it starts from the new one.
+        than :data:`LIVE_GYRO`, the direct fallback, or a switch between rigid and
+        perspective or to or from a setting that does not register) restarts the
+        reference, as :meth:`reset_reference` describes. An IMU feed's online calibration
+        carries on from its estimate so far through a rebuild (as through a change of the
+        frame size, scaled to it), unless the camera model changed: then it starts from
+        the new one.
         """
         old = self._config
         self._config = config
