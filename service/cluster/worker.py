@@ -48,8 +48,8 @@ from service.transport.cluster import (
     Token,
     Watcher,
     declare_token,
-    get,
     live_tokens,
+    served,
     watch_liveliness,
 )
 
@@ -325,10 +325,13 @@ class ClusterWorker:
 
     def _wait_handover(self, feed_id: str, previous: str, t0: float) -> FeedState | None:
         """The old owner's hand-over state, waited for while it is alive (at most
-        ``handover_wait_s``, or :data:`RELEASE_GRACE_S` when no worker runs the feed);
-        then the newest state there is."""
+        ``handover_wait_s``, or :data:`RELEASE_GRACE_S` when no worker serves the feed's
+        control key); then the newest state there is."""
         assert self._cache is not None
-        idle = self._runs_feed(feed_id) is False
+        try:  # the feed's owner serves its control key: nobody runs it when none does
+            idle = not served(self._transport, keys.ctl_key(feed_id, "alive"))
+        except TransportError:
+            idle = False
         wait = min(self._handover_wait, RELEASE_GRACE_S) if idle else self._handover_wait
         deadline = time.monotonic() + wait
         while True:
@@ -351,20 +354,6 @@ class ClusterWorker:
                 return state
             if previous not in self.live():  # it died meanwhile: take what there is
                 return self._cache.fetch(feed_id)
-
-    def _runs_feed(self, feed_id: str) -> bool | None:
-        """Whether a worker runs ``feed_id`` now: its owner answers the feed's ``alive``
-        query (True); nobody serves it, the query ends at once without a reply (False);
-        None when the query timed out (a loaded owner may answer late: unknown)."""
-        t0 = time.monotonic()
-        timeout = 2.0
-        try:
-            replies = get(self._transport, keys.ctl_key(feed_id, "alive"), timeout=timeout)
-        except (TransportError, QueryFailed):
-            return None
-        if replies:
-            return True
-        return False if time.monotonic() - t0 < 0.5 * timeout else None
 
     def _release(self, feed_id: str, reason: str) -> None:
         owned = self._owned.pop(feed_id, None)

@@ -221,6 +221,18 @@ def get(
     return ok
 
 
+def served(transport: Transport, key: str) -> bool:
+    """Whether any queryable (this session's or another's) answers ``key`` now: zenoh's
+    matching status of a querier on it, from the routing declarations, with no query."""
+    try:
+        querier = transport.session.declare_querier(key)
+    except zenoh.ZError as exc:
+        raise TransportError(f"cannot declare a querier on {key!r}: {zenoh_reason(exc)}") from exc
+    with querier:  # undeclared on exit
+        status = querier.matching_status
+        return bool(getattr(status, "matching", status))
+
+
 def put(transport: Transport, key: str, payload: bytes) -> None:
     """One put on ``key`` from the session (no declared publisher)."""
     try:

@@ -66,7 +66,7 @@ def test_workers_started_before_any_control_plane_take_their_feeds_at_once(
     other before any registry: the later one takes the cluster as it found it (the first
     worker) for the feeds' previous owners. The feed's owner must not wait for a hand-over
     from a worker that never ran the feed (it waited ``handover_wait_s``: 15 s on every
-    start): nobody answers the feed's ``alive`` query, so it waits the short release grace
+    start): no worker serves the feed's control key, so it waits the short release grace
     only."""
     from service.cluster.ownership import owner
     from service.cluster.worker import ClusterWorker

@@ -168,3 +168,21 @@ def test_has_subscribers_follows_the_subscribers(
         Transport(ZenohOptions(mode="client", connect=(endpoint,))) as viewer,
     ):
         check(viewer, service, "t/watched/routed")
+
+
+def test_served_says_whether_a_queryable_answers_a_key(
+    service_transport: Transport, client_transport: Transport
+) -> None:
+    """``served``: zenoh's matching status of a querier, across sessions, for a key that a
+    wildcard queryable covers (a feed owner's ``stillpoint/@ctl/<feed>/*``)."""
+    from service.transport.cluster import Queryable, served
+
+    key = "stillpoint/@ctl/mast1/alive"
+    assert not served(client_transport, key)
+    q = Queryable(service_transport, "stillpoint/@ctl/mast1/*", lambda request: [])
+    try:
+        assert wait_until(lambda: served(client_transport, key), 10.0)
+        assert not served(client_transport, "stillpoint/@ctl/mast2/alive")
+    finally:
+        q.close()
+    assert wait_until(lambda: not served(client_transport, key), 10.0)
