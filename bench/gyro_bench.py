@@ -64,8 +64,9 @@ from service.gyro.synthetic import RigSpec, SyntheticRig
 
 REPO = Path(__file__).resolve().parent.parent
 CONSTRAINT = Constraint(os.environ.get("GYRO_BENCH_CONSTRAINT", "auto"))
-HOVER = {"velocity_m_s": (0.02, 0.01, 0.0), "depth_m": (40.0, 80.0)}
-WALK = {"velocity_m_s": (1.5, 0.3, 0.6), "depth_m": (2.0, 10.0)}
+HOVER: dict[str, object] = {"velocity_m_s": (0.02, 0.01, 0.0), "depth_m": (40.0, 80.0)}
+NOISY_GYRO = 4e-3  # rad/s/sqrt(Hz): the rolling-shutter preset's vibrating-mount gyro
+WALK: dict[str, object] = {"velocity_m_s": (1.5, 0.3, 0.6), "depth_m": (2.0, 10.0)}
 
 
 def _shared() -> Path | None:
@@ -77,23 +78,38 @@ def _shared() -> Path | None:
 def calibration(quick: bool) -> None:
     print("\n== 1. calibration from a rough start (SYNTHETIC tracks, 1280x720, 30 fps) ==")
     dur = 10.0 if quick else 20.0
-    cases = [
-        ("auto (default), hovering rig", Constraint.AUTO, HOVER),
-        ("auto (default), walking rig", Constraint.AUTO, WALK),
-        ("coplanarity common-T, hovering rig", Constraint.COMMON, HOVER),
-        ("no parallax (rotation), hovering rig", Constraint.ROTATION, HOVER),
+    noisy = {**HOVER, "gyro_noise_density": NOISY_GYRO}
+    exact: dict[str, object] = {"gyro_noise": 0.0}
+    measured: dict[str, object] = {"gyro_noise": None}
+    cases: list[tuple[str, Constraint, dict[str, object], dict[str, object]]] = [
+        ("auto (default), hovering rig", Constraint.AUTO, HOVER, {}),
+        ("auto (default), walking rig", Constraint.AUTO, WALK, {}),
+        ("coplanarity common-T, hovering rig", Constraint.COMMON, HOVER, {}),
+        ("no parallax (rotation), hovering rig", Constraint.ROTATION, HOVER, {}),
+        (
+            f"auto, hovering rig, noisy gyro ({NOISY_GYRO:g}), taken as exact",
+            Constraint.AUTO,
+            noisy,
+            exact,
+        ),
+        (
+            f"auto, hovering rig, noisy gyro ({NOISY_GYRO:g}), noise measured",
+            Constraint.AUTO,
+            noisy,
+            measured,
+        ),
     ]
     if not quick:
-        cases += [("coplanarity triplets (thesis), walking rig", Constraint.TRIPLETS, WALK)]
+        cases += [("coplanarity triplets (thesis), walking rig", Constraint.TRIPLETS, WALK, {})]
     marks = [1.0, 2.0, 5.0, 10.0, 20.0]
-    for name, constraint, spec in cases:
+    for name, constraint, spec, extra in cases:
         rig = SyntheticRig(RigSpec(duration_s=dur, **spec))  # type: ignore[arg-type]
         truth = rig.spec.camera
         buf = ImuBuffer(ImuBufferConfig(retention_s=1e3))
         buf.push(rig.all_imu())
         cal = OnlineCalibrator(
             CameraModel.nominal(truth.width, truth.height, 70.0),
-            CalibrationConfig(constraint=constraint),
+            CalibrationConfig(constraint=constraint, **extra),
         )
         print(
             f"-- {name}: truth f {truth.f:.0f} px, t_r {truth.readout_s * 1e3:.0f} ms, "

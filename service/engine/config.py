@@ -402,6 +402,15 @@ class GyroConfig(_Frozen):
         description="the calibration's measurement form (service.gyro.measurement.Constraint): "
         "auto, common (coplanarity, any translation), rotation (no parallax), triplets",
     )
+    calibration_gyro_noise: float | None = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="the gyro's white noise in the calibration, rad/s/sqrt(Hz): 0 (default) "
+        "takes the gyro as exact; null measures it from the samples and fits its errors in "
+        "the variables (a noisy gyro otherwise pulls f low: docs/CONVENTIONS.md, 'A noisy "
+        "gyro biases f low')",
+    )
     zoom: float = Field(
         1.1, ge=1.0, le=4.0, description="gyro-only: output focal / input focal (the crop)"
     )

@@ -291,7 +291,10 @@ def calibration_config(cfg: EngineConfig, form: Constraint, cam: CameraModel) ->
     from a rough start's uncertainties, or with ``camera.calibration_std`` (an adopted
     calibration) from those, above small floors and without the warm-up."""
     base = CalibrationConfig(
-        sigma_px=cfg.gyro.track_sigma_px, constraint=form, bias_walk=cfg.gyro.bias_walk
+        sigma_px=cfg.gyro.track_sigma_px,
+        constraint=form,
+        bias_walk=cfg.gyro.bias_walk,
+        gyro_noise=cfg.gyro.calibration_gyro_noise,
     )
     prior = cam.calibration_std
     if prior is None:

@@ -54,7 +54,23 @@ finite differences in the tests), gates each row (or track) by its normalised in
 against the prior, and updates with measurement 0 and prediction h (filterpy's
 ExtendedKalmanFilter; ``iterations`` > 1 relinearises: iterated EKF). The first
 ``warmup_updates`` updates inflate the noise (from ``warmup_inflation`` down to 1) to damp
-the large, strongly nonlinear first steps from a rough start.
+the large, strongly nonlinear first steps from a rough start. A readout runs from the top
+row down: a state that steps below ``t_r = 0`` (the mirrored solution a rough start can
+fall into first) is projected back onto the bound.
+
+The gyro's noise (``gyro_noise``, ROTATION rows). Taken as exact (0, the default), the
+gyro's rotation is a noisy regressor: the rows' f column is the gyro's rotation, and its
+noise pulls f low (regression dilution; docs/CONVENTIONS.md, "A noisy gyro biases f
+low"). As errors in the variables (``GyroErrors``): the samples' white noise ``n_j``
+(variance ``q2 / spacing``) integrates into each track's rotation error ``W(t'_k) -
+W(t_k)``, so the rows' covariance is ``I + A Lam^-1 A^T`` over the samples the pair's
+spans cover; the posterior mean of that noise given the image is the gyro's error the
+image shows, and the next iteration linearises the rows there (``normals(correction=)``):
+the f column becomes the image's motion, the precise side (a reverse regression). The
+gate and the form selection judge each track against the error the others show, and the
+rows' time derivatives read the rate low-passed at ``rate_lowpass_hz`` (the raw rate
+carries the same noise the rows integrate). ``None`` measures ``q2`` from the samples
+(``ImuBuffer.noise_variance``, a running mean over the pairs).
 """
 
 from __future__ import annotations
@@ -67,7 +83,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.linalg import LinAlgWarning
+from scipy.linalg import LinAlgWarning, cho_solve
 from scipy.spatial.transform import Rotation
 
 from service.arrays import F64
@@ -170,6 +186,22 @@ class CalibrationConfig(BaseModel):
         "warmup_updates: damps the first, strongly nonlinear steps from a rough start",
     )
     warmup_updates: int = Field(60, ge=0, le=100000, description="length of the warm-up")
+    gyro_noise: float | None = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="the gyro's white noise, rad/s/sqrt(Hz), in the no-parallax rows as errors "
+        "in the variables (module docstring); None: measured from the samples; 0 (default): "
+        "the gyro taken as exact, whose noise then pulls f low (regression dilution)",
+    )
+    rate_lowpass_hz: float = Field(
+        30.0,
+        ge=0.0,
+        le=1000.0,
+        description="with gyro_noise not 0: the low-pass of the gyro rate the rows' "
+        "derivatives by t_d and t_r read, Hz (0: the samples' own); above the camera's "
+        "vibration",
+    )
     seed: int = Field(0, description="triplet sampling seed")
 
 
@@ -245,6 +277,8 @@ class OnlineCalibrator:
         self._updates = 0
         self._last_t: float | None = None
         self._rng = np.random.default_rng(c.seed)
+        self._noise_var = 0.0  # the gyro's measured white noise density^2, rad^2/s
+        self._noise_n = 0
 
     # -- control ---------------------------------------------------------------------
 
@@ -346,8 +380,11 @@ class OnlineCalibrator:
         form = self.cfg.constraint
         nis = 0.0
         n_meas = 0
-        for it in range(self.cfg.iterations):
-            nm = normals(
+        q2 = self._gyro_noise(tracks, imu)
+        corr: F64 | None = None  # the gyro's error the no-parallax rows are linearised at
+
+        def linearise(correction: F64 | None) -> Normals | None:
+            return normals(
                 self._x_si(),
                 self._rotation,
                 tracks.t0,
@@ -359,16 +396,33 @@ class OnlineCalibrator:
                 self.cfg.constraint,
                 self.cfg.sigma_px,
                 not self.cfg.estimate_principal_point,
+                correction,
+                self.cfg.rate_lowpass_hz if self.cfg.gyro_noise != 0.0 else 0.0,
             )
+
+        for it in range(self.cfg.iterations):
+            nm = linearise(corr)
             if nm is None:
                 self._ekf.x, self._ekf.P = x_prior, p_prior
                 return UpdateResult(False, "no_imu" if it == 0 else "degenerate")
+            noise: GyroErrors | None = None
             if keep is None:
-                form = self._select(nm, p_prior)
-                keep = self._gate(nm, groups, p_prior, form)
+                form = self._select(nm, p_prior, q2, imu)
+                keep = self._gate(nm, groups, p_prior, form, q2, imu)
                 if keep is None:
                     return UpdateResult(False, "gated", len(groups), len(groups), form=form)
-            meas = self._measure(nm, groups, keep, form)
+                if form == Constraint.ROTATION and q2 > 0.0 and self.cfg.iterations == 1:
+                    # relinearise at the gyro's error the image shows (errors in variables)
+                    noise = gyro_errors(nm, keep, q2, None, imu)
+                    corr = None if noise is None else noise.delta
+                    nm = linearise(corr)
+                    if nm is None:
+                        self._ekf.x, self._ekf.P = x_prior, p_prior
+                        return UpdateResult(False, "degenerate", form=form)
+            if form == Constraint.ROTATION and q2 > 0.0:
+                noise = gyro_errors(nm, keep, q2, corr, imu)
+                corr = None if noise is None else noise.delta
+            meas = self._measure(nm, groups, keep, form, noise)
             if meas is None:
                 self._ekf.x, self._ekf.P = x_prior, p_prior
                 return UpdateResult(False, "degenerate")
@@ -377,7 +431,9 @@ class OnlineCalibrator:
             h, H = h / infl, H / infl
             if it > 0:  # iterated EKF: linearised residual at x_i, update taken from the prior
                 h = h + H @ (x_prior - self._ekf.x).reshape(-1)
-            if it == 0:
+            if it == 0 and noise is not None:  # h, H: the DIM rows equivalent to 2K
+                nis, n_meas = noise.nis(), int(noise.residual.shape[0])
+            elif it == 0:
                 s = np.einsum("ij,jk,ik->i", H, p_prior, H) + 1.0
                 nis = float(np.mean(h * h / s))
                 n_meas = int(h.shape[0])
@@ -401,6 +457,10 @@ class OnlineCalibrator:
             if not (np.isfinite(self._ekf.x).all() and np.isfinite(self._ekf.P).all()):
                 self._ekf.x, self._ekf.P = x_prior, p_prior
                 return UpdateResult(False, "degenerate", form=form)
+        # a readout runs from the top row down (the camera model's t_r >= 0): the mirrored
+        # solution a rough start can step into first is projected back onto the bound
+        if self._ekf.x[I_TR, 0] < 0.0:
+            self._ekf.x[I_TR, 0] = 0.0
         # fold the rotation error into the nominal rotation
         x = self._x_si()
         self._r_nom = self._rotation(x)
@@ -424,13 +484,37 @@ class OnlineCalibrator:
             Constraint.AUTO: 6,
         }[self.cfg.constraint]
 
-    def _select(self, nm: Normals, p_prior: F64) -> Constraint:
+    def _gyro_noise(self, tracks: TrackPair, imu: ImuBuffer) -> float:
+        """The gyro's white noise density squared (rad^2/s): the configured one, or the
+        running median-based estimate from the samples of the pairs seen (ImuBuffer.
+        noise_variance, over the last ~20000 differences)."""
+        if self.cfg.gyro_noise is not None:
+            return self.cfg.gyro_noise**2
+        x = self._x_si()
+        lo = min(tracks.t0, tracks.t1) + x[I_TD] - 0.02
+        hi = max(tracks.t0, tracks.t1) + x[I_TD] + max(x[I_TR], 0.0) + 0.02
+        got = imu.noise_variance(lo, hi)
+        if got is not None:
+            var, n = got
+            self._noise_n = min(self._noise_n + n, NOISE_MEMORY)
+            self._noise_var += (var - self._noise_var) * n / self._noise_n
+        return self._noise_var
+
+    def _select(
+        self, nm: Normals, p_prior: F64, q2: float = 0.0, imu: ImuBuffer | None = None
+    ) -> Constraint:
         """The form for this pair: AUTO picks ROTATION when the no-parallax rows are
         consistent with the track noise and the prior (median normalised innovation below
         ``parallax_ratio`` times chi-square(2)'s median), else COMMON."""
         if self.cfg.constraint != Constraint.AUTO:
             return self.cfg.constraint
         r, hr = rotation_rows(nm)
+        if q2 > 0.0:  # what a rotation of the gyro's noise explains is no parallax
+            fine = np.asarray(np.isfinite(r).all(axis=1), dtype=bool)
+            errors = gyro_errors(nm, fine, q2, None, imu) if fine.any() and imu else None
+            if errors is not None:
+                assert nm.reproj_dg is not None
+                r = r + np.einsum("nij,nj->ni", nm.reproj_dg, errors.delta)
         s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
         with np.errstate(invalid="ignore"):
             d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
@@ -448,7 +532,13 @@ class OnlineCalibrator:
         return np.arange(n, dtype=np.int64).reshape(1, n)
 
     def _gate(
-        self, nm: Normals, groups: NDArray[np.int64], p_prior: F64, form: Constraint
+        self,
+        nm: Normals,
+        groups: NDArray[np.int64],
+        p_prior: F64,
+        form: Constraint,
+        q2: float = 0.0,
+        imu: ImuBuffer | None = None,
     ) -> NDArray[np.bool_] | None:
         """Per-group (TRIPLETS) or per-track chi-square gate at the prior."""
         gate = self.cfg.gate_chi2
@@ -458,11 +548,22 @@ class OnlineCalibrator:
             with np.errstate(invalid="ignore"):
                 keep = np.isfinite(h) & (h * h / s < gate)
         elif form == Constraint.ROTATION:
-            r, hr = rotation_rows(nm)  # (N, 2), (N, 2, DIM)
+            r0, hr = rotation_rows(nm)  # (N, 2), (N, 2, DIM)
             s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
-            with np.errstate(invalid="ignore"):
-                d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
-                keep = np.isfinite(d2) & (d2 < 2.0 * gate)
+            keep = np.asarray(np.isfinite(r0).all(axis=1), dtype=bool)
+            # with the gyro's noise: each track against the rotation error the others show
+            # (a moving car does not hide in the noise's share), refitted without outliers
+            for _ in range(2 if q2 > 0.0 else 1):
+                r = r0
+                errors = gyro_errors(nm, keep, q2, None, imu) if q2 > 0.0 and imu else None
+                if errors is not None:
+                    assert nm.reproj_dg is not None
+                    r = r0 + np.einsum("nij,nj->ni", nm.reproj_dg, errors.delta)
+                with np.errstate(invalid="ignore"):
+                    d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
+                    keep = np.isfinite(d2) & (d2 < 2.0 * gate)
+                if not keep.any():
+                    return None
         else:
             keep = np.ones(nm.n.shape[0], dtype=bool)
             for _ in range(2):  # refit the plane without the worst tracks once
@@ -483,6 +584,7 @@ class OnlineCalibrator:
         groups: NDArray[np.int64],
         keep: NDArray[np.bool_],
         form: Constraint,
+        noise: GyroErrors | None = None,
     ) -> tuple[F64, F64] | None:
         """Whitened implicit measurement (h, H) with unit noise, internal units."""
         if form == Constraint.TRIPLETS:
@@ -490,8 +592,125 @@ class OnlineCalibrator:
             return h[keep], H[keep]
         if form == Constraint.ROTATION:
             r, hr = rotation_rows(nm)
-            return r[keep].reshape(-1), hr[keep].reshape(-1, DIM)
+            if noise is None:
+                return r[keep].reshape(-1), hr[keep].reshape(-1, DIM)
+            return noise.rows(hr[keep].reshape(-1, DIM))
         return common_projected(nm, keep)
+
+
+NOISE_MEMORY = 20_000
+"""Gyro samples' fourth differences the running noise estimate averages over."""
+
+
+@dataclass(frozen=True, slots=True)
+class GyroErrors:
+    """The no-parallax rows of one pair with the gyro's noise as errors in the variables.
+
+    The gyro's samples carry white noise ``n_j`` (variance ``q2 / spacing``, q2 the
+    density squared); integrated as the rotations are (linear between samples), it makes
+    track k's rotation from ``t_k`` to ``t'_k`` err by ``W(t'_k) - W(t_k)`` with ``W = int
+    n``: tracks share the noise of the samples their spans share. With A the rows'
+    derivative by the samples' noise (2K, 3M), the rows' covariance is ``S = I + A Lam^-1
+    A^T`` (Lam the noise's precision), applied through Woodbury's identity.
+
+    residual: (2K,) the kept tracks' rows at the uncorrected gyro; delta: (N, 3) each
+    track's ``W(t'_k) - W(t_k)`` the image shows (the posterior mean, camera at t'_k; 0 for
+    the tracks not kept): the rows' next linearisation point (``normals(correction=)``)."""
+
+    residual: F64
+    delta: F64
+    a: F64  # (2K, 3M)
+    core: F64  # (3M, 3M) lower Cholesky factor of Lam + A^T A
+
+    def solve(self, x: F64) -> F64:
+        """``S^-1 x`` for x (2K,) or (2K, c)."""
+        z = cho_solve((self.core, True), self.a.T @ x)
+        out: F64 = x - self.a @ z
+        return out
+
+    def nis(self) -> float:
+        """The rows' normalised innovation squared per row under S (without the prior's
+        share)."""
+        rows = int(self.residual.shape[0])
+        return float(self.residual @ self.solve(self.residual)) / rows
+
+    def rows(self, jac: F64) -> tuple[F64, F64]:
+        """DIM rows with unit noise equivalent to the kept tracks' rows (h, H) under S."""
+        s_h = self.solve(self.residual)
+        gram = jac.T @ self.solve(jac)
+        # H'^T H' = H^T S^-1 H and H'^T h' = H^T S^-1 h from the Gram's eigenvectors (it
+        # may be singular: a parameter these rows do not see)
+        vals, vecs = np.linalg.eigh(0.5 * (gram + gram.T))
+        good = vals > 1e-12 * max(float(vals.max()), 1e-300)
+        root = np.sqrt(vals[good])
+        h = (vecs[:, good].T @ (jac.T @ s_h)) / root
+        return (
+            np.asarray(h, dtype=np.float64),
+            np.asarray(root[:, None] * vecs[:, good].T, dtype=np.float64),
+        )
+
+
+def _sample_weights(samples: F64, t: F64) -> F64:
+    """(N, M): how the integrated gyro noise ``W(t) = int n`` at times t (N,) depends on
+    the noise of the samples (M,) (linear between samples, as the integration reads them;
+    W from samples[0])."""
+    m = samples.shape[0]
+    h = np.diff(samples)
+    j = np.clip(np.searchsorted(samples, t, side="right") - 1, 0, m - 2)
+    u = np.clip((t - samples[j]) / h[j], 0.0, 1.0)
+    # full steps before j: each adds h/2 to both its ends
+    full = np.zeros((m - 1, m))
+    full[np.arange(m - 1), np.arange(m - 1)] = 0.5 * h
+    full[np.arange(m - 1), np.arange(1, m)] = 0.5 * h
+    cum = np.vstack([np.zeros((1, m)), np.cumsum(full, axis=0)])  # (m, m): W(samples[i])
+    rows = np.arange(t.shape[0])
+    w = cum[j].copy()
+    w[rows, j] += h[j] * (u - 0.5 * u * u)
+    w[rows, j + 1] += h[j] * 0.5 * u * u
+    return np.asarray(w, dtype=np.float64)
+
+
+def gyro_errors(
+    nm: Normals,
+    keep: NDArray[np.bool_],
+    q2: float,
+    corr: F64 | None,
+    imu: ImuBuffer,
+) -> GyroErrors | None:
+    """The kept tracks' no-parallax rows with the gyro's noise in the variables
+    (``GyroErrors``); None when the samples do not cover the tracks. The rows were
+    linearised at the gyro error ``corr`` (N, 3) or none, so the uncorrected residual is
+    ``r - J corr`` to first order; the error the image shows is the posterior mean of the
+    samples' noise given those residuals."""
+    assert nm.reproj is not None and nm.reproj_dg is not None and nm.spans is not None
+    n = nm.spans.shape[0]
+    idx = np.nonzero(keep)[0]
+    jg = nm.reproj_dg[idx]  # (K, 2, 3)
+    r = nm.reproj[idx]
+    if corr is not None:
+        r = r - np.einsum("kij,kj->ki", jg, corr[idx])
+    times = np.concatenate([nm.spans[:, 0], nm.spans[:, 1]])
+    held = imu.times
+    lo = int(np.searchsorted(held, times.min(), side="right")) - 1
+    hi = int(np.searchsorted(held, times.max(), side="left"))
+    if lo < 0 or hi >= held.shape[0] or hi - lo < 1:
+        return None
+    samples = np.asarray(held[lo : hi + 1], dtype=np.float64)
+    m = samples.shape[0]
+    w = _sample_weights(samples, times)
+    dphi = w[n:] - w[:n]  # (N, M): W(t'_k) - W(t_k) in the samples' noise
+    k = idx.shape[0]
+    # A: (K, 2, 3, M) -> (2K, 3M), each axis's samples
+    a = np.asarray(
+        (jg[:, :, :, None] * dphi[idx][:, None, None, :]).reshape(2 * k, 3 * m), np.float64
+    )
+    step = float(np.median(np.diff(samples)))
+    core = np.linalg.cholesky(np.eye(3 * m) * (step / q2) + a.T @ a)
+    rf = np.asarray(r.reshape(-1), dtype=np.float64)
+    noise = -cho_solve((core, True), a.T @ rf).reshape(3, m)  # (axis, sample)
+    delta = dphi @ noise.T  # (N, 3)
+    delta[~keep] = 0.0
+    return GyroErrors(rf, np.asarray(delta, np.float64), a, np.asarray(core, np.float64))
 
 
 def _compress(H: F64, h: F64, chunk: int = 48) -> tuple[F64, F64]:

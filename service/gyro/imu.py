@@ -52,6 +52,8 @@ from service.arrays import F64
 
 LOWPASS_CYCLES = 3.0
 """The gyro low-pass's window, in periods of its cutoff (41 taps for 30 Hz at 400 Hz)."""
+CHI2_1_MEDIAN = 0.454936423119572
+"""The median of chi-square with one degree of freedom (of a unit normal's square)."""
 
 
 class DropReason(StrEnum):
@@ -350,13 +352,19 @@ class ImuBuffer:
         """Whether [lo, hi] lies within the samples held, without a gap > max_gap_s."""
         return self._segment(lo, hi) is not None
 
-    def gyro_at(self, times: F64) -> F64 | None:
-        """(M, 3) gyro rate (rad/s, raw, no bias removed) linearly interpolated at ``times``
-        (M,) s; None when the times are not covered."""
+    def gyro_at(self, times: F64, lowpass_hz: float = 0.0) -> F64 | None:
+        """(M, 3) gyro rate (rad/s, no bias removed) linearly interpolated at ``times``
+        (M,) s, low-passed at ``lowpass_hz`` when it is > 0 (module docstring); None when
+        the times are not covered."""
         times = np.asarray(times, dtype=np.float64).reshape(-1)
-        if times.shape[0] == 0 or self._segment(float(times.min()), float(times.max())) is None:
+        seg = None if times.shape[0] == 0 else self._segment(times.min(), times.max())
+        if seg is None:
             return None
-        return np.stack([np.interp(times, self._t, self._g[:, k]) for k in range(3)], axis=1)
+        if lowpass_hz <= 0.0:
+            return np.stack([np.interp(times, self._t, self._g[:, k]) for k in range(3)], axis=1)
+        i0, i1 = seg
+        t, g = self._t[i0 : i1 + 1], self._lowpassed(i0, i1, lowpass_hz)
+        return np.stack([np.interp(times, t, g[:, k]) for k in range(3)], axis=1)
 
     def accel_at(self, times: F64) -> F64 | None:
         """(M, 3) accelerometer (m/s^2, NaN where absent) at ``times``; None if not covered."""
@@ -378,6 +386,35 @@ class ImuBuffer:
         if np.diff(self._t[i0 : i1 + 1]).max() > self.cfg.max_gap_s:
             return None
         return i0, i1
+
+    def noise_variance(self, lo: float, hi: float) -> tuple[float, int] | None:
+        """The gyro's white-noise density squared (rad^2/s, per axis) from the samples in
+        [lo, hi], and how many differences it rests on; None with fewer than 8 in a run.
+
+        The fourth difference of consecutive samples ``d4 = w_k - 4 w_k+1 + 6 w_k+2 - 4 w_k+3
+        + w_k+4`` keeps a white noise of per-sample variance ``s^2`` at ``70 s^2`` and
+        scales a sinusoid by ``(2 sin(pi f / f_s))^4`` (0.006 at 17.5 Hz and 400 Hz): the
+        camera's motion drops out. The variance is the median of ``d4^2`` over
+        chi-square(1)'s median (robust to spikes) over 70, and the density squared is
+        ``s^2 / f_s`` with ``f_s`` from the median sample spacing; a difference never
+        spans a gap."""
+        seg = self._segment(lo, hi)
+        if seg is None or seg[1] - seg[0] < 5:
+            return None
+        i0, i1 = seg
+        t, g = self._t[i0 : i1 + 1], self._g[i0 : i1 + 1]
+        dt = np.diff(t)
+        step = float(np.median(dt))
+        if not step > 0.0:
+            return None
+        d4 = g[:-4] - 4 * g[1:-3] + 6 * g[2:-2] - 4 * g[3:-1] + g[4:]
+        # a difference over an uneven spacing mixes the motion in: only even runs count
+        span = t[4:] - t[:-4]
+        d4 = d4[np.abs(span - 4 * step) < 0.5 * step]
+        if d4.shape[0] < 8:
+            return None
+        var = float(np.median(d4 * d4)) / CHI2_1_MEDIAN / 70.0
+        return var * step, int(d4.size)
 
     def orientations(
         self, times: F64, bias: F64, t_ref: float, lowpass_hz: float = 0.0

@@ -52,6 +52,8 @@ class Normals:
     a0: F64  # (N, 3) bearings of the first frame's points, reference camera frame
     reproj: F64 | None = None  # (N, 2) whitened reprojection residual (ROTATION only)
     reproj_dx: F64 | None = None  # (N, 2, DIM) its Jacobian, internal units
+    reproj_dg: F64 | None = None  # (N, 2, 3) its derivative by the gyro's error, per rad
+    spans: F64 | None = None  # (N, 2) each track's exposure times (t_k, t'_k), gyro clock, s
     epi: Epipolar | None = None  # what the epipolar distance needs (COMMON only)
 
 
@@ -86,8 +88,15 @@ def normals(
     constraint: Constraint,
     sigma_px: float,
     hold_principal_point: bool = False,
+    correction: F64 | None = None,
+    rate_lowpass_hz: float = 0.0,
 ) -> Normals | None:
-    """The normals ``n_k = a_k x b_k`` at state x (SI) with analytic Jacobians."""
+    """The normals ``n_k = a_k x b_k`` at state x (SI) with analytic Jacobians.
+
+    correction: (N, 3) rotation vectors, ROTATION rows only: the error of each track's
+    integrated gyro rotation, in the camera at t'_k, that the rows are linearised at
+    (``d = Exp(delta_k) C1^T a0``; calibration.py, ``GyroErrors``); rate_lowpass_hz: the
+    low-pass of the rate the rows' time derivatives (t_d, t_r) read (0: the samples')."""
     h_img = float(cam.height)
     f, cx, cy, tr, td = x[I_F], x[I_CX], x[I_CY], x[I_TR], x[I_TD]
     bias = x[I_B]
@@ -99,10 +108,12 @@ def normals(
     times = t_frame + td + tr * rows / h_img
     t_ref = t0 + td + 0.5 * tr
     g = imu.orientations(times, bias, t_ref)
-    w = imu.gyro_at(times)
+    w = imu.gyro_at(times, rate_lowpass_hz)
     if g is None or w is None:
         return None
     gm = g.as_matrix()  # (2N, 3, 3) gyro at t -> gyro at t_ref
+    if correction is not None:  # C1 -> C1 Exp(-delta): G1 -> G1 Exp(-R_cg^T delta)
+        gm[n:] = gm[n:] @ Rotation.from_rotvec(-correction @ r_cg).as_matrix()
     c = np.einsum("ij,njk,lk->nil", r_cg, gm, r_cg)  # camera at t -> camera at t_ref
     w_cam = (w - bias) @ r_cg.T  # (2N, 3) camera-frame rate
     m, dm_dk, dm_duv = bearings(pts, f, cx, cy, cam)
@@ -167,9 +178,12 @@ def normals(
     chol = np.linalg.cholesky(cov)
     res = np.asarray(np.linalg.solve(chol, (proj - p1)[:, :, None])[:, :, 0], np.float64)
     jac = np.asarray(np.linalg.solve(chol, dp * SCALE), np.float64)
-    if not (np.isfinite(res).all() and np.isfinite(jac).all()):
+    # a gyro error delta (camera at t'_k) turns d into Exp(delta) d = d - [d]x delta
+    jac_g = np.asarray(np.linalg.solve(chol, -np.einsum("nij,njk->nik", dp_dd, skew(d))))
+    if not (np.isfinite(res).all() and np.isfinite(jac).all() and np.isfinite(jac_g).all()):
         return None
-    return Normals(nk, dn * SCALE, dn_z, sigma_px, a0, res, jac, epi)
+    spans = np.stack([times[:n], times[n:]], axis=1)
+    return Normals(nk, dn * SCALE, dn_z, sigma_px, a0, res, jac, jac_g, spans, epi)
 
 
 def projection(

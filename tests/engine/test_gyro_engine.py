@@ -254,6 +254,9 @@ def test_an_adopted_calibration_starts_from_its_uncertainties() -> None:
     )
     rough = calibration_config(EngineConfig(), Constraint.AUTO, CameraModel.of(cam, 640, 360))
     assert rough == CalibrationConfig(bias_walk=GyroConfig().bias_walk)
+    measured = EngineConfig(gyro=GyroConfig(calibration_gyro_noise=None))
+    eiv = calibration_config(measured, Constraint.AUTO, CameraModel.of(cam, 640, 360))
+    assert eiv.gyro_noise is None and rough.gyro_noise == 0.0
     model = CameraModel.of(cam.model_copy(update={"calibration_std": prior}), 640, 360)
     adopted = calibration_config(EngineConfig(), Constraint.AUTO, model)
     assert adopted.warmup_updates == 0

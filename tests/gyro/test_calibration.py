@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from service.gyro.calibration import CalibrationConfig, OnlineCalibrator, TrackPair
+from service.gyro.calibration import CalibrationConfig, OnlineCalibrator, TrackPair, gyro_errors
 from service.gyro.camera import CameraModel
 from service.gyro.imu import ImuBuffer, ImuBufferConfig
 from service.gyro.measurement import (
@@ -164,3 +164,120 @@ def test_freeze_and_bad_input_never_raise() -> None:
     assert cal.estimate().frozen
     cal.unfreeze()
     assert cal.update(rig.tracks(0), buf).ok
+
+
+NOISY_GYRO = 4e-3  # rad/s/sqrt(Hz): the rolling-shutter preset's vibrating-mount gyro
+
+
+def test_the_gyro_error_derivative_matches_finite_differences() -> None:
+    """``reproj_dg``: the no-parallax rows' derivative by a per-track rotation error of the
+    integrated gyro (camera at t'_k), against central differences of ``correction``."""
+    rig, buf = _setup(**HOVER)
+    cam = rig.spec.camera
+    cal = OnlineCalibrator(cam)
+    tr = rig.tracks(10)
+    x = cal._x_si()
+
+    def rows(corr: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        nm = normals(
+            x,
+            cal._rotation,
+            tr.t0,
+            tr.t1,
+            tr.p0,
+            tr.p1,
+            buf,
+            cam,
+            Constraint.ROTATION,
+            0.5,
+            correction=corr,
+        )
+        assert nm is not None and nm.reproj is not None and nm.reproj_dg is not None
+        return nm.reproj, nm.reproj_dg
+
+    n = tr.p0.shape[0]
+    base = np.random.default_rng(3).normal(size=(n, 3)) * 1e-3
+    _, jac = rows(base)
+    for axis in range(3):
+        step = np.zeros((n, 3))
+        step[:, axis] = 1e-6
+        fd = (rows(base + step)[0] - rows(base - step)[0]) / 2e-6
+        rel = np.abs(fd - jac[:, :, axis]).max() / np.abs(fd).max()
+        # d - [d]x delta is first order in the error (1 mrad here): within 1 %
+        assert rel < 0.01, (axis, rel)
+
+
+def test_the_gyro_errors_covariance_is_applied_exactly() -> None:
+    """``GyroErrors.solve`` (Woodbury) against the dense ``(I + A Lam^-1 A^T)^-1``."""
+    rig, buf = _setup(gyro_noise_density=NOISY_GYRO, **HOVER)
+    cam = rig.spec.camera
+    cal = OnlineCalibrator(cam)
+    tr = rig.tracks(20)
+    nm = normals(
+        cal._x_si(),
+        cal._rotation,
+        tr.t0,
+        tr.t1,
+        tr.p0,
+        tr.p1,
+        buf,
+        cam,
+        Constraint.ROTATION,
+        0.5,
+    )
+    assert nm is not None and nm.spans is not None and nm.reproj_dg is not None
+    keep = np.ones(tr.p0.shape[0], dtype=bool)
+    q2 = NOISY_GYRO**2
+    errors = gyro_errors(nm, keep, q2, None, buf)
+    assert errors is not None
+    step = float(np.median(np.diff(buf.times)))
+    dense = np.eye(errors.a.shape[0]) + errors.a @ errors.a.T * (q2 / step)
+    x = np.random.default_rng(1).normal(size=(errors.a.shape[0], 4))
+    np.testing.assert_allclose(errors.solve(x), np.linalg.solve(dense, x), rtol=1e-8, atol=1e-10)
+    # the noise each track's span integrates: the dense model's per-track blocks
+    spans = np.abs(nm.spans[:, 1] - nm.spans[:, 0])
+    k = spans.shape[0]
+    blocks = (dense - np.eye(2 * k)).reshape(k, 2, k, 2)[np.arange(k), :, np.arange(k), :]
+    trace_jj = np.einsum("kij,kij->k", nm.reproj_dg, nm.reproj_dg)
+    np.testing.assert_allclose(np.einsum("kii->k", blocks), q2 * spans * trace_jj, rtol=0.05)
+
+
+def _rough_run(
+    seed: int, noise: float, gyro_noise: float | None
+) -> tuple[CameraModel, CameraModel]:
+    """8 s of a hovering rig with a strong vibration (0.25 deg at 9 Hz), calibrated on every
+    pair from the rough start: (estimate, truth)."""
+    rig, buf = _setup(duration_s=8.0, gyro_noise_density=noise, seed=seed, **HOVER)
+    truth = rig.spec.camera
+    start = CameraModel.nominal(truth.width, truth.height, hfov_deg=70.0)
+    cal = OnlineCalibrator(start, CalibrationConfig(gyro_noise=gyro_noise))
+    for i in range(rig.n_frames - 1):
+        cal.update(rig.tracks(i), buf)
+    assert cal._x_si()[3] >= 0.0  # the state's readout, not only the model's
+    return cal.estimate().camera, truth
+
+
+def test_a_rough_start_never_settles_on_a_mirrored_readout() -> None:
+    """Seed 2 from the rough start (t_r = 0) stepped into the bottom-up readout (t_r -16 ms
+    in the state, 0 in the model; f 12.8 % and q_c 10.6 deg off) before the state was held
+    to t_r >= 0; now it converges."""
+    cam, truth = _rough_run(2, 2.4e-4, 0.0)
+    assert abs(cam.readout_s - truth.readout_s) < 0.5e-3
+    assert abs(cam.gyro_delay_s - truth.gyro_delay_s) < 0.5e-3
+    assert abs(cam.f / truth.f - 1.0) < 0.005
+
+
+def test_a_noisy_gyro_as_errors_in_the_variables_keeps_f() -> None:
+    """With a noisy gyro the rows' rotation is a noisy regressor: taken as exact, f comes
+    out low (seed 4: -8.0 %, q_c 1.4 deg); with the gyro's noise measured from its samples
+    and modelled (``gyro_noise=None``), -1.0 % and 0.9 deg."""
+    exact, truth = _rough_run(4, NOISY_GYRO, 0.0)
+    measured, _ = _rough_run(4, NOISY_GYRO, None)
+    err_q = math.degrees((measured.r_cg * truth.r_cg.inv()).magnitude())
+    f_exact, f_measured = exact.f / truth.f - 1.0, measured.f / truth.f - 1.0
+    print(f"f exact {f_exact:+.3%}, measured {f_measured:+.3%}; q_c {err_q:.2f} deg")
+    assert f_exact < -0.04
+    assert abs(f_measured) < 0.02
+    assert err_q < 1.5
+    assert abs(measured.gyro_delay_s - truth.gyro_delay_s) < 0.5e-3
+    assert abs(measured.readout_s - truth.readout_s) < 1e-3

@@ -285,3 +285,27 @@ def test_lowpass_off_above_the_band() -> None:
     assert _lowpass_taps(180.0, 400.0) is None
     assert lowpass_reach_s(0.0) == 0.0
     assert lowpass_reach_s(30.0) == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("density", [2.4e-4, 4e-3])
+def test_noise_variance_measures_the_white_noise_under_motion(density: float) -> None:
+    """The rig's vibration (up to 0.25 deg at 9 Hz, 20x the consumer gyro's noise in the
+    samples) drops out of the fourth differences: the density comes back within 5 % over
+    3 s (3600 differences), and a window with too few samples, or across a gap, answers
+    None."""
+    rig = SyntheticRig(RigSpec(gyro_noise_density=density, duration_s=3.0))
+    buf = ImuBuffer(ImuBufferConfig(retention_s=100.0))
+    buf.push(rig.all_imu())
+    lo, hi = buf.span or (0.0, 0.0)
+    got = buf.noise_variance(lo, hi)
+    assert got is not None
+    var, n = got
+    assert n > 3000
+    assert math.sqrt(var) == pytest.approx(density, rel=0.05)
+    assert buf.noise_variance(lo, lo + 0.01) is None  # 4 samples
+    gap = ImuBuffer(ImuBufferConfig(retention_s=100.0, max_gap_s=0.05))
+    keep = (rig.gyro_t < 2.0) | (rig.gyro_t > 2.1)
+    gap.push(ImuBatch(rig.gyro_t[keep], rig.gyro[keep]))
+    assert gap.noise_variance(1.9, 2.2) is None
+    both = gap.noise_variance(lo, 1.99)
+    assert both is not None and math.sqrt(both[0]) == pytest.approx(density, rel=0.08)
