@@ -192,6 +192,8 @@ def _calibration_metrics(s: FeedStats, est: GaugeMetricFamily, std: GaugeMetricF
         values[f"cam_from_gyro_{name}"] = (q, None)
     for axis, r_sd in zip("xyz", sd.rot_deg, strict=True):
         values[f"cam_from_gyro_rot_{axis}_deg"] = (0.0, r_sd)
+    if cal.gyro_noise is not None:
+        values["gyro_noise_rad_s_sqrt_hz"] = (cal.gyro_noise, None)
     for name, (value, dev) in values.items():
         if not name.startswith("cam_from_gyro_rot_"):
             est.add_metric([s.id, name], value)

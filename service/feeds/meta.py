@@ -47,6 +47,7 @@ def calibration_report(est: CalibrationEstimate | None) -> CalibrationReport | N
         ),
         updates=int(est.updates),
         frozen=bool(est.frozen),
+        gyro_noise=None if est.gyro_noise is None else float(est.gyro_noise),
     )
 
 

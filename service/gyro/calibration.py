@@ -226,6 +226,7 @@ class CalibrationEstimate:
     std: CalibrationStd
     updates: int
     frozen: bool
+    gyro_noise: float | None = None  # the gyro's white noise measured, rad/s/sqrt(Hz)
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,7 +327,8 @@ class OnlineCalibrator:
             bias=(float(sd[5]), float(sd[6]), float(sd[7])),
             rot_deg=tuple(float(math.degrees(v)) for v in sd[I_TH]),  # type: ignore[arg-type]
         )
-        return CalibrationEstimate(self.camera, std, self._updates, self._frozen)
+        noise = math.sqrt(self._noise_var) if self._noise_n else None
+        return CalibrationEstimate(self.camera, std, self._updates, self._frozen, noise)
 
     @property
     def covariance(self) -> F64:
@@ -485,11 +487,10 @@ class OnlineCalibrator:
         }[self.cfg.constraint]
 
     def _gyro_noise(self, tracks: TrackPair, imu: ImuBuffer) -> float:
-        """The gyro's white noise density squared (rad^2/s): the configured one, or the
-        running median-based estimate from the samples of the pairs seen (ImuBuffer.
-        noise_variance, over the last ~20000 differences)."""
-        if self.cfg.gyro_noise is not None:
-            return self.cfg.gyro_noise**2
+        """The gyro's white noise density squared (rad^2/s) the rows use: the configured
+        one, or the running median-based estimate from the samples of the pairs seen
+        (ImuBuffer.noise_variance, over the last ~20000 differences; measured either way
+        for the estimate's report)."""
         x = self._x_si()
         lo = min(tracks.t0, tracks.t1) + x[I_TD] - 0.02
         hi = max(tracks.t0, tracks.t1) + x[I_TD] + max(x[I_TR], 0.0) + 0.02
@@ -498,6 +499,8 @@ class OnlineCalibrator:
             var, n = got
             self._noise_n = min(self._noise_n + n, NOISE_MEMORY)
             self._noise_var += (var - self._noise_var) * n / self._noise_n
+        if self.cfg.gyro_noise is not None:
+            return self.cfg.gyro_noise**2
         return self._noise_var
 
     def _select(

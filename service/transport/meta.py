@@ -38,6 +38,11 @@ class CalibrationReport(BaseModel):
     std: CalibrationStdReport
     updates: int = Field(..., description="accepted calibration updates")
     frozen: bool = Field(..., description="the estimate is frozen (engine.gyro.freeze)")
+    gyro_noise: float | None = Field(
+        None,
+        description="the gyro's white noise density measured from its samples, "
+        "rad/s/sqrt(Hz) (null until measured); engine.gyro.calibration_gyro_noise",
+    )
 
 
 class FrameMeta(BaseModel):

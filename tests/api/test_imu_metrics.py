@@ -32,6 +32,7 @@ CAL = CalibrationReport(
     ),
     updates=40,
     frozen=False,
+    gyro_noise=4.1e-3,
 )
 
 
@@ -93,6 +94,8 @@ def test_imu_feed_metrics() -> None:
     assert est[key("gyro_bias_y_rad_s")] == -0.02 and std[key("gyro_bias_z_rad_s")] == 2e-3
     assert est[key("cam_from_gyro_qw")] == 0.9990482
     assert std[key("cam_from_gyro_rot_z_deg")] == 0.3
+    assert est[key("gyro_noise_rad_s_sqrt_hz")] == 4.1e-3
+    assert key("gyro_noise_rad_s_sqrt_hz") not in std
     # a feed without IMU exposes none of it
     for name in ("stillpoint_feed_gyro_in_use", "stillpoint_feed_calibration"):
         assert all(("feed", "plain") not in labels for labels in got[name])

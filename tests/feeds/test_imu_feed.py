@@ -178,6 +178,9 @@ def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
         assert math.isfinite(v) and v > 0.0
     assert abs(cal.f_px - float(rs_clip.calibration.k[0, 0])) < 0.05 * cal.f_px
     assert abs(math.hypot(*cal.cam_from_gyro) - 1.0) < 1e-9
+    # the gyro's white noise, measured from the samples the pairs read (the preset's 4e-3)
+    assert cal.gyro_noise is not None
+    assert cal.gyro_noise == pytest.approx(rs_clip.config.gyro_noise, rel=0.25)
 
     # freezing through the feed definition (PATCH engine.gyro.freeze) works live
     frozen = spec.engine.model_copy(update={"gyro": spec.engine.gyro.model_copy(
