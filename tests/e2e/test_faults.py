@@ -142,9 +142,11 @@ def test_router_killed_and_restarted_twice(tmp_path: Path) -> None:
 def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
     """A camera in this process streams a hovering-drone clip to the service process,
     losing 20 % of its frames at random, then goes away for 2 s and comes back: the feed
-    is ``stalled`` meanwhile and locked again within 5 frames. Each frame sent waits for
-    its meta (lock-step), so no frame is dropped by latest-wins however loaded the
-    machine is and the count of frames after the return is exact."""
+    is ``stalled`` meanwhile and locked again within 5 frames. Each frame sent waits until
+    the feed counts it processed (lock-step, on the REST stats: a meta may be dropped by
+    its congestion control on a loaded machine, the count is not), so no frame is dropped
+    by latest-wins however loaded the machine is and the count of frames after the return
+    is exact."""
     port, api_port = free_port(), free_port()
     env = {
         "STILLPOINT_ZENOH_LISTEN": f"tcp/127.0.0.1:{port}",
@@ -170,6 +172,9 @@ def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
             pub = cam.publisher("stillpoint/lossy/raw", Channel.CONTROL)
             lost = 0
 
+            def processed() -> int:
+                return api.stats("lossy").frames_processed
+
             def stream(frames: range) -> int:
                 nonlocal lost
                 sent = 0
@@ -177,11 +182,11 @@ def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
                     if rng.random() < 0.2:
                         lost += 1
                         continue
-                    before = metas.count()
+                    before = processed()
                     enc = encode_frame(clip.frame(i), index=i, ts=time.time())
                     pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
                     sent += 1
-                    assert wait_until(lambda n=before: metas.count() > n, timeout_s=30.0)  # type: ignore[misc]
+                    assert wait_until(lambda n=before: processed() > n, timeout_s=30.0)  # type: ignore[misc]
                 return sent
 
             assert wait_until(lambda: pub.has_subscribers, timeout_s=20.0)
@@ -196,11 +201,13 @@ def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
             assert wait_until(lambda: api.stats("lossy").state.value == "stalled", timeout_s=20.0)
             assert api.stats("lossy").lock == "stalled"
             assert time.monotonic() - gone >= 2.0
-            back = time.monotonic()
+            back, at_back = time.monotonic(), processed()
             sent = stream(range(150, 200))  # 2 s of clip time passed meanwhile
-            resumed = metas.after(back)
             stats = api.stats("lossy")
-    assert len(resumed) == sent, "lock-step: every frame after the return was processed"
+            wait_until(lambda: len(metas.after(back)) >= sent, timeout_s=2.0)
+            resumed = metas.after(back)
+    assert stats.frames_processed - at_back == sent, "lock-step: every frame was processed"
+    assert len(resumed) >= sent - 2, "the metas of the frames after the return arrived"
     relock = next(i for i, m in enumerate(resumed) if m.lock == "locked")
     print(f"lost {lost} of 149 frames; locked again at frame {relock + 1} after the gap")
     assert relock < 5
