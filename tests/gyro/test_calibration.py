@@ -14,6 +14,7 @@ from service.gyro.imu import ImuBuffer, ImuBufferConfig
 from service.gyro.measurement import (
     SCALE,
     Constraint,
+    Normals,
     common_rows,
     normals,
     rotation_rows,
@@ -169,33 +170,33 @@ def test_freeze_and_bad_input_never_raise() -> None:
 NOISY_GYRO = 4e-3  # rad/s/sqrt(Hz): the rolling-shutter preset's vibrating-mount gyro
 
 
+def _rotation_rows_at(
+    rig: SyntheticRig, buf: ImuBuffer, i: int, correction: np.ndarray | None = None
+) -> Normals:
+    """The no-parallax rows of pair (i, i + 1) at the true camera."""
+    cam = rig.spec.camera
+    cal = OnlineCalibrator(cam)
+    tr = rig.tracks(i)
+    nm = normals(
+        cal._x_si(), cal._rotation, tr.t0, tr.t1, tr.p0, tr.p1, buf, cam,
+        Constraint.ROTATION, 0.5, correction=correction,
+    )  # fmt: skip
+    assert nm is not None and nm.reproj is not None and nm.reproj_dg is not None
+    assert nm.spans is not None
+    return nm
+
+
 def test_the_gyro_error_derivative_matches_finite_differences() -> None:
     """``reproj_dg``: the no-parallax rows' derivative by a per-track rotation error of the
     integrated gyro (camera at t'_k), against central differences of ``correction``."""
     rig, buf = _setup(**HOVER)
-    cam = rig.spec.camera
-    cal = OnlineCalibrator(cam)
-    tr = rig.tracks(10)
-    x = cal._x_si()
 
     def rows(corr: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        nm = normals(
-            x,
-            cal._rotation,
-            tr.t0,
-            tr.t1,
-            tr.p0,
-            tr.p1,
-            buf,
-            cam,
-            Constraint.ROTATION,
-            0.5,
-            correction=corr,
-        )
-        assert nm is not None and nm.reproj is not None and nm.reproj_dg is not None
+        nm = _rotation_rows_at(rig, buf, 10, corr)
+        assert nm.reproj is not None and nm.reproj_dg is not None
         return nm.reproj, nm.reproj_dg
 
-    n = tr.p0.shape[0]
+    n = rig.tracks(10).p0.shape[0]
     base = np.random.default_rng(3).normal(size=(n, 3)) * 1e-3
     _, jac = rows(base)
     for axis in range(3):
@@ -210,23 +211,9 @@ def test_the_gyro_error_derivative_matches_finite_differences() -> None:
 def test_the_gyro_errors_covariance_is_applied_exactly() -> None:
     """``GyroErrors.solve`` (Woodbury) against the dense ``(I + A Lam^-1 A^T)^-1``."""
     rig, buf = _setup(gyro_noise_density=NOISY_GYRO, **HOVER)
-    cam = rig.spec.camera
-    cal = OnlineCalibrator(cam)
-    tr = rig.tracks(20)
-    nm = normals(
-        cal._x_si(),
-        cal._rotation,
-        tr.t0,
-        tr.t1,
-        tr.p0,
-        tr.p1,
-        buf,
-        cam,
-        Constraint.ROTATION,
-        0.5,
-    )
-    assert nm is not None and nm.spans is not None and nm.reproj_dg is not None
-    keep = np.ones(tr.p0.shape[0], dtype=bool)
+    nm = _rotation_rows_at(rig, buf, 20)
+    assert nm.spans is not None and nm.reproj_dg is not None
+    keep = np.ones(nm.spans.shape[0], dtype=bool)
     q2 = NOISY_GYRO**2
     errors = gyro_errors(nm, keep, q2, None, buf)
     assert errors is not None
