@@ -681,7 +681,8 @@ def gyro_errors(
     imu: ImuBuffer,
 ) -> GyroErrors | None:
     """The kept tracks' no-parallax rows with the gyro's noise in the variables
-    (``GyroErrors``); None when the samples do not cover the tracks. The rows were
+    (``GyroErrors``); None when the samples do not cover the tracks (or the system is not
+    finite). The rows were
     linearised at the gyro error ``corr`` (N, 3) or none, so the uncorrected residual is
     ``r - J corr`` to first order; the error the image shows is the posterior mean of the
     samples' noise given those residuals."""
@@ -708,7 +709,10 @@ def gyro_errors(
         (jg[:, :, :, None] * dphi[idx][:, None, None, :]).reshape(2 * k, 3 * m), np.float64
     )
     step = float(np.median(np.diff(samples)))
-    core = np.linalg.cholesky(np.eye(3 * m) * (step / q2) + a.T @ a)
+    try:
+        core = np.linalg.cholesky(np.eye(3 * m) * (step / q2) + a.T @ a)
+    except np.linalg.LinAlgError:  # not finite: the rows go without the gyro's noise
+        return None
     rf = np.asarray(r.reshape(-1), dtype=np.float64)
     noise = -cho_solve((core, True), a.T @ rf).reshape(3, m)  # (axis, sample)
     delta = dphi @ noise.T  # (N, 3)

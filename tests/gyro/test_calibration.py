@@ -140,9 +140,11 @@ def test_auto_selects_the_form_by_parallax() -> None:
         assert forms.count(expected) >= 19, (spec, forms)
 
 
-def test_freeze_and_bad_input_never_raise() -> None:
+@pytest.mark.parametrize("gyro_noise", [0.0, None])
+def test_freeze_and_bad_input_never_raise(gyro_noise: float | None) -> None:
     rig, buf = _setup(duration_s=2.0)
-    cal = OnlineCalibrator(CameraModel.nominal(1280, 720))
+    cfg = CalibrationConfig(gyro_noise=gyro_noise)
+    cal = OnlineCalibrator(CameraModel.nominal(1280, 720), cfg)
     before = cal.estimate()
     bad = [
         TrackPair(1.0, 1.03, np.full((10, 2), np.nan), np.zeros((10, 2))),
@@ -157,7 +159,7 @@ def test_freeze_and_bad_input_never_raise() -> None:
     after = cal.estimate().camera
     assert CameraModel.model_validate_json(after.model_dump_json()) == after
     for tr in bad[:4]:
-        assert not OnlineCalibrator(CameraModel.nominal(1280, 720)).update(tr, buf).ok
+        assert not OnlineCalibrator(CameraModel.nominal(1280, 720), cfg).update(tr, buf).ok
     assert before.updates == 0
     cal.freeze()
     res = cal.update(rig.tracks(0), buf)
