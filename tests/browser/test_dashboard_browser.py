@@ -83,7 +83,8 @@ def test_page_loads_and_lists_the_feed_with_its_state(page: Any, service: Servic
 
 def test_an_imu_feed_shows_its_gyro_and_imu_lag(page: Any, service: Service) -> None:
     """The synthetic camera streams its IMU with the frames: the feed's detail says whether
-    the gyro covers the frames and how far the samples trail them, as the stats do."""
+    the gyro covers the frames, how far the samples trail them and the gyro noise the
+    calibration measured, as the stats do."""
     page.wait_for_selector('#d-summary [data-stat="gyro"]', timeout=20_000)
     page.wait_for_function(
         """() => {
@@ -96,6 +97,12 @@ def test_an_imu_feed_shows_its_gyro_and_imu_lag(page: Any, service: Service) -> 
     assert imu is not None and isinstance(imu["lag_s"], float), imu
     gyro = page.text_content('#d-summary [data-stat="gyro"]') or ""
     assert gyro.split(" ", 1)[1] in {"in use", "not covering"}, gyro
+    # the calibration's measured gyro noise, as the stats report it
+    page.wait_for_selector('#d-summary [data-stat="gyro noise"]', timeout=30_000)
+    shown = page.text_content('#d-summary [data-stat="gyro noise"]') or ""
+    assert shown.endswith("rad/s/√Hz"), shown
+    measured = service.stats()["imu"]["calibration"]["gyro_noise"]
+    assert measured is not None and float(shown.split()[-2]) == pytest.approx(measured, rel=0.5)
 
 
 def test_both_streams_show_moving_720p_images(page: Any, service: Service) -> None:

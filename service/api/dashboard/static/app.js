@@ -191,6 +191,10 @@ function renderDetailStats() {
       items.push(["t_d", fmt(cal.delay_s * 1000, 2, " ms")]);
       items.push(["t_r", fmt(cal.readout_s * 1000, 2, " ms")]);
       items.push(["calibration", `${cal.updates} updates${cal.frozen ? ", frozen" : ""}`]);
+      if (cal.gyro_noise != null) {
+        // the gyro's white noise, measured: well above 2.4e-4 (a consumer part), fit it
+        items.push(["gyro noise", `${cal.gyro_noise.toExponential(1)} rad/s/√Hz`]);
+      }
     }
   }
   summary.replaceChildren(
