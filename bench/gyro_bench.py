@@ -25,7 +25,8 @@ asserted. Sections:
    with the preset's gyro (4e-3 rad/s/sqrt(Hz), a vibrating mount) and with a consumer
    MEMS gyro's datasheet noise (2.4e-4), on the same frames; then the engine settings with
    the gyro low-passed at 30 Hz (``gyro.lowpass_hz``, above the 8-20 Hz vibration) with
-   each gyro: when the filter pays.
+   each gyro: when the filter pays; and with the preset's gyro's noise fitted in the
+   calibration (``gyro.calibration_gyro_noise`` null).
 6. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
    from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
    nominal mounting), compared with T_BS.
@@ -526,6 +527,8 @@ def per_row(quick: bool) -> None:
     low = EngineConfig(gyro=GyroConfig(lowpass_hz=LOWPASS_HZ))
     lowpassed, _ = scored(PER_ROW_LOWPASS, (), low)
     consumer_low, _ = scored(PER_ROW_LOWPASS, consumer_noise, low)
+    fitted = EngineConfig(gyro=GyroConfig(calibration_gyro_noise=None))
+    noise_fitted, _ = scored(PER_ROW_LOWPASS, (), fitted)
     texture = "orthophoto" if real else "procedural"
     print(
         f"\n== per-row error: SYNTHETIC 1920x1080 rolling-shutter clip, {frames} frames "
@@ -537,6 +540,7 @@ def per_row(quick: bool) -> None:
     rows += [(f"{name}, consumer gyro", s) for name, s in consumer.items()]
     rows += [(f"{name}, low-pass", s) for name, s in lowpassed.items()]
     rows += [(f"{name}, consumer, low-pass", s) for name, s in consumer_low.items()]
+    rows += [(f"{name}, gyro noise fitted", s) for name, s in noise_fitted.items()]
     for name, s in rows:
         print(
             f"   {name:<37}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
