@@ -409,8 +409,10 @@ class OnlineCalibrator:
                 return UpdateResult(False, "no_imu" if it == 0 else "degenerate")
             noise: GyroErrors | None = None
             if keep is None:
-                form = self._select(nm, p_prior, q2, imu)
-                keep = self._gate(nm, groups, p_prior, form, q2, imu)
+                # what the gyro's noise explains of the no-parallax rows, once for both
+                unexplained = self._unexplained(nm, q2, imu) if q2 > 0.0 else None
+                form = self._select(nm, p_prior, unexplained)
+                keep = self._gate(nm, groups, p_prior, form, q2, imu, unexplained)
                 if keep is None:
                     return UpdateResult(False, "gated", len(groups), len(groups), form=form)
                 if form == Constraint.ROTATION and q2 > 0.0 and self.cfg.iterations == 1:
@@ -503,21 +505,34 @@ class OnlineCalibrator:
             return self.cfg.gyro_noise**2
         return self._noise_var
 
-    def _select(
-        self, nm: Normals, p_prior: F64, q2: float = 0.0, imu: ImuBuffer | None = None
-    ) -> Constraint:
-        """The form for this pair: AUTO picks ROTATION when the no-parallax rows are
-        consistent with the track noise and the prior (median normalised innovation below
-        ``parallax_ratio`` times chi-square(2)'s median), else COMMON."""
+    def _unexplained(
+        self,
+        nm: Normals,
+        q2: float,
+        imu: ImuBuffer,
+        keep: NDArray[np.bool_] | None = None,
+    ) -> F64:
+        """The no-parallax rows (N, 2) less what the gyro's noise explains: each track
+        against the rotation error the ``keep`` tracks (default: every finite one) show."""
+        r, _ = rotation_rows(nm)
+        if keep is None:
+            keep = np.asarray(np.isfinite(r).all(axis=1), dtype=bool)
+        errors = gyro_errors(nm, keep, q2, None, imu) if keep.any() else None
+        if errors is None:
+            return r
+        assert nm.reproj_dg is not None
+        return np.asarray(r + np.einsum("nij,nj->ni", nm.reproj_dg, errors.delta), np.float64)
+
+    def _select(self, nm: Normals, p_prior: F64, unexplained: F64 | None = None) -> Constraint:
+        """The form for this pair: AUTO picks ROTATION when the no-parallax rows (less what
+        the gyro's noise explains, ``unexplained``, when it is counted: that is no
+        parallax) are consistent with the track noise and the prior (median normalised
+        innovation below ``parallax_ratio`` times chi-square(2)'s median), else COMMON."""
         if self.cfg.constraint != Constraint.AUTO:
             return self.cfg.constraint
         r, hr = rotation_rows(nm)
-        if q2 > 0.0:  # what a rotation of the gyro's noise explains is no parallax
-            fine = np.asarray(np.isfinite(r).all(axis=1), dtype=bool)
-            errors = gyro_errors(nm, fine, q2, None, imu) if fine.any() and imu else None
-            if errors is not None:
-                assert nm.reproj_dg is not None
-                r = r + np.einsum("nij,nj->ni", nm.reproj_dg, errors.delta)
+        if unexplained is not None:
+            r = unexplained
         s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
         with np.errstate(invalid="ignore"):
             d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
@@ -542,8 +557,11 @@ class OnlineCalibrator:
         form: Constraint,
         q2: float = 0.0,
         imu: ImuBuffer | None = None,
+        unexplained: F64 | None = None,
     ) -> NDArray[np.bool_] | None:
-        """Per-group (TRIPLETS) or per-track chi-square gate at the prior."""
+        """Per-group (TRIPLETS) or per-track chi-square gate at the prior; with the gyro's
+        noise counted, the no-parallax rows less what it explains (``unexplained``, over
+        every finite track), then refitted over the tracks kept."""
         gate = self.cfg.gate_chi2
         if form == Constraint.TRIPLETS:
             h, H = triplet_rows(nm, groups)
@@ -551,17 +569,15 @@ class OnlineCalibrator:
             with np.errstate(invalid="ignore"):
                 keep = np.isfinite(h) & (h * h / s < gate)
         elif form == Constraint.ROTATION:
-            r0, hr = rotation_rows(nm)  # (N, 2), (N, 2, DIM)
+            r, hr = rotation_rows(nm)  # (N, 2), (N, 2, DIM)
             s2 = np.einsum("nij,jk,nlk->nil", hr, p_prior, hr) + np.eye(2)
-            keep = np.asarray(np.isfinite(r0).all(axis=1), dtype=bool)
             # with the gyro's noise: each track against the rotation error the others show
             # (a moving car does not hide in the noise's share), refitted without outliers
-            for _ in range(2 if q2 > 0.0 else 1):
-                r = r0
-                errors = gyro_errors(nm, keep, q2, None, imu) if q2 > 0.0 and imu else None
-                if errors is not None:
-                    assert nm.reproj_dg is not None
-                    r = r0 + np.einsum("nij,nj->ni", nm.reproj_dg, errors.delta)
+            if q2 > 0.0 and imu is not None:
+                r = unexplained if unexplained is not None else self._unexplained(nm, q2, imu)
+            for k in range(2 if q2 > 0.0 and imu is not None else 1):
+                if k > 0 and imu is not None:
+                    r = self._unexplained(nm, q2, imu, keep)
                 with np.errstate(invalid="ignore"):
                     d2 = np.einsum("ni,ni->n", r, np.linalg.solve(s2, r[:, :, None])[:, :, 0])
                     keep = np.isfinite(d2) & (d2 < 2.0 * gate)
@@ -624,6 +640,7 @@ class GyroErrors:
     delta: F64
     a: F64  # (2K, 3M)
     core: F64  # (3M, 3M) lower Cholesky factor of Lam + A^T A
+    weighted: F64  # (2K,) S^-1 residual
 
     def solve(self, x: F64) -> F64:
         """``S^-1 x`` for x (2K,) or (2K, c)."""
@@ -635,18 +652,17 @@ class GyroErrors:
         """The rows' normalised innovation squared per row under S (without the prior's
         share)."""
         rows = int(self.residual.shape[0])
-        return float(self.residual @ self.solve(self.residual)) / rows
+        return float(self.residual @ self.weighted) / rows
 
     def rows(self, jac: F64) -> tuple[F64, F64]:
         """DIM rows with unit noise equivalent to the kept tracks' rows (h, H) under S."""
-        s_h = self.solve(self.residual)
         gram = jac.T @ self.solve(jac)
         # H'^T H' = H^T S^-1 H and H'^T h' = H^T S^-1 h from the Gram's eigenvectors (it
         # may be singular: a parameter these rows do not see)
         vals, vecs = np.linalg.eigh(0.5 * (gram + gram.T))
         good = vals > 1e-12 * max(float(vals.max()), 1e-300)
         root = np.sqrt(vals[good])
-        h = (vecs[:, good].T @ (jac.T @ s_h)) / root
+        h = (vecs[:, good].T @ (jac.T @ self.weighted)) / root
         return (
             np.asarray(h, dtype=np.float64),
             np.asarray(root[:, None] * vecs[:, good].T, dtype=np.float64),
@@ -714,10 +730,12 @@ def gyro_errors(
     except np.linalg.LinAlgError:  # not finite: the rows go without the gyro's noise
         return None
     rf = np.asarray(r.reshape(-1), dtype=np.float64)
-    noise = -cho_solve((core, True), a.T @ rf).reshape(3, m)  # (axis, sample)
+    z = cho_solve((core, True), a.T @ rf)
+    noise = -z.reshape(3, m)  # (axis, sample): the posterior mean of the samples' noise
     delta = dphi @ noise.T  # (N, 3)
     delta[~keep] = 0.0
-    return GyroErrors(rf, np.asarray(delta, np.float64), a, np.asarray(core, np.float64))
+    weighted = np.asarray(rf - a @ z, np.float64)  # S^-1 r (GyroErrors.solve)
+    return GyroErrors(rf, np.asarray(delta, np.float64), a, np.asarray(core, np.float64), weighted)
 
 
 def _compress(H: F64, h: F64, chunk: int = 48) -> tuple[F64, F64]:
