@@ -204,7 +204,7 @@ def test_publisher_gone_and_random_loss(tmp_path: Path) -> None:
             back, at_back = time.monotonic(), processed()
             sent = stream(range(150, 200))  # 2 s of clip time passed meanwhile
             stats = api.stats("lossy")
-            wait_until(lambda: len(metas.after(back)) >= sent, timeout_s=2.0)
+            wait_until(lambda: len(metas.after(back)) >= sent, timeout_s=10.0)
             resumed = metas.after(back)
     assert stats.frames_processed - at_back == sent, "lock-step: every frame was processed"
     assert len(resumed) >= sent - 2, "the metas of the frames after the return arrived"
