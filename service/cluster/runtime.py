@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import ExitStack
 
 from service.cluster.control import ClusterFeedService
@@ -34,12 +34,14 @@ def start_control_plane(
     predefined: Sequence[FeedSpec],
     stack: ExitStack,
     workers: LocalWorkers | None = None,
+    cancel: Callable[[], bool] | None = None,
 ) -> tuple[Transport, ClusterFeedService]:
     """Open the transport, start the registry and the local workers (``workers``: those
     already started, :func:`service.cluster.local.start_local_workers`); everything is
-    stopped by ``stack`` (workers first, then the registry, then zenoh)."""
+    stopped by ``stack`` (workers first, then the registry, then zenoh). ``cancel``: polled
+    while the session waits for its router (``Transport``)."""
     options = control_plane_options(settings)
-    transport = Transport(options)
+    transport = Transport(options, cancel=cancel)
     stack.callback(transport.close)
     service = ClusterFeedService(
         transport, store, predefined=predefined, max_feeds=settings.max_feeds

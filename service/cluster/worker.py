@@ -40,7 +40,7 @@ from service.cluster.registry import read_registry
 from service.cluster.statestore import FeedState, StateCache, publish_state
 from service.feeds.manager import FeedManager
 from service.feeds.models import FeedSpec
-from service.transport import Transport, TransportError
+from service.transport import Transport, TransportCancelled, TransportError
 from service.transport.cluster import (
     Queryable,
     QueryFailed,
@@ -462,22 +462,29 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
-    transport = Transport(settings.zenoh_options())
-    try:
-        # before the stop signal's handlers: a SIGTERM while the session still waits for
-        # its router (a local worker starts before its control plane listens) ends it
-        transport.open()
-    except TransportError as exc:
-        print(f"stillpoint worker: {exc}", file=sys.stderr)
-        return 1
-    worker = ClusterWorker(
-        transport,
-        args.id,
-        state_period_s=args.state_period,
-        max_feeds=settings.max_feeds,
-        feed_nice=settings.feed_nice,
-    )
     with StopSignal() as stop:
+
+        def orphaned() -> bool:
+            return args.parent_pid is not None and os.getppid() != args.parent_pid
+
+        # a stop signal, or the control plane gone, while the session still waits for its
+        # router (a local worker starts before its control plane listens) ends the wait
+        transport = Transport(settings.zenoh_options(), cancel=lambda: stop.is_set() or orphaned())
+        try:
+            transport.open()
+        except TransportCancelled:
+            print("stillpoint worker: stopped while waiting for zenoh", flush=True)
+            return 0
+        except TransportError as exc:
+            print(f"stillpoint worker: {exc}", file=sys.stderr)
+            return 1
+        worker = ClusterWorker(
+            transport,
+            args.id,
+            state_period_s=args.state_period,
+            max_feeds=settings.max_feeds,
+            feed_nice=settings.feed_nice,
+        )
         try:
             worker.start()
         except TransportError as exc:
@@ -487,7 +494,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"stillpoint worker {worker.id} running", flush=True)
         try:
             while not stop.wait(0.5):
-                if args.parent_pid is not None and os.getppid() != args.parent_pid:
+                if orphaned():
                     log.warning("worker %s: the control plane is gone, stopping", worker.id)
                     break
         finally:

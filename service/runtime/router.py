@@ -16,7 +16,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from service.runtime.signals import StopSignal
-from service.transport import DEFAULT_ENDPOINT, Transport, TransportError, ZenohOptions
+from service.transport import (
+    DEFAULT_ENDPOINT,
+    Transport,
+    TransportCancelled,
+    TransportError,
+    ZenohOptions,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,7 +78,10 @@ def run(args: argparse.Namespace) -> int:
     )
     with StopSignal() as stop:
         try:
-            transport = Transport(options).open()
+            transport = Transport(options, cancel=stop.is_set).open()
+        except TransportCancelled:
+            print("router stopped while waiting for zenoh", flush=True)
+            return 0
         except TransportError as exc:
             print(f"router: {exc}", file=sys.stderr)
             return 1

@@ -20,7 +20,7 @@ from pydantic import ValidationError
 
 from service.runtime.signals import StopSignal
 from service.settings import Settings
-from service.transport import TransportError
+from service.transport import TransportCancelled, TransportError
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
                 workers.close()
             raise
         try:
-            with running_service(settings, workers=workers) as svc:
+            with running_service(settings, workers=workers, cancel=stop.is_set) as svc:
                 opts = settings.zenoh_options()
                 print(
                     f"stillpoint serving: API {svc.api_url} (docs {svc.api_url}/docs), "
@@ -112,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
                         log.error("the API server stopped unexpectedly")
                         return 1
                 log.info("stopping (signal %s)", stop.received)
+        except TransportCancelled:
+            log.info("stopping (signal %s) while waiting for zenoh", stop.received)
         except (TransportError, FeedStoreError, ServerStartError) as exc:
             print(f"stillpoint serve: {exc}", file=sys.stderr)
             return 1

@@ -7,7 +7,7 @@ requests, the feed workers stop, the API server finishes, and the zenoh session 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 
@@ -59,12 +59,16 @@ def job_manager(settings: Settings) -> JobManager:
 
 @contextmanager
 def running_service(
-    settings: Settings, workers: LocalWorkers | None = None
+    settings: Settings,
+    workers: LocalWorkers | None = None,
+    cancel: Callable[[], bool] | None = None,
 ) -> Iterator[RunningService]:
     """Start transport, feeds and API; stop them in reverse order when the block exits.
-    ``workers``: a control plane's local workers, already started (else it starts them).
+    ``workers``: a control plane's local workers, already started (else it starts them);
+    ``cancel``: polled while the zenoh session waits for its router (a stop signal).
 
-    Raises TransportError (zenoh session cannot open, e.g. endpoint in use),
+    Raises TransportError (zenoh session cannot open, e.g. endpoint in use;
+    TransportCancelled when ``cancel`` ended the wait),
     FeedStoreError (unreadable state or feeds file), ServerStartError (API port).
     """
     predefined = load_feeds_file(settings.feeds_file) if settings.feeds_file else []
@@ -72,10 +76,10 @@ def running_service(
         manager: FeedManager | ClusterFeedService
         if settings.workers > 0:  # a cluster control plane (issue 13)
             transport, manager = start_control_plane(
-                settings, _store(settings), predefined, stack, workers
+                settings, _store(settings), predefined, stack, workers, cancel
             )
         else:
-            transport = Transport(settings.zenoh_options())
+            transport = Transport(settings.zenoh_options(), cancel=cancel)
             stack.callback(transport.close)
             manager = FeedManager(
                 transport,

@@ -16,6 +16,7 @@ from service.transport.session import (
     Publisher,
     Subscription,
     Transport,
+    TransportCancelled,
     TransportError,
 )
 from service.transport.wire import (
@@ -52,6 +53,7 @@ __all__ = [
     "RejectReason",
     "Subscription",
     "Transport",
+    "TransportCancelled",
     "TransportError",
     "WireError",
     "ZenohMode",

@@ -49,6 +49,11 @@ class TransportError(RuntimeError):
     """The zenoh session could not be opened or an entity could not be declared."""
 
 
+class TransportCancelled(TransportError):
+    """The session was still waiting for zenoh (a router not up yet, connect timeout -1)
+    when the transport's ``cancel`` asked to stop."""
+
+
 @dataclass(frozen=True, slots=True)
 class Message:
     """One received sample, copied out of zenoh.
@@ -212,15 +217,30 @@ class Transport:
             msg = sub.take(timeout=1.0)
     """
 
-    def __init__(self, options: ZenohOptions, *, express_frames: bool = False) -> None:
+    OPEN_POLL_S = 0.05
+    """How soon a waiting :meth:`open` notices ``cancel`` or a signal."""
+    OPEN_NOTICE_S = 2.0
+    """After this long, a waiting :meth:`open` logs what it waits for (once)."""
+
+    def __init__(
+        self,
+        options: ZenohOptions,
+        *,
+        express_frames: bool = False,
+        cancel: Callable[[], bool] | None = None,
+    ) -> None:
+        """``cancel``: polled while :meth:`open` waits for zenoh; true ends the wait
+        (``StopSignal.is_set``: a stop signal must end a process still waiting for its
+        router)."""
         self.options = options
         self.express_frames = express_frames
+        self._cancel = cancel
         self._session: zenoh.Session | None = None
         self._lock = threading.Lock()
         self._entities: list[Publisher | Subscription] = []
 
     def open(self) -> Self:
-        """Open the session (idempotent). Raises TransportError."""
+        """Open the session (idempotent). Raises TransportError, TransportCancelled."""
         with self._lock:
             if self._session is None:
                 try:
@@ -230,7 +250,7 @@ class Transport:
                 except zenoh.ZError as exc:  # e.g. a config file's value zenoh refuses
                     raise TransportError(f"invalid zenoh options: {zenoh_reason(exc)}") from exc
                 try:
-                    self._session = zenoh.open(config)
+                    self._session = self._open_waiting(config)
                 except zenoh.ZError as exc:
                     detail = zenoh_reason(exc)
                     hint = (
@@ -240,6 +260,65 @@ class Transport:
                     )
                     raise TransportError(f"cannot open zenoh session: {detail}{hint}") from exc
         return self
+
+    def _open_waiting(self, config: zenoh.Config) -> zenoh.Session:
+        """``zenoh.open(config)`` on a helper thread, waited for in short slices.
+
+        ``zenoh.open`` blocks in native code for as long as it waits for a router (connect
+        timeout -1, docs/DEPLOY.md), and Python runs signal handlers only between
+        bytecodes: called directly, a process waiting for its router ignored Ctrl-C, and
+        ``stillpoint serve`` (whose stop handlers only record the signal) SIGTERM too.
+        Here the caller's thread stays in Python: its signal handlers run (Ctrl-C raises
+        KeyboardInterrupt out of this wait) and ``cancel`` is polled. An abandoned open
+        goes on in its daemon thread and closes the session should it ever get one.
+        """
+        done = threading.Event()
+        lock = threading.Lock()
+        result: list[zenoh.Session] = []
+        error: list[BaseException] = []
+        abandoned = False
+
+        def run() -> None:
+            try:
+                session = zenoh.open(config)
+            except BaseException as exc:  # handed to the waiting thread
+                error.append(exc)
+            else:
+                with lock:
+                    late = abandoned
+                    if not late:
+                        result.append(session)
+                if late:
+                    session.close()  # type: ignore[no-untyped-call]
+            finally:
+                done.set()
+
+        threading.Thread(target=run, name="stillpoint-zenoh-open", daemon=True).start()
+        try:
+            # returns as soon as the session is open; signal handlers run between the
+            # slices (none of ours touches ``done``: see StopSignal on setting an event
+            # from a handler)
+            started, told = time.monotonic(), False
+            while not done.wait(self.OPEN_POLL_S):
+                if self._cancel is not None and self._cancel():
+                    raise TransportCancelled("stopped while waiting for zenoh to open")
+                if not told and time.monotonic() - started >= self.OPEN_NOTICE_S:
+                    told = True
+                    log.warning(
+                        "zenoh session not open after %.0f s: waiting for connect=%s",
+                        self.OPEN_NOTICE_S,
+                        list(self.options.connect),
+                    )
+        except BaseException:
+            with lock:
+                abandoned = True
+                late_result = list(result)
+            for session in late_result:  # opened just as the wait was given up
+                session.close()  # type: ignore[no-untyped-call]
+            raise
+        if error:
+            raise error[0]
+        return result[0]
 
     @property
     def session(self) -> zenoh.Session:

@@ -79,3 +79,36 @@ def test_feeds_persist_across_a_sigterm_restart(tmp_path: Path) -> None:
             assert api.get_feed("kept").engine.method.value == "raw"
         second.signal(signal.SIGINT)
         assert second.wait(30.0) == 0, second.output
+
+
+@pytest.mark.parametrize(
+    ("command", "sig", "stopped"),
+    [
+        ("serve", signal.SIGTERM, "stillpoint stopped"),
+        ("serve", signal.SIGINT, "stillpoint stopped"),
+        ("worker", signal.SIGINT, "stillpoint worker: stopped while waiting for zenoh"),
+        ("worker", signal.SIGTERM, "stillpoint worker: stopped while waiting for zenoh"),
+    ],
+)
+def test_a_stop_signal_ends_the_wait_for_the_router(
+    tmp_path: Path, command: str, sig: signal.Signals, stopped: str
+) -> None:
+    """Compose's processes retry their router for ever (connect timeout -1). zenoh waits
+    in native code, where Python runs no signal handler: serve ignored SIGTERM and Ctrl-C
+    there, a worker Ctrl-C. Both must stop at once (exit 0), whatever they wait for."""
+    env = _env(
+        tmp_path,
+        STILLPOINT_ZENOH_MODE="client",
+        STILLPOINT_ZENOH_LISTEN="",
+        STILLPOINT_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}",  # nothing listens there
+        STILLPOINT_ZENOH_CONNECT_TIMEOUT_MS="-1",
+        STILLPOINT_WORKERS="0",
+    )
+    with processes() as procs:
+        proc = Proc(command, ["-m", "service.cli", command], env)
+        procs.append(proc)
+        proc.wait_for("zenoh session not open after", timeout_s=60.0)
+        proc.signal(sig)
+        assert proc.wait(10.0) == 0, proc.output
+        assert stopped in proc.output
+        assert "Traceback" not in proc.output

@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 
 import numpy as np
+import pytest
 import zenoh
 
-from service.transport import Channel, Message, Transport, decode_frame, encode_frame
+from service.transport import (
+    Channel,
+    Message,
+    Transport,
+    TransportCancelled,
+    ZenohOptions,
+    decode_frame,
+    encode_frame,
+)
 from service.transport.wire import FrameEncoding
 from tests.fixtures import free_port, wait_until, warm_up
 
@@ -122,7 +133,6 @@ def test_close_is_idempotent_and_undeclares(port: int) -> None:
 
 def test_client_mode_through_a_router(port: int) -> None:
     """The deployed topology: camera and service are zenoh clients of one router."""
-    from service.transport import ZenohOptions
 
     endpoint = f"tcp/127.0.0.1:{port}"
     with (
@@ -148,7 +158,6 @@ def test_has_subscribers_follows_the_subscribers(
     """Renders and encodes are skipped while nobody subscribes to a feed's frames: the
     publisher must say False before any subscriber, True while one exists, False again
     after it is gone (peer to peer, and between two clients of one router)."""
-    from service.transport import ZenohOptions
 
     def check(subscriber_side: Transport, publisher_side: Transport, key: str) -> None:
         pub = publisher_side.publisher(key, Channel.FRAMES)
@@ -186,3 +195,51 @@ def test_served_says_whether_a_queryable_answers_a_key(
     finally:
         q.close()
     assert wait_until(lambda: not served(client_transport, key), 10.0)
+
+
+def _waiting_client(port: int) -> ZenohOptions:
+    """A client of a router that is not there (yet), retrying for ever (compose's -1)."""
+    return ZenohOptions(
+        mode="client", connect=(f"tcp/127.0.0.1:{port}",), listen=(), connect_timeout_ms=-1
+    )
+
+
+def test_open_waiting_for_a_router_ends_on_cancel(port: int) -> None:
+    """zenoh.open blocks in native code while it retries; ``cancel`` (a stop signal) must
+    still end the wait, promptly and without a session left behind."""
+    t0 = time.monotonic()
+    t = Transport(_waiting_client(port), cancel=lambda: time.monotonic() - t0 > 0.5)
+    with pytest.raises(TransportCancelled):
+        t.open()
+    assert 0.5 <= time.monotonic() - t0 < 3.0
+    assert not t.is_open
+
+
+def test_open_waits_for_a_router_that_comes_late_and_says_so(
+    port: int, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(Transport, "OPEN_NOTICE_S", 0.3)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    routers: list[Transport] = []
+
+    def late_router() -> None:
+        time.sleep(1.5)
+        routers.append(Transport(ZenohOptions(mode="router", listen=(endpoint,))).open())
+
+    starter = threading.Thread(target=late_router)
+    starter.start()
+    try:
+        with (
+            caplog.at_level(logging.WARNING, logger="service.transport.session"),
+            Transport(_waiting_client(port), cancel=lambda: False) as client,
+        ):
+            assert client.is_open
+            client.publisher("t/late", RELIABLE).put(b"x", encoding="text/plain")
+        assert any(
+            "not open after" in r.getMessage() and endpoint in r.getMessage()
+            for r in caplog.records
+        )
+    finally:
+        starter.join()
+        for r in routers:
+            r.close()
