@@ -62,7 +62,8 @@ class Settings(BaseSettings):
     # zenoh
     zenoh_mode: ZenohMode = Field("peer", description="peer (embedded), client, router")
     zenoh_listen: SettingEndpoints = Field(
-        (DEFAULT_ENDPOINT,), description="endpoints the service listens on"
+        (DEFAULT_ENDPOINT,),
+        description="endpoints the service listens on (a client: none unless set)",
     )
     zenoh_connect: SettingEndpoints = Field(
         (), description="endpoints to connect to (routers/peers)"
@@ -239,10 +240,18 @@ class Settings(BaseSettings):
         return self.viewer_key.get_secret_value()
 
     def zenoh_options(self) -> ZenohOptions:
-        """The transport options these settings describe."""
+        """The transport options these settings describe.
+
+        A client listens only where it is told to: the default listener (127.0.0.1:7447,
+        the embedded peer's) would take the port of a router on the same host, and a
+        worker started as its client failed with "Address already in use".
+        """
+        listen = self.zenoh_listen
+        if self.zenoh_mode == "client" and "zenoh_listen" not in self.model_fields_set:
+            listen = ()
         return ZenohOptions(
             mode=self.zenoh_mode,
-            listen=self.zenoh_listen,
+            listen=listen,
             connect=self.zenoh_connect,
             multicast_scouting=self.zenoh_multicast_scouting,
             config_file=self.zenoh_config_file,

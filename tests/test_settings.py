@@ -38,6 +38,20 @@ def test_defaults_are_an_embedded_loopback_peer(monkeypatch: pytest.MonkeyPatch)
     assert s.api_host == "127.0.0.1" and not s.zenoh_multicast_scouting
 
 
+def test_a_client_listens_only_where_it_is_told(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The embedded peer's default listener would take a local router's port: a worker
+    started as that router's client failed with "Address already in use"."""
+    monkeypatch.setenv("STILLPOINT_API_KEY", KEY)
+    monkeypatch.delenv("STILLPOINT_ZENOH_LISTEN", raising=False)
+    assert Settings().zenoh_options().listen == ("tcp/127.0.0.1:7447",)  # a peer
+    client = Settings(zenoh_mode="client", zenoh_connect=("tcp/127.0.0.1:7447",))
+    assert client.zenoh_options().listen == ()
+    told = Settings(zenoh_mode="client", zenoh_listen=("tcp/127.0.0.1:7500",))
+    assert told.zenoh_options().listen == ("tcp/127.0.0.1:7500",)
+    monkeypatch.setenv("STILLPOINT_ZENOH_LISTEN", "tcp/127.0.0.1:7501")
+    assert Settings(zenoh_mode="client").zenoh_options().listen == ("tcp/127.0.0.1:7501",)
+
+
 def test_feeds_run_in_one_worker_process_per_core_by_default(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
