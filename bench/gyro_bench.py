@@ -25,8 +25,10 @@ asserted. Sections:
    with the preset's gyro (4e-3 rad/s/sqrt(Hz), a vibrating mount) and with a consumer
    MEMS gyro's datasheet noise (2.4e-4), on the same frames; then the engine settings with
    the gyro low-passed at 30 Hz (``gyro.lowpass_hz``, above the 8-20 Hz vibration) with
-   each gyro: when the filter pays; and with the preset's gyro's noise fitted in the
-   calibration (``gyro.calibration_gyro_noise`` null).
+   each gyro: when the filter pays; with the preset's gyro's noise fitted in the
+   calibration (``gyro.calibration_gyro_noise`` null); and the 2D and low-passed gyro
+   settings at a processing width of 1280 px instead of 576 (``tracker.proc_width``):
+   what the image side resolves, and its price in frames/s.
 6. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
    from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
    nominal mounting), compared with T_BS.
@@ -486,6 +488,8 @@ PER_ROW_2D = ("combi-per", "reglpos-per")
 PER_ROW_GYRO = ("combi-per-gyro", "regkal-per-gyro", "gyro-slerp", "gyro-ukf")
 PER_ROW_LOWPASS = ("combi-per-gyro", "regkal-per-gyro")
 LOWPASS_HZ = 30.0
+WIDE_PROC_WIDTH = 1280
+"""A processing width for 1080p at which the tracks resolve more (the default is 576)."""
 CONSUMER_GYRO = 2.4e-4
 """rad/s/sqrt(Hz): a consumer MEMS gyro's datasheet noise (0.014 deg/s/sqrt(Hz)); the
 preset's 4e-3 (``sim.synthetic._REAL_IMU``) is 17 times that, a gyro on a vibrating mount."""
@@ -493,6 +497,7 @@ preset's 4e-3 (``sim.synthetic._REAL_IMU``) is 17 times that, a gyro on a vibrat
 
 def per_row(quick: bool) -> None:
     from service.engine import EngineConfig, GyroConfig, Method
+    from service.engine.config import TrackerConfig
     from service.evaluation.clips import SyntheticSpec, open_source
     from service.evaluation.stress import ClipScore, score_clip
     from service.media.shared import find_shared_dir
@@ -570,6 +575,33 @@ def per_row(quick: bool) -> None:
     print(f"   {best_low + ', low-pass':<26}{row}")
     row = "".join(f"{consumer[best_gyro].per_row[k]:8.3f}" for k in picks)
     print(f"   {best_gyro + ', consumer':<26}{row}")
+
+    # What the image side resolves: the KLT tracks (registration and row bands) live at
+    # the processing width, and at the default one they set the gyro settings' floor.
+    tracker = TrackerConfig(proc_width=WIDE_PROC_WIDTH)
+    wide_2d, _ = scored(PER_ROW_2D, (), EngineConfig(tracker=tracker))
+    wide_low = EngineConfig(tracker=tracker, gyro=GyroConfig(lowpass_hz=LOWPASS_HZ))
+    wide_gyro, _ = scored(PER_ROW_LOWPASS, (), wide_low)
+    default_width = TrackerConfig().proc_width
+    print(
+        f"   tracker.proc_width {WIDE_PROC_WIDTH} (default {default_width}; the fps column "
+        "is the price):"
+    )
+    wide_rows = [(name, s) for name, s in wide_2d.items()]
+    wide_rows += [(f"{name}, low-pass", s) for name, s in wide_gyro.items()]
+    for name, s in wide_rows:
+        print(
+            f"   {name + f', width {WIDE_PROC_WIDTH}':<37}{s.per_row.mean():9.3f}"
+            f"{s.per_row.max():10.3f}{s.p95_px:10.3f}{100 * s.lock_share:8.1f}{s.fps:7.1f}"
+        )
+    wide_best_2d = min(s.per_row.mean() for s in wide_2d.values())
+    wide_best = min(wide_gyro, key=lambda m: wide_gyro[m].per_row.mean())
+    g = wide_gyro[wide_best].per_row.mean()
+    print(
+        f"   width {WIDE_PROC_WIDTH}: best {wide_best}, low-pass {g:.3f} px = "
+        f"{g / wide_best_2d:.2f} x the best 2D at the same width ({wide_best_2d:.3f}), "
+        f"{g / best_2d:.2f} x the best 2D at the default width"
+    )
 
 
 def main() -> None:
