@@ -40,7 +40,7 @@ from service.cluster.registry import read_registry
 from service.cluster.statestore import FeedState, StateCache, publish_state
 from service.feeds.manager import FeedManager
 from service.feeds.models import FeedSpec
-from service.transport import Transport, TransportCancelled, TransportError
+from service.transport import Transport, TransportError
 from service.transport.cluster import (
     Queryable,
     QueryFailed,
@@ -453,7 +453,7 @@ def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.runtime.serve import configure_logging, settings_error, settings_from
-    from service.runtime.signals import StopSignal
+    from service.runtime.signals import StopSignal, open_or_exit_code
 
     try:
         # a worker serves no REST API: the API key rules do not apply to it
@@ -470,14 +470,9 @@ def run(args: argparse.Namespace) -> int:
         # a stop signal, or the control plane gone, while the session still waits for its
         # router (a local worker starts before its control plane listens) ends the wait
         transport = Transport(settings.zenoh_options(), cancel=lambda: stop.is_set() or orphaned())
-        try:
-            transport.open()
-        except TransportCancelled:
-            print("stillpoint worker: stopped while waiting for zenoh", flush=True)
-            return 0
-        except TransportError as exc:
-            print(f"stillpoint worker: {exc}", file=sys.stderr)
-            return 1
+        code = open_or_exit_code(transport, "stillpoint worker")
+        if code is not None:
+            return code
         worker = ClusterWorker(
             transport,
             args.id,

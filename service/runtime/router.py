@@ -15,14 +15,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from service.runtime.signals import StopSignal
-from service.transport import (
-    DEFAULT_ENDPOINT,
-    Transport,
-    TransportCancelled,
-    TransportError,
-    ZenohOptions,
-)
+from service.runtime.signals import StopSignal, open_or_exit_code
+from service.transport import DEFAULT_ENDPOINT, Transport, ZenohOptions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,14 +71,10 @@ def run(args: argparse.Namespace) -> int:
         tls_private_key=args.tls_key,
     )
     with StopSignal() as stop:
-        try:
-            transport = Transport(options, cancel=stop.is_set).open()
-        except TransportCancelled:
-            print("router stopped while waiting for zenoh", flush=True)
-            return 0
-        except TransportError as exc:
-            print(f"router: {exc}", file=sys.stderr)
-            return 1
+        transport = Transport(options, cancel=stop.is_set)
+        code = open_or_exit_code(transport, "router")
+        if code is not None:
+            return code
         try:
             zid = transport.session.zid()
             print(f"router ready zid={zid} listen={','.join(options.listen)}", flush=True)

@@ -6,9 +6,12 @@ Its own module, without the API stack: the worker and the router use it too.
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 import time
 from types import FrameType
+
+from service.transport import Transport, TransportCancelled, TransportError
 
 
 class StopSignal:
@@ -65,3 +68,18 @@ class StopSignal:
 
     def set(self) -> None:
         self.event.set()
+
+
+def open_or_exit_code(transport: Transport, prog: str) -> int | None:
+    """Open ``transport`` for a command line ``prog``: None once open, else its exit code
+    with the reason printed: 0 when a stop ended the wait for zenoh (the transport's
+    ``cancel``), 1 when the session cannot open."""
+    try:
+        transport.open()
+    except TransportCancelled:
+        print(f"{prog}: stopped while waiting for zenoh", flush=True)
+        return 0
+    except TransportError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    return None
