@@ -31,6 +31,7 @@ scene): this zero-mean prior is what fixes it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -134,7 +135,7 @@ def _norm(centre: F64, scale: float) -> F64:
 def to_pixels(p: F64, centre: F64, scale: float) -> F64:
     """(M, 3, 3) normalised-frame homographies -> px: ``N^-1 P N``."""
     n = _norm(centre, scale)
-    out = np.einsum("ij,njk,kl->nil", np.linalg.inv(n), p, n)
+    out = np.linalg.inv(n) @ p @ n  # matmul broadcasts; a 3-operand einsum was 10x slower
     return np.asarray(out / out[:, 2:3, 2:3], dtype=np.float64)
 
 
@@ -202,14 +203,37 @@ def _solve(
 ) -> F64:
     k = centres.shape[0]
     e = dst - apply_matrix(base, src)  # (N, 2) residual of the single homography
-    jb = np.einsum("nij,njk->nik", _jacobian(base, src), _basis((src - centre) / scale)) * scale
+    jb = np.matmul(_jacobian(base, src), _basis((src - centre) / scale)) * scale  # (N, 2, 8)
     wts = band_weights(rows, centres)  # (N, K)
-    a = np.einsum("nk,nip->nikp", wts, jb).reshape(-1, k * N_PARAMS)  # (2N, 8K)
     sig = cfg.track_sigma_px
-    ata = _gram(a) / sig**2
-    atb = a.T @ e.reshape(-1) / sig**2
+    ata = _gram(wts, jb) / sig**2
+    # a^T e, a = the (2N, 8K) rows w_nk jb_n: per band, the weighted sum of jb_n^T e_n
+    atb = (wts.T @ np.einsum("nip,ni->np", jb, e)).reshape(-1) / sig**2
+    reg = _prior(
+        tuple(float(c) for c in centres),
+        scale,
+        cfg.shift_px,
+        cfg.linear_px,
+        cfg.curvature_px,
+        gauge,
+    )
+    sol = np.linalg.solve(ata + reg, atb)
+    return np.asarray(sol.reshape(k, N_PARAMS), dtype=np.float64)
+
+
+@lru_cache(maxsize=16)
+def _prior(
+    centres: tuple[float, ...],
+    scale: float,
+    shift_px: float,
+    linear_px: float,
+    curvature_px: float,
+    gauge: bool,
+) -> F64:
+    """(8K, 8K) the priors' normal matrix (read-only; the same for every frame of a feed)."""
+    k = len(centres)
     # prior scale of each parameter as the displacement (px) it makes at the frame's edge
-    lin, shift = cfg.linear_px, cfg.shift_px
+    lin, shift = linear_px, shift_px
     tau = np.array([lin, lin, shift, lin, lin, shift, 0.5 * lin, 0.5 * lin])
     lam = (scale / tau) ** 2  # per parameter, px^-2 per unit^2
     reg = np.zeros((k * N_PARAMS, k * N_PARAMS))
@@ -217,14 +241,14 @@ def _solve(
         d2 = np.zeros((k - 2, k))
         for j in range(k - 2):
             d2[j, j : j + 3] = (1.0, -2.0, 1.0)
-        smooth = (scale / cfg.curvature_px) ** 2
+        smooth = (scale / curvature_px) ** 2
         reg += np.kron(d2.T @ d2, np.diag(np.full(N_PARAMS, smooth)))
     reg += np.kron(np.eye(k), np.diag(lam))
     if gauge:  # the row-average of delta is zero (the base keeps the frame's pose)
-        g = np.kron(_row_mean(centres).reshape(1, -1), np.eye(N_PARAMS))  # (8, 8K)
+        g = np.kron(_row_mean(np.array(centres)).reshape(1, -1), np.eye(N_PARAMS))  # (8, 8K)
         reg += 1e6 * g.T @ np.diag(lam) @ g
-    sol = np.linalg.solve(ata + reg, atb)
-    return np.asarray(sol.reshape(k, N_PARAMS), dtype=np.float64)
+    reg.setflags(write=False)
+    return reg
 
 
 def _row_mean(centres: F64) -> F64:
@@ -234,14 +258,20 @@ def _row_mean(centres: F64) -> F64:
     )
 
 
-def _gram(a: F64, chunk: int = 48) -> F64:
-    """``a^T a`` summed over row chunks: small products stay on one BLAS thread (a threaded
-    800 x 80 product took 50 ms instead of 0.4 on a loaded 2-core machine)."""
-    out = np.zeros((a.shape[1], a.shape[1]))
-    for j in range(0, a.shape[0], chunk):
-        b = a[j : j + chunk]
-        out += b.T @ b
-    return out
+def _gram(wts: F64, jb: F64, chunk: int = 96) -> F64:
+    """``a^T a`` of the (2N, 8K) rows ``a = w_nk jb_n`` (band weights (N, K), per-point
+    Jacobians (N, 2, 8)) without forming ``a``: block (k, l) is ``sum_n w_nk w_nl jb_n^T
+    jb_n``, half the products of ``a^T a``. Summed over chunks of points: small products
+    stay on one BLAS thread (a threaded 800 x 80 product took 50 ms instead of 0.4 on a
+    loaded 2-core machine)."""
+    n, k = wts.shape
+    g = np.matmul(jb.transpose(0, 2, 1), jb).reshape(n, N_PARAMS * N_PARAMS)  # (N, 64)
+    ww = (wts[:, :, None] * wts[:, None, :]).reshape(n, k * k)  # (N, K^2)
+    out = np.zeros((k * k, N_PARAMS * N_PARAMS))
+    for j in range(0, n, chunk):
+        out += ww[j : j + chunk].T @ g[j : j + chunk]
+    blocks = out.reshape(k, k, N_PARAMS, N_PARAMS).transpose(0, 2, 1, 3)
+    return np.asarray(blocks.reshape(k * N_PARAMS, k * N_PARAMS), dtype=np.float64)
 
 
 def _residuals(
@@ -256,7 +286,8 @@ def _residuals(
 ) -> F64:
     d = band_weights(rows, centres) @ delta
     m = to_pixels(perturbation(d), centre, scale)  # (N, 3, 3) per point
-    hom = np.einsum("ij,njk,nk->ni", base, m, np.concatenate([src, np.ones((len(src), 1))], 1))
+    ones = np.concatenate([src, np.ones((len(src), 1))], 1)
+    hom = np.matmul(m, ones[:, :, None])[:, :, 0] @ base.T  # base @ m_n @ [x, y, 1]
     q = hom[:, :2] / hom[:, 2:3]
     return np.asarray(np.linalg.norm(q - dst, axis=1), dtype=np.float64)
 

@@ -95,7 +95,8 @@ class RowMaps:
 
 def _apply_each(m: F64, p: F64) -> F64:
     """Each point through its own homography: m (N, 3, 3), p (N, 2) -> (N, 2)."""
-    hom = np.einsum("nij,nj->ni", m, np.concatenate([p, np.ones((p.shape[0], 1))], axis=1))
+    ones = np.concatenate([p, np.ones((p.shape[0], 1))], axis=1)
+    hom = np.matmul(m, ones[:, :, None])[:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.asarray(hom[:, :2] / hom[:, 2:3], dtype=np.float64)
 
@@ -268,7 +269,7 @@ def homography_rows(k: Matrix, rotations: F64) -> F64:
     """(M, 3, 3) ``K R K^-1`` of camera rotations (M, 3, 3): the ideal-px homographies a
     rotation induces."""
     kinv = np.linalg.inv(k)
-    return np.asarray(np.einsum("ij,njk,kl->nil", k, rotations, kinv), dtype=np.float64)
+    return np.asarray(k @ rotations @ kinv, dtype=np.float64)  # matmul broadcasts
 
 
 def scaled(maps: RowMaps, factor: float) -> RowMaps:

@@ -14,8 +14,11 @@ from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import RollingShutterConfig
 from service.engine.geometry import Scaling
 from service.engine.rowbands import (
+    N_PARAMS,
     ImageShutter,
     ReferenceShape,
+    _gram,
+    band_weights,
     fit_bands,
     perturbation,
     to_pixels,
@@ -148,3 +151,14 @@ def test_image_only_rolling_shutter_beats_one_homography_per_frame() -> None:
     assert stabs["image"].counters.rolling_fits >= n - 5
     assert plain > bound  # the plain engine registers to the reference's own wobble
     assert image < 0.8 * bound < plain
+
+
+def test_the_gram_of_the_band_rows_equals_the_dense_product() -> None:
+    """``_gram`` sums the per-point 8x8 blocks without forming the (2N, 8K) rows."""
+    rng = np.random.default_rng(3)
+    n, k = 300, 10
+    centres = np.linspace(0.0, 1079.0, k)
+    wts = band_weights(rng.uniform(0.0, 1079.0, n), centres)
+    jb = rng.normal(size=(n, 2, N_PARAMS))
+    a = (wts[:, None, :, None] * jb[:, :, None, :]).reshape(-1, k * N_PARAMS)
+    np.testing.assert_allclose(_gram(wts, jb, chunk=64), a.T @ a, rtol=1e-12, atol=1e-12)
