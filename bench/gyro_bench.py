@@ -546,11 +546,15 @@ def per_row(quick: bool) -> None:
     rows += [(f"{name}, low-pass", s) for name, s in lowpassed.items()]
     rows += [(f"{name}, consumer, low-pass", s) for name, s in consumer_low.items()]
     rows += [(f"{name}, gyro noise fitted", s) for name, s in noise_fitted.items()]
-    for name, s in rows:
+
+    def show(name: str, s: ClipScore) -> None:
         print(
             f"   {name:<37}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
             f"{100 * s.lock_share:8.1f}{s.fps:7.1f}"
         )
+
+    for name, s in rows:
+        show(name, s)
     best_2d = min(scores[m].per_row.mean() for m in PER_ROW_2D)
     print(f"   best 2D {best_2d:.3f} px (target: a gyro setting <= 0.33 x that and <= 0.3 px)")
     for label, table in (
@@ -590,10 +594,7 @@ def per_row(quick: bool) -> None:
     wide_rows = [(name, s) for name, s in wide_2d.items()]
     wide_rows += [(f"{name}, low-pass", s) for name, s in wide_gyro.items()]
     for name, s in wide_rows:
-        print(
-            f"   {name + f', width {WIDE_PROC_WIDTH}':<37}{s.per_row.mean():9.3f}"
-            f"{s.per_row.max():10.3f}{s.p95_px:10.3f}{100 * s.lock_share:8.1f}{s.fps:7.1f}"
-        )
+        show(f"{name}, width {WIDE_PROC_WIDTH}", s)
     wide_best_2d = min(s.per_row.mean() for s in wide_2d.values())
     wide_best = min(wide_gyro, key=lambda m: wide_gyro[m].per_row.mean())
     g = wide_gyro[wide_best].per_row.mean()
