@@ -19,6 +19,7 @@ from typing import Annotated, Literal, Self
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.runtime.threads import DEFAULT_BLAS_THREADS
 from service.transport.config import DEFAULT_ENDPOINT, Endpoints, ZenohMode, ZenohOptions
 
 MIN_API_KEY_LENGTH = 16
@@ -116,6 +117,12 @@ class Settings(BaseSettings):
     )
     feed_nice: int = Field(
         10, ge=0, le=19, description="OS priority increment of the feed threads (API: 0)"
+    )
+    blas_threads: int = Field(
+        DEFAULT_BLAS_THREADS,
+        ge=0,
+        le=256,
+        description="threads of each BLAS library (0: the library's default)",
     )
     # cluster (issue 13; docs/DEPLOY.md "Cluster")
     workers: int = Field(

@@ -1,0 +1,46 @@
+"""The real-time processes' BLAS threads (service/runtime/threads.py)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
+
+from service.runtime.threads import limit_blas
+from service.settings import Settings
+
+
+def blas_threads() -> list[int]:
+    return [int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+@pytest.fixture
+def two_blas_threads() -> Iterator[None]:
+    """Every loaded BLAS at 2 threads for the test, as on a 2-core machine; restored after."""
+    import cv2  # noqa: F401  (the three libraries that bring their own OpenBLAS)
+    import numpy  # noqa: F401
+    import scipy.linalg  # noqa: F401
+
+    with threadpool_limits(limits=2, user_api="blas"):  # the originals come back on exit
+        yield
+
+
+def test_every_blas_library_gets_the_limit(two_blas_threads: None) -> None:
+    # numpy, scipy and OpenCV wheels each bundle an OpenBLAS: all of them are limited
+    assert blas_threads() and set(blas_threads()) == {2}
+    assert limit_blas(1) == len(blas_threads()) >= 3
+    assert set(blas_threads()) == {1}
+
+
+def test_zero_leaves_the_libraries_as_they_are(two_blas_threads: None) -> None:
+    assert limit_blas(0) == 0
+    assert set(blas_threads()) == {2}
+
+
+def test_the_service_runs_one_blas_thread_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("STILLPOINT_DEV_MODE", "true")
+    monkeypatch.delenv("STILLPOINT_BLAS_THREADS", raising=False)
+    assert Settings().blas_threads == 1
+    monkeypatch.setenv("STILLPOINT_BLAS_THREADS", "0")
+    assert Settings().blas_threads == 0
