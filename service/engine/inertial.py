@@ -97,6 +97,7 @@ class Inertial:
             )
             if cfg.gyro.freeze:
                 self._calibrator.freeze()
+            self._estimate = self._calibrator.estimate()
         self._r = Rotation.identity()
         self._t_mid: float | None = None
         self._prev_orientation: Rotation | None = None
@@ -116,6 +117,7 @@ class Inertial:
                 self._calibrator.freeze()
             else:
                 self._calibrator.unfreeze()
+            self._estimate = self._calibrator.estimate()
 
     def restart(self) -> None:
         """A new reference: the orientation chain restarts there (calibration kept)."""
@@ -247,7 +249,9 @@ class Inertial:
         if pair is not None and cal.update(pair, self.imu).ok:
             self.updates += 1
             self.camera = cal.camera
-            self._estimate = None
+            # here, on the engine's thread: the stats read the cached estimate from theirs,
+            # and computing it there could meet the calibrator halfway through an update
+            self._estimate = cal.estimate()
         self.calibration_ms += (cv2.getTickCount() - t_start) / cv2.getTickFrequency() * 1e3
 
     def _track(self, a: Gray, b: Gray, ta: float, tb: float) -> TrackPair | None:
