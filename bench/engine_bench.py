@@ -50,6 +50,7 @@ from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep
 from service.media.shared import find_shared_dir
 from service.quality import MetricWarper, QualityMeter, registration_error
+from service.runtime.threads import DEFAULT_BLAS_THREADS, limit_blas
 
 REAL_CLIP = "media/topdown_parkinglot_intel_768x432.mp4"
 # (file in <shared>/aerial, approximate ground sampling distance in m/px, from SOURCES.md)
@@ -407,6 +408,7 @@ def parse_settings(spec: str) -> list[Method]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    limit_blas(DEFAULT_BLAS_THREADS)  # as the service runs its feeds (service/runtime/threads.py)
     methods = parse_settings(args.settings)
     if args.frames < 2 or args.width < 64 or args.height < 64:
         raise SystemExit("need --frames >= 2 and a frame of at least 64x64")

@@ -64,6 +64,7 @@ from service.gyro.smoothing import (
     UkfSmoother,
 )
 from service.gyro.synthetic import RigSpec, SyntheticRig
+from service.runtime.threads import DEFAULT_BLAS_THREADS, limit_blas
 
 REPO = Path(__file__).resolve().parent.parent
 CONSTRAINT = Constraint(os.environ.get("GYRO_BENCH_CONSTRAINT", "auto"))
@@ -609,6 +610,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short run")
     args = ap.parse_args()
+    limit_blas(DEFAULT_BLAS_THREADS)  # as the service runs its feeds (service/runtime/threads.py)
     calibration(args.quick)
     throughput(args.quick)
     smoothers(args.quick)

@@ -45,6 +45,7 @@ from service.engine.config import CameraConfig
 from service.engine.warps import apply_matrix
 from service.evaluation.stress import camera_config
 from service.gyro.imu import ImuBatch, ImuBuffer, ImuBufferConfig
+from service.runtime.threads import DEFAULT_BLAS_THREADS, limit_blas
 from service.sim.synthetic import SceneConfig, SyntheticClip
 
 REALISTIC_GYRO = 2.4e-4  # rad/s/sqrt(Hz): a consumer MEMS gyro (0.014 deg/s/sqrt(Hz))
@@ -278,6 +279,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short clips")
     ap.add_argument("--sections", default="1,2,3,4")
     args = ap.parse_args()
+    limit_blas(DEFAULT_BLAS_THREADS)  # as the service runs its feeds (service/runtime/threads.py)
     sections = {int(s) for s in args.sections.split(",") if s}
     q = args.quick
     if 1 in sections:
