@@ -451,7 +451,8 @@ class ImuBuffer:
         prefix = _prefix_orientations(ts, w, dw)
         q = np.concatenate([times, [t_ref]])
         r = _interpolate(ts, w, dw, prefix, q)
-        return r[-1].inv() * r[:-1]
+        ref_inv = np.broadcast_to(r[-1] * np.array([-1.0, -1.0, -1.0, 1.0]), r[:-1].shape)
+        return Rotation.from_quat(_quat_mul(ref_inv, r[:-1]))
 
     def _lowpassed(self, j0: int, j1: int, cutoff_hz: float) -> F64:
         """(j1 - j0 + 1, 3) the rates of samples j0..j1 low-passed (module docstring); as
@@ -525,27 +526,48 @@ def _step_rotvec(w0: F64, w_end: F64, integral: F64, s: F64) -> F64:
     return np.asarray(integral + (ss * ss / 12.0) * np.cross(w0, w_end), np.float64)
 
 
-def _prefix_orientations(ts: F64, w: F64, dw: F64) -> Rotation:
-    """R(t_k) relative to R(t_0) for every sample k, by a log-depth scan of the increments."""
+def _prefix_orientations(ts: F64, w: F64, dw: F64) -> F64:
+    """R(t_k) relative to R(t_0) for every sample k, (n, 4) quaternions (scalar last), by a
+    log-depth scan of the increments."""
     h = np.diff(ts)
     integral, _ = _hermite(w[:-1], w[1:], dw[:-1], dw[1:], h, np.ones_like(h))
-    inc = Rotation.from_rotvec(_step_rotvec(w[:-1], w[1:], integral, h))
-    p = Rotation.concatenate([Rotation.identity(), inc])
+    inc = Rotation.from_rotvec(_step_rotvec(w[:-1], w[1:], integral, h)).as_quat()
+    p = np.concatenate([[[0.0, 0.0, 0.0, 1.0]], inc])
     s = 1
-    n = len(p)
+    n = p.shape[0]
     while s < n:  # Hillis-Steele scan: p[j] <- p[j - s] p[j]
-        p = Rotation.concatenate([p[:s], p[: n - s] * p[s:]])
+        p = np.concatenate([p[:s], _quat_mul(p[: n - s], p[s:])])
         s *= 2
     return p
 
 
-def _interpolate(ts: F64, w: F64, dw: F64, prefix: Rotation, q: F64) -> Rotation:
-    """Orientation at query times q (relative to R(t_0)): the prefix times a partial step."""
+def _interpolate(ts: F64, w: F64, dw: F64, prefix: F64, q: F64) -> F64:
+    """Orientation at query times q (relative to R(t_0)), (len(q), 4) quaternions: the
+    prefix times a partial step."""
     k = np.clip(np.searchsorted(ts, q, side="right") - 1, 0, ts.shape[0] - 2)
     h = ts[k + 1] - ts[k]
     s = q - ts[k]
     integral, w_s = _hermite(w[k], w[k + 1], dw[k], dw[k + 1], h, s / h)
-    return prefix[k] * Rotation.from_rotvec(_step_rotvec(w[k], w_s, integral, s))
+    step = Rotation.from_rotvec(_step_rotvec(w[k], w_s, integral, s)).as_quat()
+    return _quat_mul(prefix[k], step)
+
+
+def _quat_mul(p: F64, q: F64) -> F64:
+    """(K, 4) products ``p q`` of unit quaternions (scalar last): scipy's ``Rotation`` p * q
+    (q first, then p), without a Rotation object per step of the scan (the calibration
+    integrates two spans of samples per update, and the frame path one per frame:
+    ``tests/gyro/test_imu.py`` checks it against scipy)."""
+    px, py, pz, pw = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
+    qx, qy, qz, qw = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack(
+        [
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+            pw * qw - px * qx - py * qy - pz * qz,
+        ],
+        axis=1,
+    )
 
 
 def _coerce(batch: object) -> tuple[F64, F64, F64] | None:

@@ -18,6 +18,7 @@ from service.gyro.imu import (
     ImuBuffer,
     ImuBufferConfig,
     _lowpass_taps,
+    _quat_mul,
     lowpass_reach_s,
 )
 from service.gyro.synthetic import RigSpec, SyntheticRig
@@ -309,3 +310,13 @@ def test_noise_variance_measures_the_white_noise_under_motion(density: float) ->
     assert gap.noise_variance(1.9, 2.2) is None
     both = gap.noise_variance(lo, 1.99)
     assert both is not None and math.sqrt(both[0]) == pytest.approx(density, rel=0.08)
+
+
+def test_the_scans_quaternion_product_is_scipys_composition() -> None:
+    """``_quat_mul`` (the integration's scan without a Rotation per step) composes as
+    ``Rotation.__mul__``: q first, then p; the same rotation to rounding."""
+    p, q = Rotation.random(50, random_state=1), Rotation.random(50, random_state=2)
+    got = Rotation.from_quat(_quat_mul(p.as_quat(), q.as_quat()))
+    assert np.max((got.inv() * (p * q)).magnitude()) < 1e-14
+    v = np.array([0.3, -1.0, 2.0])
+    assert np.allclose(got.apply(v), p.apply(q.apply(v)), atol=1e-12)
