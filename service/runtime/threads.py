@@ -5,9 +5,11 @@ that spins for a while after every call. The service's parallelism comes from it
 and their stages (threads, worker processes) and from OpenCV's own pool; its matrices are
 small (the row bands' normal equations, the calibration's EKF), where a second BLAS thread
 gains nothing and its spinning takes a core from the other feeds. Measured on 2 cores
-(1080p rolling-shutter clip, ``bench.gyro_engine_bench`` section 4, SYNTHETIC): the image's
-row-band fit 8.7 against 5.3 ms per frame, and a bare ``cv2.warpPerspective`` interleaved
-with the gyro settings slowed from 176 to 79-108 frames/s by the spinning threads.
+(SYNTHETIC clips): the image's row-band fit of 791 tracks took 8.7 ms with the libraries'
+default threads against 5.3 ms with one; in ``bench.gyro_engine_bench`` section 4 (1080p)
+a bare ``cv2.warpPerspective`` interleaved with the gyro settings slowed from 176 to
+79-108 frames/s; a 720p25 rolling-shutter feed held 20-24 instead of 9-17 frames/s
+(docs/DEPLOY.md, "Measurements").
 
 threadpoolctl limits the libraries loaded when it is called, so :func:`limit_blas` loads the
 three first.
