@@ -592,7 +592,7 @@ def per_row(quick: bool) -> None:
         f"   tracker.proc_width {WIDE_PROC_WIDTH} (default {default_width}; the fps column "
         "is the price):"
     )
-    wide_rows = [(name, s) for name, s in wide_2d.items()]
+    wide_rows = list(wide_2d.items())
     wide_rows += [(f"{name}, low-pass", s) for name, s in wide_gyro.items()]
     for name, s in wide_rows:
         show(f"{name}, width {WIDE_PROC_WIDTH}", s)

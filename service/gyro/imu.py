@@ -451,7 +451,7 @@ class ImuBuffer:
         prefix = _prefix_orientations(ts, w, dw)
         q = np.concatenate([times, [t_ref]])
         r = _interpolate(ts, w, dw, prefix, q)
-        ref_inv = np.broadcast_to(r[-1] * np.array([-1.0, -1.0, -1.0, 1.0]), r[:-1].shape)
+        ref_inv = r[-1] * np.array([-1.0, -1.0, -1.0, 1.0])  # a unit quaternion's conjugate
         return Rotation.from_quat(_quat_mul(ref_inv, r[:-1]))
 
     def _lowpassed(self, j0: int, j1: int, cutoff_hz: float) -> F64:
@@ -553,12 +553,12 @@ def _interpolate(ts: F64, w: F64, dw: F64, prefix: F64, q: F64) -> F64:
 
 
 def _quat_mul(p: F64, q: F64) -> F64:
-    """(K, 4) products ``p q`` of unit quaternions (scalar last): scipy's ``Rotation`` p * q
-    (q first, then p), without a Rotation object per step of the scan (the calibration
-    integrates two spans of samples per update, and the frame path one per frame:
-    ``tests/gyro/test_imu.py`` checks it against scipy)."""
-    px, py, pz, pw = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
-    qx, qy, qz, qw = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    """Products ``p q`` of unit quaternions (..., 4), scalar last, broadcast: scipy's
+    ``Rotation`` p * q (q first, then p), without a Rotation object per step of the scan
+    (the calibration integrates two spans of samples per update, and the frame path one
+    per frame: ``tests/gyro/test_imu.py`` checks it against scipy)."""
+    px, py, pz, pw = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qx, qy, qz, qw = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
         [
             pw * qx + px * qw + py * qz - pz * qy,
@@ -566,7 +566,7 @@ def _quat_mul(p: F64, q: F64) -> F64:
             pw * qz + px * qy - py * qx + pz * qw,
             pw * qw - px * qx - py * qy - pz * qz,
         ],
-        axis=1,
+        axis=-1,
     )
 
 
