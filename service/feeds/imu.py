@@ -319,6 +319,7 @@ class FeedImu:
             overflowed, gaps, ooo = self.overflowed, self.seq_gaps, self.seq_out_of_order
             held, timeouts, waiting = self.holds, self.hold_timeouts, self.waiting
             lag = self._lag
+            queued = sum(d.count for d in self._queue)
         c = buffer.counters if buffer is not None else None
         return ImuStats(
             key=key,
@@ -330,6 +331,7 @@ class FeedImu:
             seq_out_of_order=ooo,
             samples_received=samples,
             samples_accepted=0 if c is None else int(c.accepted),
+            samples_queued=queued,
             samples_reordered=0 if c is None else int(c.reordered),
             samples_dropped={} if c is None else {k.value: int(v) for k, v in c.dropped.items()},
             gaps=0 if c is None else int(c.gaps),

@@ -279,6 +279,12 @@ class ImuStats(BaseModel):
     seq_out_of_order: int = Field(0, description="batches whose seq was not above the last")
     samples_received: int = Field(0, description="samples in the decoded batches")
     samples_accepted: int = Field(0, description="samples the engine's IMU buffer kept")
+    samples_queued: int = Field(
+        0,
+        description="samples received but not yet handed to the engine: their batches wait "
+        "for the next frame (frames and IMU travel on separate keys, so the last batches can "
+        "arrive after the last frame)",
+    )
     samples_reordered: int = Field(0, description="accepted samples that arrived out of order")
     samples_dropped: dict[str, int] = Field(
         default_factory=dict,

@@ -165,7 +165,9 @@ def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
     assert imu.batches_received == stream.seq and imu.seq_gaps == 0 == imu.seq_out_of_order
     assert imu.samples_received == int(np.searchsorted(stream.t, stream.frame_time(N_FRAMES)
                                                         + stream.lead_s))  # fmt: skip
-    assert imu.samples_accepted == imu.samples_received
+    # (the batches after the last frame wait, queued, for a frame that does not come)
+    assert imu.samples_accepted + imu.samples_queued == imu.samples_received
+    assert imu.samples_accepted >= int(np.searchsorted(stream.t, stream.frame_time(N_FRAMES - 1)))
     assert sum(imu.samples_dropped.values()) == 0
     assert stats.frames_processed == N_FRAMES and stats.frames_rejected == 0
     assert stats.counters["engine_errors"] == 0 and stats.counters["imu_batches_rejected"] > 0
