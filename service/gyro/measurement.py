@@ -114,33 +114,36 @@ def normals(
     gm = g.as_matrix()  # (2N, 3, 3) gyro at t -> gyro at t_ref
     if correction is not None:  # C1 -> C1 Exp(-delta): G1 -> G1 Exp(-R_cg^T delta)
         gm[n:] = gm[n:] @ Rotation.from_rotvec(-correction @ r_cg).as_matrix()
-    c = np.einsum("ij,njk,lk->nil", r_cg, gm, r_cg)  # camera at t -> camera at t_ref
+    # (the products below are batched matmuls and hand-written crosses: the update runs
+    # them on ~100-track arrays on every calibrated pair, where einsum's and np.cross's
+    # per-call overhead was most of the calibration's cost)
+    rg = r_cg @ gm
+    c = rg @ r_cg.T  # (2N, 3, 3) camera at t -> camera at t_ref
     w_cam = (w - bias) @ r_cg.T  # (2N, 3) camera-frame rate
     m, dm_dk, dm_duv = bearings(pts, f, cx, cy, cam)
-    a = np.einsum("nij,nj->ni", c, m)
+    a = _apply(c, m)
 
     # d a / d x, (2N, 3, DIM), SI units
     da = np.zeros((2 * n, 3, DIM))
-    da[:, :, I_F : I_CY + 1] = np.einsum("nij,njk->nik", c, dm_dk)
-    wxm = np.einsum("nij,nj->ni", c, np.cross(w_cam, m))  # d a / d t = C (w x m)
+    da[:, :, I_F : I_CY + 1] = c @ dm_dk
+    wxm = _apply(c, cross(w_cam, m))  # d a / d t = C (w x m)
     da[:, :, I_TD] = wxm
     da[:, :, I_TR] = wxm * (rows / h_img)[:, None]
     m_g = m @ r_cg  # R_cg^T m
     dt_ref = (times - t_ref)[:, None, None]
-    rg = np.einsum("ij,njk->nik", r_cg, gm)
-    da[:, :, I_B] = dt_ref * np.einsum("nij,njk->nik", rg, skew(m_g))
-    da[:, :, I_TH] = -skew(a) + np.einsum("nij,njk->nik", c, skew(m))
+    da[:, :, I_B] = dt_ref * (rg @ skew(m_g))
+    da[:, :, I_TH] = c @ skew(m) - skew(a)
     if hold_principal_point:
         da[:, :, I_CX] = da[:, :, I_CY] = 0.0
-    da_duv = np.einsum("nij,njk->nik", c, dm_duv)  # (2N, 3, 2)
+    da_duv = c @ dm_duv  # (2N, 3, 2)
 
     a0, a1 = a[:n], a[n:]
-    nk = np.cross(a0, a1)  # (N, 3)
+    nk = cross(a0, a1)  # (N, 3)
     # d n / d x = da0 x a1 - da1 x a0, column-wise
-    dn = np.cross(da[:n], a1[:, :, None], axis=1) - np.cross(da[n:], a0[:, :, None], axis=1)
-    dn_z0 = np.cross(da_duv[:n], a1[:, :, None], axis=1)  # (N, 3, 2)
-    dn_z1 = -np.cross(da_duv[n:], a0[:, :, None], axis=1)
-    dn_z = np.concatenate([dn_z0, dn_z1], axis=2)  # (N, 3, 4): u0, v0, u1, v1
+    dn = cross_columns(da[:n], a1) - cross_columns(da[n:], a0)
+    dn_z = np.concatenate(  # (N, 3, 4): u0, v0, u1, v1
+        [cross_columns(da_duv[:n], a1), -cross_columns(da_duv[n:], a0)], axis=2
+    )
     if not np.isfinite(nk).all() or not np.isfinite(dn).all():
         return None
     c1 = c[n:]
@@ -148,13 +151,11 @@ def normals(
     def dcv_fn(v: F64) -> F64:
         """d (C1 v) / d x for fixed v (N, 3): the rotation parameters' columns (SI)."""
         out = np.zeros((n, 3, DIM))
-        wxv = np.einsum("nij,nj->ni", c1, np.cross(w_cam[n:], v))
+        wxv = _apply(c1, cross(w_cam[n:], v))
         out[:, :, I_TD] = wxv
         out[:, :, I_TR] = wxv * (rows[n:] / h_img)[:, None]
-        out[:, :, I_B] = dt_ref[n:] * np.einsum("nij,njk->nik", rg[n:], skew(v @ r_cg))
-        out[:, :, I_TH] = -skew(np.einsum("nij,nj->ni", c1, v)) + np.einsum(
-            "nij,njk->nik", c1, skew(v)
-        )
+        out[:, :, I_B] = dt_ref[n:] * (rg[n:] @ skew(v @ r_cg))
+        out[:, :, I_TH] = c1 @ skew(v) - skew(_apply(c1, v))
         return out
 
     epi = None
@@ -166,20 +167,21 @@ def normals(
 
     # no parallax: the first frame's point, rotated into the second frame's camera at the
     # row time of its track, reprojects onto the tracked pixel: r = project(C1^T a0) - u1
-    d = np.einsum("nji,nj->ni", c1, a0)  # C1^T a0, camera at t'_k
-    dd = np.einsum("nji,njk->nik", c1, da[:n] - dcv_fn(d))  # d d / d x (SI)
+    c1t = np.swapaxes(c1, 1, 2)
+    d = _apply(c1t, a0)  # C1^T a0, camera at t'_k
+    dd = c1t @ (da[:n] - dcv_fn(d))  # d d / d x (SI)
     proj, dp_dd, dp_dk = projection(d, f, cx, cy, cam)
-    dp = np.einsum("nij,njk->nik", dp_dd, dd)
+    dp = dp_dd @ dd
     dp[:, :, I_F : I_CY + 1] += dp_dk
     if hold_principal_point:
         dp[:, :, I_CX] = dp[:, :, I_CY] = 0.0
-    j0 = np.einsum("nij,nkj,nkl->nil", dp_dd, c1, da_duv[:n])  # d p / d u0, (N, 2, 2)
-    cov = sigma_px**2 * (np.eye(2) + np.einsum("nik,njk->nij", j0, j0))
+    j0 = dp_dd @ c1t @ da_duv[:n]  # d p / d u0, (N, 2, 2)
+    cov = sigma_px**2 * (np.eye(2) + j0 @ np.swapaxes(j0, 1, 2))
     chol = np.linalg.cholesky(cov)
     res = np.asarray(np.linalg.solve(chol, (proj - p1)[:, :, None])[:, :, 0], np.float64)
     jac = np.asarray(np.linalg.solve(chol, dp * SCALE), np.float64)
     # a gyro error delta (camera at t'_k) turns d into Exp(delta) d = d - [d]x delta
-    jac_g = np.asarray(np.linalg.solve(chol, -np.einsum("nij,njk->nik", dp_dd, skew(d))))
+    jac_g = np.asarray(np.linalg.solve(chol, -(dp_dd @ skew(d))))
     if not (np.isfinite(res).all() and np.isfinite(jac).all() and np.isfinite(jac_g).all()):
         return None
     spans = np.stack([times[:n], times[n:]], axis=1)
@@ -285,8 +287,10 @@ def common_rows(nm: Normals, keep: NDArray[np.bool_]) -> EpiRows | None:
         return None
     e = nm.epi
     t = plane_normal(nm.n[keep], np.ones(int(keep.sum())))
-    w = np.cross(t, nm.a0)  # T x a0
-    nu = np.einsum("nji,nj->ni", e.c1, w)
+    tt = np.broadcast_to(t, nm.a0.shape)
+    w = cross(tt, nm.a0)  # T x a0
+    c1t = np.swapaxes(e.c1, 1, 2)
+    nu = _apply(c1t, w)
     norm = np.linalg.norm(nu[:, :2], axis=1)
     if not np.all(norm > 0):
         return None
@@ -301,20 +305,19 @@ def common_rows(nm: Normals, keep: NDArray[np.bool_]) -> EpiRows | None:
         axis=1,
     )
     # d nu / d x = C1^T (T x d a0) + d (C1^T) w = C1^T (T x d a0) - C1^T dcv(nu)
-    t_da0 = np.cross(t[None, :, None], e.da0, axis=1)
-    dnu = np.einsum("nji,njk->nik", e.c1, t_da0 - e.dcv(nu))
-    H = np.einsum("ni,nij->nj", dr_dnu, dnu)
+    t_da0 = -cross_columns(e.da0, tt)
+    dnu = c1t @ (t_da0 - e.dcv(nu))
+    dr_c1t = (dr_dnu[:, None, :] @ c1t)[:, 0]  # dr_dnu C1^T, (N, 3)
+    H = np.asarray((dr_dnu[:, None, :] @ dnu)[:, 0], np.float64)
     H[:, I_F] += nu[:, 2] / norm
     H[:, I_CX] -= nu[:, 0] / norm
     H[:, I_CY] -= nu[:, 1] / norm
     if np.all(e.da0[:, :, I_CX] == 0.0):  # principal point held
         H[:, I_CX] = H[:, I_CY] = 0.0
-    dr_du0 = np.einsum(
-        "ni,nji,njk->nk", dr_dnu, e.c1, np.cross(t[None, :, None], e.da0_duv, axis=1)
-    )
+    dr_du0 = (dr_c1t[:, None, :] @ -cross_columns(e.da0_duv, tt))[:, 0]
     sd = nm.sigma * np.sqrt(1.0 + np.sum(dr_du0**2, axis=1))
     # d r / d T = dr_dnu C1^T (-[a0]x)
-    dr_dt = -np.einsum("ni,nji,njk->nk", dr_dnu, e.c1, skew(nm.a0))
+    dr_dt = -(dr_c1t[:, None, :] @ skew(nm.a0))[:, 0]
     return EpiRows(r / sd, H * SCALE / sd[:, None], t, dr_dt / sd[:, None])
 
 
@@ -343,15 +346,31 @@ def common_projected(nm: Normals, keep: NDArray[np.bool_]) -> tuple[F64, F64] | 
 
 def skew(v: F64) -> F64:
     """(N, 3) -> (N, 3, 3) cross-product matrices: skew(v) @ u = v x u."""
-    z = np.zeros(v.shape[0])
-    return np.stack(
-        [
-            np.stack([z, -v[:, 2], v[:, 1]], axis=1),
-            np.stack([v[:, 2], z, -v[:, 0]], axis=1),
-            np.stack([-v[:, 1], v[:, 0], z], axis=1),
-        ],
-        axis=1,
-    )
+    out = np.zeros((v.shape[0], 3, 3))
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    out[:, 0, 1], out[:, 0, 2] = -z, y
+    out[:, 1, 0], out[:, 1, 2] = z, -x
+    out[:, 2, 0], out[:, 2, 1] = -y, x
+    return out
+
+
+def cross(u: F64, v: F64) -> F64:
+    """Row-wise u x v of (N, 3) arrays (np.cross, without its per-call axis handling)."""
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
+
+
+def cross_columns(u: F64, v: F64) -> F64:
+    """Every column of u (N, 3, K) crossed with v (N, 3): (N, 3, K)."""
+    return cross(u, v[:, :, None])
+
+
+def _apply(m: F64, v: F64) -> F64:
+    """(N, 3, 3) matrices times (N, 3) vectors: (N, 3)."""
+    return np.asarray((m @ v[:, :, None])[:, :, 0], np.float64)
 
 
 def bearings(
