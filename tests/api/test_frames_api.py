@@ -28,6 +28,8 @@ def test_snapshot_before_and_after_frames(
     assert r.headers["retry-after"] == "1"
     with pump("snap"):
         assert wait_until(lambda: _processed(app_service, "snap") >= 3)
+    # the answer is at most api_read_cache_ms x 4 old: "no frame yet" included
+    assert wait_until(lambda: c.get("/feeds/snap/snapshot.jpg").status_code == 200)
     for which in ("stabilized", "raw"):
         r = c.get(f"/feeds/snap/snapshot.jpg?which={which}")
         assert r.status_code == 200, r.text

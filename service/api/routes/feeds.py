@@ -7,6 +7,7 @@ a route can answer is documented on it (:func:`service.api.errors.responses`).
 
 from __future__ import annotations
 
+import json
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
@@ -25,7 +26,14 @@ from service.api.models import FeedOut, ReferenceReset
 from service.api.protocols import RevisionSource
 from service.api.readcache import Answer
 from service.feeds.meta import adopted_camera
-from service.feeds.models import FEED_ID_PATTERN, FeedPatch, FeedSpec, FeedStats, Which
+from service.feeds.models import (
+    FEED_ID_PATTERN,
+    FeedPatch,
+    FeedSpec,
+    FeedStats,
+    FeedUnavailableError,
+    Which,
+)
 
 router = APIRouter(prefix="/feeds", tags=["feeds"])
 
@@ -221,16 +229,25 @@ async def snapshot(
     ctx: ContextDep,
     which: Annotated[Which, Query(description="stabilized output or raw input")] = "stabilized",
 ) -> Response:
-    # answered from the read cache (service.api.readcache): at most 1 s old
+    # answered from the read cache (service.api.readcache): at most 1 s old, the "no frame
+    # yet" and "failed" answers too (dashboards keep polling a feed whose camera is not up:
+    # a raised error is not cached, and every such request would wait for its own look)
     def compute() -> Answer:
-        jpeg = ctx.manager.snapshot_jpeg(feed_id, which)
+        try:
+            jpeg = ctx.manager.snapshot_jpeg(feed_id, which)
+        except FeedUnavailableError as exc:
+            return _problem(503, str(exc), retry_after_s=5)
         if jpeg is None:
-            raise HTTPException(
-                status.HTTP_409_CONFLICT,
-                f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?",
-                headers={"Retry-After": "1"},
-            )
-        return Answer(200, jpeg)
+            detail = f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?"
+            return _problem(409, detail, retry_after_s=1)
+        return Answer(200, jpeg, (("Cache-Control", "no-store"),))
 
     answer = await ctx.reads.get(("snapshot", feed_id, which), compute, _revision(ctx, feed_id))
-    return Response(answer.body, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+    media = "image/jpeg" if answer.status == 200 else "application/json"
+    return Response(answer.body, answer.status, dict(answer.headers), media_type=media)
+
+
+def _problem(code: int, detail: str, retry_after_s: int) -> Answer:
+    """An error answer as the error handlers write it (service.api.errors), to cache."""
+    body = json.dumps({"detail": detail}).encode()
+    return Answer(code, body, (("Retry-After", str(retry_after_s)),))
