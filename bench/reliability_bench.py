@@ -123,9 +123,19 @@ def _rest_main(
     """``clients`` threads request stats, snapshot and health in turn for ``duration`` s
     (each waits ``interval`` s between requests; 0: closed loop) and send the latencies
     (ms) per route. Requests sent in the first ``warmup`` s are made but not recorded (the
-    read cache's first computations, the clients' connections)."""
-    import httpx
+    read cache's first computations, the clients' connections).
 
+    Each client keeps one HTTP/1.1 connection (the standard library's ``http.client``): the
+    load shares the cores with the server, and httpx's client cost 1.3-1.5 ms of CPU per
+    request against the server's 0.4 ms, so a closed loop of httpx clients measured
+    mostly itself (912 answers/s with the clients at 115 % CPU and the server at 38 %;
+    with http.client 2241/s, clients 61 %, server 77 %; 2026-12-24, idle feeds)."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    where = urlsplit(url)
+    host, port = where.hostname or "127.0.0.1", where.port or 80
+    headers = {"X-API-Key": BENCH_KEY}
     routes = {
         "stats": [f"/feeds/{f}/stats" for f in feeds],
         "snapshot": [f"/feeds/{f}/snapshot.jpg" for f in feeds],
@@ -139,30 +149,35 @@ def _rest_main(
     max_requests = 200_000  # the bound on the loop, whatever the speed
 
     def client(n: int) -> None:
-        with httpx.Client(base_url=url, headers={"X-API-Key": BENCH_KEY}, timeout=30.0) as http:
-            if interval > 0:  # spread the clients over the interval: no synchronized bursts
-                time.sleep(interval * n / clients)
-            i = n
-            while time.monotonic() < deadline:
-                name = ("stats", "snapshot", "health")[i % 3]
-                paths = routes[name]
-                path = paths[i % len(paths)]
-                record = time.monotonic() >= recording
-                t0 = time.perf_counter()
-                try:
-                    ok = http.get(path).status_code < 500 or name == "health"
-                except httpx.HTTPError:
-                    ok = False
-                ms = (time.perf_counter() - t0) * 1e3
-                if record:
-                    with lock:
-                        times[name].append(ms)
-                        errors[name] += not ok
-                        if sum(len(v) for v in times.values()) >= max_requests:
-                            return
-                i += 1
-                if interval > 0:
-                    time.sleep(interval)
+        http_conn = http.client.HTTPConnection(host, port, timeout=30.0)
+        if interval > 0:  # spread the clients over the interval: no synchronized bursts
+            time.sleep(interval * n / clients)
+        i = n
+        while time.monotonic() < deadline:
+            name = ("stats", "snapshot", "health")[i % 3]
+            paths = routes[name]
+            path = paths[i % len(paths)]
+            record = time.monotonic() >= recording
+            t0 = time.perf_counter()
+            try:
+                http_conn.request("GET", path, headers=headers)
+                answer = http_conn.getresponse()
+                answer.read()
+                ok = answer.status < 500 or name == "health"
+            except (OSError, http.client.HTTPException):
+                ok = False
+                http_conn.close()  # the next request reconnects
+            ms = (time.perf_counter() - t0) * 1e3
+            if record:
+                with lock:
+                    times[name].append(ms)
+                    errors[name] += not ok
+                    if sum(len(v) for v in times.values()) >= max_requests:
+                        break
+            i += 1
+            if interval > 0:
+                time.sleep(interval)
+        http_conn.close()
 
     threads = [threading.Thread(target=client, args=(n,), daemon=True) for n in range(clients)]
     for t in threads:
