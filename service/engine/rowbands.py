@@ -178,37 +178,40 @@ def fit_bands(
     if src.shape[0] < _MIN_POINTS:
         return None
     # a moving object is far from the single homography; the wobble is a few px at most
-    keep = np.linalg.norm(dst - apply_matrix(base, src), axis=1) <= cfg.outlier_px * w / 1280.0
+    e = dst - apply_matrix(base, src)  # (N, 2) residual of the single homography
+    keep = np.linalg.norm(e, axis=1) <= cfg.outlier_px * w / 1280.0
+    # the per-point pieces of the normal equations, once for the three reweightings
+    jb = np.matmul(_jacobian(base, src), _basis((src - centre) / scale)) * scale  # (N, 2, 8)
+    wts = band_weights(rows, centres)  # (N, K)
+    blocks = _point_blocks(jb)  # (N, 36)
+    jte = np.einsum("nip,ni->np", jb, e)  # (N, 8) jb_n^T e_n
     delta = np.zeros((cfg.bands, N_PARAMS))
     for _ in range(3):
         if keep.sum() < _MIN_POINTS:
             return None
-        delta = _solve(src[keep], dst[keep], rows[keep], base, centres, centre, scale, cfg, gauge)
-        res = _residuals(src, dst, rows, base, centres, centre, scale, delta)
+        delta = _solve(wts[keep], blocks[keep], jte[keep], centres, scale, cfg, gauge)
+        res = _residuals(src, dst, wts, base, centre, scale, delta)
         sigma = max(1.4826 * float(np.median(res[keep])), cfg.min_sigma_px)
         keep = res <= 3.0 * sigma
     return BandFit(centres, delta, centre, scale, int(keep.sum()))
 
 
 def _solve(
-    src: F64,
-    dst: F64,
-    rows: F64,
-    base: Matrix,
+    wts: F64,
+    blocks: F64,
+    jte: F64,
     centres: F64,
-    centre: F64,
     scale: float,
     cfg: RollingShutterConfig,
     gauge: bool,
 ) -> F64:
+    """The mixture's parameters (K, 8) from the kept points' band weights (N, K), Gram
+    blocks (N, 36, ``_point_blocks``) and ``jb_n^T e_n`` (N, 8), with the priors."""
     k = centres.shape[0]
-    e = dst - apply_matrix(base, src)  # (N, 2) residual of the single homography
-    jb = np.matmul(_jacobian(base, src), _basis((src - centre) / scale)) * scale  # (N, 2, 8)
-    wts = band_weights(rows, centres)  # (N, K)
     sig = cfg.track_sigma_px
-    ata = _gram(wts, jb) / sig**2
+    ata = _gram(wts, blocks) / sig**2
     # a^T e, a = the (2N, 8K) rows w_nk jb_n: per band, the weighted sum of jb_n^T e_n
-    atb = (wts.T @ np.einsum("nip,ni->np", jb, e)).reshape(-1) / sig**2
+    atb = (wts.T @ jte).reshape(-1) / sig**2
     reg = _prior(
         tuple(float(c) for c in centres),
         scale,
@@ -258,36 +261,57 @@ def _row_mean(centres: F64) -> F64:
     )
 
 
-def _gram(wts: F64, jb: F64, chunk: int = 96) -> F64:
-    """``a^T a`` of the (2N, 8K) rows ``a = w_nk jb_n`` (band weights (N, K), per-point
-    Jacobians (N, 2, 8)) without forming ``a``: block (k, l) is ``sum_n w_nk w_nl jb_n^T
-    jb_n``, half the products of ``a^T a``. Summed over chunks of points: small products
-    stay on one BLAS thread (a threaded 800 x 80 product took 50 ms instead of 0.4 on a
-    loaded 2-core machine)."""
+_UPPER = np.triu_indices(N_PARAMS)  # the 36 entries of a symmetric 8 x 8 block
+
+
+def _point_blocks(jb: F64) -> F64:
+    """(N, 36) the upper triangles of the points' ``jb_n^T jb_n`` (Jacobians (N, 2, 8))."""
+    g = np.matmul(jb.transpose(0, 2, 1), jb)  # (N, 8, 8)
+    return np.asarray(g[:, _UPPER[0], _UPPER[1]], dtype=np.float64)
+
+
+def _gram(wts: F64, blocks: F64, chunk: int = 96) -> F64:
+    """``a^T a`` of the (2N, 8K) rows ``a = w_nk jb_n`` (band weights (N, K), the points'
+    ``jb_n^T jb_n`` as ``_point_blocks`` (N, 36)) without forming ``a``: block (k, l) is
+    ``sum_n w_nk w_nl jb_n^T jb_n``. Both symmetries are used: block (l, k) is block (k, l)
+    and every block is symmetric, so 55 x 36 sums are made instead of 100 x 64 (K = 10).
+    Summed over chunks of points: small products stay on one BLAS thread (a threaded
+    800 x 80 product took 50 ms instead of 0.4 on a loaded 2-core machine)."""
     n, k = wts.shape
-    g = np.matmul(jb.transpose(0, 2, 1), jb).reshape(n, N_PARAMS * N_PARAMS)  # (N, 64)
-    ww = (wts[:, :, None] * wts[:, None, :]).reshape(n, k * k)  # (N, K^2)
-    out = np.zeros((k * k, N_PARAMS * N_PARAMS))
+    ku, lu = np.triu_indices(k)
+    ww = wts[:, ku] * wts[:, lu]  # (N, K (K + 1) / 2)
+    out = np.zeros((ku.shape[0], blocks.shape[1]))
     for j in range(0, n, chunk):
-        out += ww[j : j + chunk].T @ g[j : j + chunk]
-    blocks = out.reshape(k, k, N_PARAMS, N_PARAMS).transpose(0, 2, 1, 3)
-    return np.asarray(blocks.reshape(k * N_PARAMS, k * N_PARAMS), dtype=np.float64)
+        out += ww[j : j + chunk].T @ blocks[j : j + chunk]
+    sym = np.empty((ku.shape[0], N_PARAMS, N_PARAMS))
+    sym[:, _UPPER[0], _UPPER[1]] = out
+    sym[:, _UPPER[1], _UPPER[0]] = out
+    full = np.empty((k, k, N_PARAMS, N_PARAMS))
+    full[ku, lu] = sym
+    full[lu, ku] = sym
+    return np.asarray(
+        full.transpose(0, 2, 1, 3).reshape(k * N_PARAMS, k * N_PARAMS), dtype=np.float64
+    )
 
 
 def _residuals(
     src: F64,
     dst: F64,
-    rows: F64,
+    wts: F64,
     base: Matrix,
-    centres: F64,
     centre: F64,
     scale: float,
     delta: F64,
 ) -> F64:
-    d = band_weights(rows, centres) @ delta
-    m = to_pixels(perturbation(d), centre, scale)  # (N, 3, 3) per point
-    ones = np.concatenate([src, np.ones((len(src), 1))], 1)
-    hom = np.matmul(m, ones[:, :, None])[:, :, 0] @ base.T  # base @ m_n @ [x, y, 1]
+    """(N,) distances of ``base N^-1 P(delta(y_n)) N src_n`` from ``dst_n``, px (band
+    weights ``wts`` (N, K) of the points' rows)."""
+    d = wts @ delta  # (N, 8)
+    x, y = ((src - centre) / scale).T
+    u = (1.0 + d[:, 0]) * x + d[:, 1] * y + d[:, 2]  # P(d_n) applied, normalised frame
+    v = d[:, 3] * x + (1.0 + d[:, 4]) * y + d[:, 5]
+    h = d[:, 6] * x + d[:, 7] * y + 1.0
+    pix = np.stack([scale * u + centre[0] * h, scale * v + centre[1] * h, h], axis=1)  # N^-1
+    hom = pix @ base.T
     q = hom[:, :2] / hom[:, 2:3]
     return np.asarray(np.linalg.norm(q - dst, axis=1), dtype=np.float64)
 

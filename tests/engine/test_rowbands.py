@@ -18,6 +18,7 @@ from service.engine.rowbands import (
     ImageShutter,
     ReferenceShape,
     _gram,
+    _point_blocks,
     band_weights,
     fit_bands,
     perturbation,
@@ -154,11 +155,13 @@ def test_image_only_rolling_shutter_beats_one_homography_per_frame() -> None:
 
 
 def test_the_gram_of_the_band_rows_equals_the_dense_product() -> None:
-    """``_gram`` sums the per-point 8x8 blocks without forming the (2N, 8K) rows."""
+    """``_gram`` sums the per-point 8x8 blocks (their upper triangles, the band pairs k <= l)
+    without forming the (2N, 8K) rows."""
     rng = np.random.default_rng(3)
     n, k = 300, 10
     centres = np.linspace(0.0, 1079.0, k)
     wts = band_weights(rng.uniform(0.0, 1079.0, n), centres)
     jb = rng.normal(size=(n, 2, N_PARAMS))
     a = (wts[:, None, :, None] * jb[:, :, None, :]).reshape(-1, k * N_PARAMS)
-    np.testing.assert_allclose(_gram(wts, jb, chunk=64), a.T @ a, rtol=1e-12, atol=1e-12)
+    got = _gram(wts, _point_blocks(jb), chunk=64)
+    np.testing.assert_allclose(got, a.T @ a, rtol=1e-12, atol=1e-12)
