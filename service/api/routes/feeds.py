@@ -7,7 +7,6 @@ a route can answer is documented on it (:func:`service.api.errors.responses`).
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
@@ -22,7 +21,7 @@ from service.api.deps import (
     validate_body,
 )
 from service.api.errors import responses
-from service.api.models import FeedOut, ReferenceReset
+from service.api.models import ErrorOut, FeedOut, ReferenceReset
 from service.api.protocols import RevisionSource
 from service.api.readcache import Answer
 from service.feeds.meta import adopted_camera
@@ -248,6 +247,6 @@ async def snapshot(
 
 
 def _problem(code: int, detail: str, retry_after_s: int) -> Answer:
-    """An error answer as the error handlers write it (service.api.errors), to cache."""
-    body = json.dumps({"detail": detail}).encode()
+    """An error answer with the error handlers' body (``ErrorOut``), to cache."""
+    body = ErrorOut(detail=detail).model_dump_json(exclude_none=True).encode()
     return Answer(code, body, (("Retry-After", str(retry_after_s)),))
