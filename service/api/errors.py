@@ -22,6 +22,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from service.api.models import ErrorOut
+from service.api.readcache import Answer
 from service.feeds.models import FeedExistsError, FeedNotFoundError, FeedUnavailableError
 from service.transport import TransportError
 
@@ -75,8 +76,24 @@ async def _value_invalid(_: Request, exc: Exception) -> JSONResponse:
     return _error(422, detail, errors=errors)
 
 
+UNAVAILABLE_RETRY_AFTER_S = 5
+"""``Retry-After`` of a 503 (a failed feed, zenoh unavailable)."""
+
+
+def error_answer(status: int, detail: str, retry_after_s: int) -> Answer:
+    """The body and ``Retry-After`` these handlers write, as a read-cache answer: for a
+    cached read (``service.api.readcache``) whose errors are states that last (a feed
+    without frames yet, a failed feed), so they are cached like its successes."""
+    body = ErrorOut(detail=detail).model_dump_json(exclude_none=True).encode()
+    return Answer(status, body, (("Retry-After", str(retry_after_s)),))
+
+
 async def _unavailable(_: Request, exc: Exception) -> JSONResponse:
-    return JSONResponse(status_code=503, content={"detail": str(exc)}, headers={"Retry-After": "5"})
+    return JSONResponse(
+        status_code=503,
+        content={"detail": str(exc)},
+        headers={"Retry-After": str(UNAVAILABLE_RETRY_AFTER_S)},
+    )
 
 
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -135,12 +135,7 @@ class Inertial:
     @property
     def estimate(self) -> CalibrationEstimate | None:
         """The calibration's estimate and uncertainties (None without calibration), as of
-        its last update."""
-        cal = self._calibrator
-        if cal is None:
-            return None
-        if self._estimate is None or self._estimate.frozen != cal.frozen:
-            self._estimate = cal.estimate()
+        its last update, freeze or unfreeze: kept current on the engine's thread."""
         return self._estimate
 
     def carried(self) -> CameraConfig | None:

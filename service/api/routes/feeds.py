@@ -20,8 +20,8 @@ from service.api.deps import (
     RequireViewer,
     validate_body,
 )
-from service.api.errors import responses
-from service.api.models import ErrorOut, FeedOut, ReferenceReset
+from service.api.errors import UNAVAILABLE_RETRY_AFTER_S, error_answer, responses
+from service.api.models import FeedOut, ReferenceReset
 from service.api.protocols import RevisionSource
 from service.api.readcache import Answer
 from service.feeds.meta import adopted_camera
@@ -235,18 +235,12 @@ async def snapshot(
         try:
             jpeg = ctx.manager.snapshot_jpeg(feed_id, which)
         except FeedUnavailableError as exc:
-            return _problem(503, str(exc), retry_after_s=5)
+            return error_answer(503, str(exc), UNAVAILABLE_RETRY_AFTER_S)
         if jpeg is None:
             detail = f"feed {feed_id!r} has no {which} frame yet: is a publisher sending to it?"
-            return _problem(409, detail, retry_after_s=1)
+            return error_answer(409, detail, retry_after_s=1)
         return Answer(200, jpeg, (("Cache-Control", "no-store"),))
 
     answer = await ctx.reads.get(("snapshot", feed_id, which), compute, _revision(ctx, feed_id))
     media = "image/jpeg" if answer.status == 200 else "application/json"
     return Response(answer.body, answer.status, dict(answer.headers), media_type=media)
-
-
-def _problem(code: int, detail: str, retry_after_s: int) -> Answer:
-    """An error answer with the error handlers' body (``ErrorOut``), to cache."""
-    body = ErrorOut(detail=detail).model_dump_json(exclude_none=True).encode()
-    return Answer(code, body, (("Retry-After", str(retry_after_s)),))
