@@ -32,6 +32,7 @@ Encoding of a node:
 from __future__ import annotations
 
 import base64
+import dataclasses
 import enum
 import importlib
 import math
@@ -104,6 +105,21 @@ def _attrs(obj: object) -> dict[str, Any]:
             if hasattr(obj, slot):
                 out[slot] = getattr(obj, slot)
     return out
+
+
+def _default_missing_fields(obj: object) -> None:
+    """A dataclass restored from a state exported before some of its fields existed (a
+    counter added since): those fields take their defaults, as a new instance's would.
+    A field without a default stays missing, and the state's reader fails on it."""
+    if not dataclasses.is_dataclass(obj):
+        return
+    for f in dataclasses.fields(obj):
+        if hasattr(obj, f.name):
+            continue
+        if f.default is not dataclasses.MISSING:
+            object.__setattr__(obj, f.name, f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            object.__setattr__(obj, f.name, f.default_factory())
 
 
 class _Encoder:
@@ -258,6 +274,7 @@ class _Decoder:
             self._objs[int(v["id"])] = obj
             for key, x in v["v"].items():
                 object.__setattr__(obj, str(key), self.node(x))
+            _default_missing_fields(obj)
             return obj
         raise StateError(f"unknown state node with keys {sorted(v)}")
 

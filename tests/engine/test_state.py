@@ -80,6 +80,31 @@ def test_foreign_or_malformed_states_are_refused() -> None:
     assert engine.reference_index == -1
 
 
+def test_a_counter_added_since_the_export_restores_at_its_default(clip: SyntheticClip) -> None:
+    """A state of this version exported before a defaulted dataclass field existed (a
+    new counter) restores with the field's default; everything else as exported."""
+    original = Stabilizer()
+    for i in range(5):
+        original.process(clip.frame(i), render=False)
+    state = json.loads(json.dumps(original.export_state()))
+
+    def drop(node: object) -> int:  # remove the field from every Counters in the tree
+        dropped = 0
+        if isinstance(node, dict):
+            if str(node.get("$o", "")).endswith(":Counters"):
+                dropped += node["v"].pop("calibration_deferred", None) is not None
+            dropped += sum(drop(x) for x in node.values())
+        elif isinstance(node, list):
+            dropped += sum(drop(x) for x in node)
+        return dropped
+
+    assert drop(state) == 1
+    restored = Stabilizer()
+    restored.restore_state(state)
+    assert restored.counters.calibration_deferred == 0
+    assert restored.counters == original.counters
+
+
 def test_the_state_exports_after_the_pose_free_registration_ran(clip: SyntheticClip) -> None:
     """The re-acquisition start (ORB against the reference) leaves only plain values in the
     engine (its reference descriptors), so a state taken after it still exports."""
