@@ -379,7 +379,9 @@ class GyroConfig(_Frozen):
         description="the first frame pairs (of a feed, or after a size change) are all "
         "calibrated while the estimate has not converged (service.engine.inertial.CONVERGED), "
         "then every calibrate_every-th: about 10 s at 25 fps from a rough start, at about 3x "
-        "the engine's per-frame CPU meanwhile on a 1080p gyro feed",
+        "the engine's per-frame CPU meanwhile on a 1080p gyro feed; a live feed's frame "
+        "that finds a newer one waiting takes no burst update (counted as "
+        "calibration_deferred), so the burst lasts as many calibrated pairs, over more time",
     )
     calibration_tracks: int = Field(
         120, ge=8, le=2000, description="corners tracked per calibration pair"

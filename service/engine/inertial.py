@@ -69,6 +69,7 @@ class Inertial:
     # the defaults of a state exported before these attributes existed
     _informed = False
     configured_camera: CameraConfig | None = None
+    deferred = 0
 
     def __init__(
         self,
@@ -105,6 +106,7 @@ class Inertial:
         self._prev_t: float | None = None
         self._pairs = 0
         self.updates = 0
+        self.deferred = 0  # burst pairs left out because the feed was behind
         self.covered = 0
         self.uncovered = 0
         self.calibration_ms = 0.0
@@ -186,8 +188,10 @@ class Inertial:
         delay = min(-MAX_GYRO_DELAY_S, self.camera.gyro_delay_s)
         return self._prev_t + delay - KEEP_MARGIN_S - self.lead_s
 
-    def advance(self, t: float, raw: Gray) -> GyroFrame:
-        """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``."""
+    def advance(self, t: float, raw: Gray, behind: bool = False) -> GyroFrame:
+        """The frame stamped ``t`` (camera clock, s) with raw processing image ``raw``;
+        ``behind``: a newer frame already waits (a live feed), so this pair takes no
+        calibration update of the burst's (:meth:`_calibrate`)."""
         cam = self.camera
         ys = np.linspace(0.0, cam.height - 1.0, ROW_BANDS + 1)
         t_mid = cam.mid_time(t)
@@ -212,7 +216,7 @@ class Inertial:
         else:
             self._prev_orientation = None
             self.uncovered += 1
-        self._calibrate(t, raw)
+        self._calibrate(t, raw, behind)
         start = self.needed_from()
         if start is not None:  # older samples can never be read: from now on they are late
             self.imu.commit(start)
@@ -229,15 +233,24 @@ class Inertial:
         return np.asarray(np.where(near, np.clip(arr, lo, hi), arr), dtype=np.float64)
 
     # -- calibration -----------------------------------------------------------------
-    def _calibrate(self, t: float, raw: Gray) -> None:
+    def _calibrate(self, t: float, raw: Gray, behind: bool) -> None:
+        """One update on the pair (previous frame, this one) when it is due: every
+        ``calibrate_every``-th pair, and in the burst (the first ``calibration_burst``
+        pairs, while not converged) every pair, but the pairs of the burst that come while
+        the feed is ``behind`` are left out (``deferred``): the burst then lasts longer
+        in pairs, never in updates, and uses the time the frames leave, not theirs."""
         cal = self._calibrator
         prev, t0 = self._prev_gray, self._prev_t
         self._prev_gray, self._prev_t = raw, t
         if cal is None or cal.frozen or prev is None or t0 is None or prev.shape != raw.shape:
             return
         self._pairs += 1
-        burst = self._pairs <= self._cfg.calibration_burst and not _converged(cal.estimate())
-        if self._pairs % self._cfg.calibrate_every and not burst:
+        regular = self._pairs % self._cfg.calibrate_every == 0
+        burst = self._pairs - self.deferred <= self._cfg.calibration_burst and not _converged(
+            cal.estimate()
+        )
+        if not regular and (not burst or behind):
+            self.deferred += burst
             return
         t_start = cv2.getTickCount()
         pair = self._track(prev, raw, t0, t)

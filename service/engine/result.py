@@ -133,4 +133,5 @@ class Counters:
     imu_frames: int = 0  # frames whose exposure the IMU covered
     imu_uncovered: int = 0  # frames of an IMU feed it did not cover (no gyro rows / step)
     calibration_updates: int = 0  # accepted online calibration updates
+    calibration_deferred: int = 0  # calibration burst pairs left out: the feed was behind
     rolling_fits: int = 0  # image-only rolling-shutter fits (row-band mixtures)

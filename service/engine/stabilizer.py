@@ -369,10 +369,16 @@ class Stabilizer:
         return replace(res, output=out, timings=replace(res.timings, render_ms=ms))
 
     def estimate(
-        self, frame: Frame, prepared: Prepared | None = None, ts: float | None = None
+        self,
+        frame: Frame,
+        prepared: Prepared | None = None,
+        ts: float | None = None,
+        behind: bool = False,
     ) -> FrameResult:
         """Everything but rendering. ``prepared``: this frame's :meth:`prepare` if done;
-        ``ts``: its timestamp (see :meth:`process`)."""
+        ``ts``: its timestamp (see :meth:`process`); ``behind``: a live feed's newer frame
+        already waits, so the work that may wait does: the online calibration's burst
+        pairs (``gyro.calibration_burst``) are left for frames that come in time."""
         full = check_frame(frame)
         if (
             prepared is None
@@ -390,19 +396,21 @@ class Stabilizer:
             self._carry = False
             self._build(full)
             if kept is not None and self._resume(kept):
-                return self._finish(self._track(self._sense(prepared, ts)), prepared)
+                return self._finish(self._track(self._sense(prepared, ts, behind)), prepared)
             self._fresh_at.add(self._index)
             first = self.reference_index < 0
-            seen = self._sense(prepared, ts)
+            seen = self._sense(prepared, ts, behind)
             counted = (self._pending_reset or resized) and not first
             res = self._start_reference(seen, counted=counted)
         elif self._pending_reset:
             self._fresh_at.add(self._index)
-            res = self._start_reference(self._sense(prepared, ts), counted=True)
+            res = self._start_reference(self._sense(prepared, ts, behind), counted=True)
         elif self._weak_reference:
-            res = self._start_reference(self._sense(prepared, ts), counted=False, weak_retry=True)
+            res = self._start_reference(
+                self._sense(prepared, ts, behind), counted=False, weak_retry=True
+            )
         else:
-            res = self._track(self._sense(prepared, ts))
+            res = self._track(self._sense(prepared, ts, behind))
         return self._finish(res, prepared)
 
     # -- internals ----------------------------------------------------------------------
@@ -536,7 +544,7 @@ class Stabilizer:
         images rectified to ideal px, :meth:`_sense`)."""
         return None if self._inertial is not None else self._lens
 
-    def _sense(self, prep: Prepared, ts: float | None) -> Prepared:
+    def _sense(self, prep: Prepared, ts: float | None, behind: bool) -> Prepared:
         """The gyro's view of this frame and the image the estimators see: the raw
         processing image, or with an IMU that image rectified (lens, gyro rows)."""
         inertial = self._inertial
@@ -544,7 +552,7 @@ class Stabilizer:
             return prep
         t0 = time.perf_counter()
         t = float(ts) if ts is not None else self._index / self._config.gyro.fps
-        self._gyro = gf = inertial.advance(t, prep.gray)
+        self._gyro = gf = inertial.advance(t, prep.gray, behind)
         if self._rotation is not None:
             self._rotation.observe(gf, self._index - max(self.reference_index, 0))
         rows = gf.rows if self._gyro_rows else None
@@ -588,6 +596,7 @@ class Stabilizer:
         calibration = None
         if self._inertial is not None:
             c.calibration_updates = self._inertial.updates
+            c.calibration_deferred = self._inertial.deferred
             calibration = self._inertial.estimate
         warp, corners = res.warp, res.corners
         if self._rotation is not None and self.reference_index == self._index:

@@ -73,7 +73,11 @@ class InertialEngine(Protocol):
     def last_calibration(self) -> CalibrationEstimate | None: ...
 
     def estimate(
-        self, frame: NDArray[np.uint8], prepared: Any = None, ts: float | None = None
+        self,
+        frame: NDArray[np.uint8],
+        prepared: Any = None,
+        ts: float | None = None,
+        behind: bool = False,
     ) -> FrameResult: ...
 
     def imu_needed_until(self, ts: float) -> float | None: ...

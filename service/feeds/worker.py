@@ -170,6 +170,12 @@ class _Decoded:
     small: NDArray[np.uint8]  # (h, w) uint8 grey, for the quality meter
     token: Token | None
     gray: bool = False  # a JPEG decoded as luma only: nobody was watching its output
+    source: LatestSubscription | None = None  # the subscription it came from ...
+    arrivals: int = 0  # ... and how many frames had arrived there when it was taken
+
+    def newer_waiting(self) -> bool:
+        """Has a newer frame arrived since this one was taken (the feed is behind)?"""
+        return self.source is not None and self.source.received > self.arrivals
 
 
 @dataclass(frozen=True, slots=True)
@@ -487,6 +493,7 @@ class FeedWorker:
         msg = sub.take(0)
         if msg is None:
             return False
+        arrivals = sub.received
         self._busy_since["ingest"] = time.monotonic()
         policy = self._spec.input
         luma = self._gray_input()
@@ -510,7 +517,9 @@ class FeedWorker:
         gray = getattr(prepared, "gray", None)
         small = self._quality.small_gray(gray if gray is not None else frame.image)
         luma = luma and frame.encoding is FrameEncoding.JPEG
-        self._decoded.put(_Decoded(msg, frame, prepared, prepare_ms, small, token, luma))
+        self._decoded.put(
+            _Decoded(msg, frame, prepared, prepare_ms, small, token, luma, sub, arrivals)
+        )
         return True
 
     def _watched(self) -> bool:
@@ -627,7 +636,12 @@ class FeedWorker:
                     self._inertial.reset_imu_clock()
                 self._imu.drain(self._inertial)
                 covered = self._engine.counters.imu_frames
-                result = self._inertial.estimate(item.frame.image, item.prepared, ts=t)
+                # a frame that finds a newer one waiting leaves the calibration's burst
+                # pairs to frames that come in time (Stabilizer.estimate)
+                behind = item.newer_waiting()
+                result = self._inertial.estimate(
+                    item.frame.image, item.prepared, ts=t, behind=behind
+                )
                 gyro = self._engine.counters.imu_frames > covered
                 self._imu.in_use = gyro
             elif self._staged is not None:  # rendered by the emit thread

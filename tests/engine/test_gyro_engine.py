@@ -203,6 +203,28 @@ def test_calibration_freezes_live() -> None:
     assert res.calibration is not None and res.calibration.frozen
 
 
+def test_a_feed_that_is_behind_leaves_the_calibration_burst_to_later_frames() -> None:
+    """A live feed tells the engine when a newer frame already waits (``behind``): the
+    calibration's burst then leaves that pair out (counted in ``calibration_deferred``)
+    and keeps its regular cadence, every ``calibrate_every``-th pair; the pairs the burst
+    has left are taken when frames come in time again, so a feed that falls behind
+    delays the burst's updates and loses none."""
+    clip = rs_clip(31)
+    stab = engine(clip, Method.COMBI_PER_GYRO, calibrate=True)
+    assert stab.config.gyro.calibrate_every == 3
+    for i in range(16):  # 15 pairs behind: only pairs 3, 6, 9, 12 and 15 are calibrated
+        stab.estimate(clip.frame(i), ts=clip.frame_time(i), behind=True)
+    c = stab.counters
+    assert c.calibration_deferred == 10
+    assert 3 <= c.calibration_updates <= 5
+    was = c.calibration_updates
+    for i in range(16, 31):  # 15 pairs in time: the burst takes every one
+        res = stab.estimate(clip.frame(i), ts=clip.frame_time(i))
+    assert c.calibration_deferred == 10
+    assert c.calibration_updates - was >= 12
+    assert res.calibration is not None and res.calibration.updates == c.calibration_updates
+
+
 def test_camera_model_is_one_validated_config() -> None:
     cam = CameraConfig(
         focal_px=900.0, readout_s=0.03, gyro_delay_s=-0.01, cam_from_gyro=(0.0, 0.0, -0.5, -0.5)

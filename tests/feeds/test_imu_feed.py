@@ -10,6 +10,7 @@ import itertools
 import json
 import math
 import struct
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,8 +21,10 @@ from numpy.typing import NDArray
 
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import GyroConfig
+from service.engine.result import FrameResult
+from service.engine.stabilizer import Prepared
 from service.feeds.models import FeedSpec
-from service.feeds.worker import FeedWorker
+from service.feeds.worker import Engine, FeedWorker
 from service.gyro.imu import ImuBatch
 from service.media.publish import ImuStream
 from service.sim.synthetic import SceneConfig, SyntheticClip
@@ -170,6 +173,7 @@ def test_gyro_feed_over_zenoh_uses_the_gyro_and_calibrates(
     assert imu.samples_accepted >= int(np.searchsorted(stream.t, stream.frame_time(N_FRAMES - 1)))
     assert sum(imu.samples_dropped.values()) == 0
     assert stats.frames_processed == N_FRAMES and stats.frames_rejected == 0
+    assert stats.counters["calibration_deferred"] == 0  # lock-step: never behind
     assert stats.counters["engine_errors"] == 0 and stats.counters["imu_batches_rejected"] > 0
     # the calibration ran and reports finite estimates with uncertainties
     cal = imu.calibration
@@ -513,3 +517,94 @@ def test_an_imu_on_another_clock_than_the_frames_is_named_as_such(
     said = float(imu.last_error.split(" s ")[0].rsplit(" ", 1)[1])
     assert abs(said - 3600.0) < 1.0 and "behind" in imu.last_error, imu.last_error
     assert stats.last_error is None and stats.counters["engine_errors"] == 0
+
+
+class _HeldEngine(Stabilizer):
+    """A real Stabilizer that records the ``behind`` of every frame and can be held at a
+    gate while it estimates one (so the test decides, not the machine's speed, which
+    frames arrive while it works)."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        super().__init__(config)
+        self.gate, self.holding = threading.Event(), threading.Event()
+        self.gate.set()
+        self.prepared = 0
+        self.behind: list[bool] = []
+
+    def prepare(self, frame: NDArray[np.uint8]) -> Prepared:
+        out = super().prepare(frame)
+        self.prepared += 1
+        return out
+
+    def estimate(
+        self,
+        frame: NDArray[np.uint8],
+        prepared: Prepared | None = None,
+        ts: float | None = None,
+        behind: bool = False,
+    ) -> FrameResult:
+        self.behind.append(behind)
+        self.holding.set()
+        self.gate.wait(30.0)  # the bound only keeps a broken test from hanging
+        return super().estimate(frame, prepared, ts, behind)
+
+
+def test_a_feed_behind_its_input_defers_the_calibration_burst(
+    service_transport: Transport, client_transport: Transport, rs_clip: SyntheticClip
+) -> None:
+    """The feed tells its engine whether a newer frame arrived while the frame it hands
+    over waited (``behind``), and the calibration then leaves that burst pair out
+    (``counters.calibration_deferred``): frames sent in lock-step are never behind; a
+    frame taken while the engine was held, with another arriving after it, is."""
+    spec = _spec(rs_clip, "held")
+    gyro = spec.engine.gyro.model_copy(update={"calibrate_every": 5})
+    spec = spec.model_copy(update={"engine": spec.engine.model_copy(update={"gyro": gyro})})
+    engines: list[_HeldEngine] = []
+
+    def factory(config: EngineConfig) -> Engine:
+        engines.append(_HeldEngine(config))
+        return engines[-1]
+
+    worker = FeedWorker(spec, service_transport, engine_factory=factory)
+    worker.start()
+    try:
+        (held,) = engines
+        client = FeedClient(client_transport, spec, watch_frames=False)
+        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
+        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
+        warm_up(
+            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
+            lambda: worker.stats().imu is not None,
+        )
+        log = rs_clip.imu()
+        stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
+        base = float(math.floor(time.time()))
+
+        def put(i: int) -> None:
+            stream.send_until(imu_pub, stream.frame_time(i + 1) + stream.lead_s, base)
+            enc = encode_frame(
+                rs_clip.frame(i), FrameEncoding.BGR8, index=i, ts=base + rs_clip.frame_time(i)
+            )
+            client.pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
+
+        for i in range(3):  # lock-step: each frame processed before the next is sent
+            put(i)
+            assert client.wait_metas(i + 1, 30.0)
+        held.gate.clear()
+        held.holding.clear()
+        put(3)  # the engine takes frame 3 and is held
+        assert held.holding.wait(30.0)
+        put(4)  # ingest takes and prepares frame 4 while the engine is held ...
+        assert wait_until(lambda: held.prepared == 5)
+        put(5)  # ... and frame 5 arrives after it: frame 4 is handed over behind
+        assert wait_until(lambda: worker.stats().frames_received == 6)
+        held.gate.set()
+        assert client.wait_metas(6, 30.0)
+        assert [m.source_index for m in client.metas] == list(range(6))
+        assert held.behind == [False, False, False, False, True, False]
+        stats = worker.stats()
+        assert stats.counters["calibration_deferred"] == 1  # pair 4 (not a 5th pair)
+        assert stats.imu is not None and stats.imu.calibration is not None
+        assert stats.imu.calibration.updates >= 3  # pairs 1, 2, 3 and 5: the burst
+    finally:
+        worker.stop()

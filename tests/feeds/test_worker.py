@@ -222,12 +222,16 @@ class _SeesFrames(Stabilizer):
         return super().prepare(frame)
 
     def estimate(
-        self, frame: NDArray[np.uint8], prepared: Prepared | None = None, ts: float | None = None
+        self,
+        frame: NDArray[np.uint8],
+        prepared: Prepared | None = None,
+        ts: float | None = None,
+        behind: bool = False,
     ) -> FrameResult:
         if not self.go.is_set():
             self.waiting.set()
             self.go.wait(20.0)
-        return super().estimate(frame, prepared, ts)
+        return super().estimate(frame, prepared, ts, behind)
 
 
 def _tinted(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
