@@ -24,7 +24,7 @@ from service.engine.config import GyroConfig
 from service.engine.result import FrameResult
 from service.engine.stabilizer import Prepared
 from service.feeds.models import FeedSpec
-from service.feeds.worker import Engine, FeedWorker
+from service.feeds.worker import Engine, EngineFactory, FeedWorker, default_engine_factory
 from service.gyro.imu import ImuBatch
 from service.media.publish import ImuStream
 from service.sim.synthetic import SceneConfig, SyntheticClip
@@ -432,11 +432,14 @@ def test_a_gyro_feed_taken_over_by_another_worker_goes_on_with_its_gyro(
 
 @contextmanager
 def _imu_feed(
-    spec: FeedSpec, service_transport: Transport, client_transport: Transport
+    spec: FeedSpec,
+    service_transport: Transport,
+    client_transport: Transport,
+    engine_factory: EngineFactory = default_engine_factory,
 ) -> Iterator[tuple[FeedWorker, FeedClient, Publisher]]:
     """A started worker of ``spec``, a frame client and an IMU publisher, after a refused
     probe has been counted (the zenoh routes are set up then); the worker stops after."""
-    worker = FeedWorker(spec, service_transport)
+    worker = FeedWorker(spec, service_transport, engine_factory)
     worker.start()
     try:
         client = FeedClient(client_transport, spec, watch_frames=False)
@@ -565,17 +568,12 @@ def test_a_feed_behind_its_input_defers_the_calibration_burst(
         engines.append(_HeldEngine(config))
         return engines[-1]
 
-    worker = FeedWorker(spec, service_transport, engine_factory=factory)
-    worker.start()
-    try:
+    with _imu_feed(spec, service_transport, client_transport, factory) as (
+        worker,
+        client,
+        imu_pub,
+    ):
         (held,) = engines
-        client = FeedClient(client_transport, spec, watch_frames=False)
-        imu_pub = client_transport.publisher(spec.resolved_imu_key, Channel.CONTROL)
-        _, payload, encoding, attachment = _malformed()[-1]  # a probe, counted and dropped
-        warm_up(
-            lambda: imu_pub.put(payload, encoding=encoding, attachment=attachment),
-            lambda: worker.stats().imu is not None,
-        )
         log = rs_clip.imu()
         stream = ImuStream(ImuBatch(log.t, log.gyro, log.accel), None, FPS, 0.05)
         base = float(math.floor(time.time()))
@@ -606,5 +604,3 @@ def test_a_feed_behind_its_input_defers_the_calibration_burst(
         assert stats.counters["calibration_deferred"] == 1  # pair 4 (not a 5th pair)
         assert stats.imu is not None and stats.imu.calibration is not None
         assert stats.imu.calibration.updates >= 3  # pairs 1, 2, 3 and 5: the burst
-    finally:
-        worker.stop()
