@@ -6,7 +6,9 @@ heavy_traffic, windy; see ``service.media.sources``). Frames go to ``--key`` (de
 ``stillpoint/demo/raw``) as JPEG (default) or raw gray8/bgr8/i420 with the attachment of
 docs/WIRE.md. Files and synthetic clips are paced at their frame rate (or ``--fps``);
 cameras and streams at the rate they deliver. ``--loop`` restarts a file or clip at its
-end. The loop itself is ``service.media.publish``.
+end, and from the second pass on puts the first pass's encoded frames again while they
+fit ``--replay-mb`` (256 MB: about 1300 synthetic 720p JPEG frames), so a clip is
+rendered once. The loop itself is ``service.media.publish``.
 
 IMU (docs/WIRE.md, "IMU"): ``--imu LOG`` streams an IMU log (EuRoC's ``imu0/data.csv``
 layout, or any ``t, gx, gy, gz[, ax, ay, az]`` table) paced with the frames on
@@ -52,6 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--fps", type=positive(float), help="publish rate (default: the source's)")
     parser.add_argument("--loop", action="store_true", help="restart at the end of the source")
+    parser.add_argument(
+        "--replay-mb",
+        type=between(float, 0.0, 1e6),
+        default=256.0,
+        metavar="MB",
+        help="--loop: keep the first pass's encoded frames while they fit MB and put them "
+        "again on later passes (the source is read, rendered and encoded once; 0: never)",
+    )
     parser.add_argument(
         "--encoding", choices=[e.value for e in FrameEncoding], default=FrameEncoding.JPEG.value
     )
@@ -108,6 +118,7 @@ def config_from_args(args: argparse.Namespace) -> PublisherConfig:
         time_scale=args.time_scale,
         imu_key=args.imu_key,
         send_imu=not args.no_imu,
+        replay_mb=args.replay_mb,
     )
 
 

@@ -14,6 +14,11 @@ paced with the frames: before frame i, every sample stamped before frame i+1's t
 ``start + c_i`` with ``c_i`` its source time (``timestamps`` file, else ``i / fps``) and the
 samples ``start + (t - c_0)`` (``start``: the wall clock when publishing began, continued
 across loops), so a feed aligns them by time as a real camera-IMU pair would.
+
+Looping a file or a synthetic clip (``loop``), the first pass's encoded frames are kept
+while they fit ``replay_mb`` and the later passes put them again, each with its new index
+and timestamp: a synthetic clip is then rendered (and any source decoded and encoded)
+once, so a publisher on the service's own machine costs it little after the first pass.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +38,7 @@ from service.media.sources import FrameSource, SyntheticSource, open_source
 from service.transport import Channel, Publisher, Transport, ZenohOptions, encode_frame
 from service.transport.config import DEFAULT_ENDPOINT
 from service.transport.imu_wire import MAX_IMU_SAMPLES, encode_imu
-from service.transport.wire import FrameEncoding
+from service.transport.wire import EncodedFrame, FrameEncoding, parse_header
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +67,7 @@ class PublisherConfig:
     imu_key: str | None = None  # default: imu_key_for(key)
     send_imu: bool = True  # synthetic clips: publish their IMU too
     imu_lead_s: float = 0.05  # samples this far beyond the next frame's time go first
+    replay_mb: float = 256.0  # loop: replay the first pass's encoded frames if they fit
 
     @property
     def resolved_imu_key(self) -> str:
@@ -153,6 +159,53 @@ class ImuStream:
         return batches, samples
 
 
+@dataclass(frozen=True, slots=True)
+class _Kept:
+    """One encoded frame of the first pass, put again on a later one."""
+
+    frame: EncodedFrame
+
+    def restamped(self, index: int, ts: float) -> EncodedFrame:
+        header = replace(parse_header(self.frame.attachment), index=index, ts=ts)
+        return EncodedFrame(self.frame.payload, self.frame.encoding, header.to_bytes())
+
+
+class _Passes:
+    """The passes of a looped source: the first one's encoded frames, kept while they fit
+    ``budget_mb`` (0: none), and once it ended whole, the later passes read from them."""
+
+    def __init__(self, budget_mb: float) -> None:
+        self._budget = budget_mb * 1e6
+        self._kept: list[_Kept] | None = [] if budget_mb > 0 else None
+        self._bytes = 0
+        self._pos = 0
+        self.replaying = False
+
+    def next(self) -> _Kept | None:
+        """The next kept frame while replaying (None: the source's turn, or the pass ended)."""
+        if not self.replaying or self._kept is None or self._pos >= len(self._kept):
+            return None
+        self._pos += 1
+        return self._kept[self._pos - 1]
+
+    def keep(self, enc: EncodedFrame) -> None:
+        """A frame of the first pass, as put (a pass beyond the budget keeps none)."""
+        if self._kept is None:
+            return
+        self._bytes += len(enc.payload) + len(enc.attachment)
+        if self._bytes > self._budget:
+            log.info("the first pass exceeds %.0f MB: later passes read the source again",
+                     self._budget / 1e6)  # fmt: skip
+            self._kept = None
+            return
+        self._kept.append(_Kept(enc))
+
+    def ended(self) -> None:
+        """A pass ended: from now on the kept frames are replayed (if any were kept)."""
+        self._pos = 0
+        self.replaying = bool(self._kept)
+
+
 def open_imu_stream(config: PublisherConfig, source: FrameSource) -> ImuStream | None:
     """The IMU to publish with ``source``, or None. Raises OSError / ValueError (bad log).
 
@@ -212,12 +265,15 @@ def publish(
         next_due = start
         sent = i = imu_batches = imu_samples = unheard = 0
         heard: bool | None = None  # whether a subscriber matched, as last logged
+        passes = _Passes(config.replay_mb if config.loop and not source.live else 0.0)
         while not stop.is_set():
             if config.max_frames is not None and sent >= config.max_frames:
                 break
-            frame = source.read()
-            if frame is None:
-                if config.loop and source.rewind():
+            kept = passes.next()
+            frame = source.read() if kept is None and not passes.replaying else None
+            if frame is None and kept is None:
+                passes.ended()
+                if config.loop and (passes.replaying or source.rewind()):
                     if imu is not None:
                         base += imu.duration
                         imu.rewind()
@@ -230,13 +286,18 @@ def publish(
                 b, n = imu.send_until(imu_pub, imu.frame_time(i + 1) + imu.lead_s, base)
                 imu_batches, imu_samples = imu_batches + b, imu_samples + n
                 ts = base + c
-            enc = encode_frame(
-                frame,
-                config.encoding,
-                jpeg_quality=config.jpeg_quality,
-                index=sent,
-                ts=ts,
-            )
+            if kept is not None:
+                enc = kept.restamped(sent, ts)
+            else:
+                assert frame is not None
+                enc = encode_frame(
+                    frame,
+                    config.encoding,
+                    jpeg_quality=config.jpeg_quality,
+                    index=sent,
+                    ts=ts,
+                )
+                passes.keep(enc)
             pub.put(enc.payload, encoding=enc.encoding, attachment=enc.attachment)
             matched = pub.has_subscribers
             if matched != heard:  # said once per change, not per frame

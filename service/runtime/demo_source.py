@@ -55,6 +55,7 @@ class DemoPublisher:
             clip_frames=SYNTHETIC_CLIP_FRAMES,
             seed=args.seed,
             zenoh=zenoh,
+            replay_mb=0.0,  # 2 minutes of 720p JPEG (about 590 MB) are not worth holding
         )
         text = (
             f"synthetic hovering drone, {args.width}x{args.height} @ {args.fps:g} fps "

@@ -10,13 +10,17 @@ from typing import cast
 
 import cv2
 import numpy as np
+import pytest
+from numpy.typing import NDArray
 
 from clients.publisher import build_parser, config_from_args
 from service.gyro.imu import ImuBatch
 from service.media.publish import ImuStream, PublisherConfig, imu_key_for, publish
+from service.media.sources import SyntheticSource
 from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import Message, Publisher, Transport, decode_frame
 from service.transport.imu_wire import FULL_FIELDS, MAX_IMU_SAMPLES, DecodedImu, decode_imu
+from service.transport.wire import FrameHeader, parse_header
 from tests.fixtures import wait_until
 
 
@@ -187,3 +191,61 @@ def test_publisher_streams_an_euroc_log_with_frame_timestamps(
     last = int(np.searchsorted(imu_rel, cam_rel[-1] + 0.05 + config.imu_lead_s))
     assert np.allclose(rel, imu_rel[first:last], atol=1e-6)
     assert report.imu_samples == last - first
+
+
+@pytest.mark.parametrize(("replay_mb", "rendered"), [(256.0, 4), (0.01, 12), (0.0, 12)])
+def test_a_looped_clip_is_rendered_once_and_replayed_restamped(
+    service_transport: Transport,
+    client_transport: Transport,
+    monkeypatch: pytest.MonkeyPatch,
+    replay_mb: float,
+    rendered: int,
+) -> None:
+    """``loop``: the first pass's encoded frames are put again on the later passes while
+    they fit ``replay_mb`` (a synthetic clip is rendered once), each with its own index
+    and timestamp, the IMU going out again on the continued clock; a pass beyond the
+    budget (or a budget of 0) reads the source again, as every pass used to."""
+    renders: list[int] = []
+    read = SyntheticSource.read
+
+    def counted(self: SyntheticSource) -> NDArray[np.uint8] | None:
+        frame = read(self)
+        if frame is not None:
+            renders.append(1)
+        return frame
+
+    monkeypatch.setattr(SyntheticSource, "read", counted)
+    key = f"stillpoint/replay{int(replay_mb * 100)}/raw"
+    got: list[tuple[bytes, FrameHeader]] = []
+    service_transport.subscribe(
+        key, lambda msg: got.append((msg.payload, parse_header(msg.attachment)))
+    )
+    tap = Tap(service_transport, key)
+    n, fps = 4, 25.0
+    config = PublisherConfig(
+        source="synthetic:rolling_shutter",
+        key=key,
+        size=(160, 96),
+        clip_frames=n,
+        fps=fps,
+        loop=True,
+        max_frames=3 * n,
+        wait_subscriber_s=10.0,
+        replay_mb=replay_mb,
+    )
+    report = publish(config, transport=client_transport)
+    assert report.frames == 3 * n and len(renders) == rendered
+    assert wait_until(lambda: len(got) == 3 * n and len(tap.batches()) == report.imu_batches)
+    payloads = [p for p, _ in got]
+    assert payloads[n : 2 * n] == payloads[:n] == payloads[2 * n :]  # the same pictures
+    assert [h.index for _, h in got] == list(range(3 * n))
+    ts = np.array([h.ts for _, h in got], dtype=np.float64)
+    # frames 1 / fps apart within a pass; each pass continues the clock by the clip's
+    # duration on the IMU's clock (its samples run past the last frame's last row)
+    passes = ts.reshape(3, n)
+    assert np.allclose(np.diff(passes, axis=1), 1.0 / fps, atol=1e-6)
+    assert np.allclose(passes[1:] - passes[:-1], passes[1, 0] - passes[0, 0], atol=1e-6)
+    assert passes[1, 0] - passes[0, 0] >= n / fps
+    assert report.imu_batches % 3 == 0, "every pass sends the same IMU batches"
+    first = tap.batches()[: report.imu_batches // 3]
+    assert report.imu_samples == 3 * sum(b.t_rel.shape[0] for b in first)
