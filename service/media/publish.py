@@ -159,15 +159,10 @@ class ImuStream:
         return batches, samples
 
 
-@dataclass(frozen=True, slots=True)
-class _Kept:
-    """One encoded frame of the first pass, put again on a later one."""
-
-    frame: EncodedFrame
-
-    def restamped(self, index: int, ts: float) -> EncodedFrame:
-        header = replace(parse_header(self.frame.attachment), index=index, ts=ts)
-        return EncodedFrame(self.frame.payload, self.frame.encoding, header.to_bytes())
+def _restamped(enc: EncodedFrame, index: int, ts: float) -> EncodedFrame:
+    """``enc`` (a kept frame) with a new index and timestamp in its attachment."""
+    header = replace(parse_header(enc.attachment), index=index, ts=ts)
+    return EncodedFrame(enc.payload, enc.encoding, header.to_bytes())
 
 
 class _Passes:
@@ -176,12 +171,13 @@ class _Passes:
 
     def __init__(self, budget_mb: float) -> None:
         self._budget = budget_mb * 1e6
-        self._kept: list[_Kept] | None = [] if budget_mb > 0 else None
+        self._kept: list[EncodedFrame] | None = [] if budget_mb > 0 else None
         self._bytes = 0
         self._pos = 0
+        self._first = True
         self.replaying = False
 
-    def next(self) -> _Kept | None:
+    def next(self) -> EncodedFrame | None:
         """The next kept frame while replaying (None: the source's turn, or the pass ended)."""
         if not self.replaying or self._kept is None or self._pos >= len(self._kept):
             return None
@@ -190,7 +186,7 @@ class _Passes:
 
     def keep(self, enc: EncodedFrame) -> None:
         """A frame of the first pass, as put (a pass beyond the budget keeps none)."""
-        if self._kept is None:
+        if self._kept is None or not self._first:
             return
         self._bytes += len(enc.payload) + len(enc.attachment)
         if self._bytes > self._budget:
@@ -198,10 +194,11 @@ class _Passes:
                      self._budget / 1e6)  # fmt: skip
             self._kept = None
             return
-        self._kept.append(_Kept(enc))
+        self._kept.append(enc)
 
     def ended(self) -> None:
         """A pass ended: from now on the kept frames are replayed (if any were kept)."""
+        self._first = False
         self._pos = 0
         self.replaying = bool(self._kept)
 
@@ -287,7 +284,7 @@ def publish(
                 imu_batches, imu_samples = imu_batches + b, imu_samples + n
                 ts = base + c
             if kept is not None:
-                enc = kept.restamped(sent, ts)
+                enc = _restamped(kept, sent, ts)
             else:
                 assert frame is not None
                 enc = encode_frame(
