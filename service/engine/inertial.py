@@ -250,7 +250,7 @@ class Inertial:
             cal.estimate()
         )
         if not regular and (not burst or behind):
-            self.deferred += burst
+            self.deferred += int(burst)
             return
         t_start = cv2.getTickCount()
         pair = self._track(prev, raw, t0, t)
