@@ -2,7 +2,8 @@
 
 Helpers: ``free_port``, ``wait_until`` (bounded polling: the bound only keeps a broken test
 from hanging, it is not a timing assertion), ``warm_up`` (zenoh delivery), ``FeedClient``
-(camera + viewer of one feed over real zenoh), ``FramePump`` / ``MetaLog``, ``Proc`` /
+(camera + viewer of one feed over real zenoh), ``HeldStabilizer`` (a real engine held at
+a gate), ``FramePump`` / ``MetaLog``, ``Proc`` /
 ``processes`` (real child processes, always stopped).
 
 Fixtures: ``port``, ``service_transport`` / ``client_transport`` (real zenoh peers on
@@ -39,6 +40,7 @@ from service.emd.synthetic import ShakeSpec, ShakyClip, procedural_texture
 from service.engine import Counters, EngineConfig, FrameResult, Stabilizer
 from service.engine.config import CameraConfig
 from service.engine.estimators import Estimate, ShortTermEstimator
+from service.engine.stabilizer import Prepared
 from service.feeds import FeedManager, MemoryStore
 from service.feeds.models import FeedSpec
 from service.jobs import JobManager, JobsConfig, JsonJobStore
@@ -231,6 +233,37 @@ class WrappedEngine:
     @property
     def reference_index(self) -> int:
         return self._inner.reference_index
+
+
+class HeldStabilizer(Stabilizer):
+    """A real Stabilizer that records what the feed hands it (the rank of every frame it
+    prepares, the ``behind`` of every frame it estimates), and whose estimate waits at a
+    gate while ``go`` is clear (``waiting`` says it is there): the test, not the machine's
+    speed, decides which frames arrive while it works."""
+
+    def __init__(self, config: EngineConfig) -> None:
+        super().__init__(config)
+        self.go, self.waiting = threading.Event(), threading.Event()
+        self.go.set()
+        self.ranks: list[int] = []
+        self.behind: list[bool] = []
+
+    def prepare(self, frame: NDArray[np.uint8]) -> Prepared:
+        self.ranks.append(frame.ndim)
+        return super().prepare(frame)
+
+    def estimate(
+        self,
+        frame: NDArray[np.uint8],
+        prepared: Prepared | None = None,
+        ts: float | None = None,
+        behind: bool = False,
+    ) -> FrameResult:
+        self.behind.append(behind)
+        if not self.go.is_set():
+            self.waiting.set()
+            self.go.wait(30.0)  # the bound only keeps a broken test from hanging
+        return super().estimate(frame, prepared, ts, behind)
 
 
 class CapturedTracker:

@@ -10,7 +10,6 @@ import itertools
 import json
 import math
 import struct
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -21,8 +20,6 @@ from numpy.typing import NDArray
 
 from service.engine import EngineConfig, Method, Stabilizer
 from service.engine.config import GyroConfig
-from service.engine.result import FrameResult
-from service.engine.stabilizer import Prepared
 from service.feeds.models import FeedSpec
 from service.feeds.worker import Engine, EngineFactory, FeedWorker, default_engine_factory
 from service.gyro.imu import ImuBatch
@@ -31,7 +28,7 @@ from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import Channel, FrameMeta, Publisher, Transport, encode_frame
 from service.transport.imu_wire import IMU_ENCODING, encode_imu
 from service.transport.wire import FrameEncoding
-from tests.fixtures import FeedClient, camera_of, wait_until, warm_up
+from tests.fixtures import FeedClient, HeldStabilizer, camera_of, wait_until, warm_up
 
 N_FRAMES = 36
 EXTRA = 3  # frames after freezing
@@ -522,36 +519,6 @@ def test_an_imu_on_another_clock_than_the_frames_is_named_as_such(
     assert stats.last_error is None and stats.counters["engine_errors"] == 0
 
 
-class _HeldEngine(Stabilizer):
-    """A real Stabilizer that records the ``behind`` of every frame and can be held at a
-    gate while it estimates one (so the test decides, not the machine's speed, which
-    frames arrive while it works)."""
-
-    def __init__(self, config: EngineConfig) -> None:
-        super().__init__(config)
-        self.gate, self.holding = threading.Event(), threading.Event()
-        self.gate.set()
-        self.prepared = 0
-        self.behind: list[bool] = []
-
-    def prepare(self, frame: NDArray[np.uint8]) -> Prepared:
-        out = super().prepare(frame)
-        self.prepared += 1
-        return out
-
-    def estimate(
-        self,
-        frame: NDArray[np.uint8],
-        prepared: Prepared | None = None,
-        ts: float | None = None,
-        behind: bool = False,
-    ) -> FrameResult:
-        self.behind.append(behind)
-        self.holding.set()
-        self.gate.wait(30.0)  # the bound only keeps a broken test from hanging
-        return super().estimate(frame, prepared, ts, behind)
-
-
 def test_a_feed_behind_its_input_defers_the_calibration_burst(
     service_transport: Transport, client_transport: Transport, rs_clip: SyntheticClip
 ) -> None:
@@ -562,10 +529,10 @@ def test_a_feed_behind_its_input_defers_the_calibration_burst(
     spec = _spec(rs_clip, "held")
     gyro = spec.engine.gyro.model_copy(update={"calibrate_every": 5})
     spec = spec.model_copy(update={"engine": spec.engine.model_copy(update={"gyro": gyro})})
-    engines: list[_HeldEngine] = []
+    engines: list[HeldStabilizer] = []
 
     def factory(config: EngineConfig) -> Engine:
-        engines.append(_HeldEngine(config))
+        engines.append(HeldStabilizer(config))
         return engines[-1]
 
     with _imu_feed(spec, service_transport, client_transport, factory) as (
@@ -588,15 +555,14 @@ def test_a_feed_behind_its_input_defers_the_calibration_burst(
         for i in range(3):  # lock-step: each frame processed before the next is sent
             put(i)
             assert client.wait_metas(i + 1, 30.0)
-        held.gate.clear()
-        held.holding.clear()
+        held.go.clear()
         put(3)  # the engine takes frame 3 and is held
-        assert held.holding.wait(30.0)
+        assert held.waiting.wait(30.0)
         put(4)  # ingest takes and prepares frame 4 while the engine is held ...
-        assert wait_until(lambda: held.prepared == 5)
+        assert wait_until(lambda: len(held.ranks) == 5)
         put(5)  # ... and frame 5 arrives after it: frame 4 is handed over behind
         assert wait_until(lambda: worker.stats().frames_received == 6)
-        held.gate.set()
+        held.go.set()
         assert client.wait_metas(6, 30.0)
         assert [m.source_index for m in client.metas] == list(range(6))
         assert held.behind == [False, False, False, False, True, False]

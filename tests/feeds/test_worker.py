@@ -14,7 +14,6 @@ import pytest
 from numpy.typing import NDArray
 
 from service.engine import EngineConfig, FrameResult, LockState, Method, Stabilizer
-from service.engine.stabilizer import Prepared
 from service.feeds.faults import FeedFaults
 from service.feeds.meta import build_meta, correction_px
 from service.feeds.models import FeedSpec
@@ -23,7 +22,7 @@ from service.feeds.worker import Engine, FeedWorker
 from service.sim.synthetic import SyntheticClip
 from service.transport import Message, Transport
 from service.transport.wire import FrameEncoding, decode_frame, encode_frame
-from tests.fixtures import FeedClient, WrappedEngine, wait_until
+from tests.fixtures import FeedClient, HeldStabilizer, WrappedEngine, wait_until
 
 
 def _result(index: int = 3, lock: LockState = LockState.LOCKED) -> FrameResult:
@@ -207,33 +206,6 @@ def test_an_engine_fault_is_counted_and_the_feed_goes_on(
         worker.stop()
 
 
-class _SeesFrames(Stabilizer):
-    """A real Stabilizer that records the rank of every frame it prepares, and whose
-    estimate waits at a gate while ``go`` is clear (``waiting`` says it is there)."""
-
-    def __init__(self, config: EngineConfig) -> None:
-        super().__init__(config)
-        self.ranks: list[int] = []
-        self.go, self.waiting = threading.Event(), threading.Event()
-        self.go.set()
-
-    def prepare(self, frame: NDArray[np.uint8]) -> Prepared:
-        self.ranks.append(frame.ndim)
-        return super().prepare(frame)
-
-    def estimate(
-        self,
-        frame: NDArray[np.uint8],
-        prepared: Prepared | None = None,
-        ts: float | None = None,
-        behind: bool = False,
-    ) -> FrameResult:
-        if not self.go.is_set():
-            self.waiting.set()
-            self.go.wait(20.0)
-        return super().estimate(frame, prepared, ts, behind)
-
-
 def _tinted(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """``frame`` with a strong colour cast: a grey rendering of it is easy to tell apart."""
     out = frame.astype(np.int16)
@@ -253,10 +225,10 @@ def test_unwatched_jpeg_feed_decodes_luma_and_renders_colour_when_asked(
     yet the snapshot is the colour render. A viewer who subscribes while a grey-decoded
     frame is in the engine gets that frame in colour, and the next ones are decoded in
     colour."""
-    engines: list[_SeesFrames] = []
+    engines: list[HeldStabilizer] = []
 
     def factory(config: EngineConfig) -> Engine:
-        engines.append(_SeesFrames(config))
+        engines.append(HeldStabilizer(config))
         return engines[-1]
 
     tinted = [_tinted(f) for f in frames]

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -66,20 +66,26 @@ def test_imu_key_is_the_frame_keys_sibling() -> None:
     assert not config_from_args(build_parser().parse_args(["--no-imu"])).send_imu
 
 
-def test_synthetic_publisher_sends_its_clips_imu_ahead_of_the_frames(
-    service_transport: Transport, client_transport: Transport
-) -> None:
-    key = "stillpoint/pi/raw"
-    tap = Tap(service_transport, key)
-    n, fps = 8, 25.0
-    config = PublisherConfig(
+def _rolling_shutter(key: str, n: int, fps: float, **more: Any) -> PublisherConfig:
+    """A small synthetic rolling-shutter clip of ``n`` frames to ``key``, with its IMU."""
+    return PublisherConfig(
         source="synthetic:rolling_shutter",
         key=key,
         size=(160, 96),
         clip_frames=n,
         fps=fps,
         wait_subscriber_s=10.0,
+        **more,
     )
+
+
+def test_synthetic_publisher_sends_its_clips_imu_ahead_of_the_frames(
+    service_transport: Transport, client_transport: Transport
+) -> None:
+    key = "stillpoint/pi/raw"
+    tap = Tap(service_transport, key)
+    n, fps = 8, 25.0
+    config = _rolling_shutter(key, n, fps)
     report = publish(config, transport=client_transport)
     # the log ends with the last frame's last row: the last frame needs no batch of its own
     assert report.frames == n and 1 <= report.imu_batches <= n
@@ -222,17 +228,7 @@ def test_a_looped_clip_is_rendered_once_and_replayed_restamped(
     )
     tap = Tap(service_transport, key)
     n, fps = 4, 25.0
-    config = PublisherConfig(
-        source="synthetic:rolling_shutter",
-        key=key,
-        size=(160, 96),
-        clip_frames=n,
-        fps=fps,
-        loop=True,
-        max_frames=3 * n,
-        wait_subscriber_s=10.0,
-        replay_mb=replay_mb,
-    )
+    config = _rolling_shutter(key, n, fps, loop=True, max_frames=3 * n, replay_mb=replay_mb)
     report = publish(config, transport=client_transport)
     assert report.frames == 3 * n and len(renders) == rendered
     assert wait_until(lambda: len(got) == 3 * n and len(tap.batches()) == report.imu_batches)
