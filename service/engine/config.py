@@ -94,6 +94,13 @@ class BorderMode(StrEnum):
     MOSAIC = "mosaic"  # a registered background of the reference view fills the border
 
 
+class ShortFit(StrEnum):
+    """Robust estimator of the perspective short-term motion (``TrackerConfig.short_fit``)."""
+
+    RANSAC = "ransac"
+    LMEDS = "lmeds"  # the paper's (Section 5.2)
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -112,6 +119,12 @@ class TrackerConfig(_Frozen):
     )
     ransac_threshold: float = Field(
         3.0, gt=0.0, le=20.0, description="RANSAC reprojection threshold, proc px"
+    )
+    short_fit: ShortFit = Field(
+        ShortFit.RANSAC,
+        description="robust estimator of the perspective short-term motion: ransac "
+        "(ransac_threshold; then the refit on the inlier core) or lmeds (the paper); the "
+        "rigid short-term fit is least squares either way",
     )
     prewarp: bool = Field(
         True,

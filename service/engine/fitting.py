@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.arrays import Points
-from service.engine.config import Space
+from service.engine.config import ShortFit, Space
 from service.engine.warps import apply_matrix
 
 MIN_POINTS = 4
@@ -193,10 +193,19 @@ LEAST_SQUARES: dict[Space, Callable[[], ModelFitter]] = {
 }
 
 
-def fitters_for(space: Space, ransac_threshold: float, refine_iters: int = 0) -> FitterPair:
+def fitters_for(
+    space: Space,
+    ransac_threshold: float,
+    refine_iters: int = 0,
+    short_fit: ShortFit = ShortFit.LMEDS,
+) -> FitterPair:
     """The fitter pair of a warp space; ``refine_iters`` > 0 wraps both in
-    :class:`RefinedFitter` (0: the paper's estimators as they are)."""
+    :class:`RefinedFitter` (0: the paper's estimators as they are); ``short_fit`` RANSAC
+    replaces the perspective short-term LMedS with :class:`HomographyRansac` (a sixth of
+    its cost on 80-200 tracks; docs/CONVENTIONS.md, "Beyond the paper")."""
     pair = FITTERS[space](ransac_threshold)
+    if space is Space.PERSPECTIVE and short_fit is ShortFit.RANSAC:
+        pair = FitterPair(HomographyRansac(ransac_threshold), pair.registration)
     if refine_iters <= 0:
         return pair
     ls = LEAST_SQUARES[space]()

@@ -2,16 +2,18 @@
 
 :func:`paper` is the faithful reproduction of the paper's Section 5.2 estimators: the
 improvements Stillpoint makes by default switched off (see docs/CONVENTIONS.md,
-"Beyond the paper"): no pre-warp before registration LK, no least-squares refit on the
-inlier core, short-term corners re-detected on every frame and never reseeded from the
-registration's inliers, raw grey images (no photometric normalisation).
+"Beyond the paper"): LMedS for the short-term motion, no pre-warp before registration
+LK, no least-squares refit on the inlier core, short-term corners re-detected on every
+frame and never reseeded from the registration's inliers, raw grey images (no photometric
+normalisation).
 """
 
 from __future__ import annotations
 
-from service.engine.config import EngineConfig, Method, TrackerConfig
+from service.engine.config import EngineConfig, Method, ShortFit, TrackerConfig
 
 PAPER_TRACKER = TrackerConfig(
+    short_fit=ShortFit.LMEDS,
     prewarp=False,
     refine_iters=0,
     reseed_min=0,

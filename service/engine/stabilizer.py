@@ -489,7 +489,8 @@ class Stabilizer:
         self._lens = Lens.of(cfg.camera, self._scaling)
         est_lens = self._build_sensor(cfg)
         tracker = LKTracker(cfg.tracker)
-        fitters = fitters_for(self._space, cfg.tracker.ransac_threshold, cfg.tracker.refine_iters)
+        tcfg = cfg.tracker
+        fitters = fitters_for(self._space, tcfg.ransac_threshold, tcfg.refine_iters, tcfg.short_fit)
         self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short, est_lens)
         self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration, est_lens)
         self._direct = DirectRegistration(cfg.direct) if cfg.direct.enabled else None

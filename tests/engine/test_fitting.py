@@ -1,0 +1,68 @@
+"""The model fitters on synthetic correspondences with a known homography."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.arrays import F64, Points
+from service.engine import presets
+from service.engine.config import ShortFit, Space
+from service.engine.fitting import (
+    HomographyLmeds,
+    HomographyRansac,
+    ModelFitter,
+    RefinedFitter,
+    fitters_for,
+)
+from service.engine.warps import apply_matrix
+
+TRUTH = np.array([[1.01, 0.02, 3.5], [-0.015, 0.995, -2.0], [2e-5, -1e-5, 1.0]])
+CORNERS = np.array([[0.0, 0.0], [575.0, 0.0], [575.0, 323.0], [0.0, 323.0]])
+
+
+def _tracks(seed: int) -> tuple[Points, Points]:
+    """150 background tracks under TRUTH with 0.05 px of LK noise, and 45 on cars that move
+    4-9 px on their own (a coherent block: the case LMedS and RANSAC must both reject)."""
+    rng = np.random.default_rng(seed)
+    src = rng.uniform((0.0, 0.0), (575.0, 323.0), (195, 2))
+    dst = apply_matrix(TRUTH, src) + rng.normal(0.0, 0.05, src.shape)
+    cars = slice(150, None)
+    dst[cars] += rng.uniform(4.0, 9.0, 2) + rng.normal(0.0, 0.3, (45, 2))
+    return src.astype(np.float32), dst.astype(np.float32)
+
+
+def _corner_error(fitter: ModelFitter, seed: int) -> float:
+    fit = fitter.fit(*_tracks(seed))
+    assert fit is not None
+    diff: F64 = apply_matrix(fit.matrix, CORNERS) - apply_matrix(TRUTH, CORNERS)
+    assert not fit.inliers[150:].any(), "a car track was taken for background"
+    return float(np.hypot(*diff.T).max())
+
+
+def test_the_default_short_term_fit_is_ransac_then_the_core_refit() -> None:
+    pair = fitters_for(Space.PERSPECTIVE, 3.0, refine_iters=1, short_fit=ShortFit.RANSAC)
+    assert isinstance(pair.short, RefinedFitter)
+    assert isinstance(pair.short.robust, HomographyRansac)
+    cfg = presets.default().tracker
+    assert cfg.short_fit is ShortFit.RANSAC
+
+
+def test_the_paper_keeps_lmeds_for_the_short_term_and_rigid_keeps_least_squares() -> None:
+    cfg = presets.paper().tracker
+    pair = fitters_for(Space.PERSPECTIVE, 3.0, cfg.refine_iters, cfg.short_fit)
+    assert isinstance(pair.short, HomographyLmeds)
+    rigid = fitters_for(Space.RIGID, 3.0, 0, ShortFit.RANSAC)
+    assert type(rigid.short).__name__ == "SimilarityLeastSquares"
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_ransac_and_lmeds_short_term_fits_are_equally_accurate(seed: int) -> None:
+    """Corner error at 576x324 after the core refit: the LK noise (0.05 px per track) over
+    about 150 tracks leaves a few hundredths of a px at the far corners; both estimators
+    must reach that, and neither may be worse than the other by more than 0.02 px."""
+    ransac = _corner_error(fitters_for(Space.PERSPECTIVE, 3.0, 1, ShortFit.RANSAC).short, seed)
+    lmeds = _corner_error(fitters_for(Space.PERSPECTIVE, 3.0, 1, ShortFit.LMEDS).short, seed)
+    assert ransac < 0.08
+    assert lmeds < 0.08
+    assert abs(ransac - lmeds) < 0.02
