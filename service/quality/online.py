@@ -1,6 +1,6 @@
 """Cheap online quality measures of a feed's stabilized output (the paper's Section 5.3).
 
-Both run on a small grayscale rendition of the output (``width`` px wide): the input's
+Both run on a small grayscale rendition of the output (about ``width`` px wide): the input's
 small grey image (the engine's processing image when there is one) warped by the
 applied warp, scaled. That is the full-resolution output downscaled, up to resampling,
 for a fraction of a millisecond per frame at any input size:
@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 
 from service.arrays import F64, U8
-from service.engine.image import downsize, proc_size
+from service.engine.image import downsize
 from service.quality.measures import FrameDisplacement, StreamingMpvd
 from service.quality.view import MetricWarper
 
@@ -43,9 +43,13 @@ class FeedQualityMeter:
         self._count = 0
 
     def small_gray(self, image: U8) -> U8:
-        """``image`` (any size, grey or colour uint8) as grey, ``width`` wide (never upsampled)."""
+        """``image`` (any size, grey or colour uint8) as grey, about ``width`` wide: divided
+        by the whole factor nearest to ``w / width`` (never upsampled). A whole factor takes
+        OpenCV's fast area path: the engine's 576x324 processing image to 288x162 in 0.02
+        ms, where 320x180 took 0.4-0.8 ms, on every frame of every feed."""
         h, w = image.shape[:2]
-        return downsize(image, proc_size(w, h, self.width))
+        step = max(1, round(w / self.width))
+        return downsize(image, (max(1, w // step), max(1, h // step)))
 
     def update(
         self, small_input: U8, warp: F64, input_size: tuple[int, int]

@@ -65,3 +65,16 @@ def test_reset_and_size_change_start_over() -> None:
     assert meter.update(small, np.eye(3), (200, 100)) == (None, 0.0)  # new size: new reference
     meter.reset()
     assert meter.update(small, np.eye(3), (200, 100)) == (None, 0.0)
+
+
+def test_the_small_image_divides_the_input_by_a_whole_factor() -> None:
+    """The nearest whole factor to ``w / width``: OpenCV's exact (and fast) area path, so
+    each small pixel is the mean of a whole block of input pixels."""
+    meter = FeedQualityMeter(width=320)
+    gray = np.arange(324 * 576, dtype=np.uint32).reshape(324, 576).astype(np.uint8)
+    small = meter.small_gray(gray)
+    assert small.shape == (162, 288)  # 576 / 320 = 1.8: halved
+    blocks = gray.reshape(162, 2, 288, 2).astype(np.float64).mean(axis=(1, 3))
+    assert np.abs(small - blocks).max() <= 0.5
+    assert meter.small_gray(np.zeros((720, 1280, 3), np.uint8)).shape == (180, 320)
+    assert meter.small_gray(np.zeros((100, 200), np.uint8)).shape == (100, 200)  # never up
