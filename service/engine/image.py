@@ -95,12 +95,19 @@ def normalize_local(gray: Gray, sigma: float, floor: float) -> Gray:
     filter on average (bench numbers in docs/CONVENTIONS.md).
     """
     step = _FIELD_STEP if sigma >= 2.0 * _FIELD_STEP else 1
-    g = gray.astype(np.float32)
-    mu = _smooth(g, sigma, step)
-    d = g - mu
-    sd = np.sqrt(_smooth(d * d, sigma, step))
-    out = 128.0 + 40.0 * d / (sd + np.float32(floor))
-    return np.asarray(np.clip(out, 0.0, 255.0), dtype=np.uint8)
+    # in place, in the expression's own order (the same bits): each new full-size float
+    # array costs its page faults (0.3-0.5 ms apiece at 576x324 in a feed's process,
+    # where the whole filter's arithmetic takes 0.3), and the expression made ten
+    d = gray.astype(np.float32)
+    mu = _smooth(d, sigma, step)
+    d -= mu  # g - mu
+    sd = _smooth(np.multiply(d, d, out=mu), sigma, step)
+    np.sqrt(sd, out=sd)
+    sd += np.float32(floor)
+    d *= np.float32(40.0)
+    d /= sd
+    d += np.float32(128.0)
+    return np.asarray(np.clip(d, 0.0, 255.0, out=d), dtype=np.uint8)
 
 
 _FIELD_STEP = 4
