@@ -95,9 +95,9 @@ def normalize_local(gray: Gray, sigma: float, floor: float) -> Gray:
     filter on average (bench numbers in docs/CONVENTIONS.md).
     """
     step = _FIELD_STEP if sigma >= 2.0 * _FIELD_STEP else 1
-    # in place, in the expression's own order (the same bits): each new full-size float
-    # array costs its page faults (0.3-0.5 ms apiece at 576x324 in a feed's process,
-    # where the whole filter's arithmetic takes 0.3), and the expression made ten
+    # in place, in the expression's own order (the same bits): the expression made ten
+    # full-size float arrays, and a new one can cost its page faults (0.4-0.5 ms apiece
+    # at 576x324 in a fresh process, where its arithmetic takes 0.02-0.04 ms)
     d = gray.astype(np.float32)
     mu = _smooth(d, sigma, step)
     d -= mu  # g - mu

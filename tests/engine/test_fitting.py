@@ -13,6 +13,7 @@ from service.engine.fitting import (
     HomographyRansac,
     ModelFitter,
     RefinedFitter,
+    SimilarityLeastSquares,
     fitters_for,
 )
 from service.engine.warps import apply_matrix
@@ -53,7 +54,7 @@ def test_the_paper_keeps_lmeds_for_the_short_term_and_rigid_keeps_least_squares(
     pair = fitters_for(Space.PERSPECTIVE, 3.0, cfg.refine_iters, cfg.short_fit)
     assert isinstance(pair.short, HomographyLmeds)
     rigid = fitters_for(Space.RIGID, 3.0, 0, ShortFit.RANSAC)
-    assert type(rigid.short).__name__ == "SimilarityLeastSquares"
+    assert isinstance(rigid.short, SimilarityLeastSquares)
 
 
 @pytest.mark.parametrize("seed", range(5))
