@@ -202,7 +202,7 @@ def fitters_for(
     """The fitter pair of a warp space; ``refine_iters`` > 0 wraps both in
     :class:`RefinedFitter` (0: the paper's estimators as they are); ``short_fit`` RANSAC
     replaces the perspective short-term LMedS with :class:`HomographyRansac` (a sixth of
-    its cost on 80-200 tracks; docs/CONVENTIONS.md, "Beyond the paper")."""
+    its cost on a frame's 80-90 tracks; docs/CONVENTIONS.md, "Beyond the paper")."""
     pair = FITTERS[space](ransac_threshold)
     if space is Space.PERSPECTIVE and short_fit is ShortFit.RANSAC:
         pair = FitterPair(HomographyRansac(ransac_threshold), pair.registration)
