@@ -42,11 +42,11 @@ def _corner_error(fitter: ModelFitter, seed: int) -> float:
 
 
 def test_the_default_short_term_fit_is_ransac_then_the_core_refit() -> None:
-    pair = fitters_for(Space.PERSPECTIVE, 3.0, refine_iters=1, short_fit=ShortFit.RANSAC)
+    cfg = presets.default().tracker  # what the engine builds from (Stabilizer._build)
+    assert cfg.short_fit is ShortFit.RANSAC
+    pair = fitters_for(Space.PERSPECTIVE, cfg.ransac_threshold, cfg.refine_iters, cfg.short_fit)
     assert isinstance(pair.short, RefinedFitter)
     assert isinstance(pair.short.robust, HomographyRansac)
-    cfg = presets.default().tracker
-    assert cfg.short_fit is ShortFit.RANSAC
 
 
 def test_the_paper_keeps_lmeds_for_the_short_term_and_rigid_keeps_least_squares() -> None:
