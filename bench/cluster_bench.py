@@ -11,7 +11,9 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   (dropped by latest-frame-wins), added latency p50/p99 (viewer reception of the meta -
   publish timestamp of its frame), CPU of the workers per feed (100 % = one core). With
   ``--shm`` the worker processes run twice more, with zenoh's same-host shared memory
-  off (plain loopback TCP) and on in every process (camera, router, workers). The
+  off (plain loopback TCP) and on in every process (camera, router, workers); with
+  ``--opencv-threads N`` once more with OpenCV's own pool at N threads per worker
+  (``STILLPOINT_OPENCV_THREADS``; by default OpenCV's, one per core). The
   viewer takes the meta only, so the workers skip render and encode (as they do for
   every feed nobody watches); ``--watch`` subscribes it to the stabilized frames too.
 - ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
@@ -63,7 +65,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def spawn(argv: list[str], quiet: bool = True, shm: bool | None = None) -> subprocess.Popen[bytes]:
+def spawn(
+    argv: list[str], quiet: bool = True, shm: bool | None = None, opencv: int | None = None
+) -> subprocess.Popen[bytes]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
     env.update(
         {
@@ -75,14 +79,18 @@ def spawn(argv: list[str], quiet: bool = True, shm: bool | None = None) -> subpr
     )
     if shm is not None:
         env["STILLPOINT_ZENOH_SHARED_MEMORY"] = str(shm).lower()
+    if opencv is not None:
+        env["STILLPOINT_OPENCV_THREADS"] = str(opencv)
     out = subprocess.DEVNULL if quiet else None
     return subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env, stdout=out, stderr=out)
 
 
-def worker(wid: str, port: int, shm: bool | None = None) -> subprocess.Popen[bytes]:
+def worker(
+    wid: str, port: int, shm: bool | None = None, opencv: int | None = None
+) -> subprocess.Popen[bytes]:
     return spawn(
         ["-m", "service.cli", "worker", "--id", wid, "--zenoh-mode", "client",
-         "--connect", f"tcp/127.0.0.1:{port}"], shm=shm,
+         "--connect", f"tcp/127.0.0.1:{port}"], shm=shm, opencv=opencv,
     )  # fmt: skip
 
 
@@ -152,12 +160,15 @@ def capacity(args: argparse.Namespace) -> None:
     print("\n== capacity: 720p25 feeds, one worker process (threads) vs processes ==")
     print(f"{'mode':<26}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
           f"{'CPU/feed %':>12}")  # fmt: skip
-    # (processes, shared memory): zenoh's default, then with --shm the processes run with
-    # same-host shared memory off (plain loopback TCP) and on, everywhere
-    runs: list[tuple[int, bool | None]] = [(1, None), (args.workers, None)]
+    # (processes, shared memory, OpenCV threads): zenoh's and OpenCV's defaults, then with
+    # --opencv-threads that pool size in the workers, and with --shm same-host shared
+    # memory off (plain loopback TCP) and on, everywhere
+    runs: list[tuple[int, bool | None, int | None]] = [(1, None, None), (args.workers, None, None)]
+    if args.opencv_threads is not None:
+        runs += [(args.workers, None, args.opencv_threads)]
     if args.shm:
-        runs += [(args.workers, False), (args.workers, True)]
-    for procs, shm in runs:
+        runs += [(args.workers, False, None), (args.workers, True, None)]
+    for procs, shm, opencv in runs:
         for n in args.feeds:
             port = free_port()
             flag = [] if shm is None else ["--shared-memory" if shm else "--no-shared-memory"]
@@ -172,7 +183,7 @@ def capacity(args: argparse.Namespace) -> None:
                 listen=(),
                 shared_memory=shm,
             )
-            workers = [worker(f"w{k}", port, shm) for k in range(procs)]
+            workers = [worker(f"w{k}", port, shm, opencv) for k in range(procs)]
             try:
                 with Transport(opts) as t:
                     specs = [FeedSpec(id=f) for f in feeds]
@@ -201,6 +212,8 @@ def capacity(args: argparse.Namespace) -> None:
                 mode = "1 process" if procs == 1 else f"{procs} processes"
                 if shm is not None:
                     mode += ", shm" if shm else ", tcp"
+                if opencv is not None:
+                    mode += f", opencv {opencv}"
                 if args.watch:
                     mode += ", watched"
                 note = "" if ok else "  (feeds did not all start)"
@@ -452,6 +465,13 @@ def main(argv: list[str] | None = None) -> int:
         "--shm",
         action="store_true",
         help="capacity: also run the worker processes with zenoh shared memory off, then on",
+    )
+    p.add_argument(
+        "--opencv-threads",
+        type=int,
+        metavar="N",
+        help="capacity: also run the worker processes with OpenCV's pool at N threads "
+        "(STILLPOINT_OPENCV_THREADS)",
     )
     p.add_argument(
         "--watch",

@@ -121,10 +121,18 @@ def _service_main(
 ) -> None:
     if switch_ms is not None:
         sys.setswitchinterval(switch_ms / 1e3)
-    from service.runtime.threads import DEFAULT_BLAS_THREADS, limit_blas
+    from service.runtime.threads import (
+        DEFAULT_BLAS_THREADS,
+        DEFAULT_OPENCV_THREADS,
+        limit_threads,
+    )
 
-    # as `stillpoint serve` runs its feeds (STILLPOINT_BLAS_THREADS: 0 measures without it)
-    limit_blas(int(os.environ.get("STILLPOINT_BLAS_THREADS", DEFAULT_BLAS_THREADS)))
+    # as `stillpoint serve` runs its feeds (STILLPOINT_BLAS_THREADS: 0 measures without
+    # its limit; STILLPOINT_OPENCV_THREADS: N > 0 puts OpenCV's pool at N threads)
+    limit_threads(
+        int(os.environ.get("STILLPOINT_BLAS_THREADS", DEFAULT_BLAS_THREADS)),
+        int(os.environ.get("STILLPOINT_OPENCV_THREADS", DEFAULT_OPENCV_THREADS)),
+    )
     from service.engine.config import EngineConfig, Method
     from service.feeds import FeedManager
     from service.feeds.models import FeedSpec

@@ -19,7 +19,7 @@ from typing import Annotated, Literal, Self
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.runtime.threads import DEFAULT_BLAS_THREADS
+from service.runtime.threads import DEFAULT_BLAS_THREADS, DEFAULT_OPENCV_THREADS
 from service.transport.config import DEFAULT_ENDPOINT, Endpoints, ZenohMode, ZenohOptions
 
 MIN_API_KEY_LENGTH = 16
@@ -123,6 +123,13 @@ class Settings(BaseSettings):
         ge=0,
         le=256,
         description="threads of each BLAS library (0: the library's default)",
+    )
+    opencv_threads: int = Field(
+        DEFAULT_OPENCV_THREADS,
+        ge=0,
+        le=256,
+        description="threads of OpenCV's own pool in a process that runs feeds (0: OpenCV's "
+        "default, one per core; 1 pays where the feeds are read as meta only)",
     )
     # cluster (issue 13; docs/DEPLOY.md "Cluster")
     workers: int = Field(

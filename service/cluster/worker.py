@@ -454,7 +454,7 @@ def run(args: argparse.Namespace) -> int:
 
     from service.runtime.serve import configure_logging, settings_error, settings_from
     from service.runtime.signals import StopSignal, open_or_exit_code
-    from service.runtime.threads import limit_blas
+    from service.runtime.threads import limit_threads
 
     try:
         # a worker serves no REST API: the API key rules do not apply to it
@@ -463,7 +463,7 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
-    limit_blas(settings.blas_threads)
+    limit_threads(settings.blas_threads, settings.opencv_threads)
     with StopSignal() as stop:
 
         def orphaned() -> bool:

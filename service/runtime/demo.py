@@ -31,7 +31,7 @@ from service.runtime.serve import configure_logging, settings_error
 from service.runtime.server import ServerStartError
 from service.runtime.service import RunningService, running_service
 from service.runtime.signals import StopSignal
-from service.runtime.threads import limit_blas
+from service.runtime.threads import limit_threads
 from service.settings import Settings
 from service.sim.synthetic import MIN_SIDE
 from service.transport import TransportError
@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
-    limit_blas(settings.blas_threads)
+    limit_threads(settings.blas_threads, settings.opencv_threads)
     spec = FeedSpec(id=DEMO_FEED, engine=EngineConfig(method=Method(args.method)))
     deadline = None if args.duration is None else time.monotonic() + args.duration
     with StopSignal() as stop:

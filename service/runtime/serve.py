@@ -19,7 +19,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from service.runtime.signals import StopSignal
-from service.runtime.threads import limit_blas
+from service.runtime.threads import limit_threads
 from service.settings import Settings
 from service.transport import TransportCancelled, TransportError
 
@@ -92,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
         # the local workers first: their imports overlap the API stack's, just below
         workers = start_local_workers(settings)
         try:
-            limit_blas(settings.blas_threads)  # this process runs feeds too when workers=0
+            # this process runs feeds too when workers=0
+            limit_threads(settings.blas_threads, settings.opencv_threads)
             from service.feeds import FeedStoreError
             from service.runtime.server import ServerStartError
             from service.runtime.service import running_service

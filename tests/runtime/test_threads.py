@@ -1,4 +1,4 @@
-"""The real-time processes' BLAS threads (service/runtime/threads.py)."""
+"""The real-time processes' BLAS and OpenCV threads (service/runtime/threads.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from service.runtime.threads import limit_blas
+from service.runtime.threads import limit_blas, limit_opencv, limit_threads
 from service.settings import Settings
 
 
@@ -44,3 +44,48 @@ def test_the_service_runs_one_blas_thread_by_default(monkeypatch: pytest.MonkeyP
     assert Settings().blas_threads == 1
     monkeypatch.setenv("STILLPOINT_BLAS_THREADS", "0")
     assert Settings().blas_threads == 0
+
+
+@pytest.fixture
+def two_opencv_threads() -> Iterator[None]:
+    """OpenCV's pool at 2 threads for the test, as by default on a 2-core machine; the
+    process's setting is restored after."""
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def test_opencv_gets_the_limit(two_opencv_threads: None) -> None:
+    import cv2
+
+    assert limit_opencv(1) == cv2.getNumThreads() == 1
+
+
+def test_zero_leaves_opencv_as_it_is(two_opencv_threads: None) -> None:
+    import cv2
+
+    assert limit_opencv(0) == cv2.getNumThreads() == 2
+
+
+def test_a_feed_process_limits_both_pools(two_blas_threads: None, two_opencv_threads: None) -> None:
+    import cv2
+
+    limit_threads(1, 1)
+    assert set(blas_threads()) == {1}
+    assert cv2.getNumThreads() == 1
+
+
+def test_opencv_keeps_its_pool_unless_told(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("STILLPOINT_DEV_MODE", "true")
+    monkeypatch.delenv("STILLPOINT_OPENCV_THREADS", raising=False)
+    assert Settings().opencv_threads == 0
+    monkeypatch.setenv("STILLPOINT_OPENCV_THREADS", "1")
+    assert Settings().opencv_threads == 1
+    monkeypatch.setenv("STILLPOINT_OPENCV_THREADS", "-1")
+    with pytest.raises(ValueError, match="opencv_threads"):
+        Settings()
