@@ -13,7 +13,8 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   ``--shm`` the worker processes run twice more, with zenoh's same-host shared memory
   off (plain loopback TCP) and on in every process (camera, router, workers); with
   ``--opencv-threads N`` once more with OpenCV's own pool at N threads per worker
-  (``STILLPOINT_OPENCV_THREADS``; by default OpenCV's, one per core). The
+  (``STILLPOINT_OPENCV_THREADS``: 0 for OpenCV's default, one per core; the workers'
+  default is ``auto``, one thread until a feed renders its frames). The
   viewer takes the meta only, so the workers skip render and encode (as they do for
   every feed nobody watches); ``--watch`` subscribes it to the stabilized frames too.
 - ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
@@ -66,7 +67,7 @@ def free_port() -> int:
 
 
 def spawn(
-    argv: list[str], quiet: bool = True, shm: bool | None = None, opencv: int | None = None
+    argv: list[str], quiet: bool = True, shm: bool | None = None, opencv: str | None = None
 ) -> subprocess.Popen[bytes]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("STILLPOINT_")}
     env.update(
@@ -80,13 +81,13 @@ def spawn(
     if shm is not None:
         env["STILLPOINT_ZENOH_SHARED_MEMORY"] = str(shm).lower()
     if opencv is not None:
-        env["STILLPOINT_OPENCV_THREADS"] = str(opencv)
+        env["STILLPOINT_OPENCV_THREADS"] = opencv
     out = subprocess.DEVNULL if quiet else None
     return subprocess.Popen([sys.executable, *argv], cwd=ROOT, env=env, stdout=out, stderr=out)
 
 
 def worker(
-    wid: str, port: int, shm: bool | None = None, opencv: int | None = None
+    wid: str, port: int, shm: bool | None = None, opencv: str | None = None
 ) -> subprocess.Popen[bytes]:
     return spawn(
         ["-m", "service.cli", "worker", "--id", wid, "--zenoh-mode", "client",
@@ -163,7 +164,7 @@ def capacity(args: argparse.Namespace) -> None:
     # (processes, shared memory, OpenCV threads): zenoh's and OpenCV's defaults, then with
     # --opencv-threads that pool size in the workers, and with --shm same-host shared
     # memory off (plain loopback TCP) and on, everywhere
-    runs: list[tuple[int, bool | None, int | None]] = [(1, None, None), (args.workers, None, None)]
+    runs: list[tuple[int, bool | None, str | None]] = [(1, None, None), (args.workers, None, None)]
     if args.opencv_threads is not None:
         runs += [(args.workers, None, args.opencv_threads)]
     if args.shm:
@@ -447,6 +448,12 @@ def rest(args: argparse.Namespace) -> None:
                 serve.kill()
 
 
+def _opencv_threads(value: str) -> str:
+    if value != "auto" and not (value.isdigit() and int(value) <= 256):
+        raise argparse.ArgumentTypeError("auto, or a number of threads from 0 to 256")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
@@ -468,10 +475,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--opencv-threads",
-        type=int,
+        type=_opencv_threads,
         metavar="N",
-        help="capacity: also run the worker processes with OpenCV's pool at N threads "
-        "(STILLPOINT_OPENCV_THREADS)",
+        help="capacity: also run the worker processes with STILLPOINT_OPENCV_THREADS=N "
+        "(auto, 0: OpenCV's default pool, or a number of threads)",
     )
     p.add_argument(
         "--watch",

@@ -124,12 +124,11 @@ class Settings(BaseSettings):
         le=256,
         description="threads of each BLAS library (0: the library's default)",
     )
-    opencv_threads: int = Field(
+    opencv_threads: Literal["auto"] | Annotated[int, Field(ge=0, le=256)] = Field(
         DEFAULT_OPENCV_THREADS,
-        ge=0,
-        le=256,
-        description="threads of OpenCV's own pool in a process that runs feeds (0: OpenCV's "
-        "default, one per core; 1 pays where the feeds are read as meta only)",
+        description="threads of OpenCV's own pool in a process that runs feeds: auto, one "
+        "until a feed renders its frames, then OpenCV's default; 0: OpenCV's default (one "
+        "per core); N: N",
     )
     # cluster (issue 13; docs/DEPLOY.md "Cluster")
     workers: int = Field(

@@ -15,48 +15,52 @@ a bare ``cv2.warpPerspective`` interleaved with the gyro settings slowed from 17
 threadpoolctl limits the libraries loaded when it is called, so :func:`limit_blas` loads the
 three first.
 
-OpenCV's pool (one thread per core by default) splits each resize, filter, LK call and warp
-of a frame into stripes, and its threads spin after every call (docs/DEPLOY.md: about 4 ms
-of CPU per serial 1080p frame). Whether that pays depends on what the process's feeds do
-(docs/DEPLOY.md, "Measurements", 2026-12-25): a feed whose stabilized frames are
-watched warps every frame at full resolution, and the pool spreads that warp over the
-cores; a feed nobody watches estimates on small images only, where the pool's stripes
-and spinning cost more CPU than they save (one 720p engine loop: the same frames/s on
-one thread, on two thirds of the CPU). So OpenCV keeps its default unless
-``STILLPOINT_OPENCV_THREADS`` says otherwise: 1 for worker processes whose feeds are read
-as meta only (one worker per core: the feeds and the workers are the parallelism).
+OpenCV splits each resize, filter, LK call and warp into stripes over a pool of its own,
+one thread per core, whose threads spin after every call. Whether that pays depends on
+what the process's feeds do (docs/DEPLOY.md, "Measurements", 2026-12-25, 2 cores, SYNTHETIC 720p):
+
+- a feed nobody watches estimates on small images only, where the stripes and the spin
+  cost more than they save: one 720p engine loop ran at the same rate on one thread, on
+  about two thirds of the CPU, and 6 such feeds on 2 worker processes got 20.2-21.0
+  frames/s each on one thread against 15.9-18.2 with the pool;
+- a feed whose stabilized frames are watched warps every frame at full resolution, and
+  the pool spreads that warp over the cores: 4 watched feeds got 17.1-18.9 frames/s each
+  with the pool against 16.3-16.4 on one thread, and a 1080p25 feed's p99 added latency
+  was 49-52 ms against 59-65.
+
+``auto`` (the default) takes both: one thread while no feed of the process renders its
+frames, then OpenCV's default size from the first frame a feed renders, for the rest of
+the process's life. It switches once, and only up: OpenCV grows its pool safely while
+other threads call it (the next parallel call reads the new size and starts the threads
+under the pool's lock), but it stops the pool's threads for a smaller size without that
+lock, while another thread's call may be handing them its work.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+from typing import Literal
 
 log = logging.getLogger(__name__)
 
 DEFAULT_BLAS_THREADS = 1
 """``Settings.blas_threads``'s default."""
 
-DEFAULT_OPENCV_THREADS = 0
-"""``Settings.opencv_threads``'s default: OpenCV's own default, one thread per core."""
+AUTO: Literal["auto"] = "auto"
+
+OpenCvThreads = int | Literal["auto"]
+"""``Settings.opencv_threads``: ``auto``, 0 (OpenCV's default, one per core) or N."""
+
+DEFAULT_OPENCV_THREADS: OpenCvThreads = AUTO
+"""``Settings.opencv_threads``'s default."""
 
 
-def limit_threads(blas: int, opencv: int) -> None:
+def limit_threads(blas: int, opencv: OpenCvThreads) -> None:
     """What a process that runs feeds does first: :func:`limit_blas` and
-    :func:`limit_opencv` (``Settings.blas_threads`` and ``Settings.opencv_threads``)."""
+    ``OPENCV_POOL.configure`` (``Settings.blas_threads``, ``Settings.opencv_threads``)."""
     limit_blas(blas)
-    limit_opencv(opencv)
-
-
-def limit_opencv(threads: int) -> int:
-    """OpenCV's own pool to ``threads`` threads (0: leave it as it is, by default one per
-    core). Returns the threads OpenCV then uses."""
-    import cv2
-
-    if threads > 0:
-        cv2.setNumThreads(threads)
-    n = int(cv2.getNumThreads())
-    log.debug("OpenCV runs on %d thread(s)", n)
-    return n
+    OPENCV_POOL.configure(opencv)
 
 
 def limit_blas(threads: int) -> int:
@@ -77,3 +81,50 @@ def limit_blas(threads: int) -> int:
         ", ".join(f"{i['internal_api']} {i['num_threads']}" for i in libs),
     )
     return len(libs)
+
+
+class OpenCvPool:
+    """The process's OpenCV pool size: :meth:`configure` once, before any OpenCV work;
+    :meth:`rendering` from every frame a feed renders. Thread-safe."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._auto = False
+        self._full = 0  # OpenCV's own size, read before the first limit
+
+    def configure(self, threads: OpenCvThreads) -> int:
+        """``auto``: one thread until a feed renders; 0: OpenCV's default; N: N threads.
+        Returns the threads OpenCV uses now."""
+        import cv2
+
+        with self._lock:
+            if not self._full:
+                self._full = int(cv2.getNumThreads())
+            self._auto = threads == AUTO
+            if threads == AUTO:
+                cv2.setNumThreads(1)
+            elif threads > 0:
+                cv2.setNumThreads(threads)
+            return int(cv2.getNumThreads())
+
+    @property
+    def waiting(self) -> bool:
+        """Does the pool still wait for a rendering feed (``auto``, one thread)?"""
+        return self._auto
+
+    def rendering(self) -> None:
+        """A feed renders its frames: an ``auto`` pool grows to OpenCV's default, once."""
+        if not self._auto:  # the frame's fast path: no lock
+            return
+        import cv2
+
+        with self._lock:
+            if not self._auto:
+                return
+            self._auto = False
+            cv2.setNumThreads(self._full)
+        log.info("a feed renders its frames: OpenCV's pool grows to %d thread(s)", self._full)
+
+
+OPENCV_POOL = OpenCvPool()
+"""The process's pool (OpenCV has one per process)."""

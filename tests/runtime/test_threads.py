@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from service.runtime.threads import limit_blas, limit_opencv, limit_threads
+from service.runtime.threads import AUTO, OpenCvPool, limit_blas, limit_threads
 from service.settings import Settings
 
 
@@ -60,16 +60,27 @@ def two_opencv_threads() -> Iterator[None]:
         cv2.setNumThreads(before)
 
 
-def test_opencv_gets_the_limit(two_opencv_threads: None) -> None:
+def test_auto_runs_one_thread_until_a_feed_renders(two_opencv_threads: None) -> None:
     import cv2
 
-    assert limit_opencv(1) == cv2.getNumThreads() == 1
+    pool = OpenCvPool()
+    assert pool.configure(AUTO) == cv2.getNumThreads() == 1 and pool.waiting
+    pool.rendering()
+    assert cv2.getNumThreads() == 2 and not pool.waiting, "back to OpenCV's own size"
+    cv2.setNumThreads(3)
+    pool.rendering()  # once only: it never changes the size again
+    assert cv2.getNumThreads() == 3
 
 
-def test_zero_leaves_opencv_as_it_is(two_opencv_threads: None) -> None:
+def test_a_number_fixes_the_pool_and_zero_leaves_it(two_opencv_threads: None) -> None:
     import cv2
 
-    assert limit_opencv(0) == cv2.getNumThreads() == 2
+    pool = OpenCvPool()
+    assert pool.configure(1) == 1 and not pool.waiting
+    pool.rendering()
+    assert cv2.getNumThreads() == 1
+    cv2.setNumThreads(2)
+    assert OpenCvPool().configure(0) == cv2.getNumThreads() == 2
 
 
 def test_a_feed_process_limits_both_pools(two_blas_threads: None, two_opencv_threads: None) -> None:
@@ -80,12 +91,14 @@ def test_a_feed_process_limits_both_pools(two_blas_threads: None, two_opencv_thr
     assert cv2.getNumThreads() == 1
 
 
-def test_opencv_keeps_its_pool_unless_told(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_opencv_threads_setting(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("STILLPOINT_DEV_MODE", "true")
     monkeypatch.delenv("STILLPOINT_OPENCV_THREADS", raising=False)
-    assert Settings().opencv_threads == 0
-    monkeypatch.setenv("STILLPOINT_OPENCV_THREADS", "1")
-    assert Settings().opencv_threads == 1
-    monkeypatch.setenv("STILLPOINT_OPENCV_THREADS", "-1")
-    with pytest.raises(ValueError, match="opencv_threads"):
-        Settings()
+    assert Settings().opencv_threads == AUTO
+    for value, parsed in (("auto", AUTO), ("0", 0), ("1", 1), ("4", 4)):
+        monkeypatch.setenv("STILLPOINT_OPENCV_THREADS", value)
+        assert Settings().opencv_threads == parsed
+    for bad in ("-1", "257", "many"):
+        monkeypatch.setenv("STILLPOINT_OPENCV_THREADS", bad)
+        with pytest.raises(ValueError, match="opencv_threads"):
+            Settings()
