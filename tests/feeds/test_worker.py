@@ -176,6 +176,14 @@ def test_worker_processes_frames_and_applies_control(
     assert not worker.alive
 
 
+def _meta_client(transport: Transport, worker: FeedWorker, first: NDArray[np.uint8]) -> FeedClient:
+    """A client of ``worker``'s feed that reads its meta only (nobody watches the
+    frames), connected with ``first``."""
+    client = FeedClient(transport, worker.spec, watch_frames=False)
+    client.connect(first, 0, frames=False)
+    return client
+
+
 class _FlakyEngine(WrappedEngine):
     """A real Stabilizer that raises on every third frame (a bug in a stage)."""
 
@@ -193,8 +201,7 @@ def test_an_engine_fault_is_counted_and_the_feed_goes_on(
     worker = FeedWorker(FeedSpec(id="flaky"), service_transport, factory)
     worker.start()
     try:
-        client = FeedClient(client_transport, worker.spec, watch_frames=False)
-        client.connect(frames[0], 0, frames=False)
+        client = _meta_client(client_transport, worker, frames[0])
         for i in range(1, 12):
             client.send(frames[i], i)
             wait_until(partial(_handled, worker, i + 1), 10.0)
@@ -307,8 +314,7 @@ def test_opencv_pool_grows_from_the_first_rendered_frame(
     worker = FeedWorker(FeedSpec(id="pool"), service_transport, opencv_pool=pool)
     worker.start()
     try:
-        client = FeedClient(client_transport, worker.spec, watch_frames=False)
-        client.connect(frames[0], 0, frames=False)
+        client = _meta_client(client_transport, worker, frames[0])
         for i in range(1, 4):
             client.step(frames[i], i)
         assert pool.waiting and cv2.getNumThreads() == 1, "unwatched: nothing is rendered"
