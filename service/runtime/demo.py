@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
-    limit_threads(settings.blas_threads, settings.opencv_threads)
+    limit_threads(settings.blas_threads, settings.opencv_threads, settings.workers == 0)
     spec = FeedSpec(id=DEMO_FEED, engine=EngineConfig(method=Method(args.method)))
     deadline = None if args.duration is None else time.monotonic() + args.duration
     with StopSignal() as stop:

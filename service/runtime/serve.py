@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         workers = start_local_workers(settings)
         try:
             # this process runs feeds too when workers=0
-            limit_threads(settings.blas_threads, settings.opencv_threads)
+            limit_threads(settings.blas_threads, settings.opencv_threads, settings.workers == 0)
             from service.feeds import FeedStoreError
             from service.runtime.server import ServerStartError
             from service.runtime.service import running_service

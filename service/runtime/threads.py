@@ -56,11 +56,14 @@ DEFAULT_OPENCV_THREADS: OpenCvThreads = AUTO
 """``Settings.opencv_threads``'s default."""
 
 
-def limit_threads(blas: int, opencv: OpenCvThreads) -> None:
-    """What a process that runs feeds does first: :func:`limit_blas` and
-    ``OPENCV_POOL.configure`` (``Settings.blas_threads``, ``Settings.opencv_threads``)."""
+def limit_threads(blas: int, opencv: OpenCvThreads, runs_feeds: bool = True) -> None:
+    """What a real-time process does first: :func:`limit_blas`, and in a process that
+    runs feeds ``OPENCV_POOL.configure`` (``Settings.blas_threads``,
+    ``Settings.opencv_threads``). A control plane whose feeds run in worker processes
+    keeps OpenCV as it is (its own OpenCV work: the demo's publisher, snapshots)."""
     limit_blas(blas)
-    OPENCV_POOL.configure(opencv)
+    if runs_feeds:
+        OPENCV_POOL.configure(opencv)
 
 
 def limit_blas(threads: int) -> int:

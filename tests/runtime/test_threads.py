@@ -91,6 +91,16 @@ def test_a_feed_process_limits_both_pools(two_blas_threads: None, two_opencv_thr
     assert cv2.getNumThreads() == 1
 
 
+def test_a_control_plane_keeps_opencv_as_it_is(
+    two_blas_threads: None, two_opencv_threads: None
+) -> None:
+    import cv2
+
+    limit_threads(1, AUTO, runs_feeds=False)  # its feeds run in worker processes
+    assert set(blas_threads()) == {1}
+    assert cv2.getNumThreads() == 2
+
+
 def test_opencv_threads_setting(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("STILLPOINT_DEV_MODE", "true")
     monkeypatch.delenv("STILLPOINT_OPENCV_THREADS", raising=False)
