@@ -46,10 +46,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter, ValidationError
 
 from service.cluster.ownership import owner
 from service.cluster.registry import RegistryServer
 from service.feeds.models import FeedSpec
+from service.runtime.threads import OpenCvThreads
 from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import FrameMeta, Message, Transport, ZenohOptions, encode_frame
 from service.transport.session import Channel
@@ -449,9 +451,11 @@ def rest(args: argparse.Namespace) -> None:
 
 
 def _opencv_threads(value: str) -> str:
-    if value != "auto" and not (value.isdigit() and int(value) <= 256):
-        raise argparse.ArgumentTypeError("auto, or a number of threads from 0 to 256")
-    return value
+    """A ``STILLPOINT_OPENCV_THREADS`` value, checked as the workers' Settings check it."""
+    try:
+        return str(TypeAdapter(OpenCvThreads).validate_python(value))
+    except ValidationError as exc:
+        raise argparse.ArgumentTypeError("auto, or a number of threads from 0 to 256") from exc
 
 
 def main(argv: list[str] | None = None) -> int:

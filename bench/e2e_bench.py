@@ -121,14 +121,21 @@ def _service_main(
 ) -> None:
     if switch_ms is not None:
         sys.setswitchinterval(switch_ms / 1e3)
-    from service.runtime.threads import AUTO, DEFAULT_BLAS_THREADS, limit_threads
+    from pydantic import TypeAdapter
+
+    from service.runtime.threads import (
+        DEFAULT_BLAS_THREADS,
+        DEFAULT_OPENCV_THREADS,
+        OpenCvThreads,
+        limit_threads,
+    )
 
     # as `stillpoint serve` runs its feeds (STILLPOINT_BLAS_THREADS: 0 measures without
     # its limit; STILLPOINT_OPENCV_THREADS: auto, 0 for OpenCV's default, or N threads)
-    opencv = os.environ.get("STILLPOINT_OPENCV_THREADS", AUTO)
+    opencv = os.environ.get("STILLPOINT_OPENCV_THREADS", DEFAULT_OPENCV_THREADS)
     limit_threads(
         int(os.environ.get("STILLPOINT_BLAS_THREADS", DEFAULT_BLAS_THREADS)),
-        AUTO if opencv == AUTO else int(opencv),
+        TypeAdapter(OpenCvThreads).validate_python(opencv),
     )
     from service.engine.config import EngineConfig, Method
     from service.feeds import FeedManager

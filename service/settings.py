@@ -19,7 +19,7 @@ from typing import Annotated, Literal, Self
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.runtime.threads import DEFAULT_BLAS_THREADS, DEFAULT_OPENCV_THREADS
+from service.runtime.threads import DEFAULT_BLAS_THREADS, DEFAULT_OPENCV_THREADS, OpenCvThreads
 from service.transport.config import DEFAULT_ENDPOINT, Endpoints, ZenohMode, ZenohOptions
 
 MIN_API_KEY_LENGTH = 16
@@ -124,7 +124,7 @@ class Settings(BaseSettings):
         le=256,
         description="threads of each BLAS library (0: the library's default)",
     )
-    opencv_threads: Literal["auto"] | Annotated[int, Field(ge=0, le=256)] = Field(
+    opencv_threads: OpenCvThreads = Field(
         DEFAULT_OPENCV_THREADS,
         description="threads of OpenCV's own pool in a process that runs feeds: auto, one "
         "until a feed renders its frames, then OpenCV's default; 0: OpenCV's default (one "

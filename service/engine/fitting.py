@@ -194,10 +194,7 @@ LEAST_SQUARES: dict[Space, Callable[[], ModelFitter]] = {
 
 
 def fitters_for(
-    space: Space,
-    ransac_threshold: float,
-    refine_iters: int = 0,
-    short_fit: ShortFit = ShortFit.LMEDS,
+    space: Space, ransac_threshold: float, refine_iters: int, short_fit: ShortFit
 ) -> FitterPair:
     """The fitter pair of a warp space; ``refine_iters`` > 0 wraps both in
     :class:`RefinedFitter` (0: the paper's estimators as they are); ``short_fit`` RANSAC

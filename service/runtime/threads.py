@@ -40,7 +40,9 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Literal
+from typing import Annotated, Literal
+
+from pydantic import Field
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +51,7 @@ DEFAULT_BLAS_THREADS = 1
 
 AUTO: Literal["auto"] = "auto"
 
-OpenCvThreads = int | Literal["auto"]
+OpenCvThreads = Literal["auto"] | Annotated[int, Field(ge=0, le=256)]
 """``Settings.opencv_threads``: ``auto``, 0 (OpenCV's default, one per core) or N."""
 
 DEFAULT_OPENCV_THREADS: OpenCvThreads = AUTO
