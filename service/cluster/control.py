@@ -65,6 +65,10 @@ QUERY_TIMEOUT_S = 2.0
 OWNER_WAIT_S = 3.0
 """How long a reset or snapshot waits for the owner to take a feed just created or moved
 (typically 0.1-0.3 s on one machine) before it answers 503."""
+DOUBLED_S = 2.0
+"""How long a feed must answer from more than one worker before ``/health`` says so: a
+move never has two owners (the old one closes the feed's control key before it stops,
+the new one declares it after the hand-over), but a start may overlap for a moment."""
 _ERRORS: dict[str, type[Exception]] = {
     "FeedNotFoundError": FeedNotFoundError,
     "FeedUnavailableError": FeedUnavailableError,
@@ -104,6 +108,8 @@ class ClusterFeedService:
         self._deleted: dict[str, tuple[float, str]] = {}  # tombstones: feed -> version
         self._entries_sub: Any = None
         self._entries_q: Queryable | None = None
+        self._doubled: dict[str, tuple[float, int]] = {}  # feed -> (since, workers answering)
+        self._doubled_said: set[str] = set()
 
     # ---- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -361,7 +367,39 @@ class ClusterFeedService:
                 out.append("no live worker: no feed is processed")
             elif live < expected:
                 out.append(f"{live} of {expected} local workers are live (starting)")
+            now = time.monotonic()
+            doubled = {f: n for f, (since, n) in self._doubled.items() if now - since >= DOUBLED_S}
+        for feed_id, n in sorted(doubled.items()):
+            names = self._runners(feed_id)
+            text = (
+                f"feed {feed_id!r} runs on {n} workers at once"
+                + (f" ({', '.join(names)})" if names else "")
+                + ": they do not see each other's liveliness (run workers as zenoh clients "
+                "of the routers; a router does not forward between its peers)"
+            )
+            out.append(text)
+            if feed_id not in self._doubled_said:
+                self._doubled_said.add(feed_id)
+                log.error("%s", text)
         return out
+
+    def _runners(self, feed_id: str) -> builtins.list[str]:
+        """The workers whose stats answer for the feed (every one that runs it)."""
+        try:
+            replies = get(
+                self._transport, keys.ctl_key(feed_id, "stats"), timeout=1.0, all_replies=True
+            )
+        except (TransportError, QueryFailed):
+            return []
+        names: set[str] = set()
+        for reply in replies:
+            try:
+                worker = FeedStats.model_validate_json(reply.payload).worker
+            except ValueError:
+                continue
+            if worker:
+                names.add(worker)
+        return sorted(names)
 
     # ---- run time (the owner) --------------------------------------------------------
     def _ctl(
@@ -440,8 +478,22 @@ class ClusterFeedService:
         except (TransportError, QueryFailed):
             replies = []
         out = dict.fromkeys(alive, False)
+        answers = dict.fromkeys(alive, 0)  # one per worker that runs the feed
         for reply in replies:
             feed_id = reply.key.split("/")[-2]
             if feed_id in out:
                 out[feed_id] = out[feed_id] or bool(json.loads(reply.payload))
+                answers[feed_id] += 1
+        now = time.monotonic()
+        with self._lock:
+            for feed_id, n in answers.items():
+                if n > 1:
+                    since = self._doubled.get(feed_id, (now, n))[0]
+                    self._doubled[feed_id] = (since, n)
+                elif self._doubled.pop(feed_id, None) is not None:
+                    self._doubled_said.discard(feed_id)
+                    log.info("feed %s runs on one worker again", feed_id)
+            for gone in set(self._doubled) - set(answers):
+                del self._doubled[gone]
+                self._doubled_said.discard(gone)
         return out

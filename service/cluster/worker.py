@@ -32,7 +32,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.cluster import keys
 from service.cluster.ownership import owner
@@ -40,7 +40,7 @@ from service.cluster.registry import read_registry
 from service.cluster.statestore import FeedState, StateCache, publish_state
 from service.feeds.manager import FeedManager
 from service.feeds.models import FeedSpec
-from service.transport import Transport, TransportError
+from service.transport import DEFAULT_ENDPOINT, Transport, TransportError
 from service.transport.cluster import (
     Queryable,
     QueryFailed,
@@ -52,6 +52,9 @@ from service.transport.cluster import (
     served,
     watch_liveliness,
 )
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -434,11 +437,40 @@ class ClusterWorker:
 
 
 # ---- the command ---------------------------------------------------------------------
+def client_defaults(settings: Settings) -> dict[str, Any]:
+    """The zenoh mode and endpoints a worker takes when it is told none.
+
+    Ownership needs every worker to see every other's liveliness token. A client of the
+    routers does (a router forwards between its clients); a peer sees only the sessions it
+    is connected to, since a router does not forward between its peers, and a peer that
+    listens nowhere cannot be reached by the others. Two peer workers of one router each
+    saw itself alone and ran every feed. So a worker is a client unless a flag,
+    ``STILLPOINT_ZENOH_MODE`` or a zenoh config file says otherwise, and a client of the
+    local router (``stillpoint serve``'s, on :data:`DEFAULT_ENDPOINT`) unless told where.
+    """
+    told = settings.model_fields_set
+    if "zenoh_mode" in told or settings.zenoh_config_file is not None:
+        return {}
+    update: dict[str, Any] = {"zenoh_mode": "client"}
+    if "zenoh_connect" not in told:
+        update["zenoh_connect"] = (DEFAULT_ENDPOINT,)
+    return update
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", help="worker id (default: host-pid-random)")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh connect")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"zenoh connect (a client with none: {DEFAULT_ENDPOINT}, the local router)",
+    )
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help="zenoh listen")
-    parser.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
+    parser.add_argument(
+        "--zenoh-mode",
+        choices=["peer", "client", "router"],
+        help="zenoh mode (default client: a peer does not see the workers of other peers)",
+    )
     parser.add_argument("--zenoh-config", help="zenoh JSON5 config file")
     parser.add_argument("--log-level", help="DEBUG, INFO, WARNING, ...")
     parser.add_argument(
@@ -459,10 +491,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         # a worker serves no REST API: the API key rules do not apply to it
         settings = settings_from(args, api_host="127.0.0.1", dev_mode=True)
+        client = client_defaults(settings)
+        if client:
+            settings = settings_from(args, api_host="127.0.0.1", dev_mode=True, **client)
     except ValidationError as exc:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
+    if settings.zenoh_mode == "peer":
+        log.warning(
+            "worker in zenoh peer mode: it sees only the workers it is connected to directly "
+            "(a router does not forward between its peers), and a worker it does not see "
+            "runs the same feeds; run workers as clients of the routers (the default)"
+        )
     limit_threads(settings.blas_threads, settings.opencv_threads)
     with StopSignal() as stop:
 

@@ -87,3 +87,69 @@ def test_workers_started_before_any_control_plane_take_their_feeds_at_once(
                 assert w0.owned() == []
     assert "runs nowhere" in caplog.text
     assert "no hand-over" not in caplog.text
+
+
+def _router_and_workers(
+    mode: str,
+) -> tuple[Transport, list[Transport]]:
+    """A control plane's router on a free loopback port, and two worker sessions of
+    ``mode`` connected to it (not opened)."""
+    from service.transport.config import loopback_options
+    from tests.fixtures import free_port
+
+    port = free_port()
+    router = Transport(loopback_options(port, listen=True).model_copy(update={"mode": "router"}))
+    workers = [
+        Transport(loopback_options(port, listen=False).model_copy(update={"mode": mode}))
+        for _ in range(2)
+    ]
+    return router, workers
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_health_names_a_feed_that_two_workers_run_at_once(
+    mode: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Two peer workers of one router do not see each other's liveliness (a router does
+    not forward between its peers; a peer that listens nowhere cannot be reached), so
+    each owns every feed, for ever. Nothing said so. The control plane sees both answer
+    for the feed, and /health names the feed and both workers; clients of the router see
+    each other and split the feeds, and nothing is said."""
+    from service.cluster import control
+    from service.cluster.worker import ClusterWorker
+    from tests.fixtures import wait_until
+
+    monkeypatch.setattr(control, "DOUBLED_S", 0.0)
+    specs = [
+        FeedSpec.model_validate({"id": f"mast{i}", "engine": {"method": "raw"}}) for i in range(4)
+    ]
+    router, sessions = _router_and_workers(mode)
+    with (
+        router,
+        sessions[0],
+        sessions[1],
+        caplog.at_level(logging.INFO, logger="service.cluster.control"),
+        ClusterFeedService(router, MemoryStore(specs)) as cp,
+        ClusterWorker(sessions[0], "w0") as w0,
+        ClusterWorker(sessions[1], "w1") as w1,
+    ):
+        ids = [s.id for s in specs]
+        if mode == "peer":
+            assert wait_until(lambda: w0.owned() == w1.owned() == ids, 20.0)
+            assert w0.live() == {"w0"} and w1.live() == {"w1"}  # the cause
+            # both answer for every feed once their control keys are routed to the router
+            assert wait_until(lambda: len(cp.workers_alive()) == 4 and len(cp.problems()) == 4)
+            problems = cp.problems()
+            assert "feed 'mast0' runs on 2 workers at once (w0, w1)" in problems[0]
+            assert caplog.text.count("runs on 2 workers at once") == 4
+            cp.workers_alive()  # said once per feed, not per health call
+            assert len(cp.problems()) == 4
+            assert caplog.text.count("runs on 2 workers at once") == 4
+        else:
+            assert wait_until(
+                lambda: sorted(w0.owned() + w1.owned()) == ids and w0.live() == w1.live(),
+                20.0,
+            )
+            assert wait_until(lambda: all(cp.workers_alive().values()), 20.0)
+            assert cp.problems() == []
+            assert "at once" not in caplog.text
