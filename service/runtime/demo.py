@@ -19,28 +19,29 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
-from service.api.protocols import ProblemSource, WorkerHealthSource
 from service.argtypes import at_least, positive
 from service.engine.config import EngineConfig, Method
-from service.feeds import FeedNotFoundError, FeedSpec, FeedStats, FeedStoreError
-from service.runtime.demo_source import DemoPublisher, PublisherError
 from service.runtime.serve import configure_logging, settings_error
-from service.runtime.server import ServerStartError
-from service.runtime.service import RunningService, running_service
 from service.runtime.signals import StopSignal
 from service.runtime.threads import limit_threads
 from service.settings import Settings
-from service.sim.synthetic import MIN_SIDE
-from service.transport import TransportError
+
+if TYPE_CHECKING:  # the API and feed stack is imported in run(), after the workers start
+    from service.cluster.local import LocalWorkers
+    from service.feeds import FeedSpec, FeedStats
+    from service.runtime.service import RunningService
 
 DEMO_FEED = "demo"
 PRESETS = ("calm", "windy", "heavy_traffic")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from service.sim.synthetic import MIN_SIDE
+
     port, side = at_least(int, 1), at_least(int, MIN_SIDE)
     parser.add_argument("--port", type=port, default=8000, help="REST API port (127.0.0.1)")
     parser.add_argument("--zenoh-port", type=port, default=7447, help="zenoh port (127.0.0.1)")
@@ -131,6 +132,8 @@ def banner(svc: RunningService, spec: FeedSpec, api_key: str, source: str) -> st
 
 
 def _print_stats(svc: RunningService) -> None:
+    from service.feeds import FeedNotFoundError
+
     for spec in svc.manager.list():
         try:
             print(stats_line(svc.manager.stats(spec.id)), flush=True)
@@ -146,6 +149,8 @@ def _wait_running(svc: RunningService, feed_id: str, stop: StopSignal) -> bool:
     """Whether the feed's stage threads run (with worker processes: once every local worker
     is live and the feed's owner runs it), within WORKER_START_S; True at once for
     in-process feeds."""
+    from service.api.protocols import ProblemSource, WorkerHealthSource
+
     manager = svc.manager
     if not isinstance(manager, WorkerHealthSource):
         return True
@@ -167,39 +172,65 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
+    if args.input is not None and not Path(args.input).is_file():
+        print(f"stillpoint demo: --input {args.input}: no such file", file=sys.stderr)
+        return 1
+    from service.cluster.local import start_local_workers
+
+    with StopSignal() as stop:
+        # the local workers first, as serve does: their imports overlap the ones below
+        workers = start_local_workers(settings)
+        try:
+            return _run(args, settings, api_key, stop, workers)
+        finally:
+            if workers is not None:  # closed with the service, unless it never started
+                workers.close()
+
+
+def _run(
+    args: argparse.Namespace,
+    settings: Settings,
+    api_key: str,
+    stop: StopSignal,
+    workers: LocalWorkers | None,
+) -> int:
     limit_threads(settings.blas_threads, settings.opencv_threads, settings.workers == 0)
+    from service.feeds import FeedSpec, FeedStoreError
+    from service.runtime.demo_source import DemoPublisher, PublisherError
+    from service.runtime.server import ServerStartError
+    from service.runtime.service import running_service
+    from service.transport import TransportError
+
     spec = FeedSpec(id=DEMO_FEED, engine=EngineConfig(method=Method(args.method)))
     deadline = None if args.duration is None else time.monotonic() + args.duration
-    with StopSignal() as stop:
-        try:
-            # the source first: a missing --input is reported before anything starts
-            publisher = DemoPublisher.from_args(
-                args, endpoint=settings.zenoh_listen[0], key=spec.resolved_input_key
-            )
-            with running_service(settings) as svc:
-                svc.manager.create(spec)
-                if not _wait_running(svc, spec.id, stop):
-                    print("stillpoint demo: no feed worker started in time", file=sys.stderr)
-                    return 1
-                with publisher:
-                    print(banner(svc, spec, api_key, publisher.describe()), flush=True)
-                    next_line = time.monotonic() + args.stats_every
-                    while not stop.wait(0.1):
-                        now = time.monotonic()
-                        if deadline is not None and now >= deadline:
-                            break
-                        if not svc.server.running:
-                            print("stillpoint demo: the API server stopped", file=sys.stderr)
-                            return 1
-                        if publisher.failed is not None:
-                            print(f"stillpoint demo: {publisher.failed}", file=sys.stderr)
-                            return 1
-                        if now >= next_line:
-                            _print_stats(svc)
-                            next_line = now + args.stats_every
-                print("stopping...", flush=True)
-        except (TransportError, FeedStoreError, ServerStartError, PublisherError) as exc:
-            print(f"stillpoint demo: {exc}", file=sys.stderr)
-            return 1
+    try:
+        publisher = DemoPublisher.from_args(
+            args, endpoint=settings.zenoh_listen[0], key=spec.resolved_input_key
+        )
+        with running_service(settings, workers=workers) as svc:
+            svc.manager.create(spec)
+            if not _wait_running(svc, spec.id, stop):
+                print("stillpoint demo: no feed worker started in time", file=sys.stderr)
+                return 1
+            with publisher:
+                print(banner(svc, spec, api_key, publisher.describe()), flush=True)
+                next_line = time.monotonic() + args.stats_every
+                while not stop.wait(0.1):
+                    now = time.monotonic()
+                    if deadline is not None and now >= deadline:
+                        break
+                    if not svc.server.running:
+                        print("stillpoint demo: the API server stopped", file=sys.stderr)
+                        return 1
+                    if publisher.failed is not None:
+                        print(f"stillpoint demo: {publisher.failed}", file=sys.stderr)
+                        return 1
+                    if now >= next_line:
+                        _print_stats(svc)
+                        next_line = now + args.stats_every
+            print("stopping...", flush=True)
+    except (TransportError, FeedStoreError, ServerStartError, PublisherError) as exc:
+        print(f"stillpoint demo: {exc}", file=sys.stderr)
+        return 1
     print("stillpoint demo stopped", flush=True)
     return 0
