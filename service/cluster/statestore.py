@@ -31,7 +31,7 @@ from service.transport.cluster import Queryable, Request, get, put
 class FeedState:
     feed: str
     worker: str
-    t: float  # wall clock of the snapshot
+    t: float  # wall clock of the snapshot, or just after the newest state its owner had seen
     seq: int  # per owner and feed, increasing
     engine: dict[str, Any]
     reason: str = "periodic"  # periodic, reference, handover
@@ -116,19 +116,23 @@ class StateCache:
             entry = self._latest.get(feed)
         return None if entry is None else FeedState.from_bytes(entry[1])
 
-    def wait_handover(
-        self, feed: str, worker: str, after: float, timeout: float
-    ) -> FeedState | None:
-        """Wait until ``worker`` has put its hand-over state of ``feed`` (one newer than
-        ``after``), at most ``timeout`` s; then the newest state there is (None: none)."""
+    def newest_t(self, feed: str) -> float | None:
+        """The time of the newest state of ``feed`` this cache holds."""
+        with self._lock:
+            entry = self._latest.get(feed)
+        return None if entry is None else entry[0]
+
+    def wait_handover(self, feed: str, worker: str, timeout: float) -> FeedState | None:
+        """Wait until the newest state of ``feed`` is ``worker``'s hand-over, at most
+        ``timeout`` s; then the newest state there is (None: none). No clock is compared:
+        a hand-over that no newer state follows is the feed's state since ``worker``
+        stopped it, however long ago (and whatever the machines' clocks say)."""
         deadline = time.monotonic() + timeout
         with self._lock:
             while True:
                 entry = self._latest.get(feed)
                 state = None if entry is None else FeedState.from_bytes(entry[1])
-                if state is not None and (
-                    state.reason == "handover" and state.worker == worker and state.t > after
-                ):
+                if state is not None and state.reason == "handover" and state.worker == worker:
                     return state
                 left = deadline - time.monotonic()
                 if left <= 0:

@@ -31,6 +31,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -92,6 +93,7 @@ class _Owned:
     seq: int = 0
     last_state: float = 0.0
     reference: int | None = None
+    t: float = 0.0  # of the last state put
 
 
 class ClusterWorker:
@@ -108,6 +110,7 @@ class ClusterWorker:
         max_feeds: int = 64,
         feed_nice: int = 10,
         no_control_plane_s: float = NO_CONTROL_PLANE_S,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.id = worker_id or new_worker_id()
         self._transport = transport
@@ -137,6 +140,7 @@ class ClusterWorker:
         self._no_control_plane_s = no_control_plane_s
         self._answered = time.monotonic()  # when a control plane last answered (or start)
         self._unanswered_said = False
+        self._clock = clock  # the wall clock of the states' times (a test skews it)
 
     # ---- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -284,7 +288,6 @@ class ClusterWorker:
         """Start ``spec`` here, from the newest registration state there is. ``prev_live``:
         the live set when somebody may have run the feed (empty for a new feed)."""
         assert self._cache is not None
-        t0 = time.time()
         previous = owner(spec.id, prev_live - {self.id})  # not this worker: it does not run it
         latest = self._cache.fetch(spec.id)
         if (
@@ -301,7 +304,7 @@ class ClusterWorker:
         if previous is not None and previous != self.id and previous in live:
             # a planned move: the old owner is alive and stops the feed; wait for its
             # final (handover) state rather than run the feed twice
-            state = self._wait_handover(spec.id, previous, t0)
+            state = self._wait_handover(spec.id, previous)
         else:
             state = latest
         engine = None if state is None else state.engine
@@ -321,12 +324,10 @@ class ClusterWorker:
             "worker %s took feed %s (%s)",
             self.id,
             spec.id,
-            "fresh"
-            if state is None
-            else f"state of {state.worker}, {time.time() - state.t:.2f} s old",
+            "fresh" if state is None else f"state of {state.worker}, seq {state.seq}",
         )
 
-    def _wait_handover(self, feed_id: str, previous: str, t0: float) -> FeedState | None:
+    def _wait_handover(self, feed_id: str, previous: str) -> FeedState | None:
         """The old owner's hand-over state, waited for while it is alive (at most
         ``handover_wait_s``, or :data:`RELEASE_GRACE_S` when no worker serves the feed's
         control key); then the newest state there is."""
@@ -339,7 +340,7 @@ class ClusterWorker:
         deadline = time.monotonic() + wait
         while True:
             left = deadline - time.monotonic()
-            state = self._cache.wait_handover(feed_id, previous, t0 - 2.0, min(0.1, left))
+            state = self._cache.wait_handover(feed_id, previous, min(0.1, left))
             done = state is not None and state.reason == "handover" and state.worker == previous
             if done or left <= 0 or self._stop.is_set():
                 if not done and left <= 0 and idle:
@@ -398,7 +399,14 @@ class ClusterWorker:
 
     def _put_state(self, feed_id: str, owned: _Owned, engine: dict[str, Any], why: str) -> None:
         owned.seq += 1
-        state = FeedState(feed_id, self.id, time.time(), owned.seq, engine, why)
+        assert self._cache is not None
+        # ordered after every state of the feed this worker has seen, whatever the clocks
+        # of the machines say (as the registry's versions are): a new owner whose clock is
+        # behind the old one's had its states refused by every cache until its clock caught
+        # up, and a failover meanwhile restored the old owner's
+        newest = max(self._cache.newest_t(feed_id) or 0.0, owned.t)
+        t = owned.t = max(self._clock(), newest + 1e-3)
+        state = FeedState(feed_id, self.id, t, owned.seq, engine, why)
         try:
             publish_state(self._transport, state)
         except TransportError as exc:
