@@ -15,12 +15,14 @@ or a deletion) with a version (wall clock of the change, then the control plane'
 put on ``stillpoint/@registry/spec/<feed>``; every control plane applies entries newer
 than its own (last writer wins) and persists them in its state file, and answers queries
 on those keys, which a control plane that starts asks first. Definitions read from the
-files (state and feeds file) have version 0: any entry made at run time wins over them.
+files (state and feeds file) have version 0: any entry made at run time wins over them;
+between files, the definition's digest (:func:`file_version`).
 """
 
 from __future__ import annotations
 
 import builtins
+import hashlib
 import json
 import logging
 import os
@@ -69,6 +71,19 @@ DOUBLED_S = 2.0
 """How long a feed must answer from more than one worker before ``/health`` says so: a
 move never has two owners (the old one closes the feed's control key before it stops,
 the new one declares it after the hand-over), but a start may overlap for a moment."""
+FILE_ORIGIN = "file-"
+
+
+def file_version(spec: FeedSpec) -> tuple[float, str]:
+    """The version of a definition read from a file (the state or the feeds file): time 0,
+    older than any change made at run time, and the definition's digest as its origin.
+    Control planes whose files define a feed differently then all serve the same one (the
+    greater digest); with one empty origin for all, each kept its own, and the workers
+    read the two in turn (the feed changed its method every second or so)."""
+    digest = hashlib.blake2b(spec.model_dump_json().encode(), digest_size=8).hexdigest()
+    return (0.0, f"{FILE_ORIGIN}{digest}")
+
+
 _ERRORS: dict[str, type[Exception]] = {
     "FeedNotFoundError": FeedNotFoundError,
     "FeedUnavailableError": FeedUnavailableError,
@@ -132,7 +147,7 @@ class ClusterFeedService:
                 self._specs[spec.id] = spec
             if overridden:
                 self._persist()
-            self._versions = dict.fromkeys(self._specs, (0.0, ""))
+            self._versions = {f: file_version(s) for f, s in self._specs.items()}
             self._entries_sub = self._transport.subscribe(
                 f"{keys.REGISTRY_SPECS}/*", self._on_entry
             )
@@ -249,6 +264,19 @@ class ClusterFeedService:
             if version[1] == self.id:
                 return False
             current = self._versions.get(feed_id) or self._deleted.get(feed_id)
+            files_differ = (
+                current is not None
+                and version[0] == current[0] == 0.0
+                and version[1] != current[1]
+                and spec is not None
+            )
+            if files_differ:  # two control planes' files disagree: say so on both sides
+                log.warning(
+                    "registry: feed %s is defined differently in another control plane's "
+                    "files; every control plane serves the definition of digest %s",
+                    feed_id,
+                    max(version, current or version)[1].removeprefix(FILE_ORIGIN),
+                )
             if current is not None and version <= current:
                 return False
             if spec is None:

@@ -153,3 +153,36 @@ def test_health_names_a_feed_that_two_workers_run_at_once(
             assert wait_until(lambda: all(cp.workers_alive().values()), 20.0)
             assert cp.problems() == []
             assert "at once" not in caplog.text
+
+
+def test_control_planes_whose_files_disagree_on_a_feed_serve_one_definition(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Two control planes whose feeds files define one feed differently: both versions
+    were 0 with one empty origin, so each kept its own, and the workers, which read the
+    union of the answers, got either in turn (28 and 12 of 40 reads): the feed switched
+    its method every second or so. The definition's digest breaks the tie, so all
+    serve the same one and say that the files differ; a change at run time still wins."""
+    from service.cluster.registry import read_registry
+    from service.feeds.models import FeedPatch
+    from tests.fixtures import wait_until
+
+    a = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "combi-per"}})
+    b = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "reglpos-per"}})
+    router, (second, reader) = _router_and_workers("client")
+    with (
+        router,
+        second,
+        reader,
+        caplog.at_level(logging.WARNING, logger="service.cluster.control"),
+        ClusterFeedService(router, MemoryStore(), predefined=[a]) as cp1,
+        ClusterFeedService(second, MemoryStore(), predefined=[b]) as cp2,
+    ):
+        # the second asked the first at its start, and the first hears the second's entry
+        assert wait_until(lambda: cp1.get("mast1") == cp2.get("mast1"), 10.0)
+        served = cp1.get("mast1")
+        reads = [read_registry(reader) for _ in range(20)]
+        assert all(r is not None and r["mast1"] == served for r in reads)
+        assert "defined differently in another control plane's files" in caplog.text
+        patched = cp2.update("mast1", FeedPatch.model_validate({"engine": {"method": "raw"}}))
+        assert wait_until(lambda: cp1.get("mast1") == patched, 10.0)
