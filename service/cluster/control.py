@@ -67,6 +67,8 @@ QUERY_TIMEOUT_S = 2.0
 OWNER_WAIT_S = 3.0
 """How long a reset or snapshot waits for the owner to take a feed just created or moved
 (typically 0.1-0.3 s on one machine) before it answers 503."""
+SYNC_PERIOD_S = 10.0
+"""How often a control plane asks the others for their registry entries (anti-entropy)."""
 DOUBLED_S = 2.0
 """How long a feed must answer from more than one worker before ``/health`` says so: a
 move never has two owners (the old one closes the feed's control key before it stops,
@@ -103,6 +105,7 @@ class ClusterFeedService:
         predefined: Sequence[FeedSpec] = (),
         max_feeds: int = 64,
         query_timeout_s: float = QUERY_TIMEOUT_S,
+        sync_period_s: float = SYNC_PERIOD_S,
     ) -> None:
         self._transport = transport
         self._store: FeedStore = store if store is not None else MemoryStore()
@@ -125,6 +128,10 @@ class ClusterFeedService:
         self._entries_q: Queryable | None = None
         self._doubled: dict[str, tuple[float, int]] = {}  # feed -> (since, workers answering)
         self._doubled_said: set[str] = set()
+        self._sync_period = sync_period_s
+        self._files_said: set[tuple[str, ...]] = set()
+        self._stop_sync = threading.Event()
+        self._sync_thread: threading.Thread | None = None
 
     # ---- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -154,17 +161,9 @@ class ClusterFeedService:
             self._entries_q = Queryable(
                 self._transport, f"{keys.REGISTRY_SPECS}/*", self._answer_entries
             )
-            try:  # what the other control planes know (newer entries win); not our own
-                # queryable: it waits for the lock this start holds (the query timed out)
-                replies = get(
-                    self._transport, f"{keys.REGISTRY_SPECS}/*", all_replies=True, remote_only=True
-                )
-            except (TransportError, QueryFailed) as exc:
-                log.warning("registry: other control planes not asked: %s", exc)
-                replies = []
-            changed = [self._apply(r.payload, persist=False) for r in replies]
-            if any(changed):
-                self._persist()
+            # what the other control planes know (newer entries win); not our own
+            # queryable: it waits for the lock this start holds (the query timed out)
+            self._sync()
             for feed_id in self._specs:  # ours, for those that lack them
                 self._announce(feed_id)
             self._cache = StateCache(self._transport)
@@ -173,9 +172,45 @@ class ClusterFeedService:
             self._live |= {keys.worker_of(k) for k in existing}
             self._registry = RegistryServer(self._transport, self.list)
             self._registry.changed()
+            self._sync_thread = threading.Thread(
+                target=self._sync_loop, name="registry-sync", daemon=True
+            )
+            self._sync_thread.start()
         log.info("control plane started with %d feed(s)", len(self._specs))
 
+    def _sync(self) -> bool:
+        """Ask the other control planes for their entries and apply the newer ones (the
+        state file saved once if any changed); whether any changed."""
+        try:
+            replies = get(
+                self._transport, f"{keys.REGISTRY_SPECS}/*", all_replies=True, remote_only=True
+            )
+        except (TransportError, QueryFailed) as exc:
+            log.warning("registry: other control planes not asked: %s", exc)
+            return False
+        changed = [self._apply(r.payload, persist=False) for r in replies]
+        if any(changed):
+            with self._lock:
+                self._persist()
+        return any(changed)
+
+    def _sync_loop(self) -> None:
+        """Anti-entropy: an entry put while this control plane was cut off (a router that
+        died, a reconnect) is lost for it, and it served the older definition until the
+        next change, with the workers reading both in turn. Every ``sync_period_s`` it asks
+        the others again, so the registries meet within that period."""
+        while not self._stop_sync.wait(self._sync_period):
+            try:
+                if self._sync():
+                    self._changed()
+            except Exception:  # the loop must survive anything (a closing session)
+                log.exception("registry: sync with the other control planes failed")
+
     def close(self) -> None:
+        self._stop_sync.set()
+        thread, self._sync_thread = self._sync_thread, None
+        if thread is not None:
+            thread.join(5.0)
         with self._lock:
             self._closed = True  # ends the dashboard's open streams (uvicorn waits on them)
             entities = (
@@ -270,7 +305,10 @@ class ClusterFeedService:
                 and version[1] != current[1]
                 and spec is not None
             )
-            if files_differ:  # two control planes' files disagree: say so on both sides
+            said = (feed_id, *sorted((version[1], current[1] if current else "")))
+            if files_differ and said not in self._files_said:
+                # two control planes' files disagree: say so on both sides, once
+                self._files_said.add(said)
                 log.warning(
                     "registry: feed %s is defined differently in another control plane's "
                     "files; every control plane serves the definition of digest %s",

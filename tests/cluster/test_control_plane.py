@@ -186,3 +186,32 @@ def test_control_planes_whose_files_disagree_on_a_feed_serve_one_definition(
         assert "defined differently in another control plane's files" in caplog.text
         patched = cp2.update("mast1", FeedPatch.model_validate({"engine": {"method": "raw"}}))
         assert wait_until(lambda: cp1.get("mast1") == patched, 10.0)
+
+
+def test_a_registry_entry_one_control_plane_missed_reaches_it_by_the_next_sync(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An entry is put once, on the change: a control plane cut off at that moment (its
+    router died, it was reconnecting) missed it and served the older definition until the
+    next change, while the workers read both in turn. The control planes ask each other
+    every ``sync_period_s``, so the registries meet."""
+    from service.feeds.models import FeedPatch
+    from tests.fixtures import wait_until
+
+    spec = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "combi-per"}})
+    router, (second, _) = _router_and_workers("client")
+    with (
+        router,
+        second,
+        ClusterFeedService(router, MemoryStore([spec]), sync_period_s=0.2) as cp1,
+        ClusterFeedService(second, MemoryStore(), sync_period_s=0.2) as cp2,
+    ):
+        assert wait_until(lambda: cp2.get("mast1") == spec, 10.0)
+        with monkeypatch.context() as lost:  # the put of this change never reaches cp2
+            lost.setattr(cp1, "_announce", lambda feed_id: None)
+            patched = cp1.update("mast1", FeedPatch.model_validate({"engine": {"method": "raw"}}))
+        assert wait_until(lambda: cp2.get("mast1") == patched, 10.0)
+        with monkeypatch.context() as lost:  # nor that of a deletion
+            lost.setattr(cp1, "_announce", lambda feed_id: None)
+            cp1.delete("mast1")
+        assert wait_until(lambda: cp2.list() == [], 10.0)
