@@ -35,5 +35,12 @@ def state_key(feed_id: str) -> str:
     return f"{STATE}/{feed_id}"
 
 
+def blob_key(feed_id: str, digest: str) -> str:
+    """``stillpoint/@state/<feed>/blob/<digest>``: one large array of a feed's states (a
+    reference image, the previous frame), put by the owner when it first appears in a
+    state (and every ``BLOB_REFRESH_S``), kept and answered by every state cache."""
+    return f"{STATE}/{feed_id}/blob/{digest}"
+
+
 def ctl_key(feed_id: str, op: str) -> str:
     return f"{CTL}/{feed_id}/{op}"

@@ -7,24 +7,92 @@ keeps the newest per feed, and answers queries on the same keys: a replicated st
 so the state of a feed survives its owner.
 
 Payload: two JSON documents separated by one newline, the header (feed, worker, t, seq,
-reason) and the engine state. Every cache reads only the header of every put; the engine
-state (about 0.8 MB at 720p, mostly base64 reference images) is parsed only by the new
-owner. Not compressed: zlib took 15 ms per snapshot to save a third of the bytes.
-Payloads of earlier versions (one zlib-compressed JSON document) are still read.
+reason, blobs) and the engine state. Every cache reads only the header of every put; the
+engine state is parsed only by the new owner. Not compressed: zlib took 15 ms per
+snapshot to save a third of the bytes. Payloads of earlier versions (one zlib-compressed
+JSON document, or no blobs) are still read.
+
+Blobs. A whole engine state is about 0.84 MB at 720p, 98 % of it three images: the
+reference (twice: the registration's and the direct fallback's pyramid) and the previous
+frame; put every second to every worker and control plane, that was more than the feed's
+video. Each array of at least :data:`BLOB_MIN_BYTES` travels apart, as raw bytes on
+``stillpoint/@state/<feed>/blob/<digest>`` (:func:`split_blobs`), put by the owner when it
+first appears in one of its states and again every :data:`BLOB_REFRESH_S` (for caches
+that joined since); the state names it by digest. Every cache keeps the blobs its newest
+state of the feed names (and those of the last :data:`BLOB_GRACE_S`), answers queries on
+them, and :meth:`StateCache.resolve` joins a state with its blobs (asking the other caches
+for any it lacks) before the engine restores it.
 """
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import json
+import logging
 import threading
 import time
 import zlib
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from typing import Any
 
 from service.cluster import keys
-from service.transport import Message, Transport
-from service.transport.cluster import Queryable, Request, get, put
+from service.transport import Message, Transport, TransportError
+from service.transport.cluster import Queryable, QueryFailed, Request, get, put
+
+log = logging.getLogger(__name__)
+
+BLOB_MIN_BYTES = 8192
+"""Arrays of at least this many bytes travel as blobs; the rest of a state is ~15 KB."""
+BLOB_REFRESH_S = 30.0
+"""How often the owner puts its states' blobs again, for the caches that joined since."""
+BLOB_GRACE_S = 30.0
+"""How long a cache keeps a blob that its newest state of the feed does not name (one put
+ahead of its state, or of the other owner during a move)."""
+
+
+def _digest(raw: bytes) -> str:
+    return hashlib.blake2b(raw, digest_size=16).hexdigest()
+
+
+def split_blobs(engine: Any) -> tuple[Any, dict[str, bytes]]:
+    """A copy of ``engine`` (an exported engine state) whose large arrays name their bytes
+    by digest (``{"$blob": digest, "dtype": ..., "shape": ...}`` for ``{"$a": base64,
+    ...}``), and those bytes by digest."""
+    blobs: dict[str, bytes] = {}
+
+    def walk(v: Any) -> Any:
+        if isinstance(v, dict):
+            text = v.get("$a")
+            if isinstance(text, str) and len(text) * 3 // 4 >= BLOB_MIN_BYTES:
+                raw = base64.b64decode(text)
+                digest = _digest(raw)
+                blobs[digest] = raw
+                return {**{k: x for k, x in v.items() if k != "$a"}, "$blob": digest}
+            return {k: walk(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [walk(x) for x in v]
+        return v
+
+    return walk(engine), blobs
+
+
+def join_blobs(engine: Any, blobs: Mapping[str, bytes]) -> Any:
+    """The inverse of :func:`split_blobs`; KeyError names a blob ``blobs`` lacks."""
+
+    def walk(v: Any) -> Any:
+        if isinstance(v, dict):
+            digest = v.get("$blob")
+            if isinstance(digest, str):
+                text = base64.b64encode(blobs[digest]).decode("ascii")
+                return {**{k: x for k, x in v.items() if k != "$blob"}, "$a": text}
+            return {k: walk(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [walk(x) for x in v]
+        return v
+
+    return walk(engine)
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,6 +103,7 @@ class FeedState:
     seq: int  # per owner and feed, increasing
     engine: dict[str, Any]
     reason: str = "periodic"  # periodic, reference, handover
+    blobs: tuple[str, ...] = ()  # digests of the blobs the engine state names
 
     def to_bytes(self) -> bytes:
         header = {
@@ -43,6 +112,7 @@ class FeedState:
             "t": self.t,
             "seq": self.seq,
             "reason": self.reason,
+            "blobs": list(self.blobs),
         }
         compact = (",", ":")  # and no newline inside either document
         return b"\n".join(
@@ -68,48 +138,144 @@ class FeedState:
             seq=int(body["seq"]),
             engine=dict(body["engine"]),
             reason=str(body.get("reason", "periodic")),
+            blobs=tuple(str(d) for d in body.get("blobs", ())),
         )
 
 
-def _peek(data: bytes) -> tuple[str, float] | None:
-    """(feed, t) of a state payload from its header only; None when malformed."""
+def _peek(data: bytes) -> tuple[str, float, frozenset[str]] | None:
+    """(feed, t, blobs) of a state payload from its header only; None when malformed."""
     try:
         if data[:1] == b"{":
             head = json.loads(data.partition(b"\n")[0])
-            return str(head["feed"]), float(head["t"])
+            blobs = frozenset(str(d) for d in head.get("blobs", ()))
+            return str(head["feed"]), float(head["t"]), blobs
         state = FeedState.from_bytes(data)
-    except (ValueError, KeyError, TypeError, zlib.error):
+    except (ValueError, KeyError, TypeError, AttributeError, zlib.error):
         return None
-    return state.feed, state.t
+    return state.feed, state.t, frozenset(state.blobs)
 
 
 class StateCache:
-    """Newest state payload per feed, from the puts on ``stillpoint/@state/*``; answers
-    queries on those keys from the cache."""
+    """Newest state payload per feed, from the puts on ``stillpoint/@state/*``, and the
+    blobs it names, from ``stillpoint/@state/*/blob/*``; answers queries on both."""
 
     def __init__(self, transport: Transport) -> None:
         self._transport = transport
         self._lock = threading.Condition()
         self._latest: dict[str, tuple[float, bytes]] = {}
+        self._named: dict[str, frozenset[str]] = {}  # feed -> blobs its newest state names
+        self._blobs: dict[str, dict[str, tuple[float, bytes]]] = {}  # feed -> digest -> (when, raw)
         self._sub = transport.subscribe(f"{keys.STATE}/*", self._on_put)
         self._queryable = Queryable(transport, f"{keys.STATE}/*", self._answer)
+        self._blob_sub = transport.subscribe(f"{keys.STATE}/*/blob/*", self._on_blob)
+        self._blob_queryable = Queryable(transport, f"{keys.STATE}/*/blob/*", self._answer_blob)
+        self._wanted: set[tuple[str, str]] = set()  # (feed, digest) named, not held
+        self._closed = False
+        self._filler = threading.Thread(target=self._fill, name="state-blobs", daemon=True)
+        self._filler.start()
 
     def _on_put(self, msg: Message) -> None:
         peek = _peek(msg.payload)
         if peek is None:
             return
-        feed, t = peek
+        feed, t, named = peek
         with self._lock:
             old = self._latest.get(feed)
             if old is None or t >= old[0]:
                 self._latest[feed] = (t, msg.payload)
+                self._named[feed] = named
+                self._collect(feed)
+                held = self._blobs.get(feed, {})
+                self._wanted |= {(feed, d) for d in named if d not in held}
                 self._lock.notify_all()
+
+    def _on_blob(self, msg: Message) -> None:
+        parts = msg.key.split("/")
+        if len(parts) < 3 or parts[-2] != "blob" or parts[-1] != _digest(msg.payload):
+            return  # garbage, or a payload that is not the blob its key names
+        feed, digest = parts[-3], parts[-1]
+        with self._lock:
+            self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), msg.payload)
+            self._collect(feed)
+
+    def _fill(self) -> None:
+        """Ask the other caches for the blobs a newest state names that this one lacks: a
+        cache that joined after they were put (they are put once, when they first appear)
+        gets them while their owner still lives, as it got whole states before."""
+        while True:
+            with self._lock:
+                while not self._wanted and not self._closed:
+                    self._lock.wait()
+                if self._closed:
+                    return
+                feed, digest = self._wanted.pop()
+                if digest not in self._named.get(feed, ()) or self.blob(feed, digest):
+                    continue
+            raw = self._ask(feed, digest)
+            if raw is not None:
+                with self._lock:
+                    self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), raw)
+
+    def _ask(self, feed: str, digest: str) -> bytes | None:
+        """The blob from any other cache that holds it; None when none answers."""
+        try:
+            replies = get(
+                self._transport,
+                keys.blob_key(feed, digest),
+                timeout=2.0,
+                all_replies=True,  # every cache: the nearest may lack it too
+                remote_only=True,
+            )
+        except (TransportError, QueryFailed):
+            return None
+        return next((r.payload for r in replies if _digest(r.payload) == digest), None)
+
+    def _collect(self, feed: str) -> None:
+        """Drop the feed's blobs that its newest state does not name, unless recent."""
+        held = self._blobs.get(feed)
+        if not held:
+            return
+        named = self._named.get(feed, frozenset())
+        old = time.monotonic() - BLOB_GRACE_S
+        for digest in [d for d, (when, _) in held.items() if d not in named and when < old]:
+            del held[digest]
 
     def _answer(self, request: Request) -> list[tuple[str, bytes]]:
         feed = keys.worker_of(request.key)  # the last chunk
         with self._lock:
             items = dict(self._latest) if feed == "*" else {feed: self._latest.get(feed)}
         return [(keys.state_key(f), v[1]) for f, v in items.items() if v is not None]
+
+    def _answer_blob(self, request: Request) -> list[tuple[str, bytes]]:
+        parts = request.key.split("/")
+        feed, digest = parts[-3], parts[-1]
+        with self._lock:
+            entry = self._blobs.get(feed, {}).get(digest)
+        return [] if entry is None else [(keys.blob_key(feed, digest), entry[1])]
+
+    def blob(self, feed: str, digest: str) -> bytes | None:
+        with self._lock:
+            entry = self._blobs.get(feed, {}).get(digest)
+        return None if entry is None else entry[1]
+
+    def resolve(self, state: FeedState) -> FeedState | None:
+        """``state`` with its blobs joined into the engine state (those this cache lacks
+        asked of the others); None when one is found nowhere."""
+        if not state.blobs:
+            return state
+        found: dict[str, bytes] = {}
+        for digest in state.blobs:
+            raw = self.blob(state.feed, digest) or self._ask(state.feed, digest)
+            if raw is None:
+                log.warning("state of %s: blob %s found nowhere", state.feed, digest)
+                return None
+            found[digest] = raw
+        try:
+            engine = join_blobs(state.engine, found)
+        except KeyError as exc:  # the engine state names a blob its header does not
+            log.warning("state of %s: blob %s not named in its header", state.feed, exc)
+            return None
+        return replace(state, engine=engine, blobs=())
 
     def latest(self, feed: str) -> FeedState | None:
         with self._lock:
@@ -158,11 +324,23 @@ class StateCache:
     def forget(self, feed: str) -> None:
         with self._lock:
             self._latest.pop(feed, None)
+            self._named.pop(feed, None)
+            self._blobs.pop(feed, None)
 
     def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._lock.notify_all()
+        self._filler.join(5.0)
+        self._blob_queryable.close()
+        self._blob_sub.close()
         self._queryable.close()
         self._sub.close()
 
 
 def publish_state(transport: Transport, state: FeedState) -> None:
     put(transport, keys.state_key(state.feed), state.to_bytes())
+
+
+def publish_blob(transport: Transport, feed: str, digest: str, raw: bytes) -> None:
+    put(transport, keys.blob_key(feed, digest), raw)

@@ -38,7 +38,14 @@ from typing import TYPE_CHECKING, Any
 from service.cluster import keys
 from service.cluster.ownership import owner
 from service.cluster.registry import read_registry
-from service.cluster.statestore import FeedState, StateCache, publish_state
+from service.cluster.statestore import (
+    BLOB_REFRESH_S,
+    FeedState,
+    StateCache,
+    publish_blob,
+    publish_state,
+    split_blobs,
+)
 from service.feeds.manager import FeedManager
 from service.feeds.models import FeedSpec
 from service.transport import DEFAULT_ENDPOINT, Transport, TransportError
@@ -94,6 +101,8 @@ class _Owned:
     last_state: float = 0.0
     reference: int | None = None
     t: float = 0.0  # of the last state put
+    blobs: frozenset[str] = frozenset()  # put by this owner, named by its last state
+    blobs_put: float = 0.0  # monotonic time all of them were last put
 
 
 class ClusterWorker:
@@ -307,6 +316,15 @@ class ClusterWorker:
             state = self._wait_handover(spec.id, previous)
         else:
             state = latest
+        if state is not None and state.blobs:
+            joined = self._cache.resolve(state)
+            if joined is None:  # logged; a fresh start beats none
+                log.warning(
+                    "worker %s: feed %s starts afresh: its state's images are nowhere",
+                    self.id,
+                    spec.id,
+                )
+            state = joined
         engine = None if state is None else state.engine
         try:
             self._manager.create(spec, engine_state=engine)
@@ -406,11 +424,22 @@ class ClusterWorker:
         # up, and a failover meanwhile restored the old owner's
         newest = max(self._cache.newest_t(feed_id) or 0.0, owned.t)
         t = owned.t = max(self._clock(), newest + 1e-3)
-        state = FeedState(feed_id, self.id, t, owned.seq, engine, why)
+        doc, blobs = split_blobs(engine)
+        now = time.monotonic()
+        refresh = now - owned.blobs_put >= BLOB_REFRESH_S
+        state = FeedState(feed_id, self.id, t, owned.seq, doc, why, tuple(sorted(blobs)))
         try:
+            for digest, raw in blobs.items():  # before the state that names them
+                if refresh or digest not in owned.blobs:
+                    publish_blob(self._transport, feed_id, digest, raw)
             publish_state(self._transport, state)
         except TransportError as exc:
             log.warning("feed %s: state not published: %s", feed_id, exc)
+            owned.blobs = frozenset()  # all again next time
+            return
+        owned.blobs = frozenset(blobs)
+        if refresh:
+            owned.blobs_put = now
 
     # ---- control queryable -----------------------------------------------------------
     def _control(self, feed_id: str, request: Request) -> list[tuple[str, bytes]]:

@@ -3,7 +3,11 @@ real zenoh sessions on loopback."""
 
 from __future__ import annotations
 
+import json
 import time
+from dataclasses import replace
+
+import pytest
 
 from service.cluster.registry import RegistryServer, read_registry
 from service.cluster.statestore import FeedState, StateCache, publish_state
@@ -27,11 +31,11 @@ def test_state_payload_header_is_read_alone_and_earlier_payloads_still_read() ->
     head, _, engine = state.to_bytes().partition(b"\n")
     assert json.loads(engine) == state.engine
     # every cache reads each put's header only: a broken engine part does not stop it
-    assert _peek(head + b"\n{broken") == ("cam1", 12.5)
+    assert _peek(head + b"\n{broken") == ("cam1", 12.5, frozenset())
     assert _peek(b"not a state") is None
     earlier = zlib.compress(json.dumps({**json.loads(head), "engine": state.engine}).encode())
     assert FeedState.from_bytes(earlier) == state
-    assert _peek(earlier) == ("cam1", 12.5)
+    assert _peek(earlier) == ("cam1", 12.5, frozenset())
 
 
 def test_cache_keeps_the_newest_state_and_answers_queries(
@@ -72,3 +76,84 @@ def test_registry_query(service_transport: Transport, client_transport: Transpor
     finally:
         server.close()
     assert read_registry(client_transport, timeout=0.5) is None
+
+
+def _engine_state() -> dict[str, object]:
+    """A real exported engine state (combi-per, 320x180, 12 frames of a windy clip)."""
+    from service.engine import EngineConfig, Method, Stabilizer
+    from service.sim import SceneConfig, SyntheticClip
+
+    clip = SyntheticClip(SceneConfig.windy(width=320, height=180, n_frames=12, seed=2))
+    stab = Stabilizer(EngineConfig(method=Method.COMBI_PER))
+    for i in range(12):
+        stab.process(clip.frame(i), render=False)
+    state = stab.export_state()
+    assert state is not None
+    return state
+
+
+def test_a_states_images_travel_apart_and_join_back_bit_for_bit() -> None:
+    """A state names its large arrays (the reference images, the previous frame) by
+    digest; joined with them it is the exported state again, which the engine restores."""
+    from service.cluster.statestore import BLOB_MIN_BYTES, join_blobs, split_blobs
+    from service.engine import EngineConfig, Method, Stabilizer
+
+    engine = _engine_state()
+    doc, blobs = split_blobs(engine)
+    whole, rest = len(json.dumps(engine)), len(json.dumps(doc))
+    print(f"state {whole} B: {rest} B without its {len(blobs)} blobs")
+    assert len(blobs) >= 2 and all(len(raw) >= BLOB_MIN_BYTES for raw in blobs.values())
+    assert rest < whole / 4
+    assert join_blobs(doc, blobs) == engine
+    with pytest.raises(KeyError):
+        join_blobs(doc, dict(list(blobs.items())[1:]))
+    restored = Stabilizer(EngineConfig(method=Method.COMBI_PER))
+    restored.restore_state(json.loads(json.dumps(join_blobs(doc, blobs))))
+    assert restored.export_state() == engine
+
+
+def test_a_cache_that_joined_late_resolves_a_state_from_the_others(
+    service_transport: Transport, client_transport: Transport, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The blobs are put once, when they first appear: a cache that joins later gets the
+    states, not those blobs, and asks the caches that kept them. A put whose payload is
+    not the blob its key names is ignored; a blob the newest state no longer names goes
+    after the grace period."""
+    from service.cluster import keys, statestore
+    from service.cluster.statestore import publish_blob, split_blobs
+
+    doc, blobs = split_blobs(_engine_state())
+    holder = StateCache(service_transport)
+    try:
+        assert wait_until(lambda: _delivered(client_transport, holder), timeout_s=10.0)
+        for digest, raw in blobs.items():
+            publish_blob(client_transport, "cam1", digest, raw)
+        state = FeedState("cam1", "w1", time.time(), 1, doc, "periodic", tuple(sorted(blobs)))
+        publish_state(client_transport, state)
+        assert wait_until(lambda: all(holder.blob("cam1", d) for d in blobs))
+        late = StateCache(client_transport)  # saw none of it
+        try:
+            fetched = late.fetch("cam1")
+            assert fetched is not None and fetched.blobs == state.blobs
+            assert all(late.blob("cam1", d) is None for d in blobs)
+            resolved = late.resolve(fetched)  # asks the holder
+            assert resolved is not None and resolved.blobs == ()
+            assert resolved.engine == holder.resolve(state).engine  # type: ignore[union-attr]
+            # the owner's next state names the same blobs: the late cache asks for them
+            # at once (while their owner lives), not only when it takes the feed over
+            publish_state(client_transport, replace(state, t=state.t + 0.5, seq=2))
+            assert wait_until(lambda: all(late.blob("cam1", d) == blobs[d] for d in blobs))
+            # a payload that is not the blob its key names is dropped
+            digest = state.blobs[0]
+            client_transport.session.put(keys.blob_key("cam2", digest), b"garbage")
+            publish_state(client_transport, FeedState("probe", "w0", time.time(), 1, {}))
+            assert wait_until(lambda: getattr(holder.latest("probe"), "seq", 0) == 1)
+            assert holder.blob("cam2", digest) is None
+            # a newer state that names none of them: they go once the grace has passed
+            monkeypatch.setattr(statestore, "BLOB_GRACE_S", 0.0)
+            publish_state(client_transport, FeedState("cam1", "w1", time.time() + 1, 3, {}))
+            assert wait_until(lambda: all(holder.blob("cam1", d) is None for d in blobs))
+        finally:
+            late.close()
+    finally:
+        holder.close()
