@@ -19,7 +19,8 @@ video. Each array of at least :data:`BLOB_MIN_BYTES` travels apart, as raw bytes
 ``stillpoint/@state/<feed>/blob/<digest>`` (:func:`split_blobs`), put by the owner when it
 first appears in one of its states and again every :data:`BLOB_REFRESH_S` (for caches
 that joined since); the state names it by digest. Every cache keeps the blobs its newest
-state of the feed names (and those of the last :data:`BLOB_GRACE_S`), answers queries on
+state of the feed names (and, for a while, those put ahead of their state or named by the
+one before), answers queries on
 them, and :meth:`StateCache.resolve` joins a state with its blobs (asking the other caches
 for any it lacks) before the engine restores it.
 """
@@ -47,6 +48,8 @@ BLOB_MIN_BYTES = 8192
 """Arrays of at least this many bytes travel as blobs; the rest of a state is ~15 KB."""
 BLOB_REFRESH_S = 30.0
 """How often the owner puts its states' blobs again, for the caches that joined since."""
+SUPERSEDED_S = 3.0
+"""How long a cache keeps a blob that an older state of the feed named."""
 BLOB_GRACE_S = 30.0
 """How long a cache keeps a blob that its newest state of the feed does not name (one put
 ahead of its state, or of the other owner during a move)."""
@@ -164,6 +167,7 @@ class StateCache:
         self._lock = threading.Condition()
         self._latest: dict[str, tuple[float, bytes]] = {}
         self._named: dict[str, frozenset[str]] = {}  # feed -> blobs its newest state names
+        self._ever_named: dict[str, set[str]] = {}  # feed -> held blobs a state has named
         self._blobs: dict[str, dict[str, tuple[float, bytes]]] = {}  # feed -> digest -> (when, raw)
         self._sub = transport.subscribe(f"{keys.STATE}/*", self._on_put)
         self._queryable = Queryable(transport, f"{keys.STATE}/*", self._answer)
@@ -215,6 +219,7 @@ class StateCache:
             if raw is not None:
                 with self._lock:
                     self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), raw)
+                    self._collect(feed)
 
     def _ask(self, feed: str, digest: str) -> bytes | None:
         """The blob from any other cache that holds it; None when none answers."""
@@ -231,14 +236,24 @@ class StateCache:
         return next((r.payload for r in replies if _digest(r.payload) == digest), None)
 
     def _collect(self, feed: str) -> None:
-        """Drop the feed's blobs that its newest state does not name, unless recent."""
+        """Drop the feed's blobs that its newest state does not name: one an older state
+        named after :data:`SUPERSEDED_S` (a state being restored may still read it), one
+        no state has named yet after :data:`BLOB_GRACE_S`. Not a grace for all alike:
+        every periodic state names a new previous frame, and 30 s of those are 5.6 MB a
+        feed."""
         held = self._blobs.get(feed)
         if not held:
             return
         named = self._named.get(feed, frozenset())
-        old = time.monotonic() - BLOB_GRACE_S
-        for digest in [d for d, (when, _) in held.items() if d not in named and when < old]:
-            del held[digest]
+        seen = self._ever_named.setdefault(feed, set())
+        seen |= named
+        now = time.monotonic()
+        for digest, (when, _) in list(held.items()):
+            if digest in named:
+                continue
+            if now - when >= (SUPERSEDED_S if digest in seen else BLOB_GRACE_S):
+                del held[digest]
+        seen &= set(held)  # bounded by what is held
 
     def _answer(self, request: Request) -> list[tuple[str, bytes]]:
         feed = keys.worker_of(request.key)  # the last chunk
@@ -252,6 +267,10 @@ class StateCache:
         with self._lock:
             entry = self._blobs.get(feed, {}).get(digest)
         return [] if entry is None else [(keys.blob_key(feed, digest), entry[1])]
+
+    def blobs_held(self, feed: str) -> set[str]:
+        with self._lock:
+            return set(self._blobs.get(feed, {}))
 
     def blob(self, feed: str, digest: str) -> bytes | None:
         with self._lock:
@@ -325,6 +344,7 @@ class StateCache:
         with self._lock:
             self._latest.pop(feed, None)
             self._named.pop(feed, None)
+            self._ever_named.pop(feed, None)
             self._blobs.pop(feed, None)
 
     def close(self) -> None:

@@ -5,10 +5,13 @@ appears, not every second with the rest."""
 from __future__ import annotations
 
 import threading
+from contextlib import closing
 
-from service.cluster import keys
+import pytest
+
+from service.cluster import keys, statestore
 from service.cluster.control import ClusterFeedService
-from service.cluster.statestore import FeedState
+from service.cluster.statestore import FeedState, StateCache
 from service.cluster.worker import ClusterWorker
 from service.feeds.models import FeedSpec
 from service.feeds.store import MemoryStore
@@ -18,8 +21,14 @@ from tests.fixtures import FeedClient, wait_until
 
 
 def test_an_owner_puts_each_image_of_its_states_once(
-    service_transport: Transport, client_transport: Transport, small_clip: SyntheticClip
+    service_transport: Transport,
+    client_transport: Transport,
+    small_clip: SyntheticClip,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    """And a cache keeps only the images of the newest state (every state names a new
+    previous frame: held for 30 s, those were 5.6 MB a feed at 720p)."""
+    monkeypatch.setattr(statestore, "SUPERSEDED_S", 0.0)
     spec = FeedSpec.model_validate({"id": "mast1"})
     lock = threading.Lock()
     blob_puts: list[tuple[str, int]] = []  # (digest, bytes)
@@ -37,6 +46,7 @@ def test_an_owner_puts_each_image_of_its_states_once(
     service_transport.subscribe(f"{keys.STATE}/*", on_state)
     with (
         ClusterFeedService(service_transport, MemoryStore([spec])),
+        closing(StateCache(service_transport)) as observer,
         ClusterWorker(client_transport, "w0", state_period_s=0.1) as worker,
     ):
         assert wait_until(lambda: worker.owned() == [spec.id], 20.0)
@@ -47,6 +57,11 @@ def test_an_owner_puts_each_image_of_its_states_once(
             if len(states) >= 6:
                 break
         assert wait_until(lambda: len(states) >= 6, 20.0)
+        assert wait_until(
+            lambda: (
+                observer.blobs_held(spec.id) == set(getattr(observer.latest(spec.id), "blobs", ()))
+            )
+        )
     with lock:
         named = [set(s.blobs) for s in states]
         puts = list(blob_puts)

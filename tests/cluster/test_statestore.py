@@ -149,8 +149,8 @@ def test_a_cache_that_joined_late_resolves_a_state_from_the_others(
             publish_state(client_transport, FeedState("probe", "w0", time.time(), 1, {}))
             assert wait_until(lambda: getattr(holder.latest("probe"), "seq", 0) == 1)
             assert holder.blob("cam2", digest) is None
-            # a newer state that names none of them: they go once the grace has passed
-            monkeypatch.setattr(statestore, "BLOB_GRACE_S", 0.0)
+            # a newer state that names none of them: they go (after a grace, here none)
+            monkeypatch.setattr(statestore, "SUPERSEDED_S", 0.0)
             publish_state(client_transport, FeedState("cam1", "w1", time.time() + 1, 3, {}))
             assert wait_until(lambda: all(holder.blob("cam1", d) is None for d in blobs))
         finally:
