@@ -45,7 +45,7 @@ from service.transport.cluster import Queryable, QueryFailed, Request, get, put
 log = logging.getLogger(__name__)
 
 BLOB_MIN_BYTES = 8192
-"""Arrays of at least this many bytes travel as blobs; the rest of a state is ~15 KB."""
+"""Arrays of at least this many bytes travel as blobs; the rest of a state is 28 KB at 720p."""
 BLOB_REFRESH_S = 30.0
 """How often the owner puts its states' blobs again, for the caches that joined since."""
 SUPERSEDED_S = 3.0
