@@ -30,6 +30,7 @@ import socket
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Self
 
 from service.cluster import keys
@@ -49,6 +50,7 @@ from service.feeds.models import (
     apply_patch,
 )
 from service.feeds.store import FeedStore, MemoryStore
+from service.files import write_atomic
 from service.transport import Message, Transport, TransportError
 from service.transport.cluster import (
     Queryable,
@@ -155,6 +157,7 @@ class ClusterFeedService:
             if overridden:
                 self._persist()
             self._versions = {f: file_version(s) for f, s in self._specs.items()}
+            self._load_versions()
             self._entries_sub = self._transport.subscribe(
                 f"{keys.REGISTRY_SPECS}/*", self._on_entry
             )
@@ -164,8 +167,9 @@ class ClusterFeedService:
             # what the other control planes know (newer entries win); not our own
             # queryable: it waits for the lock this start holds (the query timed out)
             self._sync()
-            for feed_id in self._specs:  # ours, for those that lack them
+            for feed_id in set(self._specs) | set(self._deleted):  # ours, for those that lack them
                 self._announce(feed_id)
+            self._save_versions()
             self._cache = StateCache(self._transport)
             self._watcher = watch_liveliness(self._transport, f"{keys.WORKERS}/*", self._on_live)
             existing = live_tokens(self._transport, f"{keys.WORKERS}/*")
@@ -192,6 +196,7 @@ class ClusterFeedService:
         if any(changed):
             with self._lock:
                 self._persist()
+                self._save_versions()
         return any(changed)
 
     def _sync_loop(self) -> None:
@@ -262,6 +267,63 @@ class ClusterFeedService:
     def _persist(self) -> None:
         self._store.save(list(self._specs.values()))
 
+    def _versions_path(self) -> Path | None:
+        """Where the registry's versions are kept: beside a state file (none in memory)."""
+        path = getattr(self._store, "path", None)
+        return None if path is None else Path(path).with_name(Path(path).name + ".versions")
+
+    def _save_versions(self) -> None:
+        """The version of every definition and deletion, beside the state file. Without
+        them a restart made every definition of the state file version 0: a change made
+        while another control plane was down, then a restart of the one that made it, left
+        the two at version 0 with the older definition as likely to win as the newer, and a
+        deletion was forgotten, so the returning control plane made the feed again.
+        Best effort: the definitions themselves are saved first, and a failure here is
+        logged."""
+        path = self._versions_path()
+        if path is None:
+            return
+        doc = {
+            "version": 1,
+            "feeds": {
+                f: {"t": v[0], "origin": v[1], "digest": file_version(self._specs[f])[1]}
+                for f, v in self._versions.items()
+                if f in self._specs
+            },
+            "deleted": {f: {"t": v[0], "origin": v[1]} for f, v in self._deleted.items()},
+        }
+        try:
+            write_atomic(path, json.dumps(doc, indent=1, sort_keys=True).encode())
+        except OSError as exc:
+            log.warning("registry: versions not saved to %s: %s", path, exc)
+
+    def _load_versions(self) -> None:
+        """The saved versions of the definitions this control plane starts with (those the
+        files define as saved; an edited one is version 0 again) and its deletions."""
+        path = self._versions_path()
+        if path is None or not path.exists():
+            return
+        try:
+            doc = json.loads(path.read_bytes())
+            feeds = dict(doc["feeds"])
+            deleted = dict(doc["deleted"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            log.warning("registry: versions in %s unreadable, starting at 0: %s", path, exc)
+            return
+        for feed_id, rec in feeds.items():
+            spec = self._specs.get(feed_id)
+            try:
+                if spec is not None and rec["digest"] == file_version(spec)[1]:
+                    self._versions[feed_id] = (float(rec["t"]), str(rec["origin"]))
+            except (KeyError, TypeError, ValueError):
+                continue
+        for feed_id, rec in deleted.items():
+            try:
+                if feed_id not in self._specs:
+                    self._deleted[feed_id] = (float(rec["t"]), str(rec["origin"]))
+            except (KeyError, TypeError, ValueError):
+                continue
+
     # ---- the shared registry (entries, see the module docstring) ---------------------
     def _entry(self, feed_id: str) -> bytes:
         spec = self._specs.get(feed_id)
@@ -329,6 +391,7 @@ class ClusterFeedService:
                 self._deleted.pop(feed_id, None)
             if persist:
                 self._persist()
+                self._save_versions()
         log.info(
             "registry: feed %s %s by %s", feed_id, "deleted" if spec is None else "set", version[1]
         )
@@ -379,6 +442,7 @@ class ClusterFeedService:
                 raise
             self._versions[spec.id] = self._bump(spec.id)
             self._deleted.pop(spec.id, None)
+            self._save_versions()
         self._announce(spec.id)
         self._changed()
         log.info("feed %s created (input %s)", spec.id, spec.resolved_input_key)
@@ -396,6 +460,7 @@ class ClusterFeedService:
                 self._specs[feed_id] = old
                 raise
             self._versions[feed_id] = self._bump(feed_id)
+            self._save_versions()
         self._announce(feed_id)
         self._changed()
         log.info("feed %s updated", feed_id)
@@ -414,6 +479,7 @@ class ClusterFeedService:
                 self._cache.forget(feed_id)
             self._deleted[feed_id] = self._bump(feed_id)
             self._versions.pop(feed_id, None)
+            self._save_versions()
         self._announce(feed_id)
         self._changed()
         log.info("feed %s deleted", feed_id)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
 import pytest
 
@@ -215,3 +216,57 @@ def test_a_registry_entry_one_control_plane_missed_reaches_it_by_the_next_sync(
             lost.setattr(cp1, "_announce", lambda feed_id: None)
             cp1.delete("mast1")
         assert wait_until(lambda: cp2.list() == [], 10.0)
+
+
+@pytest.mark.parametrize("change", ["update", "delete"])
+def test_a_change_made_while_another_control_plane_was_down_survives_both_restarts(
+    tmp_path: Path, change: str
+) -> None:
+    """cp1 changes a feed while cp2 is down, then restarts before cp2 comes back. The
+    versions were not saved: every definition of a state file came back as version 0, so
+    the older definition of cp2's file was as likely to win as cp1's newer one, and a
+    deletion was forgotten, so cp2 made the feed again. They are saved beside the state
+    file now."""
+    from service.cluster.control import file_version
+    from service.feeds.models import FeedPatch, apply_patch
+    from service.feeds.store import JsonFileStore
+    from tests.fixtures import wait_until
+
+    spec = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "combi-per"}})
+    other = FeedSpec.model_validate({"id": "mast2", "engine": {"method": "combi-per"}})
+    store1, store2 = tmp_path / "cp1.json", tmp_path / "cp2.json"
+    router, (second, _) = _router_and_workers("client")
+    with router, second:
+        with (
+            ClusterFeedService(router, JsonFileStore(store1), predefined=[spec, other]),
+            ClusterFeedService(second, JsonFileStore(store2)) as cp2,
+        ):
+            assert wait_until(lambda: len(cp2.list()) == 2, 10.0)
+        # cp2 is down; cp1 changes mast1 and goes down too
+        with ClusterFeedService(router, JsonFileStore(store1)) as cp1:
+            if change == "update":
+                # a change whose definition's digest is below the old one's: by the digests
+                # alone, the older definition wins
+                patch = next(
+                    p
+                    for m in ("raw", "reglpos-per", "stabkal-per", "regkal-per", "combi-rig")
+                    if file_version(
+                        apply_patch(spec, p := FeedPatch.model_validate({"engine": {"method": m}}))
+                    )
+                    < file_version(spec)
+                )
+                expected: list[FeedSpec] = [cp1.update("mast1", patch), other]
+            else:
+                cp1.delete("mast1")
+                expected = [other]
+        # both come back, cp2 first with its older state file
+        with (
+            ClusterFeedService(second, JsonFileStore(store2)) as cp2,
+            ClusterFeedService(router, JsonFileStore(store1)) as cp1,
+        ):
+            for cp in (cp1, cp2):
+
+                def ids(cp: ClusterFeedService = cp) -> list[FeedSpec]:
+                    return sorted(cp.list(), key=lambda s: s.id)
+
+                assert wait_until(lambda: ids() == expected, 10.0), ids()
