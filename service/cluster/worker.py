@@ -9,7 +9,8 @@ per-feed stages as in one process), with this worker named in meta and stats.
 
 Failover: the owner puts each feed's registration state (``Stabilizer.export_state``) on
 ``stillpoint/@state/<feed>`` at most every ``state_period_s`` and when the reference
-changes; every worker caches the newest (:class:`StateCache`). A worker that becomes the
+changes, its images apart and each once (``statestore``, "Blobs"); every worker caches
+the newest (:class:`StateCache`). A worker that becomes the
 owner restores the newest state it or any cache holds, so it continues registering to
 the same reference. On a planned move (a worker joined), the old owner stops the feed
 and puts a final ``handover`` state; the new owner waits for it while the old owner
@@ -481,16 +482,18 @@ def client_defaults(settings: Settings) -> dict[str, Any]:
     routers does (a router forwards between its clients); a peer sees only the sessions it
     is connected to, since a router does not forward between its peers, and a peer that
     listens nowhere cannot be reached by the others. Two peer workers of one router each
-    saw itself alone and ran every feed. So a worker is a client unless a flag,
-    ``STILLPOINT_ZENOH_MODE`` or a zenoh config file says otherwise, and a client of the
-    local router (``stillpoint serve``'s, on :data:`DEFAULT_ENDPOINT`) unless told where.
+    saw itself alone and ran every feed. So a worker is a client unless a flag or
+    ``STILLPOINT_ZENOH_MODE`` says otherwise (the mode always overrides a zenoh config
+    file's), and a client of the local router (``stillpoint serve``'s, on
+    :data:`DEFAULT_ENDPOINT`) unless told where, by a flag, the environment or the
+    endpoints of a zenoh config file.
     """
     told = settings.model_fields_set
-    if "zenoh_mode" in told or settings.zenoh_config_file is not None:
-        return {}
-    update: dict[str, Any] = {"zenoh_mode": "client"}
-    if "zenoh_connect" not in told:
-        update["zenoh_connect"] = (DEFAULT_ENDPOINT,)
+    update: dict[str, Any] = {}
+    if "zenoh_mode" not in told:
+        update["zenoh_mode"] = "client"
+        if "zenoh_connect" not in told and settings.zenoh_config_file is None:
+            update["zenoh_connect"] = (DEFAULT_ENDPOINT,)
     return update
 
 

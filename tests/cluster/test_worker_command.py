@@ -7,6 +7,7 @@ between its peers) and ran every feed beside them."""
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import socket
 from pathlib import Path
@@ -18,6 +19,7 @@ from service.cluster.worker import add_arguments, client_defaults
 from service.runtime.serve import settings_from
 from service.transport import DEFAULT_ENDPOINT, Transport, ZenohOptions
 from service.transport.cluster import live_tokens
+from service.transport.config import build_config
 from tests.fixtures import Proc, free_port, processes, wait_until
 
 
@@ -55,10 +57,18 @@ def test_a_worker_keeps_the_mode_it_is_told(monkeypatch: pytest.MonkeyPatch) -> 
     assert _settings([])["mode"] == "router"
 
 
-def test_a_zenoh_config_file_decides_the_mode(tmp_path: Path) -> None:
+def test_a_zenoh_config_file_gives_the_endpoints(tmp_path: Path) -> None:
+    """The mode is always the settings' (it overrides a config file's); the endpoints of
+    a config file apply when no flag or variable gives any (none put over them)."""
     config = tmp_path / "zenoh.json5"
-    config.write_text('{mode: "peer"}')
-    assert _settings(["--zenoh-config", str(config)])["mode"] == "peer"
+    config.write_text('{connect: {endpoints: ["tcp/r1:7447"]}}')
+    assert _settings(["--zenoh-config", str(config)]) == {
+        "mode": "client",
+        "connect": (),
+        "listen": (),
+    }
+    built = build_config(ZenohOptions(mode="client", config_file=config))
+    assert json.loads(built.get_json("connect/endpoints")) == ["tcp/r1:7447"]
 
 
 def _port_free(port: int) -> bool:
