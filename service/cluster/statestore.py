@@ -48,8 +48,10 @@ BLOB_MIN_BYTES = 8192
 """Arrays of at least this many bytes travel as blobs; the rest of a state is 28 KB at 720p."""
 BLOB_REFRESH_S = 30.0
 """How often the owner puts its states' blobs again, for the caches that joined since."""
+# a held blob is named by no state yet, by the newest state, or by an older one
+_AHEAD, _NAMED, _SUPERSEDED = 0, 1, 2
 SUPERSEDED_S = 3.0
-"""How long a cache keeps a blob that an older state of the feed named."""
+"""How long a cache keeps a blob once a newer state of the feed no longer names it."""
 BLOB_GRACE_S = 30.0
 """How long a cache keeps a blob that its newest state of the feed does not name (one put
 ahead of its state, or of the other owner during a move)."""
@@ -167,8 +169,8 @@ class StateCache:
         self._lock = threading.Condition()
         self._latest: dict[str, tuple[float, bytes]] = {}
         self._named: dict[str, frozenset[str]] = {}  # feed -> blobs its newest state names
-        self._ever_named: dict[str, set[str]] = {}  # feed -> held blobs a state has named
-        self._blobs: dict[str, dict[str, tuple[float, bytes]]] = {}  # feed -> digest -> (when, raw)
+        # feed -> digest -> (since when, raw bytes, _AHEAD / _NAMED / _SUPERSEDED)
+        self._blobs: dict[str, dict[str, tuple[float, bytes, int]]] = {}
         self._sub = transport.subscribe(f"{keys.STATE}/*", self._on_put)
         self._queryable = Queryable(transport, f"{keys.STATE}/*", self._answer)
         self._blob_sub = transport.subscribe(f"{keys.STATE}/*/blob/*", self._on_blob)
@@ -199,7 +201,7 @@ class StateCache:
             return  # garbage, or a payload that is not the blob its key names
         feed, digest = parts[-3], parts[-1]
         with self._lock:
-            self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), msg.payload)
+            self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), msg.payload, _AHEAD)
             self._collect(feed)
 
     def _fill(self) -> None:
@@ -218,7 +220,7 @@ class StateCache:
             raw = self._ask(feed, digest)
             if raw is not None:
                 with self._lock:
-                    self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), raw)
+                    self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), raw, _AHEAD)
                     self._collect(feed)
 
     def _ask(self, feed: str, digest: str) -> bytes | None:
@@ -237,23 +239,24 @@ class StateCache:
 
     def _collect(self, feed: str) -> None:
         """Drop the feed's blobs that its newest state does not name: one an older state
-        named after :data:`SUPERSEDED_S` (a state being restored may still read it), one
-        no state has named yet after :data:`BLOB_GRACE_S`. Not a grace for all alike:
-        every periodic state names a new previous frame, and 30 s of those are 5.6 MB a
-        feed."""
+        named :data:`SUPERSEDED_S` after it was superseded (a state being restored may
+        still read it), one no state has named yet after :data:`BLOB_GRACE_S`. Not one
+        grace for all: every periodic state names a new previous frame, and 30 s of those
+        are 5.6 MB a feed."""
         held = self._blobs.get(feed)
         if not held:
             return
         named = self._named.get(feed, frozenset())
-        seen = self._ever_named.setdefault(feed, set())
-        seen |= named
         now = time.monotonic()
-        for digest, (when, _) in list(held.items()):
+        for digest, (when, raw, was) in list(held.items()):
             if digest in named:
+                held[digest] = (when, raw, _NAMED)
                 continue
-            if now - when >= (SUPERSEDED_S if digest in seen else BLOB_GRACE_S):
+            if was == _NAMED:  # superseded now: its grace starts
+                when, was = now, _SUPERSEDED
+                held[digest] = (when, raw, was)
+            if now - when >= (SUPERSEDED_S if was == _SUPERSEDED else BLOB_GRACE_S):
                 del held[digest]
-        seen &= set(held)  # bounded by what is held
 
     def _answer(self, request: Request) -> list[tuple[str, bytes]]:
         feed = keys.worker_of(request.key)  # the last chunk
@@ -344,7 +347,6 @@ class StateCache:
         with self._lock:
             self._latest.pop(feed, None)
             self._named.pop(feed, None)
-            self._ever_named.pop(feed, None)
             self._blobs.pop(feed, None)
 
     def close(self) -> None:

@@ -172,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
         print(settings_error(exc), file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
+    # before the workers start (DemoPublisher.from_args says the same, but only after the
+    # heavy imports that the workers' own start is meant to overlap)
     if args.input is not None and not Path(args.input).is_file():
         print(f"stillpoint demo: --input {args.input}: no such file", file=sys.stderr)
         return 1

@@ -90,11 +90,11 @@ def test_workers_started_before_any_control_plane_take_their_feeds_at_once(
     assert "no hand-over" not in caplog.text
 
 
-def _router_and_workers(
+def _router_and_sessions(
     mode: str,
 ) -> tuple[Transport, list[Transport]]:
-    """A control plane's router on a free loopback port, and two worker sessions of
-    ``mode`` connected to it (not opened)."""
+    """A control plane's router on a free loopback port, and two sessions of ``mode``
+    connected to it (workers or control planes; not opened)."""
     from service.transport.config import loopback_options
     from tests.fixtures import free_port
 
@@ -124,7 +124,7 @@ def test_health_names_a_feed_that_two_workers_run_at_once(
     specs = [
         FeedSpec.model_validate({"id": f"mast{i}", "engine": {"method": "raw"}}) for i in range(4)
     ]
-    router, sessions = _router_and_workers(mode)
+    router, sessions = _router_and_sessions(mode)
     with (
         router,
         sessions[0],
@@ -170,7 +170,7 @@ def test_control_planes_whose_files_disagree_on_a_feed_serve_one_definition(
 
     a = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "combi-per"}})
     b = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "reglpos-per"}})
-    router, (second, reader) = _router_and_workers("client")
+    router, (second, reader) = _router_and_sessions("client")
     with (
         router,
         second,
@@ -200,7 +200,7 @@ def test_a_registry_entry_one_control_plane_missed_reaches_it_by_the_next_sync(
     from tests.fixtures import wait_until
 
     spec = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "combi-per"}})
-    router, (second, _) = _router_and_workers("client")
+    router, (second, _) = _router_and_sessions("client")
     with (
         router,
         second,
@@ -235,7 +235,7 @@ def test_a_change_made_while_another_control_plane_was_down_survives_both_restar
     spec = FeedSpec.model_validate({"id": "mast1", "engine": {"method": "combi-per"}})
     other = FeedSpec.model_validate({"id": "mast2", "engine": {"method": "combi-per"}})
     store1, store2 = tmp_path / "cp1.json", tmp_path / "cp2.json"
-    router, (second, _) = _router_and_workers("client")
+    router, (second, _) = _router_and_sessions("client")
     with router, second:
         with (
             ClusterFeedService(router, JsonFileStore(store1), predefined=[spec, other]),
