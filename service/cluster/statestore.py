@@ -52,6 +52,10 @@ BLOB_REFRESH_S = 30.0
 _AHEAD, _NAMED, _SUPERSEDED = 0, 1, 2
 SUPERSEDED_S = 3.0
 """How long a cache keeps a blob once a newer state of the feed no longer names it."""
+ASK_TIMEOUT_S = 5.0
+"""The bound of a query for a blob: it ends as soon as every cache has answered, so only
+an unresponsive one makes it wait (a restore is worth the wait: without its images the
+feed starts afresh)."""
 BLOB_GRACE_S = 30.0
 """How long a cache keeps a blob that its newest state of the feed does not name (one put
 ahead of its state, or of the other owner during a move)."""
@@ -223,13 +227,14 @@ class StateCache:
                     self._blobs.setdefault(feed, {})[digest] = (time.monotonic(), raw, _AHEAD)
                     self._collect(feed)
 
-    def _ask(self, feed: str, digest: str) -> bytes | None:
-        """The blob from any other cache that holds it; None when none answers."""
+    def _ask(self, feed: str, digest: str, timeout: float = ASK_TIMEOUT_S) -> bytes | None:
+        """The blob from any other cache that holds it; None when none answers (the query
+        ends when every cache has answered, or after ``timeout``)."""
         try:
             replies = get(
                 self._transport,
                 keys.blob_key(feed, digest),
-                timeout=2.0,
+                timeout=timeout,
                 all_replies=True,  # every cache: the nearest may lack it too
                 remote_only=True,
             )
@@ -280,14 +285,14 @@ class StateCache:
             entry = self._blobs.get(feed, {}).get(digest)
         return None if entry is None else entry[1]
 
-    def resolve(self, state: FeedState) -> FeedState | None:
+    def resolve(self, state: FeedState, timeout: float = ASK_TIMEOUT_S) -> FeedState | None:
         """``state`` with its blobs joined into the engine state (those this cache lacks
         asked of the others); None when one is found nowhere."""
         if not state.blobs:
             return state
         found: dict[str, bytes] = {}
         for digest in state.blobs:
-            raw = self.blob(state.feed, digest) or self._ask(state.feed, digest)
+            raw = self.blob(state.feed, digest) or self._ask(state.feed, digest, timeout)
             if raw is None:
                 log.warning("state of %s: blob %s found nowhere", state.feed, digest)
                 return None

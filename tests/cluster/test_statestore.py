@@ -51,7 +51,7 @@ def test_cache_keeps_the_newest_state_and_answers_queries(
         # a process that was not listening finds it by a query
         asker = StateCache(client_transport)
         try:
-            fetched = asker.fetch("cam1")
+            fetched = asker.fetch("cam1", timeout=10.0)
             assert fetched is not None and fetched.engine == {"a": 1}
             assert asker.fetch("nothing") is None
         finally:
@@ -130,13 +130,20 @@ def test_a_cache_that_joined_late_resolves_a_state_from_the_others(
             publish_blob(client_transport, "cam1", digest, raw)
         state = FeedState("cam1", "w1", time.time(), 1, doc, "periodic", tuple(sorted(blobs)))
         publish_state(client_transport, state)
-        assert wait_until(lambda: all(holder.blob("cam1", d) for d in blobs))
+        # the state too, not only its blobs (put first): else the fetch below finds none
+        assert wait_until(
+            lambda: (
+                all(holder.blob("cam1", d) for d in blobs)
+                and getattr(holder.latest("cam1"), "seq", 0) == 1
+            )
+        )
         late = StateCache(client_transport)  # saw none of it
         try:
-            fetched = late.fetch("cam1")
+            # long bounds, which only stop a broken test: each query ends at its answers
+            fetched = late.fetch("cam1", timeout=10.0)
             assert fetched is not None and fetched.blobs == state.blobs
             assert all(late.blob("cam1", d) is None for d in blobs)
-            resolved = late.resolve(fetched)  # asks the holder
+            resolved = late.resolve(fetched, timeout=10.0)  # asks the holder
             assert resolved is not None and resolved.blobs == ()
             assert resolved.engine == holder.resolve(state).engine  # type: ignore[union-attr]
             # the owner's next state names the same blobs: the late cache asks for them
