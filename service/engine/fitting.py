@@ -7,6 +7,7 @@ up, non-finite result); failures are data, never exceptions. The paper's choices
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -20,6 +21,29 @@ from service.engine.config import ShortFit, Space
 from service.engine.warps import apply_matrix
 
 MIN_POINTS = 4
+RANSAC_MAX_ITERS = 2000
+"""OpenCV's own bound on RANSAC's iterations (``findHomography``,
+``estimateAffinePartial2D``): what a fit runs to when no consensus emerges."""
+MISS_PROBABILITY = 1e-6
+"""How unlikely a bounded RANSAC may be to miss a consensus it is bounded for."""
+
+
+def ransac_iterations(min_ratio: float, sample: int) -> int:
+    """RANSAC iterations after which a consensus of at least ``min_ratio`` of the points
+    has had a clean sample (all ``sample`` points in it) with probability 1 -
+    :data:`MISS_PROBABILITY`: 215 for a homography (4 points) at 0.5, 49 for a similarity
+    (2). RANSAC stops by itself once a consensus makes that many enough (OpenCV adapts its
+    count to the best one so far, at 99.5 % confidence), so the bound only ends the fits
+    that find none: a registration whose view shows nothing of the reference ran all 2000
+    iterations, about 7 ms on 100 tracks, on each of a searching frame's attempts. 0 (no
+    bound from a ratio): OpenCV's 2000."""
+    if min_ratio <= 0.0:
+        return RANSAC_MAX_ITERS
+    clean = min(min_ratio, 1.0) ** sample
+    if clean >= 1.0:
+        return 1
+    n = math.ceil(math.log(MISS_PROBABILITY) / math.log1p(-clean))
+    return max(1, min(RANSAC_MAX_ITERS, n))
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,15 +102,21 @@ class SimilarityLeastSquares:
 
 @dataclass(frozen=True, slots=True)
 class SimilarityRansac:
-    """RANSAC similarity (cv2.estimateAffinePartial2D); threshold in proc px."""
+    """RANSAC similarity (cv2.estimateAffinePartial2D); threshold in proc px, at most
+    ``max_iters`` iterations (:func:`ransac_iterations`)."""
 
     threshold: float = 3.0
+    max_iters: int = RANSAC_MAX_ITERS
 
     def fit(self, src: Points, dst: Points) -> Fit | None:
         if src.shape[0] < MIN_POINTS:
             return None
         m, mask = cv2.estimateAffinePartial2D(
-            src, dst, method=cv2.RANSAC, ransacReprojThreshold=self.threshold
+            src,
+            dst,
+            method=cv2.RANSAC,
+            ransacReprojThreshold=self.threshold,
+            maxIters=self.max_iters,
         )
         if m is None or mask is None:
             return None
@@ -108,14 +138,16 @@ class HomographyLmeds:
 
 @dataclass(frozen=True, slots=True)
 class HomographyRansac:
-    """RANSAC homography (paper: perspective w_r); threshold in proc px."""
+    """RANSAC homography (paper: perspective w_r); threshold in proc px, at most
+    ``max_iters`` iterations (:func:`ransac_iterations`)."""
 
     threshold: float = 3.0
+    max_iters: int = RANSAC_MAX_ITERS
 
     def fit(self, src: Points, dst: Points) -> Fit | None:
         if src.shape[0] < MIN_POINTS:
             return None
-        m, mask = cv2.findHomography(src, dst, cv2.RANSAC, self.threshold)
+        m, mask = cv2.findHomography(src, dst, cv2.RANSAC, self.threshold, maxIters=self.max_iters)
         if m is None or mask is None:
             return None
         return _checked(m, mask.reshape(-1).astype(bool))
@@ -180,12 +212,17 @@ class FitterPair:
     registration: ModelFitter
 
 
-# Space -> factory(ransac threshold in proc px) -> the paper's fitters (Section 5.2).
-# Rigid registration uses RANSAC as the perspective one does: the paper reports RANSAC
-# failing for its rigid setting "for unclear reasons"; estimateAffinePartial2D works here.
-FITTERS: dict[Space, Callable[[float], FitterPair]] = {
-    Space.RIGID: lambda thr: FitterPair(SimilarityLeastSquares(), SimilarityRansac(thr)),
-    Space.PERSPECTIVE: lambda thr: FitterPair(HomographyLmeds(), HomographyRansac(thr)),
+# Space -> factory(ransac threshold in proc px, the registration's least inlier share)
+# -> the paper's fitters (Section 5.2). Rigid registration uses RANSAC as the perspective
+# one does: the paper reports RANSAC failing for its rigid setting "for unclear reasons";
+# estimateAffinePartial2D works here.
+FITTERS: dict[Space, Callable[[float, float], FitterPair]] = {
+    Space.RIGID: lambda thr, ratio: FitterPair(
+        SimilarityLeastSquares(), SimilarityRansac(thr, ransac_iterations(ratio, 2))
+    ),
+    Space.PERSPECTIVE: lambda thr, ratio: FitterPair(
+        HomographyLmeds(), HomographyRansac(thr, ransac_iterations(ratio, 4))
+    ),
 }
 LEAST_SQUARES: dict[Space, Callable[[], ModelFitter]] = {
     Space.RIGID: SimilarityLeastSquares,
@@ -194,13 +231,21 @@ LEAST_SQUARES: dict[Space, Callable[[], ModelFitter]] = {
 
 
 def fitters_for(
-    space: Space, ransac_threshold: float, refine_iters: int, short_fit: ShortFit
+    space: Space,
+    ransac_threshold: float,
+    refine_iters: int,
+    short_fit: ShortFit,
+    min_ratio: float = 0.0,
 ) -> FitterPair:
     """The fitter pair of a warp space; ``refine_iters`` > 0 wraps both in
     :class:`RefinedFitter` (0: the paper's estimators as they are); ``short_fit`` RANSAC
     replaces the perspective short-term LMedS with :class:`HomographyRansac` (a sixth of
-    its cost on a frame's 80-90 tracks; docs/CONVENTIONS.md, "Beyond the paper")."""
-    pair = FITTERS[space](ransac_threshold)
+    its cost on a frame's 80-90 tracks; docs/CONVENTIONS.md, "Beyond the paper").
+    ``min_ratio``: the least share of its points a registration must fit to count at all
+    (``LossConfig.min_ratio``); the registration's RANSAC looks no longer than a consensus
+    of that share needs (:func:`ransac_iterations`). The short-term fit keeps OpenCV's
+    bound: nothing rejects it for a low share."""
+    pair = FITTERS[space](ransac_threshold, min_ratio)
     if space is Space.PERSPECTIVE and short_fit is ShortFit.RANSAC:
         pair = FitterPair(HomographyRansac(ransac_threshold), pair.registration)
     if refine_iters <= 0:

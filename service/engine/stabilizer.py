@@ -490,7 +490,13 @@ class Stabilizer:
         est_lens = self._build_sensor(cfg)
         tracker = LKTracker(cfg.tracker)
         tcfg = cfg.tracker
-        fitters = fitters_for(self._space, tcfg.ransac_threshold, tcfg.refine_iters, tcfg.short_fit)
+        fitters = fitters_for(
+            self._space,
+            tcfg.ransac_threshold,
+            tcfg.refine_iters,
+            tcfg.short_fit,
+            cfg.loss.min_ratio,
+        )
         self._short = ShortTermEstimator(cfg.tracker, tracker, fitters.short, est_lens)
         self._reg = RegistrationEstimator(cfg.tracker, tracker, fitters.registration, est_lens)
         self._direct = DirectRegistration(cfg.direct) if cfg.direct.enabled else None
