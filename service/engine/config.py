@@ -222,9 +222,11 @@ class LossConfig(_Frozen):
         le=1000,
         description="while lost, the whole re-acquisition search (every start pose, the "
         "descriptor match against the reference, the direct fallback) runs on every n-th "
-        "frame, and the frames between try the prediction only: a camera that looks "
-        "elsewhere for minutes costs about what a locked one does, and re-locks at most "
-        "n - 1 frames after the reference view returns (1: the whole search every frame)",
+        "frame, and the frames between try the prediction only; a failed direct fallback "
+        "waits n frames before it is tried again, coasting too: a camera that looks "
+        "elsewhere for minutes costs a few locked frames' worth a frame, not the whole "
+        "search, and re-locks at most n - 1 frames after the reference view returns "
+        "(1: the whole search every frame)",
     )
     gate_px: float = Field(
         25.0,

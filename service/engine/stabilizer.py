@@ -151,6 +151,7 @@ class Stabilizer:
         self._weak_reference = False
         self._streak = 0
         self._unsearched = 0  # lost frames since the last whole search (_searches)
+        self._direct_failed_at: int | None = None  # frame of the last failed direct fallback
         self._last_warp: Matrix = np.eye(3)
         self._last_short: Matrix = np.eye(3)  # the short-term jump test's inertia reference
         self._last_raw_short: Matrix | None = None
@@ -642,6 +643,7 @@ class Stabilizer:
         self._last_short = np.eye(3)
         self._last_raw_short = None
         self._streak = 0
+        self._direct_failed_at = None
         needs_reg = self._combiner.uses_registration
         few = self._reg.reference_corners < self._config.loss.min_inliers
         # a texture-poor reference is usable when the direct fallback can register to it
@@ -799,8 +801,15 @@ class Stabilizer:
         fallback, on the raw grey processing image (ECC is invariant to gain and offset),
         from each of ``starts`` (frame -> reference, full res: prediction, last accepted,
         reference pose) until one reaches the strong correlation; the best correlation
-        wins."""
+        wins. Once it has failed, it waits ``loss.lost_search_every`` frames before it is
+        tried again, until a registration is accepted, a blank passes or a new reference
+        is taken: a view that is gone fails it every time, at 100-400 ms an attempt (on
+        every coasting frame, as the search runs), while ground too poor for KLT is
+        registered by it on every frame and never waits."""
         if self._direct is None:
+            return reported, None, False
+        failed = self._direct_failed_at
+        if failed is not None and self._index - failed < self._config.loss.lost_search_every:
             return reported, None, False
         cfg = self._config.direct
         self.counters.direct_attempts += 1
@@ -815,10 +824,9 @@ class Stabilizer:
                 best = (est.cc, est.matrix)
             if best is not None and best[0] >= cfg.strong_cc:
                 break
-        if best is None:
-            return reported, None, False
-        warp = self._to_warp(best[1])
-        if warp is None:
+        warp = None if best is None else self._to_warp(best[1])
+        if best is None or warp is None:
+            self._direct_failed_at = self._index
             return reported, None, False
         self._direct_used = True
         return Estimate(best[1], reported.tracked, reported.inliers), warp, best[0] >= cfg.strong_cc
@@ -849,8 +857,9 @@ class Stabilizer:
         # a blank frame (covered lens, a dropped picture) holds no image to track: tracks
         # into it land anywhere and a few agree by chance, so nothing is estimated from it
         seen = self._usable and grey_std(prep.gray) >= MIN_DIRECT_STD
-        if not seen:
-            self._unsearched = self._config.loss.lost_search_every  # search when it is back
+        if not seen:  # search when it is back, the direct fallback too
+            self._unsearched = self._config.loss.lost_search_every
+            self._direct_failed_at = None
         if self._usable and self._combiner.uses_trajectory and self._gyro_motion:
             gyro_step = None if self._gyro is None else self._gyro.step
             if gyro_step is not None:
@@ -877,6 +886,7 @@ class Stabilizer:
             warp, accepted = step.warp.to_matrix(), step.accepted
             if accepted:
                 self._reg.learn(reg)
+                self._direct_failed_at = None
             if accepted and r_warp is not None:
                 self._accepted_reg = r_warp.to_matrix()  # the image rows' base (rowbands.py)
             pts = reg.inlier_pts

@@ -7,6 +7,7 @@ size, tiny frames, gray / BGRA input, reference resets and live reconfiguration.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import cv2
@@ -135,6 +136,39 @@ def test_a_camera_that_looks_elsewhere_is_searched_for_at_a_bounded_rate(
     assert back < 75
     truth = [clip.homography(i) for i in range(back, 80)]
     assert registration_error(warps[back:], truth, (W, H), 25.0).mean_px <= 0.15
+
+
+def test_a_failing_direct_fallback_waits_while_the_view_is_gone(
+    frames: list[np.ndarray],
+) -> None:
+    """Frames 10-29 show nothing of the reference (noise: the camera looks elsewhere). The
+    engine coasts, and every coasting frame gets the whole search; the direct (ECC)
+    fallback fails on each and costs more than the rest of the search, so once
+    failed it waits ``lost_search_every`` frames (5) before it is tried again. Without
+    the wait (1) it runs on most coasting frames. The view's return is registered at once
+    either way."""
+    rng = np.random.default_rng(3)
+    gone = list(np.repeat(rng.integers(0, 256, (20, H, W, 1), dtype=np.uint8), 3, axis=3))
+    shown = frames[:10] + gone + frames[30:36]
+
+    def run(every: int) -> tuple[list[int], list[LockState]]:
+        cfg = EngineConfig()
+        loss = cfg.loss.model_copy(update={"lost_search_every": every})
+        stab = Stabilizer(cfg.model_copy(update={"loss": loss}))
+        attempts, locks = [], []
+        for f in shown:
+            locks.append(stab.process(f, render=False).lock)
+            attempts.append(stab.counters.direct_attempts)
+        return attempts, locks
+
+    attempts, locks = run(5)
+    assert all(lock is LockState.COASTING for lock in locks[10:30])
+    tried = [i for i in range(10, 30) if attempts[i] > attempts[i - 1]]
+    assert tried, attempts
+    assert all(b - a >= 5 for a, b in itertools.pairwise(tried)), tried
+    assert all(lock is LockState.LOCKED for lock in locks[30:]), locks[30:]
+    eager, _ = run(1)
+    assert eager[29] - eager[9] > len(tried), (eager, tried)
 
 
 def test_another_scene_is_never_taken_for_the_reference(
