@@ -23,7 +23,11 @@ warp) summed over the clip; the baseline is a bare ``cv2.warpPerspective`` of th
 with the same warp, timed in the same loop. A dedicated timing pass then runs one setting
 (CombiPer) on 100 pre-rendered frames (played back and forth, 600 frames): sequential
 ``process``, the engine's ``PipelinedStabilizer`` (stages overlapped on threads), and the bare
-warp, with their ratio.
+warp, with their ratio. Last, a look-away pass (``--look-away-frames``): the reference
+view, then another scene (a camera turned elsewhere: the reference out of view, so the
+engine coasts, then is lost), then the reference view again, with the cost of
+``Stabilizer.estimate`` per frame by lock state against the locked frames of the same run,
+and the frames it takes to re-lock.
 Timings on a shared machine are noisy.
 """
 
@@ -45,6 +49,7 @@ import numpy as np
 from service.arrays import F64, U8
 from service.engine import FrameResult, PipelinedStabilizer, Stabilizer
 from service.engine.config import EngineConfig, Method
+from service.engine.result import LockState
 from service.evaluation.clips import Profile, Source, SyntheticSpec, open_source, video_source
 from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep
@@ -130,6 +135,29 @@ def synthetic_spec(args: argparse.Namespace, shared: Path | None) -> tuple[Synth
         scene=(("n_cars", args.cars),),
     )
     return spec, note
+
+
+def look_away_spec(args: argparse.Namespace, shared: Path | None) -> tuple[SyntheticSpec, str]:
+    """Another scene of the main clip's size for the look-away pass: the second orthophoto
+    found (the first is the main clip's), else the procedural texture at another seed.
+    Returns (spec, note)."""
+    found = [(n, g) for n, g in AERIAL if shared is not None and (shared / "aerial" / n).is_file()]
+    texture, gsd, note = None, None, "a procedural scene"
+    if args.texture == "auto" and len(found) > 1:
+        texture, gsd = found[1]
+        note = f"another scene (aerial/{texture})"
+    spec = SyntheticSpec(
+        "elsewhere",
+        PRESETS[args.preset],
+        args.width,
+        args.height,
+        args.look_away_frames,
+        texture,
+        seed=args.seed + 1,
+        gsd_m=gsd,
+        scene=(("n_cars", args.cars),),
+    )
+    return spec, f"{args.look_away_frames} frames of {note}"
 
 
 # ------------------------------------------------------------------------- the loop
@@ -263,6 +291,72 @@ def format_throughput(t: Throughput) -> str:
     )
 
 
+@dataclass
+class LookAway:
+    """Per-frame cost of ``Stabilizer.estimate`` while the camera looks elsewhere.
+
+    ms: estimation time per frame (ms), keyed by "phase, lock state"; relock_frames: frames
+    after the reference view returned until the first locked one (None: never)."""
+
+    method: str
+    size: tuple[int, int]
+    away_note: str
+    ms: dict[str, list[float]]
+    relock_frames: int | None
+
+
+def measure_look_away(
+    ref: Source, away: Source, method: Method, note: str, before: int = 40, after: int = 40
+) -> LookAway:
+    """``before`` frames of ``ref`` (the reference view), every frame of ``away`` (another
+    scene: a camera turned elsewhere, the reference out of view), then ``after`` more of
+    ``ref``: what a view that is gone costs, by lock state, against the locked frames of
+    the same run, and how soon the engine re-locks when the view is back."""
+    assert ref.clip is not None and away.clip is not None
+    stab = Stabilizer(EngineConfig(method=method))
+    ms: dict[str, list[float]] = {}
+    relock: int | None = None
+    phases = (
+        ("reference view", ref.clip, range(before)),
+        ("elsewhere", away.clip, range(away.n_frames)),
+        ("back", ref.clip, range(before, before + after)),
+    )
+    for phase, clip, indices in phases:
+        for k, i in enumerate(indices):
+            frame = clip.frame(i)
+            t0 = time.perf_counter()
+            res = stab.estimate(frame)
+            dt = (time.perf_counter() - t0) * 1e3
+            ms.setdefault(f"{phase}, {res.lock.value}", []).append(dt)
+            if phase == "back" and relock is None and res.lock is LockState.LOCKED:
+                relock = k
+    return LookAway(method.value, (ref.width, ref.height), note, ms, relock)
+
+
+def format_look_away(r: LookAway) -> str:
+    w, h = r.size
+    lines = [
+        f"== a view that is gone: {r.method} at {w}x{h}, the reference view, then "
+        f"{r.away_note}, then the reference view again (SYNTHETIC); Stabilizer.estimate "
+        "per frame, ms"
+    ]
+    for key, v in r.ms.items():
+        lines.append(
+            f"   {key:<28} {len(v):4d} frames  median {np.median(v):6.1f}  "
+            f"mean {np.mean(v):6.1f}  max {np.max(v):6.0f}"
+        )
+    locked = r.ms.get("reference view, locked", [])
+    gone = [x for key, v in r.ms.items() if key.startswith("elsewhere") for x in v]
+    if locked and gone:
+        lines.append(
+            f"   ratio mean elsewhere / mean locked (baseline, same run): "
+            f"{np.mean(gone) / np.mean(locked):.1f}"
+        )
+    back = "never" if r.relock_frames is None else f"after {r.relock_frames} frame(s)"
+    lines.append(f"   re-locked {back} of the reference view's return")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------- report
 def _f(v: float, nd: int = 2) -> str:
     return "-" if not math.isfinite(v) else f"{v:.{nd}f}"
@@ -328,11 +422,15 @@ def format_sequence(seq: SequenceRun) -> str:
 
 
 def to_json(
-    seqs: Sequence[SequenceRun], thr: Throughput | None, args: argparse.Namespace
+    seqs: Sequence[SequenceRun],
+    thr: Throughput | None,
+    args: argparse.Namespace,
+    away: LookAway | None = None,
 ) -> dict[str, Any]:
     out: dict[str, Any] = {"args": {k: v for k, v in vars(args).items() if k != "json"}}
     out["opencv"] = cv2.__version__
     out["throughput"] = None if thr is None else asdict(thr)
+    out["look_away"] = None if away is None else asdict(away)
     out["sequences"] = []
     for s in seqs:
         methods = []
@@ -382,6 +480,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--throughput-frames", type=int, default=None, help="timing pass length (600, 0 = off)"
     )
     p.add_argument("--throughput-method", default="combi-per", help="setting of the timing pass")
+    p.add_argument(
+        "--look-away-frames",
+        type=int,
+        default=None,
+        help="frames of another scene in the look-away pass (100, 0 = off)",
+    )
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     args.width = args.width or (640 if args.quick else 1920)
@@ -391,6 +495,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.low_altitude_frames = 60 if args.quick else 400
     if args.throughput_frames is None:
         args.throughput_frames = 100 if args.quick else 600
+    if args.look_away_frames is None:
+        args.look_away_frames = 30 if args.quick else 100
     if args.quick and args.real_frames is None:
         args.real_frames = 100
     return args
@@ -478,8 +584,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         del cached
         print("\n" + format_throughput(thr), flush=True)
 
+    away: LookAway | None = None
+    if args.look_away_frames > 0:
+        away_spec, away_note = look_away_spec(args, shared)
+        away = measure_look_away(
+            source,
+            open_source(away_spec, shared),
+            parse_settings(args.throughput_method)[0],
+            away_note,
+            before=min(40, len(clip) // 2),
+            after=min(40, len(clip) - min(40, len(clip) // 2)),
+        )
+        print("\n" + format_look_away(away), flush=True)
+
     if args.json is not None:
-        args.json.write_text(json.dumps(to_json(seqs, thr, args), indent=2, default=str))
+        args.json.write_text(json.dumps(to_json(seqs, thr, args, away), indent=2, default=str))
         print(f"\nwrote {args.json}")
     return 0
 

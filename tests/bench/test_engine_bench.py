@@ -60,6 +60,13 @@ def test_bench_quick_synthetic(tmp_path: Path) -> None:
         by_name["combi-per"]["registration"]["mean_px"] < by_name["raw"]["registration"]["mean_px"]
     )
     assert syn["baseline_fps"] > 0
+    # the look-away pass: the reference view, another scene (the engine stops locking:
+    # nothing there is the reference), the reference view again
+    away = data["look_away"]
+    phases = {key.split(",")[0] for key in away["ms"]}
+    assert phases == {"reference view", "elsewhere", "back"}, away["ms"].keys()
+    assert not any(key == "elsewhere, locked" for key in away["ms"]), away["ms"].keys()
+    assert sum(len(v) for key, v in away["ms"].items() if key.startswith("elsewhere")) == 30
 
 
 @pytest.mark.media
