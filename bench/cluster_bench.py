@@ -17,6 +17,9 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   default is ``auto``, one thread until a feed renders its frames). The
   viewer takes the meta only, so the workers skip render and encode (as they do for
   every feed nobody watches); ``--watch`` subscribes it to the stabilized frames too.
+  With ``--gone N`` the last N feeds of each run look elsewhere after 2 s (another
+  scene: their engines coast, then are lost), and the other feeds' figures are printed
+  apart from theirs: what a feed whose view is gone costs the feeds beside it.
 - ``rest``: ``stillpoint serve`` with 4 feeds of 720p25 and 50 concurrent REST clients
   (stats, snapshot, health in turn; ``bench.reliability_bench``'s load) for
   ``--seconds``, feeds in the service's process (``STILLPOINT_WORKERS=0``) against a
@@ -118,21 +121,39 @@ class Viewer:
 
 
 class Camera:
-    def __init__(self, t: Transport, feeds: list[str], frames: list[bytes], fps: float) -> None:
-        self._pubs = [t.publisher(f"stillpoint/{f}/raw", Channel.FRAMES) for f in feeds]
+    """Puts ``frames`` (played back and forth) on every feed at ``fps``; the feeds of
+    ``gone`` get ``gone_frames`` instead from their ``gone_after``-th frame on (the camera
+    turned elsewhere: nothing of the reference in view)."""
+
+    def __init__(
+        self,
+        t: Transport,
+        feeds: list[str],
+        frames: list[bytes],
+        fps: float,
+        gone: tuple[str, ...] = (),
+        gone_frames: list[bytes] | None = None,
+        gone_after: int = 50,
+    ) -> None:
+        self._pubs = [
+            (t.publisher(f"stillpoint/{f}/raw", Channel.FRAMES), f in gone) for f in feeds
+        ]
         self._frames, self._fps = frames, fps
+        self._gone_frames = gone_frames or frames
+        self._gone_after = gone_after
         self._stop = threading.Event()
         self.sent = 0
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        t0, i, n = time.monotonic(), 0, len(self._frames)
+        t0, i = time.monotonic(), 0
         while not self._stop.is_set():
-            k = i % (2 * n - 2) if n > 1 else 0
-            jpeg = self._frames[k if k < n else 2 * n - 2 - k]  # back and forth
+            view = _back_and_forth(self._frames, i)
+            elsewhere = _back_and_forth(self._gone_frames, i)
             header = FrameHeader(index=i, ts=time.time()).to_bytes()
-            for pub in self._pubs:
+            for pub, gone in self._pubs:
+                jpeg = elsewhere if gone and i >= self._gone_after else view
                 pub.put(jpeg, encoding="image/jpeg", attachment=header)
             self.sent += 1
             i += 1
@@ -141,6 +162,12 @@ class Camera:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(5.0)
+
+
+def _back_and_forth(frames: list[bytes], i: int) -> bytes:
+    n = len(frames)
+    k = i % (2 * n - 2) if n > 1 else 0
+    return frames[k if k < n else 2 * n - 2 - k]
 
 
 def encoded(clip: SyntheticClip, n: int) -> list[bytes]:
@@ -160,7 +187,17 @@ def wait_metas(viewer: Viewer, feeds: list[str], timeout: float = 60.0) -> bool:
 def capacity(args: argparse.Namespace) -> None:
     clip = SyntheticClip(SceneConfig.calm(width=1280, height=720, n_frames=40, seed=3))
     frames = encoded(clip, 40)
+    elsewhere: list[bytes] | None = None
+    if args.gone:  # another ground (another seed: another procedural texture), windy
+        other = SceneConfig.windy(width=1280, height=720, n_frames=40, seed=11)
+        elsewhere = encoded(SyntheticClip(other), 40)
     print("\n== capacity: 720p25 feeds, one worker process (threads) vs processes ==")
+    if args.gone:
+        print(
+            f"   the last {args.gone} feed(s) of each run look elsewhere after 2 s (another "
+            "scene: their engines coast, then are lost), on a line of their own under the "
+            "other feeds' (CPU per feed: of all the run's feeds)"
+        )
     print(f"{'mode':<26}{'feeds':>6}{'fps/feed':>10}{'lost %':>8}{'p50 ms':>8}{'p99 ms':>8}"
           f"{'CPU/feed %':>12}")  # fmt: skip
     # (processes, shared memory, OpenCV threads): zenoh's and OpenCV's defaults, then with
@@ -195,7 +232,8 @@ def capacity(args: argparse.Namespace) -> None:
                     t.subscribe("stillpoint/*/meta", viewer.on_meta)
                     if args.watch:  # frames are rendered and encoded only when watched
                         t.subscribe("stillpoint/*/stabilized", lambda _msg: None)
-                    camera = Camera(t, feeds, frames, 25.0)
+                    gone = tuple(feeds[len(feeds) - args.gone :]) if args.gone else ()
+                    camera = Camera(t, feeds, frames, 25.0, gone, elsewhere)
                     ok = wait_metas(viewer, feeds)
                     time.sleep(args.warmup)
                     t0, sent0 = time.time(), camera.sent
@@ -206,12 +244,6 @@ def capacity(args: argparse.Namespace) -> None:
                     camera.close()
                     registry.close()
                 got = viewer.since(t0)
-                window = [(r, m) for f in feeds for r, m in got.get(f, []) if r <= t1]
-                lat = [(r - m.source_ts) * 1e3 for r, m in window if m.source_ts is not None]
-                fps = len(window) / n / (t1 - t0)
-                lost = 100.0 * (1.0 - len(window) / max(1, (sent1 - sent0) * n))
-                p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
-                cpu = 100.0 * (c1 - c0) / (t1 - t0) / n
                 mode = "1 process" if procs == 1 else f"{procs} processes"
                 if shm is not None:
                     mode += ", shm" if shm else ", tcp"
@@ -220,8 +252,20 @@ def capacity(args: argparse.Namespace) -> None:
                 if args.watch:
                     mode += ", watched"
                 note = "" if ok else "  (feeds did not all start)"
-                print(f"{mode:<26}{n:>6}{fps:>10.1f}{max(0.0, lost):>8.1f}{p50:>8.0f}{p99:>8.0f}"
-                      f"{cpu:>12.0f}{note}", flush=True)  # fmt: skip
+                cpu = 100.0 * (c1 - c0) / (t1 - t0) / n
+                groups = [(mode, [f for f in feeds if f not in gone], cpu)]
+                if gone:
+                    groups.append(("   and elsewhere", list(gone), float("nan")))
+                for label, members, cpu_share in groups:
+                    window = [(r, m) for f in members for r, m in got.get(f, []) if r <= t1]
+                    lat = [(r - m.source_ts) * 1e3 for r, m in window if m.source_ts is not None]
+                    k = max(1, len(members))
+                    fps = len(window) / k / (t1 - t0)
+                    lost = 100.0 * (1.0 - len(window) / max(1, (sent1 - sent0) * k))
+                    p50, p99 = np.percentile(lat, [50, 99]) if lat else (float("nan"),) * 2
+                    row = f"{label:<26}{len(members):>6}{fps:>10.1f}{max(0.0, lost):>8.1f}"
+                    row += f"{p50:>8.0f}{p99:>8.0f}{cpu_share:>12.0f}{note}"
+                    print(row, flush=True)
             finally:
                 for w in workers:
                     w.send_signal(signal.SIGTERM)
@@ -488,6 +532,14 @@ def main(argv: list[str] | None = None) -> int:
         "--watch",
         action="store_true",
         help="capacity: the viewer subscribes to the stabilized frames too (rendered, encoded)",
+    )
+    p.add_argument(
+        "--gone",
+        type=int,
+        default=0,
+        metavar="N",
+        help="capacity: the last N feeds of each run look elsewhere after 2 s (another "
+        "scene); the other feeds' figures are printed apart from theirs",
     )
     args = p.parse_args(argv)
     print(f"cluster bench on {os.cpu_count()} cores (shared with whatever else runs)")
