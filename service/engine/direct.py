@@ -26,6 +26,12 @@ from service.engine.geometry import Scaling
 from service.engine.image import Gray, proc_size
 
 _LEVELS = 2
+PROBE_MARGIN = 0.1
+"""A start whose coarse level ends this far below ``min_cc`` is given up there: its finer
+levels (three quarters of its cost) are not run. The coarse correlation is no bound on
+the fine one (movers masked under the solution raised 0.785 at the coarse level to 0.982
+on the real hand-held close-up clip), but every start that reached ``min_cc`` there began
+at 0.78 or more, and the starts on a view that is gone end at 0.2-0.6."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +94,8 @@ class DirectRegistration:
                 w_small = s.to_proc(warp).astype(np.float32)
                 cc, w_small = self._ecc(ref, img, w_small, level_mask, lv)
                 warp = s.to_full(np.asarray(w_small, dtype=np.float64))
+                if lv < _LEVELS - 1 and cc < self._cfg.min_cc - PROBE_MARGIN:
+                    return DirectEstimate(None, float(cc), 0.0)  # no finer level reaches it
             refined = self._movers(refs[-1], imgs[-1], fine.to_proc(warp))
             support = 1.0 if refined is None else float(np.count_nonzero(refined)) / refined.size
             if refined is not None:
