@@ -229,14 +229,18 @@ class StateCache:
 
     def _ask(self, feed: str, digest: str, timeout: float = ASK_TIMEOUT_S) -> bytes | None:
         """The blob from any other cache that holds it; None when none answers (the query
-        ends when every cache has answered, or after ``timeout``)."""
+        ends when every cache has answered, or after ``timeout``). The caches of this
+        session are asked too (this one only when it lacks the blob, and then it answers
+        nothing): a process that runs a worker beside another worker or a control plane
+        holds every blob its owners put, delivered locally, where the puts to other
+        processes can be dropped under load (the state's QoS is zenoh's DROP). A hand-over
+        between two workers of one session found the reference image nowhere else."""
         try:
             replies = get(
                 self._transport,
                 keys.blob_key(feed, digest),
                 timeout=timeout,
                 all_replies=True,  # every cache: the nearest may lack it too
-                remote_only=True,
             )
         except (TransportError, QueryFailed):
             return None

@@ -164,3 +164,33 @@ def test_a_cache_that_joined_late_resolves_a_state_from_the_others(
             late.close()
     finally:
         holder.close()
+
+
+def test_a_blob_is_found_in_a_cache_of_the_askers_own_session(
+    service_transport: Transport, client_transport: Transport
+) -> None:
+    """Two caches in one process (two workers, or a worker beside a control plane) share
+    its session: a blob the other processes' caches lack (a put dropped under load) is
+    still found in the sibling, which got it by local delivery."""
+    from service.cluster.statestore import publish_blob, split_blobs
+
+    doc, blobs = split_blobs(_engine_state())
+    sibling = StateCache(client_transport)
+    try:
+        for digest, raw in blobs.items():
+            publish_blob(client_transport, "cam3", digest, raw)
+        assert wait_until(lambda: all(sibling.blob("cam3", d) == r for d, r in blobs.items()))
+        state = FeedState("cam3", "w1", time.time(), 1, doc, "handover", tuple(sorted(blobs)))
+        asker = StateCache(client_transport)  # joined after the puts: holds none of them
+        remote = StateCache(service_transport)  # the other process: lacks them too
+        try:
+            assert all(asker.blob("cam3", d) is None for d in blobs)
+            assert all(remote.blob("cam3", d) is None for d in blobs)
+            resolved = asker.resolve(state, timeout=10.0)  # a long bound: it ends at answers
+            assert resolved is not None and resolved.blobs == ()
+            assert resolved.engine == sibling.resolve(state).engine  # type: ignore[union-attr]
+        finally:
+            remote.close()
+            asker.close()
+    finally:
+        sibling.close()
