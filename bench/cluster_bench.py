@@ -138,9 +138,12 @@ class Camera:
         self._pubs = [
             (t.publisher(f"stillpoint/{f}/raw", Channel.FRAMES), f in gone) for f in feeds
         ]
-        self._frames, self._fps = frames, fps
-        self._gone_frames = gone_frames or frames
-        self._gone_after = gone_after
+        # played back and forth: the motion stays continuous
+        self._frames = frames + frames[-2:0:-1]
+        self._gone_frames = (
+            self._frames if gone_frames is None else gone_frames + gone_frames[-2:0:-1]
+        )
+        self._fps, self._gone_after = fps, gone_after
         self._stop = threading.Event()
         self.sent = 0
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -149,8 +152,8 @@ class Camera:
     def _run(self) -> None:
         t0, i = time.monotonic(), 0
         while not self._stop.is_set():
-            view = _back_and_forth(self._frames, i)
-            elsewhere = _back_and_forth(self._gone_frames, i)
+            view = self._frames[i % len(self._frames)]
+            elsewhere = self._gone_frames[i % len(self._gone_frames)]
             header = FrameHeader(index=i, ts=time.time()).to_bytes()
             for pub, gone in self._pubs:
                 jpeg = elsewhere if gone and i >= self._gone_after else view
@@ -162,12 +165,6 @@ class Camera:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(5.0)
-
-
-def _back_and_forth(frames: list[bytes], i: int) -> bytes:
-    n = len(frames)
-    k = i % (2 * n - 2) if n > 1 else 0
-    return frames[k if k < n else 2 * n - 2 - k]
 
 
 def encoded(clip: SyntheticClip, n: int) -> list[bytes]:

@@ -106,6 +106,11 @@ class SequenceRun:
 
 
 # ------------------------------------------------------------------------- inputs
+def orthophotos(shared: Path | None) -> list[tuple[str, float]]:
+    """The orthophotos of :data:`AERIAL` present in ``<shared>/aerial``, (file, m/px)."""
+    return [(n, g) for n, g in AERIAL if shared is not None and (shared / "aerial" / n).is_file()]
+
+
 def synthetic_spec(args: argparse.Namespace, shared: Path | None) -> tuple[SyntheticSpec, str]:
     """The main synthetic clip: ``--texture`` auto (the first orthophoto found, else
     procedural), procedural, or a path. Returns (spec, note)."""
@@ -113,9 +118,7 @@ def synthetic_spec(args: argparse.Namespace, shared: Path | None) -> tuple[Synth
     gsd: float | None = None
     note = "procedural texture"
     if args.texture == "auto":
-        found = [
-            (n, g) for n, g in AERIAL if shared is not None and (shared / "aerial" / n).is_file()
-        ]
+        found = orthophotos(shared)
         if found:
             texture, gsd = found[0]
             note = f"real orthophoto aerial/{texture}"
@@ -141,7 +144,7 @@ def look_away_spec(args: argparse.Namespace, shared: Path | None) -> tuple[Synth
     """Another scene of the main clip's size for the look-away pass: the second orthophoto
     found (the first is the main clip's), else the procedural texture at another seed.
     Returns (spec, note)."""
-    found = [(n, g) for n, g in AERIAL if shared is not None and (shared / "aerial" / n).is_file()]
+    found = orthophotos(shared)
     texture, gsd, note = None, None, "a procedural scene"
     if args.texture == "auto" and len(found) > 1:
         texture, gsd = found[1]
