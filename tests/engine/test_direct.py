@@ -8,17 +8,14 @@ import numpy as np
 from service.arrays import F32, U8
 from service.engine.config import DirectConfig
 from service.engine.direct import PROBE_MARGIN, DirectRegistration
+from tests.fixtures import smooth_ground
 
 W, H = 576, 324
 
 
 def _ground(seed: int) -> U8:
-    """Texture-poor ground at the processing size: a smooth random shading."""
-    rng = np.random.default_rng(seed)
-    small = rng.uniform(40, 210, (9, 12)).astype(np.float32)
-    return np.asarray(
-        np.clip(cv2.resize(small, (W, H), interpolation=cv2.INTER_CUBIC), 0, 255), np.uint8
-    )
+    """Texture-poor ground at the processing size."""
+    return smooth_ground(seed, (W, H))
 
 
 class _Counted(DirectRegistration):

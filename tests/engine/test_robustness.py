@@ -19,7 +19,7 @@ from service.evaluation.clips import Source
 from service.evaluation.stress import ClipScore, score_clip
 from service.quality.registration import grid_points
 from service.sim import SceneConfig, SyntheticClip
-from tests.fixtures import CapturedTracker, camera_of
+from tests.fixtures import CapturedTracker, camera_of, smooth_ground
 
 COMBI_CONFIG = EngineConfig(method=Method.COMBI_PER)
 
@@ -200,12 +200,9 @@ def test_the_rendered_output_is_the_undistorted_reference_view() -> None:
     assert float(np.abs(distorted - ref)[inner].mean()) > 2 * diff
 
 
-def _smooth_ground(seed: int = 1) -> np.ndarray:
-    """Ground with nothing for a corner detector: a smooth random shading."""
-    rng = np.random.default_rng(seed)
-    small = rng.uniform(40, 210, (9, 12)).astype(np.float32)
-    tex = np.clip(cv2.resize(small, (2400, 1800), interpolation=cv2.INTER_CUBIC), 0, 255)
-    return np.asarray(cv2.cvtColor(tex.astype(np.uint8), cv2.COLOR_GRAY2BGR))
+def _smooth_ground() -> np.ndarray:
+    """Ground with nothing for a corner detector, as a BGR texture."""
+    return np.asarray(cv2.cvtColor(smooth_ground(1), cv2.COLOR_GRAY2BGR))
 
 
 def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
