@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import replace
 
 import pytest
@@ -45,9 +46,13 @@ def test_cache_keeps_the_newest_state_and_answers_queries(
     try:
         assert wait_until(lambda: _delivered(client_transport, holder), timeout_s=10.0)
         now = time.time()
-        publish_state(client_transport, FeedState("cam1", "w1", now + 1, 1, {"a": 1}))
-        publish_state(client_transport, FeedState("cam1", "w1", now, 0, {"a": 0}))  # older
-        assert wait_until(lambda: (s := holder.latest("cam1")) is not None and s.seq == 1)
+
+        def put_both() -> None:
+            publish_state(client_transport, FeedState("cam1", "w1", now + 1, 1, {"a": 1}))
+            publish_state(client_transport, FeedState("cam1", "w1", now, 0, {"a": 0}))  # older
+
+        assert _put_until(put_both, lambda: getattr(holder.latest("cam1"), "seq", -1) == 1)
+        assert holder.latest("cam1").engine == {"a": 1}  # type: ignore[union-attr]
         # a process that was not listening finds it by a query
         asker = StateCache(client_transport)
         try:
@@ -58,6 +63,15 @@ def test_cache_keeps_the_newest_state_and_answers_queries(
             asker.close()
     finally:
         holder.close()
+
+
+def _put_until(put: Callable[[], None], held: Callable[[], bool], tries: int = 20) -> bool:
+    """``put`` until ``held``, waiting a second for each put to arrive."""
+    for _ in range(tries):
+        put()
+        if wait_until(held, timeout_s=1.0):
+            return True
+    return False
 
 
 def _delivered(t: Transport, cache: StateCache) -> bool:
@@ -126,16 +140,22 @@ def test_a_cache_that_joined_late_resolves_a_state_from_the_others(
     holder = StateCache(service_transport)
     try:
         assert wait_until(lambda: _delivered(client_transport, holder), timeout_s=10.0)
-        for digest, raw in blobs.items():
-            publish_blob(client_transport, "cam1", digest, raw)
         state = FeedState("cam1", "w1", time.time(), 1, doc, "periodic", tuple(sorted(blobs)))
-        publish_state(client_transport, state)
-        # the state too, not only its blobs (put first): else the fetch below finds none
-        assert wait_until(
+
+        def put_all() -> None:  # as the owner does, again every BLOB_REFRESH_S
+            for digest, raw in blobs.items():
+                publish_blob(client_transport, "cam1", digest, raw)
+            publish_state(client_transport, state)
+
+        # the state too, not only its blobs (put first): else the fetch below finds none.
+        # Put again until held: zenoh may drop a put on a busy machine (its QoS is DROP),
+        # and here no cache of the putting session holds the blobs for the holder to ask
+        assert _put_until(
+            put_all,
             lambda: (
                 all(holder.blob("cam1", d) for d in blobs)
                 and getattr(holder.latest("cam1"), "seq", 0) == 1
-            )
+            ),
         )
         late = StateCache(client_transport)  # saw none of it
         try:
@@ -148,18 +168,27 @@ def test_a_cache_that_joined_late_resolves_a_state_from_the_others(
             assert resolved.engine == holder.resolve(state).engine  # type: ignore[union-attr]
             # the owner's next state names the same blobs: the late cache asks for them
             # at once (while their owner lives), not only when it takes the feed over
-            publish_state(client_transport, replace(state, t=state.t + 0.5, seq=2))
-            assert wait_until(lambda: all(late.blob("cam1", d) == blobs[d] for d in blobs))
+            seq = iter(range(2, 1000))
+            assert _put_until(
+                lambda: publish_state(client_transport, replace(state, seq=next(seq))),
+                lambda: all(late.blob("cam1", d) == blobs[d] for d in blobs),
+            )
             # a payload that is not the blob its key names is dropped
             digest = state.blobs[0]
             client_transport.session.put(keys.blob_key("cam2", digest), b"garbage")
-            publish_state(client_transport, FeedState("probe", "w0", time.time(), 1, {}))
-            assert wait_until(lambda: getattr(holder.latest("probe"), "seq", 0) == 1)
+            probe = FeedState("probe", "w0", time.time(), 1, {})
+            assert _put_until(
+                lambda: publish_state(client_transport, probe),
+                lambda: getattr(holder.latest("probe"), "seq", 0) == 1,
+            )
             assert holder.blob("cam2", digest) is None
             # a newer state that names none of them: they go (after a grace, here none)
             monkeypatch.setattr(statestore, "SUPERSEDED_S", 0.0)
-            publish_state(client_transport, FeedState("cam1", "w1", time.time() + 1, 3, {}))
-            assert wait_until(lambda: all(holder.blob("cam1", d) is None for d in blobs))
+            newer = FeedState("cam1", "w1", time.time() + 1, 3, {})
+            assert _put_until(
+                lambda: publish_state(client_transport, newer),
+                lambda: all(holder.blob("cam1", d) is None for d in blobs),
+            )
         finally:
             late.close()
     finally:
