@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -179,3 +180,30 @@ def shot_noise_lut(read_noise: float, shot_noise: float) -> F32:
     """(256,) float32 noise std (DN) per signal level: ``sqrt(read^2 + shot^2 s / 128)``."""
     s = np.arange(256, dtype=np.float64)
     return np.sqrt(read_noise**2 + shot_noise**2 * s / 128.0).astype(np.float32)
+
+
+class FrameNoise:
+    """Sensor noise drawn afresh for every frame, as a sensor's is: an (h, w, 3) int8
+    field of ``scale`` x a standard Gaussian, a pure function of the frame index.
+
+    Each frame's field comes from its own counter-based stream (PCG64 keyed by the clip's
+    draw and the index: random access, any order), 8 random bits a sample mapped through
+    the 256 equiprobable quantiles of the Gaussian (unit variance, tails cut at 2.9
+    sigma), then rounded to whole DN: 3 ms at 1280x720 where numpy's Gaussian takes 29.
+    Fields cropped from a few precomputed banks at random offsets (the earlier way) made
+    the noise of two frames a shifted copy of each other: KLT tracked the noise of
+    texture-poor ground as if it were the ground, which a real sensor never allows.
+    """
+
+    def __init__(self, rng: np.random.Generator, scale: float) -> None:
+        self._key = int(rng.integers(0, 2**63))
+        z = np.array([NormalDist().inv_cdf((k + 0.5) / 256.0) for k in range(256)])
+        z /= z.std()
+        self._lut: NDArray[np.int8] = np.clip(np.rint(z * scale), -127, 127).astype(np.int8)
+
+    def field(self, i: int, height: int, width: int) -> NDArray[np.int8]:
+        """Frame ``i``'s noise, (height, width, 3) int8."""
+        n = height * width * 3
+        raw = np.random.PCG64([self._key, i]).random_raw(-(-n // 8)).view(np.uint8)[:n]
+        out = cv2.LUT(raw.reshape(height, width * 3), self._lut)
+        return np.asarray(out, dtype=np.int8).reshape(height, width, 3)

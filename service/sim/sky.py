@@ -25,6 +25,7 @@ from service.sim.lens import distort, is_monotone, pixels_to_rays
 from service.sim.photometric import (
     BLANK_KINDS,
     CloudShadows,
+    FrameNoise,
     Occluder,
     blank_frame,
     exposure_steps,
@@ -53,7 +54,8 @@ EFFECT_STREAMS = (
 )
 _OCCLUDER_ALPHA = 0.02  # opacity above which a pixel counts as occluded
 _WALL_SHADE, _PARAPET_M = 0.45, 0.4
-_NOISE_BANKS, _NOISE_PAD, _NOISE_SCALE = 4, 32, 16.0
+_NOISE_SCALE = 16.0
+"""The shot-noise path's unit Gaussian, as int8: 16 steps a sigma."""
 
 
 @dataclass(frozen=True)
@@ -225,24 +227,10 @@ class Effects:
                 cfg.cloud_speed_mps,
             )
         self._noise_lut: F32 | None = None
-        self._noise_banks: NDArray[np.int8] | None = None
+        self._noise: FrameNoise | None = None
         if cfg.shot_noise > 0.0:
             self._noise_lut = shot_noise_lut(cfg.noise, cfg.shot_noise) / np.float32(_NOISE_SCALE)
-            r = rng["noise"]
-            shape = (_NOISE_BANKS, cfg.height + _NOISE_PAD, cfg.width + _NOISE_PAD, 3)
-            banks = np.empty(shape, np.int8)
-            for b in range(_NOISE_BANKS):
-                z = r.standard_normal(shape[1:], dtype=np.float32) * np.float32(_NOISE_SCALE)
-                banks[b] = np.clip(np.rint(z), -127, 127).astype(np.int8)
-            self._noise_banks = banks
-            self._noise_idx = np.stack(
-                [
-                    r.integers(0, _NOISE_BANKS, n),
-                    r.integers(0, _NOISE_PAD + 1, n),
-                    r.integers(0, _NOISE_PAD + 1, n),
-                ],
-                axis=1,
-            )
+            self._noise = FrameNoise(rng["noise"], _NOISE_SCALE)
         self._imu_rng_seed = clip._fx_rng["imu"]
         self.codec = GopCodec(clip.raw_frame, cfg) if cfg.compressed else None
 
@@ -538,17 +526,15 @@ class Effects:
 
     def _add_noise(self, img: U8, i: int) -> U8:
         clip = self.clip
-        if self._noise_banks is not None and self._noise_lut is not None:
+        if self._noise is not None and self._noise_lut is not None:
             h, w = img.shape[:2]
-            b, oy, ox = (int(v) for v in self._noise_idx[i])
-            z = self._noise_banks[b, oy : oy + h, ox : ox + w]
+            z = self._noise.field(i, h, w)
             std = cv2.LUT(img, self._noise_lut)
             f = cv2.add(img.astype(np.float32), cv2.multiply(z.astype(np.float32), std))
             return np.asarray(cv2.convertScaleAbs(np.maximum(f, 0.0)), dtype=np.uint8)
-        if clip._noise_banks is not None:
+        if clip._noise is not None:
             h, w = img.shape[:2]
-            b, oy, ox = (int(v) for v in clip._noise_idx[i])
-            crop = clip._noise_banks[b, oy : oy + h, ox : ox + w]
+            crop = clip._noise.field(i, h, w)
             return np.asarray(cv2.add(img, crop, dtype=cv2.CV_8U), np.uint8)
         return img
 

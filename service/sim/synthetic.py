@@ -36,6 +36,7 @@ from service.arrays import F64, U8
 from service.sim.imu import Calibration, ImuLog
 from service.sim.lens import Distortion, pixels_to_rays
 from service.sim.path import CameraPath, Vibration
+from service.sim.photometric import FrameNoise
 from service.sim.render import rays_to_plane
 from service.sim.sky import EFFECT_STREAMS, Effects, FrameMasks, sensor_footprints
 
@@ -53,8 +54,6 @@ _CAR_COLOURS = np.array(
     dtype=np.float64,
 )
 _SHADOW = (28.0, 30.0, 34.0)
-_NOISE_BANKS = 4
-_NOISE_PAD = 32
 MIN_SIDE = 16
 """The smallest frame side the simulator renders (px)."""
 
@@ -629,7 +628,7 @@ class SyntheticClip:
             ]
         )
         self._tex_to_img: F64 = self._ground_to_img @ a_inv
-        self._noise_banks, self._noise_idx = self._make_noise(rng_noise)
+        self._noise = FrameNoise(rng_noise, cfg.noise) if cfg.noise > 0.0 else None
         self._gain = self._brightness(rng_gain)
         self._effects = Effects(self)
 
@@ -735,9 +734,8 @@ class SyntheticClip:
             self._draw_cars(img, i)
             if self._gain[i] != 1.0:
                 img = np.asarray(cv2.convertScaleAbs(img, alpha=float(self._gain[i])), np.uint8)
-            if self._noise_banks is not None:
-                b, oy, ox = (int(v) for v in self._noise_idx[i])
-                crop = self._noise_banks[b, oy : oy + self._h, ox : ox + self._w]
+            if self._noise is not None:
+                crop = self._noise.field(i, self._h, self._w)
                 img = np.asarray(cv2.add(img, crop, dtype=cv2.CV_8U), np.uint8)
             return np.asarray(img, dtype=np.uint8)
         return self._effects.frame(i)
@@ -969,28 +967,6 @@ class SyntheticClip:
         centre = (lo + hi) / 2.0
         origin = centre - np.array([(tw - 1) / 2.0, (th - 1) / 2.0]) * texel
         return np.ascontiguousarray(tex), float(texel), origin
-
-    def _make_noise(
-        self, rng: np.random.Generator
-    ) -> tuple[NDArray[np.int8] | None, NDArray[np.int64]]:
-        """A few int8 Gaussian noise fields, cropped at per-frame random offsets."""
-        cfg, n = self.config, self.config.n_frames
-        idx = np.stack(
-            [
-                rng.integers(0, _NOISE_BANKS, n),
-                rng.integers(0, _NOISE_PAD + 1, n),
-                rng.integers(0, _NOISE_PAD + 1, n),
-            ],
-            axis=1,
-        )
-        if cfg.noise <= 0.0:
-            return None, idx
-        shape = (_NOISE_BANKS, cfg.height + _NOISE_PAD, cfg.width + _NOISE_PAD, 3)
-        banks = np.empty(shape, dtype=np.int8)
-        for b in range(_NOISE_BANKS):
-            z = rng.standard_normal(shape[1:], dtype=np.float32) * np.float32(cfg.noise)
-            banks[b] = np.clip(np.rint(z), -127, 127).astype(np.int8)
-        return banks, idx
 
     def car_quads(self, i: int) -> F64:
         """(3, c, 4, 2) ground quads (m) of frame i's cars: shadows, bodies, windscreens."""

@@ -2,7 +2,10 @@
 generator (the engine benchmark's published numbers depend on them).
 
 The frame hashes were captured from the generator of commit a7acd79, before any change:
-sha256 (first 16 hex digits) of a few frames and their car masks. The homographies were
+sha256 (first 16 hex digits) of a few frames and their car masks; captured again on
+2026-12-25 when the sensor noise became a fresh draw for every frame
+(``service.sim.photometric.FrameNoise``: it had been a shifted crop of one of four fixed
+fields, so KLT could track it), the only change to these frames. The homographies were
 hashed the same way until, on a machine of 2026-12-22, their last bits differed while the
 frames stayed bit-identical, with the same hashes under numpy 2.3.5 and 2.4.6 and scipy
 1.16 and 1.17 (so most likely the CPU: numpy dispatches its SIMD code by CPU features).
@@ -32,42 +35,42 @@ CASES: dict[str, tuple[Preset, dict[str, Any], tuple[int, ...], float, str]] = {
         {"width": 320, "height": 180, "n_frames": 300, "seed": 11},
         (0, 1, 150, 299),
         1647.9030485399394,
-        "fad2e3817c94a6ef",
+        "342865b2db469f6a",
     ),
     "windy": (
         SceneConfig.windy,
         {"width": 320, "height": 180, "n_frames": 300, "seed": 12},
         (0, 77, 200, 299),
         5381.142170612371,
-        "ae86d77474bc22db",
+        "cbb66bb95370a142",
     ),
     "heavy_traffic": (
         SceneConfig.heavy_traffic,
         {"width": 256, "height": 144, "n_frames": 200, "seed": 13},
         (0, 99, 199),
         279.1438970308268,
-        "df39e642f89ce6e6",
+        "ef699fbb863d85c8",
     ),
     "low_altitude": (
         SceneConfig.low_altitude,
         {"width": 384, "height": 216, "n_frames": 250, "seed": 14, "fps": 12.5},
         (0, 60, 249),
         719.5537977419667,
-        "77bb90b7e421bb2e",
+        "9509e19fb360e376",
     ),
     "windy_tex": (
         SceneConfig.windy,
         {"width": 320, "height": 180, "n_frames": 200, "seed": 15, "texture": _TEX},
         (0, 120, 199),
         28.604712262728583,
-        "ad718fca587775da",
+        "7ae8d2a2610faf08",
     ),
     "windy_720p": (
         SceneConfig.windy,
         {"width": 1280, "height": 720, "n_frames": 400, "seed": 3},
         (0, 333),
         59925.04885058948,
-        "2635027a48805fd5",
+        "4267be38d12bf06a",
     ),
 }
 
@@ -112,7 +115,7 @@ def test_engine_bench_clip_is_unchanged() -> None:
     cfg = SceneConfig.windy(width=1920, height=1080, n_frames=3000, seed=0, n_cars=30, texture=tex)
     clip = SyntheticClip(cfg)
     assert _path_sum(clip) == pytest.approx(308898.83510796446, rel=1e-10, abs=0.0)
-    assert _frames_hash(clip, (0, 1500, 2999), masks=False) == "60f335bbaf1bfa37"
+    assert _frames_hash(clip, (0, 1500, 2999), masks=False) == "74b7b00ef0fbc78e"
 
 
 _BENCH_TEXTURE = "campus_roundabout_orthophoto_cropped_2612x3940.jpg"

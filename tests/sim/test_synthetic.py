@@ -165,6 +165,23 @@ def test_cars_move_and_noise_is_fresh(small_clip: SyntheticClip) -> None:
     assert (diff > 60).sum() > 10  # cars moved
 
 
+def test_the_noise_of_one_frame_is_no_shifted_copy_of_another_s() -> None:
+    """A sensor draws its noise afresh for every frame. Over flat ground, no shift of
+    one frame's noise lines up with another's (phase correlation finds no peak), so KLT
+    has nothing to track there; crops of a few fixed noise fields (the earlier way: four,
+    so of any five frames two shared one) line up exactly, at their offsets."""
+    flat = np.full((400, 600, 3), 128, np.uint8)
+    cfg = SceneConfig.calm(
+        width=320, height=180, n_frames=8, seed=3, n_cars=0, flicker=0.0, texture=flat
+    )
+    clip = SyntheticClip(cfg)
+    noise = [clip.frame(i)[:, :, 1].astype(np.float64) - 128.0 for i in range(len(clip))]
+    assert all(1.7 <= float(n.std()) <= 2.3 for n in noise)  # cfg.noise: 2 DN
+    peaks = [cv2.phaseCorrelate(a, b)[1] for k, a in enumerate(noise) for b in noise[k + 1 :]]
+    assert max(peaks) < 0.2, max(peaks)  # 0.065 here; a shifted copy: above 0.9
+    assert cv2.phaseCorrelate(noise[0], np.roll(noise[0], (3, 5), (0, 1)))[1] > 0.5  # can fail
+
+
 def test_background_and_foreground_mask_explain_the_frame(small_clip: SyntheticClip) -> None:
     i = 40
     frame = small_clip.frame(i).astype(np.int16)
