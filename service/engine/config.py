@@ -111,6 +111,18 @@ class TrackerConfig(_Frozen):
     proc_width: int = Field(576, ge=128, le=1920, description="processing width in px (grayscale)")
     max_corners: int = Field(200, ge=8, le=2000, description="Shi-Tomasi corners per frame")
     quality_level: float = Field(0.01, gt=0.0, lt=1.0, description="Shi-Tomasi quality level")
+    noise_corners: float = Field(
+        5.0,
+        ge=0.0,
+        le=100.0,
+        description="a reference corner whose Shi-Tomasi response is below this many times "
+        "the reference's median response may be its noise (noise alone reaches 3-5 times "
+        "it; the corners of textured views stand far above); where most of a reference's "
+        "corners are, a weak corner's track counts only where it matches its reference "
+        "patch (tracking.MATCH_RATIO), so texture-poor ground with sensor noise goes to "
+        "the direct fallback instead of loose fits through its noise; 0 = every track "
+        "counts",
+    )
     min_distance: float = Field(8.0, ge=1.0, le=100.0, description="min corner spacing, proc px")
     lk_window: int = Field(21, ge=5, le=63, description="LK window side, proc px")
     lk_levels: int = Field(3, ge=0, le=6, description="LK pyramid levels above the base")

@@ -26,7 +26,14 @@ from service.engine.config import TrackerConfig
 from service.engine.fitting import Fit, ModelFitter
 from service.engine.image import Gray
 from service.engine.lens import Lens
-from service.engine.tracking import FeatureTracker, Tracks, detect_corners
+from service.engine.tracking import (
+    FeatureTracker,
+    Tracks,
+    detect_corners,
+    matches_its_patch,
+    patch_std,
+    weak_corners,
+)
 from service.engine.warps import apply_matrix
 
 # Pyramid levels above the base for LK on a pre-warped frame: the residual motion is the
@@ -156,6 +163,8 @@ class RegistrationEstimator:
         self._ref_pts: Points = np.empty((0, 2), np.float32)
         self._bias: NDArray[np.float64] = np.zeros((0, 2))
         self._ref_orb: tuple[Points, NDArray[np.uint8]] | None = None  # lazily, once per ref
+        self._weak: NDArray[np.bool_] = np.zeros(0, dtype=bool)
+        self._weak_std: NDArray[np.float32] | None = None  # patch stds, when any is weak
 
     def use_lens(self, lens: Lens | None) -> None:
         """Map points through ``lens`` from now on (the same camera at another frame size:
@@ -178,6 +187,35 @@ class RegistrationEstimator:
         self._ref_pts = detect_corners(img, self._cfg)
         self._bias = np.zeros((len(self._ref_pts), 2))
         self._ref_orb = None
+        self._weak = weak_corners(img, self._ref_pts, self._cfg.noise_corners)
+        mostly = 2 * int(np.count_nonzero(self._weak)) > len(self._ref_pts)
+        self._weak_std = patch_std(img, self._ref_pts, self._cfg.lk_window) if mostly else None
+
+    @property
+    def weak_corners(self) -> int:
+        """Reference corners no stronger than the reference's noise (:meth:`_persistent`)."""
+        return int(np.count_nonzero(self._weak))
+
+    def _persistent(self, tracks: Tracks) -> Tracks:
+        """``tracks`` without those of weak reference corners
+        (:func:`~service.engine.tracking.weak_corners`) that do not match their reference
+        patch (:func:`~service.engine.tracking.matches_its_patch`): on ground with nothing
+        to track the reference's corners are its noise, whose tracks stay near wherever
+        they start, so about all of them agree with a fit there (the prediction, the last
+        registration), tightly enough to be taken for the ground, and the view follows
+        the prediction's drift. Without them such a frame has too few tracks, and the
+        direct (ECC) fallback registers it. A weak corner of a fine texture (grass,
+        gravel) is there again in the next frame, matches, and counts.
+
+        Only where most of the reference's corners are weak: where most are not, the
+        noise's tracks are a minority the robust fit leaves out, while the weak corners
+        that are ground but blurred or low in contrast can miss the match and cost the
+        fit its support (a real hand-held 320x180 clip with 10 weak corners of 189: two
+        frames coasted that were locked)."""
+        if self._weak_std is None:
+            return tracks
+        keep = ~self._weak[tracks.index] | matches_its_patch(tracks, self._weak_std)
+        return tracks if bool(keep.all()) else tracks.select(keep)
 
     def _describe(self, img: Gray) -> tuple[Points, NDArray[np.uint8]] | None:
         # a detector per call (creating one is cheap): no OpenCV object in the engine's
@@ -290,9 +328,8 @@ class RegistrationEstimator:
                 init = None
             if init is not None and not np.all(np.isfinite(init)):
                 init = None
-        tracks = self._tracker.track(self._ref, img, self._ref_pts, init).best(
-            self._cfg.reg_best_points
-        )
+        tracks = self._persistent(self._tracker.track(self._ref, img, self._ref_pts, init))
+        tracks = tracks.best(self._cfg.reg_best_points)
         fit, tracks = self._fit(tracks)
         if fit is None:
             return Estimate(None, len(tracks), 0)
@@ -335,9 +372,10 @@ class RegistrationEstimator:
                 dtype=np.uint8,
             )
         levels = self._cfg.lk_levels if full_pyramid else min(self._cfg.lk_levels, PREWARP_LEVELS)
-        tracks = self._tracker.track(self._ref, warped, self._ref_pts, None, levels).best(
-            self._cfg.reg_best_points
+        tracks = self._persistent(
+            self._tracker.track(self._ref, warped, self._ref_pts, None, levels)
         )
+        tracks = tracks.best(self._cfg.reg_best_points)
         fit, tracks = self._fit(tracks)  # warped frame -> reference
         if fit is None:
             return Estimate(None, len(tracks), 0)

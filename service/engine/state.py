@@ -44,7 +44,9 @@ import numpy as np
 from pydantic import BaseModel
 from scipy.spatial.transform import Rotation
 
-STATE_VERSION = 2  # 2: Counters.searches_skipped (a state of 1 would lack it: start afresh)
+STATE_VERSION = 3
+"""2: Counters.searches_skipped; 3: the registration's weak reference corners. A state of
+an earlier version lacks them: the engine starts afresh."""
 
 _ALLOWED_PREFIXES = ("service.engine.", "service.camera_model", "service.gyro.")
 _ALLOWED_EXACT = {

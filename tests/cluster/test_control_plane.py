@@ -252,12 +252,18 @@ def test_a_change_made_while_another_control_plane_was_down_survives_both_restar
         with ClusterFeedService(router, JsonFileStore(store1)) as cp1:
             if change == "update":
                 # a change whose definition's digest is below the old one's: by the digests
-                # alone, the older definition wins
+                # alone, the older definition wins (one of 300 candidates: the digests change
+                # with every new setting a definition carries)
                 patch = next(
                     p
-                    for m in ("raw", "reglpos-per", "stabkal-per", "regkal-per", "combi-rig")
+                    for n in range(100, 400)
                     if file_version(
-                        apply_patch(spec, p := FeedPatch.model_validate({"engine": {"method": m}}))
+                        apply_patch(
+                            spec,
+                            p := FeedPatch.model_validate(
+                                {"engine": {"tracker": {"max_corners": n}}}
+                            ),
+                        )
                     )
                     < file_version(spec)
                 )

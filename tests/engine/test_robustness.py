@@ -226,6 +226,28 @@ def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
     assert off.lock_share < 0.5 and off.mean_px > direct.mean_px, off
 
 
+def test_texture_poor_ground_with_sensor_noise_is_registered_by_the_direct_fallback() -> None:
+    """The same ground with noise of 3 grey levels: the reference's corners are its
+    noise, and their tracks agree loosely near wherever they start, which kept the
+    direct fallback from running (locked 10-27 %, 5.6-9.6 px on three grounds). Weak
+    corners count only where they match their reference patch: none does, so ECC
+    registers the frames (locked 100 %, 1.0-1.4 px)."""
+    cfg = SceneConfig.calm(
+        width=640,
+        height=360,
+        n_frames=60,
+        seed=2,
+        texture=_smooth_ground(),
+        n_cars=6,
+        ground_width_m=160.0,
+        noise=3.0,
+    )
+    noisy = _scores(cfg, (COMBI,))["combi-per"]
+    assert noisy.lock_share >= 0.95 and noisy.mean_px <= 1.6, noisy
+    off = _scores(cfg, (COMBI,), tracker={"noise_corners": 0.0})["combi-per"]
+    assert off.lock_share < 0.5 and off.mean_px > 2.0 * noisy.mean_px, off
+
+
 @pytest.mark.media
 def test_real_parking_lot_stays_locked(media_dir: object) -> None:
     from pathlib import Path
