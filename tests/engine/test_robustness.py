@@ -200,22 +200,23 @@ def test_the_rendered_output_is_the_undistorted_reference_view() -> None:
     assert float(np.abs(distorted - ref)[inner].mean()) > 2 * diff
 
 
-def _smooth_ground() -> np.ndarray:
-    """Ground with nothing for a corner detector, as a BGR texture."""
-    return np.asarray(cv2.cvtColor(smooth_ground(1), cv2.COLOR_GRAY2BGR))
-
-
-def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
-    cfg = SceneConfig.calm(
+def _texture_poor(noise: float) -> SceneConfig:
+    """A calm 640x360 clip over ground with nothing for a corner detector (a smooth
+    shading), a few cars, sensor noise of ``noise`` grey levels."""
+    return SceneConfig.calm(
         width=640,
         height=360,
         n_frames=60,
         seed=2,
-        texture=_smooth_ground(),
+        texture=np.asarray(cv2.cvtColor(smooth_ground(1), cv2.COLOR_GRAY2BGR)),
         n_cars=6,
         ground_width_m=160.0,
-        noise=0.0,
+        noise=noise,
     )
+
+
+def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
+    cfg = _texture_poor(0.0)
     clip = SyntheticClip(cfg)
     stab = Stabilizer(EngineConfig())
     estimators = [stab.process(clip.frame(i), render=False).estimator for i in range(len(clip))]
@@ -229,19 +230,10 @@ def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
 def test_texture_poor_ground_with_sensor_noise_is_registered_by_the_direct_fallback() -> None:
     """The same ground with noise of 3 grey levels: the reference's corners are its
     noise, and their tracks agree loosely near wherever they start, which kept the
-    direct fallback from running (locked 10-27 %, 5.6-9.6 px on three grounds). Weak
+    direct fallback from running (three grounds: locked 10-27 %, 5.6-9.0 px). Weak
     corners count only where they match their reference patch: none does, so ECC
-    registers the frames (locked 100 %, 1.0-1.4 px)."""
-    cfg = SceneConfig.calm(
-        width=640,
-        height=360,
-        n_frames=60,
-        seed=2,
-        texture=_smooth_ground(),
-        n_cars=6,
-        ground_width_m=160.0,
-        noise=3.0,
-    )
+    registers the frames (locked 100 %, 1.0-1.35 px)."""
+    cfg = _texture_poor(3.0)
     noisy = _scores(cfg, (COMBI,))["combi-per"]
     assert noisy.lock_share >= 0.95 and noisy.mean_px <= 1.6, noisy
     off = _scores(cfg, (COMBI,), tracker={"noise_corners": 0.0})["combi-per"]
