@@ -13,10 +13,12 @@ the decoded content too (``service.evaluation.stress``: how far the output shows
 ground from its reference place, when the codec itself has moved the content): columns
 ``c.mean``, ``c.max``, ``c.jitter`` and ``codec`` (the codec's own displacement). The named
 30 s clip of the low-light target (``SceneConfig.low_light``: gain 0.35, noise, 20 ms
-blur, H.264 crf 30) follows the sweep (``--no-named`` skips it). Each engine gets the clip's camera
-model (intrinsics, lens, readout time; ``--no-camera``: the default model), as an operator
-would configure it; the gyro settings also get the clip's IMU. All figures are from SYNTHETIC
-clips except the parking-lot line. Numbers are printed, never asserted.
+blur, H.264 crf 30) follows the sweep, then a named 10 s clip over featureless ground
+with sensor noise (what the direct ECC fallback registers; ``--no-named`` skips both).
+Each engine gets the clip's camera model (intrinsics, lens, readout time;
+``--no-camera``: the default model), as an operator would configure it; the gyro
+settings also get the clip's IMU. All figures are from SYNTHETIC clips except the
+parking-lot line. Numbers are printed, never asserted.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from service.media.shared import find_shared_dir, load_texture
 from service.media.video import read_frames
 from service.sim import SceneConfig
 from service.sim.sweep import stress_sweep
+from service.sim.synthetic import featureless_ground
 
 TEXTURES = (
     "campus_roundabout_orthophoto_cropped_2612x3940.jpg",
@@ -101,6 +104,23 @@ def named_low_light(texture: U8 | None, seconds: float) -> Source:
     return synthetic_source("named-low_light (gain 0.35, crf 30)", cfg)
 
 
+def named_texture_poor(seconds: float) -> Source:
+    """Ground with nothing for a corner detector (``featureless_ground``: snow, water,
+    fresh asphalt) at 720p for ``seconds``, a calm hover, six cars, sensor noise of 3 grey
+    levels: what the direct (ECC) fallback registers."""
+    cfg = SceneConfig.calm(
+        width=1280,
+        height=720,
+        n_frames=max(2, round(25.0 * seconds)),
+        seed=2,
+        texture=featureless_ground(1),
+        n_cars=6,
+        ground_width_m=160.0,
+        noise=3.0,
+    )
+    return synthetic_source("named-texture_poor (featureless, noise 3)", cfg)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.stress_bench", description=__doc__)
     p.add_argument("--n", type=int, default=50, help="clips in the sweep (50)")
@@ -117,8 +137,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="engines with the default camera model, not the clip's (intrinsics, lens, readout)",
     )
-    p.add_argument("--no-named", action="store_true", help="skip the named 30 s low-light clip")
-    p.add_argument("--named-seconds", type=float, default=30.0, help="its length, s (30)")
+    p.add_argument(
+        "--no-named", action="store_true", help="skip the named clips (low light, texture-poor)"
+    )
+    p.add_argument(
+        "--named-seconds", type=float, default=30.0, help="the low-light clip's length, s (30)"
+    )
+    p.add_argument(
+        "--texture-poor-seconds",
+        type=float,
+        default=10.0,
+        help="length of the named texture-poor clip, s (10)",
+    )
     p.add_argument(
         "--only",
         default="",
@@ -195,6 +225,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         for s in score_clip(source, methods, camera=not args.no_camera):
             named.append(s)
             print(_row(s, True), flush=True)
+        source = named_texture_poor(args.texture_poor_seconds)
+        print(f"\n== named clip: {source.name}, {source.n_frames} SYNTHETIC frames at 720p")
+        print(HEADER)
+        for s in score_clip(source, methods, camera=not args.no_camera):
+            named.append(s)
+            print(_row(s, False), flush=True)
     parking: dict[str, Any] = {}
     if shared is not None and (shared / PARKING).is_file():
         for m in methods:

@@ -65,12 +65,11 @@ AUTH = {"X-API-Key": API_KEY}
 
 
 def smooth_ground(seed: int = 1, size: tuple[int, int] = (2400, 1800)) -> NDArray[np.uint8]:
-    """(h, w) grey ground with nothing for a corner detector: a smooth random shading of
-    ``size`` (w, h), what the direct (ECC) fallback is for."""
-    rng = np.random.default_rng(seed)
-    small = rng.uniform(40, 210, (9, 12)).astype(np.float32)
-    tex = np.clip(cv2.resize(small, size, interpolation=cv2.INTER_CUBIC), 0, 255)
-    return np.asarray(tex, np.uint8)
+    """(h, w) grey ground with nothing for a corner detector
+    (:func:`service.sim.synthetic.featureless_ground`, one channel)."""
+    from service.sim.synthetic import featureless_ground
+
+    return np.ascontiguousarray(featureless_ground(seed, size)[:, :, 0])
 
 
 def free_port() -> int:

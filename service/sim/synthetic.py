@@ -1075,3 +1075,15 @@ def _procedural_texture(
             cv2.line(tex, a, b, (235.0, 235.0, 235.0), thick, cv2.LINE_AA, 4)
     grain = rng.standard_normal((h, w, 1)).astype(np.float32) * 6.0
     return np.asarray(np.clip(tex + grain, 0, 255), dtype=np.uint8)
+
+
+def featureless_ground(seed: int = 1, size: tuple[int, int] = (2400, 1800)) -> U8:
+    """(h, w, 3) BGR ground texture of ``size`` (w, h) with nothing for a corner detector:
+    a smooth random grey shading (snow, water, fresh asphalt seen from above), what the
+    engine's direct (ECC) fallback is for."""
+    rng = np.random.default_rng(seed)
+    small = rng.uniform(40, 210, (9, 12)).astype(np.float32)
+    grey = np.asarray(
+        np.clip(cv2.resize(small, size, interpolation=cv2.INTER_CUBIC), 0, 255), np.uint8
+    )
+    return np.asarray(cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), dtype=np.uint8)

@@ -19,7 +19,8 @@ from service.evaluation.clips import Source
 from service.evaluation.stress import ClipScore, score_clip
 from service.quality.registration import grid_points
 from service.sim import SceneConfig, SyntheticClip
-from tests.fixtures import CapturedTracker, camera_of, smooth_ground
+from service.sim.synthetic import featureless_ground
+from tests.fixtures import CapturedTracker, camera_of
 
 COMBI_CONFIG = EngineConfig(method=Method.COMBI_PER)
 
@@ -208,7 +209,7 @@ def _texture_poor(noise: float) -> SceneConfig:
         height=360,
         n_frames=60,
         seed=2,
-        texture=np.asarray(cv2.cvtColor(smooth_ground(1), cv2.COLOR_GRAY2BGR)),
+        texture=featureless_ground(1),
         n_cars=6,
         ground_width_m=160.0,
         noise=noise,
