@@ -191,11 +191,6 @@ class RegistrationEstimator:
         mostly = 2 * int(np.count_nonzero(self._weak)) > len(self._ref_pts)
         self._weak_std = patch_std(img, self._ref_pts, self._cfg.lk_window) if mostly else None
 
-    @property
-    def weak_corners(self) -> int:
-        """Reference corners no stronger than the reference's noise (:meth:`_persistent`)."""
-        return int(np.count_nonzero(self._weak))
-
     def _persistent(self, tracks: Tracks) -> Tracks:
         """``tracks`` without those of weak reference corners
         (:func:`~service.engine.tracking.weak_corners`) that do not match their reference

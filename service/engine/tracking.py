@@ -60,10 +60,16 @@ def weak_corners(img: Gray, pts: Points, factor: float) -> NDArray[np.bool_]:
         return np.zeros(len(pts), dtype=bool)
     eig = cv2.cornerMinEigenVal(img, _BLOCK, ksize=3)  # goodFeaturesToTrack's response
     floor = factor * float(np.median(eig[::_FLOOR_STEP, ::_FLOOR_STEP]))
-    h, w = img.shape
+    y, x = _pixels(pts, img.shape)
+    return np.asarray(eig[y, x] < floor, dtype=bool)
+
+
+def _pixels(pts: Points, shape: tuple[int, ...]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(rows, columns) of the pixels nearest ``pts`` in an image of ``shape``."""
+    h, w = shape[:2]
     x = np.clip(np.rint(pts[:, 0]).astype(np.intp), 0, w - 1)
     y = np.clip(np.rint(pts[:, 1]).astype(np.intp), 0, h - 1)
-    return np.asarray(eig[y, x] < floor, dtype=bool)
+    return y, x
 
 
 def patch_std(img: Gray, pts: Points, window: int) -> NDArray[np.float32]:
@@ -74,9 +80,7 @@ def patch_std(img: Gray, pts: Points, window: int) -> NDArray[np.float32]:
     g = img.astype(np.float32)
     mean = cv2.boxFilter(g, -1, (window, window), borderType=cv2.BORDER_REFLECT)
     sq = cv2.boxFilter(g * g, -1, (window, window), borderType=cv2.BORDER_REFLECT)
-    h, w = img.shape
-    x = np.clip(np.rint(pts[:, 0]).astype(np.intp), 0, w - 1)
-    y = np.clip(np.rint(pts[:, 1]).astype(np.intp), 0, h - 1)
+    y, x = _pixels(pts, img.shape)
     var = sq[y, x] - mean[y, x] ** 2
     return np.asarray(np.sqrt(np.maximum(var, 0.0)), dtype=np.float32)
 
