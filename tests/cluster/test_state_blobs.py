@@ -42,8 +42,11 @@ def test_an_owner_puts_each_image_of_its_states_once(
         with lock:
             states.append(FeedState.from_bytes(msg.payload))
 
-    service_transport.subscribe(f"{keys.STATE}/*/blob/*", on_blob)
-    service_transport.subscribe(f"{keys.STATE}/*", on_state)
+    # seen in the owner's own session (delivered there directly): a put to another
+    # process may be dropped on a busy machine (its QoS is DROP), which is not what this
+    # test is about (a CI run missed one blob of a state)
+    client_transport.subscribe(f"{keys.STATE}/*/blob/*", on_blob)
+    client_transport.subscribe(f"{keys.STATE}/*", on_state)
     with (
         ClusterFeedService(service_transport, MemoryStore([spec])),
         closing(StateCache(service_transport)) as observer,
