@@ -26,7 +26,8 @@ Encoding of a node:
 - a function: ``{"$fn": "module:name"}``; a bound method: ``{"$bm": node, "name": str}``;
 - any other object (of an allowed module): ``{"$o": "module:Class", "id": n, "v":
   {attr: node}}`` the first time, ``{"$r": n}`` where the same object appears again
-  (shared objects stay shared).
+  (shared objects stay shared). The attributes its class names in ``__derived__`` (caches
+  it rebuilds from the others when they are None) are exported as None.
 """
 
 from __future__ import annotations
@@ -44,9 +45,10 @@ import numpy as np
 from pydantic import BaseModel
 from scipy.spatial.transform import Rotation
 
-STATE_VERSION = 3
-"""2: Counters.searches_skipped; 3: the registration's weak reference corners. A state of
-an earlier version lacks them: the engine starts afresh."""
+STATE_VERSION = 4
+"""2: Counters.searches_skipped; 3: the registration's weak reference corners; 4: the direct
+registration's templates (derived). A state of an earlier version lacks them: the engine
+starts afresh."""
 
 _ALLOWED_PREFIXES = ("service.engine.", "service.camera_model", "service.gyro.")
 _ALLOWED_EXACT = {
@@ -191,7 +193,12 @@ class _Encoder:
             raise StateError(f"cannot export a {path}")
         n = self._ids[id(v)] = len(self._ids)
         self._keep.append(v)
-        attrs = {k: self.node(x) for k, x in _attrs(v).items() if k not in self._skip}
+        derived: frozenset[str] = getattr(type(v), "__derived__", frozenset())
+        attrs = {
+            k: None if k in derived else self.node(x)
+            for k, x in _attrs(v).items()
+            if k not in self._skip
+        }
         return {"$o": path, "id": n, "v": attrs}
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from service.arrays import F32, U8
+from service.arrays import F32, U8, Matrix
 from service.engine.config import DirectConfig
 from service.engine.direct import PROBE_MARGIN, DirectRegistration
 from tests.fixtures import smooth_ground
@@ -25,9 +25,9 @@ class _Counted(DirectRegistration):
         super().__init__(cfg)
         self.levels: list[int] = []
 
-    def _ecc(self, ref: F32, img: F32, warp: F32, mask: U8 | None, level: int) -> tuple[float, F32]:
+    def _ecc(self, level: int, img: F32, warp: Matrix, mask: U8 | None) -> tuple[float, Matrix]:
         self.levels.append(level)
-        return super()._ecc(ref, img, warp, mask, level)
+        return super()._ecc(level, img, warp, mask)
 
 
 def test_a_shifted_reference_is_registered_on_every_level() -> None:
@@ -55,3 +55,4 @@ def test_a_view_that_is_gone_is_given_up_at_the_coarse_level() -> None:
     assert est.matrix is None
     assert est.cc < cfg.min_cc - PROBE_MARGIN, est
     assert reg.levels == [0]
+

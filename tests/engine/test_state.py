@@ -50,6 +50,37 @@ def test_restored_engine_continues_identically(clip: SyntheticClip, config: Engi
     assert restored.counters == original.counters
 
 
+def test_a_texture_poor_feed_restores_without_its_ecc_templates() -> None:
+    """Ground the direct (ECC) fallback registers: its templates (steepest-descent images,
+    6 MB at 576 px) are a cache, left out of the state and rebuilt by the restored
+    engine, which continues exactly as the original."""
+    from service.sim.synthetic import featureless_ground
+
+    cfg = SceneConfig.calm(
+        width=640,
+        height=360,
+        n_frames=16,
+        seed=2,
+        texture=featureless_ground(1),
+        n_cars=6,
+        ground_width_m=160.0,
+        noise=3.0,
+    )
+    textureless = SyntheticClip(cfg)
+    original = Stabilizer()
+    for i in range(8):
+        assert original.process(textureless.frame(i), render=False).estimator in ("direct", "none")
+    text = json.dumps(original.export_state())
+    assert len(text) < 2_000_000, len(text)  # the templates alone would be 8 MB in base64
+    restored = Stabilizer()
+    restored.restore_state(json.loads(text))
+    for i in range(8, 16):
+        a = original.process(textureless.frame(i), render=False)
+        b = restored.process(textureless.frame(i), render=False)
+        assert a.estimator == b.estimator == "direct"
+        np.testing.assert_allclose(b.corners, a.corners, atol=1e-6)
+
+
 def test_restore_keeps_the_reference_view(clip: SyntheticClip) -> None:
     """After a restore the output still registers to the original reference (frame 0)."""
     original = Stabilizer()
