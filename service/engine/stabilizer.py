@@ -158,6 +158,7 @@ class Stabilizer:
         self._lens: Lens | None = None
         self._direct: DirectRegistration | None = None
         self._direct_used = False
+        self._direct_last = False  # the last frame's accepted registration was direct
         self._warper: Warper = make_warper(self._config.border)
         # sensor stages (inertial.py, rowbands.py): None on a plain 2D feed
         self._imu: ImuBuffer | None = None
@@ -644,6 +645,7 @@ class Stabilizer:
         self._last_raw_short = None
         self._streak = 0
         self._direct_failed_at = None
+        self._direct_last = False
         needs_reg = self._combiner.uses_registration
         few = self._reg.reference_corners < self._config.loss.min_inliers
         # a texture-poor reference is usable when the direct fallback can register to it
@@ -727,6 +729,11 @@ class Stabilizer:
         re-acquisition never depends on the prediction alone. While lost, that search
         runs on every ``loss.lost_search_every``-th frame only (:meth:`_searches`); the
         frames between try the first attempt alone.
+
+        After a frame the direct fallback registered (ground too poor for KLT), a first
+        attempt without the inliers goes to the direct fallback at once: on such ground
+        every other KLT hypothesis fails the same way (about half of a frame's cost at
+        720p), and the rest of the search runs only when the direct fallback fails too.
         """
         w, h = self._size_or_fail()
         poses = [g.to_matrix() for g in guesses] + [np.eye(3)]  # last: the reference pose
@@ -756,11 +763,15 @@ class Stabilizer:
         best: tuple[int, Estimate, Warp] | None = None
         reported = Estimate(None, 0, 0)  # the counts of the best attempt, for the result
         loose = False  # an attempt had the inliers but not the fit (not the ground: no ECC)
-        for k, guess, full in attempts():
+        for n, (k, guess, full) in enumerate(attempts()):
             est = self._reg.estimate(prep.features, guess, full_pyramid=full)
             if est.inliers > reported.inliers or reported.matrix is None:
                 reported = est
             if not self._enough(est):
+                if n == 0 and search and self._direct_last:
+                    direct = self._register_direct(prep, poses, reported)
+                    if direct[1] is not None:
+                        return direct
                 continue
             if not self._tight(est):
                 loose = True
@@ -884,6 +895,7 @@ class Stabilizer:
             t2 = time.perf_counter()
             step = self._combiner.update(r_warp, strong)
             warp, accepted = step.warp.to_matrix(), step.accepted
+            self._direct_last = accepted and self._direct_used
             if accepted:
                 self._reg.learn(reg)
                 self._direct_failed_at = None
@@ -896,6 +908,7 @@ class Stabilizer:
             # The state left the group (degenerate element): restart it at the last warp.
             t2 = time.perf_counter()
             warp, accepted = self._last_warp, False
+            self._direct_last = False
             self._resync(warp)
             self.counters.rejected_warps += 1
         if attempted and not accepted:

@@ -47,8 +47,8 @@ from scipy.spatial.transform import Rotation
 
 STATE_VERSION = 4
 """2: Counters.searches_skipped; 3: the registration's weak reference corners; 4: the direct
-registration's templates (derived). A state of an earlier version lacks them: the engine
-starts afresh."""
+registration's templates (derived), whether the last frame was registered directly. A
+state of an earlier version lacks them: the engine starts afresh."""
 
 _ALLOWED_PREFIXES = ("service.engine.", "service.camera_model", "service.gyro.")
 _ALLOWED_EXACT = {

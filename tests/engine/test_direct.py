@@ -1,13 +1,19 @@
-"""The direct (ECC) registration on its own: known shifts, and a view that is gone."""
+"""The direct (ECC) registration: on its own (known shifts, a view that is gone), and how
+the engine calls it on ground too poor for KLT."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from service.arrays import F32, U8, Matrix
+from service.engine import EngineConfig, Stabilizer
 from service.engine.config import DirectConfig
 from service.engine.direct import PROBE_MARGIN, DirectRegistration
+from service.engine.estimators import Estimate, RegistrationEstimator
+from service.sim import SceneConfig, SyntheticClip
+from service.sim.synthetic import featureless_ground
 from tests.fixtures import smooth_ground
 
 W, H = 576, 324
@@ -56,3 +62,40 @@ def test_a_view_that_is_gone_is_given_up_at_the_coarse_level() -> None:
     assert est.cc < cfg.min_cc - PROBE_MARGIN, est
     assert reg.levels == [0]
 
+
+def test_after_a_direct_frame_the_klt_search_is_not_repeated(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On ground too poor for KLT every hypothesis fails alike: after a frame the direct
+    fallback registered, a first KLT attempt without the inliers goes to ECC at once.
+    Before, each frame made 5 KLT attempts and an ORB pass first, about half its cost."""
+    calls: list[int] = []
+    original = RegistrationEstimator.estimate
+
+    def counted(
+        self: RegistrationEstimator, img: U8, guess: Matrix | None, full_pyramid: bool = False
+    ) -> Estimate:
+        calls.append(1)
+        return original(self, img, guess, full_pyramid)
+
+    monkeypatch.setattr(RegistrationEstimator, "estimate", counted)
+    cfg = SceneConfig.calm(
+        width=640,
+        height=360,
+        n_frames=20,
+        seed=2,
+        texture=featureless_ground(1),
+        n_cars=6,
+        ground_width_m=160.0,
+        noise=3.0,
+    )
+    clip = SyntheticClip(cfg)
+    stab = Stabilizer(EngineConfig())
+    attempts, estimators = [], []
+    for i in range(len(clip)):
+        before = len(calls)
+        estimators.append(stab.process(clip.frame(i), render=False).estimator)
+        attempts.append(len(calls) - before)
+    assert estimators[1:] == ["direct"] * (len(clip) - 1), estimators
+    assert attempts[1] > 1  # the first direct frame: the whole search ran before ECC
+    assert max(attempts[2:]) == 1, attempts
