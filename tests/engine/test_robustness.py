@@ -223,7 +223,8 @@ def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
     estimators = [stab.process(clip.frame(i), render=False).estimator for i in range(len(clip))]
     assert estimators.count("direct") >= 0.9 * len(clip)
     direct = _scores(cfg, (COMBI,))["combi-per"]
-    assert direct.lock_share >= 0.95 and direct.mean_px <= 1.5, direct
+    # 0.62 px with the inverse-compositional ECC (1.06 with OpenCV's solver alone)
+    assert direct.lock_share >= 0.95 and direct.mean_px <= 0.9, direct
     off = _scores(cfg, (COMBI,), direct={"enabled": False})["combi-per"]
     assert off.lock_share < 0.5 and off.mean_px > direct.mean_px, off
 
@@ -233,10 +234,11 @@ def test_texture_poor_ground_with_sensor_noise_is_registered_by_the_direct_fallb
     noise, and their tracks agree loosely near wherever they start, which kept the
     direct fallback from running (three grounds: locked 10-27 %, 5.6-9.0 px). Weak
     corners count only where they match their reference patch: none does, so ECC
-    registers the frames (locked 100 %, 1.0-1.35 px)."""
+    registers the frames (locked 100 %, 1.0-1.35 px with OpenCV's ECC solver alone, 0.39-0.52
+    with the inverse-compositional one)."""
     cfg = _texture_poor(3.0)
     noisy = _scores(cfg, (COMBI,))["combi-per"]
-    assert noisy.lock_share >= 0.95 and noisy.mean_px <= 1.6, noisy
+    assert noisy.lock_share >= 0.95 and noisy.mean_px <= 0.8, noisy
     off = _scores(cfg, (COMBI,), tracker={"noise_corners": 0.0})["combi-per"]
     assert off.lock_share < 0.5 and off.mean_px > 2.0 * noisy.mean_px, off
 
