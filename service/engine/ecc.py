@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from service.arrays import F32, U8, Matrix
 
@@ -64,6 +65,11 @@ class EccTemplate:
     """(h, w) uint8, 1 where the template's gradient is defined (all but a 1-px border)."""
     norm: Matrix
     norm_inv: Matrix
+    gram: Matrix
+    """J J^T over the inside pixels, (8, 8) float64; a support's is this less the pixels
+    it leaves out (a few per cent: the frame's border, the movers), a small product."""
+    jacobian_sum: NDArray[np.float64]
+    """J summed over the inside pixels, (8,)."""
 
     @classmethod
     def of(cls, template: U8 | F32) -> EccTemplate:
@@ -84,13 +90,17 @@ class EccTemplate:
         jac = np.stack([gx * u, gx * v, gx, gy * u, gy * v, gy, -a * u, -a * v])
         inside = np.zeros((h, w), np.uint8)
         inside[1:-1, 1:-1] = 1
+        jac = np.ascontiguousarray(jac, dtype=np.float32)
+        used = np.asarray(jac[:, inside.ravel() > 0], np.float64)
         return cls(
             (h, w),
             t.ravel(),
-            np.ascontiguousarray(jac, dtype=np.float32),
+            jac,
             inside,
             norm,
             np.linalg.inv(norm),
+            np.asarray(used @ used.T, np.float64),
+            np.asarray(used.sum(axis=1), np.float64),
         )
 
 
@@ -108,7 +118,10 @@ class _Support:
 
 
 def _support(tpl: EccTemplate, mask: U8) -> _Support | None:
-    weight = mask.ravel().astype(np.float32)
+    """``mask``: (h, w) 0/1, inside the template's ``inside``."""
+    flat = mask.ravel()
+    left_out = np.flatnonzero(tpl.inside.ravel() > flat)
+    weight = flat.astype(np.float32)
     count = float(weight.sum())
     if count < MIN_PIXELS:
         return None
@@ -116,8 +129,9 @@ def _support(tpl: EccTemplate, mask: U8) -> _Support | None:
     mean_t = float(np.dot(tpl.pixels, weight)) / count
     zt = (tpl.pixels - np.float32(mean_t)) * weight
     # the Jacobian of the zero-mean template: J - mean(J) over the support
-    mu = np.asarray(jac @ weight, np.float64) / count
-    hess = np.asarray((jac * weight) @ jac.T, np.float64) - count * np.outer(mu, mu)
+    out = np.asarray(jac[:, left_out], np.float64)
+    mu = (tpl.jacobian_sum - out.sum(axis=1)) / count
+    hess = tpl.gram - out @ out.T - count * np.outer(mu, mu)
     try:
         hinv = np.linalg.inv(hess)
     except np.linalg.LinAlgError:
