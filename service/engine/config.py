@@ -341,7 +341,11 @@ class RollingShutterConfig(_Frozen):
     )
     lk_window: int = Field(15, ge=5, le=63, description="image: LK window of those tracks, proc px")
     track_sigma_px: float = Field(
-        0.3, gt=0.0, le=10.0, description="image: track noise per coordinate, full-res px"
+        0.3,
+        gt=0.0,
+        le=10.0,
+        description="image: least track noise per coordinate, full-res px (the fit measures "
+        "it from its residuals)",
     )
     shift_px: float = Field(
         8.0, gt=0.0, le=1e3, description="image: prior scale of a band's shift, full-res px"

@@ -15,7 +15,12 @@ linearised in ``delta``), regularised by the second differences of neighbouring 
 (the wobble is smooth in time), by a weak pull to zero, and by a gauge that makes the
 row-average of ``delta`` zero (``R`` keeps the frame's pose: the filters stay untouched).
 Robust: points farther than ``outlier_px`` from ``R`` (moving objects) are left out, then
-those farther than 3 robust sigmas from the fit, twice.
+those farther than 3 robust sigmas from the fit, twice. The data are weighed by the
+tracks' noise measured from the residuals of the fit before (at least ``track_sigma_px``):
+in low light the tracks are noisier, and weighed as if they were not they pull the
+bands into their noise (SYNTHETIC sweep clip s21, every effect at once, 720p: 1.158 ->
+1.120 px mean; s43: 1.608 -> 1.446; the nine rolling-shutter clips without low light
+unchanged).
 
 The reference frame has its own rolling-shutter distortion, and the reference view is the
 ideal global-shutter camera at its middle row. A frame's fitted ``delta_i(y)`` measures its
@@ -46,6 +51,8 @@ from service.engine.warps import apply_matrix
 
 N_PARAMS = 8
 _MIN_POINTS = 24
+RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
+"""The median of the norm of a 2D Gaussian vector of unit sigma per coordinate."""
 
 
 def band_weights(y: F64, centres: F64) -> F64:
@@ -186,13 +193,18 @@ def fit_bands(
     blocks = _point_blocks(jb)  # (N, 36)
     jte = np.einsum("nip,ni->np", jb, e)  # (N, 8) jb_n^T e_n
     delta = np.zeros((cfg.bands, N_PARAMS))
+    noise = cfg.track_sigma_px
     for _ in range(3):
         if keep.sum() < _MIN_POINTS:
             return None
-        delta = _solve(wts[keep], blocks[keep], jte[keep], centres, scale, cfg, gauge)
+        delta = _solve(wts[keep], blocks[keep], jte[keep], centres, scale, cfg, gauge, noise)
         res = _residuals(src, dst, wts, base, centre, scale, delta)
-        sigma = max(1.4826 * float(np.median(res[keep])), cfg.min_sigma_px)
+        median = float(np.median(res[keep]))
+        sigma = max(1.4826 * median, cfg.min_sigma_px)
         keep = res <= 3.0 * sigma
+        # the tracks' noise per coordinate, measured: the median of the norm of a 2D
+        # Gaussian residual is 1.1774 sigma (low light, blur: noisier tracks, more prior)
+        noise = max(cfg.track_sigma_px, median / RAYLEIGH_MEDIAN)
     return BandFit(centres, delta, centre, scale, int(keep.sum()))
 
 
@@ -204,11 +216,12 @@ def _solve(
     scale: float,
     cfg: RollingShutterConfig,
     gauge: bool,
+    sig: float,
 ) -> F64:
     """The mixture's parameters (K, 8) from the kept points' band weights (N, K), Gram
-    blocks (N, 36, ``_point_blocks``) and ``jb_n^T e_n`` (N, 8), with the priors."""
+    blocks (N, 36, ``_point_blocks``) and ``jb_n^T e_n`` (N, 8), with the priors; ``sig``:
+    the tracks' noise per coordinate (px)."""
     k = centres.shape[0]
-    sig = cfg.track_sigma_px
     ata = _gram(wts, blocks) / sig**2
     # a^T e, a = the (2N, 8K) rows w_nk jb_n: per band, the weighted sum of jb_n^T e_n
     atb = (wts.T @ jte).reshape(-1) / sig**2

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from service.arrays import F64
-from service.engine import EngineConfig, Method, Stabilizer
+from service.engine import EngineConfig, Method, Stabilizer, rowbands
 from service.engine.config import RollingShutterConfig
 from service.engine.geometry import Scaling
 from service.engine.rowbands import (
     N_PARAMS,
+    BandFit,
     ImageShutter,
     ReferenceShape,
     _gram,
@@ -72,6 +73,40 @@ def test_mixture_recovers_a_known_wobble() -> None:
     assert single.mean() > 1.0
     assert err.mean() < 0.1 * single.mean()
     assert fit.inliers < len(src) - 0.9 * bad.sum()  # the moving objects were cut
+
+
+def _wobble_error(fit: BandFit | None) -> float:
+    """Mean distance (px) between the fitted and the true row maps over a grid."""
+    assert fit is not None
+    probe = grid_points(W, H)
+    m_true = to_pixels(perturbation(wobble(probe[:, 1])), fit.centre, fit.scale)
+    m_fit = fit.row_maps(H).at(probe[:, 1])
+    ones = np.column_stack([probe, np.ones(len(probe))])
+    p_true = np.einsum("nij,nj->ni", m_true, ones)
+    p_fit = np.einsum("nij,nj->ni", m_fit, ones)
+    return float(
+        np.linalg.norm(p_true[:, :2] / p_true[:, 2:] - p_fit[:, :2] / p_fit[:, 2:], axis=1).mean()
+    )
+
+
+def test_noisy_tracks_are_weighed_by_their_measured_noise(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tracks in low light are noisier than ``track_sigma_px`` (0.3 px): weighed as if they
+    were that good, the fit follows their noise. Measured from the fit's residuals, the
+    noise sets the balance with the prior, as a fit told the true noise does (300 tracks,
+    5 draws each: 1.2 px noise 0.237 px error, 0.336 px with the fixed 0.3; 2 px: 0.32
+    against 0.54)."""
+    cfg = RollingShutterConfig()
+    measured, told, fixed = [], [], []
+    for seed in range(5):
+        src, dst = correspondences(300, seed, 1.2)
+        measured.append(_wobble_error(fit_bands(src, dst, src[:, 1], BASE, (W, H), cfg)))
+        true_cfg = RollingShutterConfig(track_sigma_px=1.2)
+        told.append(_wobble_error(fit_bands(src, dst, src[:, 1], BASE, (W, H), true_cfg)))
+        with monkeypatch.context() as m:  # the noise never measured: the floor alone
+            m.setattr(rowbands, "RAYLEIGH_MEDIAN", np.inf)
+            fixed.append(_wobble_error(fit_bands(src, dst, src[:, 1], BASE, (W, H), cfg)))
+    assert np.mean(measured) <= 1.05 * np.mean(told), (measured, told)
+    assert np.mean(measured) <= 0.8 * np.mean(fixed), (measured, fixed)
 
 
 @pytest.mark.parametrize("size", [(1920, 1080), (640, 360), (854, 480), (1280, 722)])
