@@ -46,7 +46,7 @@ from service.feeds.models import FeedSpec
 from service.jobs import JobManager, JobsConfig, JsonJobStore
 from service.jobs.manager import Isolation
 from service.settings import Settings
-from service.sim.synthetic import SyntheticClip
+from service.sim.synthetic import SceneConfig, SyntheticClip
 from service.transport import (
     Channel,
     DecodedFrame,
@@ -70,6 +70,24 @@ def smooth_ground(seed: int = 1, size: tuple[int, int] = (2400, 1800)) -> NDArra
     from service.sim.synthetic import featureless_ground
 
     return np.ascontiguousarray(featureless_ground(seed, size)[:, :, 0])
+
+
+def texture_poor_scene(n_frames: int, noise: float) -> SceneConfig:
+    """A calm 640x360 clip over ground with nothing for a corner detector (a smooth
+    shading, ``featureless_ground(1)``), six cars, sensor noise of ``noise`` grey levels:
+    what the engine's direct (ECC) fallback registers."""
+    from service.sim.synthetic import featureless_ground
+
+    return SceneConfig.calm(
+        width=640,
+        height=360,
+        n_frames=n_frames,
+        seed=2,
+        texture=featureless_ground(1),
+        n_cars=6,
+        ground_width_m=160.0,
+        noise=noise,
+    )
 
 
 def free_port() -> int:

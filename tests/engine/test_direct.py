@@ -12,9 +12,8 @@ from service.engine import EngineConfig, Stabilizer
 from service.engine.config import DirectConfig
 from service.engine.direct import PROBE_MARGIN, DirectRegistration
 from service.engine.estimators import Estimate, RegistrationEstimator
-from service.sim import SceneConfig, SyntheticClip
-from service.sim.synthetic import featureless_ground
-from tests.fixtures import smooth_ground
+from service.sim import SyntheticClip
+from tests.fixtures import smooth_ground, texture_poor_scene
 
 W, H = 576, 324
 
@@ -79,16 +78,7 @@ def test_after_a_direct_frame_the_klt_search_is_not_repeated(
         return original(self, img, guess, full_pyramid)
 
     monkeypatch.setattr(RegistrationEstimator, "estimate", counted)
-    cfg = SceneConfig.calm(
-        width=640,
-        height=360,
-        n_frames=20,
-        seed=2,
-        texture=featureless_ground(1),
-        n_cars=6,
-        ground_width_m=160.0,
-        noise=3.0,
-    )
+    cfg = texture_poor_scene(20, 3.0)
     clip = SyntheticClip(cfg)
     stab = Stabilizer(EngineConfig())
     attempts, estimators = [], []

@@ -19,8 +19,7 @@ from service.evaluation.clips import Source
 from service.evaluation.stress import ClipScore, score_clip
 from service.quality.registration import grid_points
 from service.sim import SceneConfig, SyntheticClip
-from service.sim.synthetic import featureless_ground
-from tests.fixtures import CapturedTracker, camera_of
+from tests.fixtures import CapturedTracker, camera_of, texture_poor_scene
 
 COMBI_CONFIG = EngineConfig(method=Method.COMBI_PER)
 
@@ -201,23 +200,8 @@ def test_the_rendered_output_is_the_undistorted_reference_view() -> None:
     assert float(np.abs(distorted - ref)[inner].mean()) > 2 * diff
 
 
-def _texture_poor(noise: float) -> SceneConfig:
-    """A calm 640x360 clip over ground with nothing for a corner detector (a smooth
-    shading), a few cars, sensor noise of ``noise`` grey levels."""
-    return SceneConfig.calm(
-        width=640,
-        height=360,
-        n_frames=60,
-        seed=2,
-        texture=featureless_ground(1),
-        n_cars=6,
-        ground_width_m=160.0,
-        noise=noise,
-    )
-
-
 def test_texture_poor_ground_falls_back_to_direct_registration() -> None:
-    cfg = _texture_poor(0.0)
+    cfg = texture_poor_scene(60, 0.0)
     clip = SyntheticClip(cfg)
     stab = Stabilizer(EngineConfig())
     estimators = [stab.process(clip.frame(i), render=False).estimator for i in range(len(clip))]
@@ -236,7 +220,7 @@ def test_texture_poor_ground_with_sensor_noise_is_registered_by_the_direct_fallb
     corners count only where they match their reference patch: none does, so ECC
     registers the frames (locked 100 %, 1.0-1.35 px with OpenCV's ECC solver alone, 0.39-0.52
     with the inverse-compositional one)."""
-    cfg = _texture_poor(3.0)
+    cfg = texture_poor_scene(60, 3.0)
     noisy = _scores(cfg, (COMBI,))["combi-per"]
     assert noisy.lock_share >= 0.95 and noisy.mean_px <= 0.8, noisy
     off = _scores(cfg, (COMBI,), tracker={"noise_corners": 0.0})["combi-per"]

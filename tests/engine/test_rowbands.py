@@ -53,6 +53,25 @@ def correspondences(n: int, seed: int, noise: float) -> tuple[F64, F64]:
     return src, dst
 
 
+def _wobble_errors(fit: BandFit | None) -> tuple[F64, F64]:
+    """Over a grid: the distance (px) of the fitted row maps from the true ones, and of no
+    correction (the single homography) from the true ones."""
+    assert fit is not None
+    probe = grid_points(W, H)
+    m_true = to_pixels(perturbation(wobble(probe[:, 1])), fit.centre, fit.scale)
+    m_fit = fit.row_maps(H).at(probe[:, 1])
+    ones = np.column_stack([probe, np.ones(len(probe))])
+    p_true = np.einsum("nij,nj->ni", m_true, ones)
+    p_fit = np.einsum("nij,nj->ni", m_fit, ones)
+    true = p_true[:, :2] / p_true[:, 2:]
+    err = np.linalg.norm(true - p_fit[:, :2] / p_fit[:, 2:], axis=1)
+    return err, np.linalg.norm(true - probe, axis=1)
+
+
+def _wobble_error(fit: BandFit | None) -> float:
+    return float(_wobble_errors(fit)[0].mean())
+
+
 def test_mixture_recovers_a_known_wobble() -> None:
     src, dst = correspondences(800, 0, 0.2)
     # a fifth of the tracks on moving objects, 10-40 px off
@@ -61,32 +80,11 @@ def test_mixture_recovers_a_known_wobble() -> None:
     dst[bad] += rng.uniform(10, 40, (int(bad.sum()), 2)) * rng.choice([-1, 1], (int(bad.sum()), 2))
     fit = fit_bands(src, dst, src[:, 1], BASE, (W, H), RollingShutterConfig())
     assert fit is not None
-    probe = grid_points(W, H)
-    m_true = to_pixels(perturbation(wobble(probe[:, 1])), fit.centre, fit.scale)
-    m_fit = fit.row_maps(H).at(probe[:, 1])
-    ones = np.column_stack([probe, np.ones(len(probe))])
-    p_true = np.einsum("nij,nj->ni", m_true, ones)
-    p_fit = np.einsum("nij,nj->ni", m_fit, ones)
-    err = np.linalg.norm(p_true[:, :2] / p_true[:, 2:] - p_fit[:, :2] / p_fit[:, 2:], axis=1)
-    single = np.linalg.norm(p_true[:, :2] / p_true[:, 2:] - probe, axis=1)
+    err, single = _wobble_errors(fit)
     # the wobble is ~2 px; noise 0.2 px over 800 tracks: the fit is within a tenth of it
     assert single.mean() > 1.0
     assert err.mean() < 0.1 * single.mean()
     assert fit.inliers < len(src) - 0.9 * bad.sum()  # the moving objects were cut
-
-
-def _wobble_error(fit: BandFit | None) -> float:
-    """Mean distance (px) between the fitted and the true row maps over a grid."""
-    assert fit is not None
-    probe = grid_points(W, H)
-    m_true = to_pixels(perturbation(wobble(probe[:, 1])), fit.centre, fit.scale)
-    m_fit = fit.row_maps(H).at(probe[:, 1])
-    ones = np.column_stack([probe, np.ones(len(probe))])
-    p_true = np.einsum("nij,nj->ni", m_true, ones)
-    p_fit = np.einsum("nij,nj->ni", m_fit, ones)
-    return float(
-        np.linalg.norm(p_true[:, :2] / p_true[:, 2:] - p_fit[:, :2] / p_fit[:, 2:], axis=1).mean()
-    )
 
 
 def test_noisy_tracks_are_weighed_by_their_measured_noise(monkeypatch: pytest.MonkeyPatch) -> None:

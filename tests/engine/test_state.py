@@ -17,6 +17,7 @@ from service.engine.state import STATE_VERSION, StateError, decode_attrs, encode
 from service.evaluation.stress import camera_config
 from service.gyro.imu import DropReason, ImuBatch
 from service.sim import SceneConfig, SyntheticClip
+from tests.fixtures import texture_poor_scene
 
 W, H = 320, 240
 
@@ -54,18 +55,7 @@ def test_a_texture_poor_feed_restores_without_its_ecc_templates() -> None:
     """Ground the direct (ECC) fallback registers: its templates (steepest-descent images,
     6 MB at 576 px) are a cache, left out of the state and rebuilt by the restored
     engine, which continues exactly as the original."""
-    from service.sim.synthetic import featureless_ground
-
-    cfg = SceneConfig.calm(
-        width=640,
-        height=360,
-        n_frames=16,
-        seed=2,
-        texture=featureless_ground(1),
-        n_cars=6,
-        ground_width_m=160.0,
-        noise=3.0,
-    )
+    cfg = texture_poor_scene(16, 3.0)
     textureless = SyntheticClip(cfg)
     original = Stabilizer()
     for i in range(8):
