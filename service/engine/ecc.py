@@ -5,17 +5,21 @@ using enhanced correlation coefficient maximization", PAMI 2008) of OpenCV's
 ``cv2.findTransformECC``, homography motion, solved in its *inverse compositional* form
 (Section 4.2 of the paper; Baker & Matthews, "Lucas-Kanade 20 years on"). OpenCV's solver is
 forward additive: every iteration warps the image's gradients and rebuilds the 8 Jacobian
-images and the 8 x 8 Hessian, about 7 ms an iteration at 576 x 324 on this project's
+images and the 8 x 8 Hessian, about 6.3 ms an iteration at 576 x 324 on this project's
 machine. Here the roles swap: the Jacobian is the template's, at the identity, computed once
 per template (the reference, which stays fixed for hours); an iteration warps the image,
-projects the error on that Jacobian and composes the inverse of the update, about 1 ms. The
+projects the error on that Jacobian and composes the inverse of the update, about 1.1 ms. The
 Hessian is rebuilt only when the set of pixels used changes (the frame's border sweeping
 across the template, a new movers mask).
 
 Both solve the same problem (maximise the correlation coefficient over homographies, with
-the same photometric invariance to a gain and an offset) and reach the same optimum: on the
-engine's texture-poor clips the two registrations agree within 0.01 proc px (tests). The
-conventions are OpenCV's: both images smoothed by a 3 x 3 Gaussian, central-difference
+the same photometric invariance to a gain and an offset). Near the template they land
+about equally close to the truth: on 24 pairs of texture-poor ground (576 x 324, random
+homographies of about 3 px, noise 0-6 grey levels) 0.061 px mean corner error for this
+solver, 0.106 for OpenCV's (tests/engine/test_ecc.py). Far from it this one converges more
+slowly (the template's Jacobian no longer describes the frame), which is why the direct
+fallback hands a solution that is not strong to OpenCV's solver. The conventions are
+OpenCV's: both images smoothed by a 3 x 3 Gaussian, central-difference
 gradients, the image's mask warped with it (nearest) and eroded by one pixel so that no
 pixel beside the border counts, the same stopping rule (the change of the correlation
 below ``eps``, checked before each iteration; the last update is kept) and the same returned
