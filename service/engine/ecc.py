@@ -3,7 +3,7 @@
 The enhanced correlation coefficient (Evangelidis & Psarakis, "Parametric image alignment
 using enhanced correlation coefficient maximization", PAMI 2008) of OpenCV's
 ``cv2.findTransformECC``, homography motion, solved in its *inverse compositional* form
-(Section 4.2 of the paper; Baker & Matthews, "Lucas-Kanade 20 years on"). OpenCV's solver is
+(the paper describes both forms; Baker & Matthews, "Lucas-Kanade 20 years on"). OpenCV's solver is
 forward additive: every iteration warps the image's gradients and rebuilds the 8 Jacobian
 images and the 8 x 8 Hessian, about 6.3 ms an iteration at 576 x 324 on this project's
 machine. Here the roles swap: the Jacobian is the template's, at the identity, computed once
