@@ -2,9 +2,9 @@
 
 The enhanced correlation coefficient (Evangelidis & Psarakis, "Parametric image alignment
 using enhanced correlation coefficient maximization", PAMI 2008) of OpenCV's
-``cv2.findTransformECC``, homography motion, solved in its *inverse compositional* form
-(the paper describes both forms; Baker & Matthews, "Lucas-Kanade 20 years on"). OpenCV's solver is
-forward additive: every iteration warps the image's gradients and rebuilds the 8 Jacobian
+``cv2.findTransformECC``, homography motion, solved in the *inverse compositional* form of
+Baker & Matthews ("Lucas-Kanade 20 years on", IJCV 2004). OpenCV's solver is forward
+additive: every iteration warps the image's gradients and rebuilds the 8 Jacobian
 images and the 8 x 8 Hessian, about 6.3 ms an iteration at 576 x 324 on this project's
 machine. Here the roles swap: the Jacobian is the template's, at the identity, computed once
 per template (the reference, which stays fixed for hours); an iteration warps the image,
