@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.arrays import F32, U8, Matrix
+from service.engine.geometry import max_corner_distance
 
 _SMOOTH = (3, 3)
 """The Gaussian both images are smoothed with (``cv2.findTransformECC``'s gaussFiltSize)."""
@@ -175,12 +176,11 @@ def align(
     m = np.asarray(warp, np.float64)
     sup: _Support | None = None
     at = m  # the warp the support was taken at
-    corners = np.array([[0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0], [w - 1.0, h - 1.0]])
     rho, last = -1.0, -eps
     for _ in range(iterations):
         if abs(rho - last) < eps:
             break
-        if sup is None or _moved(at, m, corners) > _STILL_PX:
+        if sup is None or max_corner_distance(at, m, w, h) > _STILL_PX:
             seen = np.asarray(cv2.warpPerspective(usable, m, (w, h), flags=_NEAREST), np.uint8)
             seen &= tpl.inside
             if sup is None or bool(np.any(sup.mask > seen)):  # a pixel used left the image
@@ -216,10 +216,3 @@ def align(
             return -1.0, m
         m = m / m[2, 2]
     return float(rho), m
-
-
-def _moved(a: Matrix, b: Matrix, corners: np.ndarray) -> float:
-    """Largest distance between where ``a`` and ``b`` map the template's corners (px)."""
-    pa = cv2.perspectiveTransform(corners[None], a)[0]
-    pb = cv2.perspectiveTransform(corners[None], b)[0]
-    return float(np.abs(pa - pb).max())
