@@ -21,6 +21,7 @@ own (``Lens.remap_map``), so a feed without rolling shutter renders as before.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.arrays import F32, F64, U8, Matrix
+from service.engine.bands import BAND_POOL
 from service.engine.lens import Lens
 from service.engine.warps import apply_matrix
 
@@ -245,24 +247,27 @@ def remap_coarse(
     out = np.empty_like(src) if dst is None else dst.reshape(src.shape)
     ny, nx = coarse.shape[:2]
     cells = max(1, strip // step)
-    tmp = np.empty((cells * step, w, 4), np.uint8) if four else None
-    for j in range(0, ny - 2, cells):
-        y0 = j * step
-        if y0 >= h:
-            break
-        j1 = min(j + cells, ny - 2)
+
+    def draw(j: int) -> None:
+        y0, j1 = j * step, min(j + cells, ny - 2)
         y1 = min(j1 * step, h)
         big = cv2.resize(
             coarse[j : j1 + 2], (nx * step, (j1 - j + 2) * step), interpolation=cv2.INTER_LINEAR
         )
         m = big[step : step + y1 - y0, step : step + w]
-        if tmp is not None:
-            part = tmp[: y1 - y0]
-            cv2.remap(src4, m, None, cv2.INTER_LINEAR, dst=part, borderMode=border)
+        if four:
+            part = cv2.remap(src4, m, None, cv2.INTER_LINEAR, borderMode=border)
             cv2.cvtColor(part, cv2.COLOR_BGRA2BGR, dst=out[y0:y1])
         else:
             cv2.remap(src4, m, None, cv2.INTER_LINEAR, dst=out[y0:y1], borderMode=border)
+
+    # the strips are independent: the band pool draws them side by side
+    BAND_POOL.run([_strip(draw, j) for j in range(0, ny - 2, cells) if j * step < h])
     return np.asarray(out, dtype=np.uint8).reshape(frame.shape)
+
+
+def _strip(draw: Callable[[int], None], j: int) -> Callable[[], None]:
+    return lambda: draw(j)
 
 
 def homography_rows(k: Matrix, rotations: F64) -> F64:

@@ -1,0 +1,118 @@
+"""The render's own threads: a frame's full-resolution output drawn in horizontal bands.
+
+OpenCV splits every resize, filter, LK call and warp into stripes over a pool of its own
+(one thread per core) whose threads spin after each call. On the small images of the
+estimation the stripes and the spin cost more CPU than they save wall time: at 1080p
+(576-px processing images, 2 cores, SYNTHETIC clip, 2026-12-25) ``Stabilizer.estimate``
+took 10.0 ms of CPU a frame on one OpenCV thread and 15.8 ms with OpenCV's pool, for 1.5 ms
+less wall time. The one large operation of a frame is its full-resolution warp, whose
+output rows are independent. :class:`BandPool` gives that warp the cores instead: the
+output is cut into bands, each drawn by one OpenCV call on a thread of the pool or on the
+caller (``cv2`` releases the GIL), with OpenCV itself on one thread. Each band's warp is
+the whole warp shifted by its first row, and its pixels are the same as one call's (a
+remap's bands read the rows of the same map; OpenCV's transparent-border warp, the KEEP
+border, rounds a shifted matrix on another path: a grey level apart on about 0.03 % of
+the values).
+
+The pool is per process, like OpenCV's: :data:`BAND_POOL`, sized by the process's runtime
+(``service.runtime.threads``); size 0 or 1 draws every frame in one call on the caller.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from service.arrays import F64
+
+MIN_BAND_ROWS = 64
+"""No band is cut shorter than this (a smaller frame is drawn in fewer bands)."""
+
+
+class BandPool:
+    """Runs a frame's bands on ``threads - 1`` threads of its own and the caller."""
+
+    def __init__(self, threads: int = 0) -> None:
+        self._lock = threading.Lock()
+        self._threads = 0
+        self._pool: ThreadPoolExecutor | None = None
+        self.configure(threads)
+
+    @property
+    def threads(self) -> int:
+        """Threads a frame is drawn on (0: the caller alone, as 1)."""
+        return self._threads
+
+    def configure(self, threads: int) -> None:
+        """Draw each frame on ``threads`` threads (0 or 1: one call on the caller). A pool
+        replaced while another thread draws finishes that thread's bands first."""
+        if threads < 0:
+            raise ValueError("threads must be >= 0")
+        with self._lock:
+            old, self._pool = self._pool, None
+            self._threads = threads
+            if threads > 1:
+                self._pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="stillpoint-band")
+        if old is not None:
+            old.shutdown(wait=True)
+
+    def split(self, rows: int) -> list[tuple[int, int]]:
+        """(y0, y1) bands covering ``rows`` output rows: one per thread, none shorter than
+        :data:`MIN_BAND_ROWS` (one band when the pool is off)."""
+        n = max(1, min(self._threads, rows // MIN_BAND_ROWS))
+        edges = [round(rows * k / n) for k in range(n + 1)]
+        return list(itertools.pairwise(edges))
+
+    def run(self, jobs: Sequence[Callable[[], None]]) -> None:
+        """Run ``jobs`` (independent, each drawing its own part of the output) and return when
+        all are done; the first job runs on the caller. The first exception is raised after
+        every job has ended (no job is left writing into a buffer the caller reuses)."""
+        pool = self._pool
+        if pool is None or len(jobs) < 2:
+            for job in jobs:
+                job()
+            return
+        futures: list[Future[None]] = []
+        here = [jobs[0]]
+        for job in jobs[1:]:
+            try:
+                futures.append(pool.submit(job))
+            except RuntimeError:  # the pool was replaced (configure) meanwhile
+                here.append(job)
+        first: BaseException | None = None
+        for job in here:
+            try:
+                job()
+            except BaseException as exc:  # re-raised below, after the others have ended
+                first = first or exc
+        for fut in futures:
+            failed = fut.exception()
+            first = first or failed
+        if first is not None:
+            raise first
+
+    def rows(self, rows: int, band: Callable[[int, int], None]) -> None:
+        """``band(y0, y1)`` over :meth:`split` bands of ``rows`` rows, on the pool."""
+        self.run([_bound(band, y0, y1) for y0, y1 in self.split(rows)])
+
+
+def _bound(band: Callable[[int, int], None], y0: int, y1: int) -> Callable[[], None]:
+    return lambda: band(y0, y1)
+
+
+def shifted(inv: F64, y0: int) -> F64:
+    """An output -> input matrix for the band starting at output row ``y0``: ``inv`` applied
+    to the band's own rows (``y = y' + y0``)."""
+    shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(y0)], [0.0, 0.0, 1.0]])
+    return np.asarray(inv @ shift, dtype=np.float64)
+
+
+BAND_POOL = BandPool()
+"""The process's band pool (off until the runtime sizes it)."""
+
+
+__all__ = ["BAND_POOL", "MIN_BAND_ROWS", "BandPool", "shifted"]
