@@ -126,9 +126,9 @@ class Settings(BaseSettings):
     )
     opencv_threads: OpenCvThreads = Field(
         DEFAULT_OPENCV_THREADS,
-        description="threads of OpenCV's own pool in a process that runs feeds: auto, one "
-        "until a feed renders its frames, then OpenCV's default; 0: OpenCV's default (one "
-        "per core); N: N",
+        description="threads of OpenCV's own pool in a process that runs feeds: auto, one, "
+        "with each full-resolution render drawn in one band per core on threads of the "
+        "engine's own; 0: OpenCV's default (one per core), each render in one call; N: N",
     )
     # cluster (issue 13; docs/DEPLOY.md "Cluster")
     workers: int = Field(

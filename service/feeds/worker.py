@@ -82,7 +82,6 @@ from service.feeds.snapshot import Snapshots
 from service.feeds.stats import FrameRecord, StatsCollector
 from service.gyro.imu import ImuBuffer
 from service.quality import FeedQualityMeter
-from service.runtime.threads import OPENCV_POOL, OpenCvPool
 from service.transport.meta import META_ENCODING
 from service.transport.session import (
     Channel,
@@ -224,10 +223,8 @@ class FeedWorker:
         governor: FrameGovernor | None = None,
         nice: int = FEED_NICE,
         owner: str | None = None,
-        opencv_pool: OpenCvPool = OPENCV_POOL,
     ) -> None:
         self._spec = spec
-        self._opencv_pool = opencv_pool  # grows (auto) from the first frame rendered
         self._owner = owner  # the cluster worker running this feed (meta, stats)
         self._engine_lock = threading.Lock()  # the engine thread vs. export_engine_state
         self._governor = governor
@@ -692,8 +689,6 @@ class FeedWorker:
         # decoding) and render only if a snapshot is asked for. KEEP borders render every
         # frame: each output is drawn over the previous one.
         lazy = not watched and item.result.output is None and self._renders_on_request()
-        if not lazy:  # every frame is rendered: OpenCV's pool spreads the warps (auto)
-            self._opencv_pool.rendering()
         if item.gray and not lazy:  # a viewer subscribed after ingest: render in colour
             item = replace(item, frame=self._in_colour(item.frame, msg))
         frame = item.frame

@@ -16,24 +16,18 @@ threadpoolctl limits the libraries loaded when it is called, so :func:`limit_bla
 three first.
 
 OpenCV splits each resize, filter, LK call and warp into stripes over a pool of its own,
-one thread per core, whose threads spin after every call. Whether that pays depends on
-what the process's feeds do (docs/DEPLOY.md, "Measurements", 2026-12-25, 2 cores, SYNTHETIC 720p):
+one thread per core, whose threads spin after every call. On the estimation's small images
+the stripes and the spin cost more CPU than they save time (``service.engine.bands``): at
+1080p ``Stabilizer.estimate`` took 10.0 ms of CPU a frame on one thread against 15.8 ms
+with the pool, and 6 unwatched 720p feeds on 2 worker processes got 20.2-21.0 frames/s
+each on one thread against 15.9-18.2 with the pool (docs/DEPLOY.md, "Measurements",
+SYNTHETIC, 2 cores). The one large operation of a frame, its full-resolution warp, does
+gain from the cores: a watched feed's latency is mostly its render.
 
-- a feed nobody watches estimates on small images only, where the stripes and the spin
-  cost more than they save: one 720p engine loop ran at the same rate on one thread, on
-  about two thirds of the CPU, and 6 such feeds on 2 worker processes got 20.2-21.0
-  frames/s each on one thread against 15.9-18.2 with the pool;
-- a feed whose stabilized frames are watched warps every frame at full resolution, and
-  the pool spreads that warp over the cores: 4 watched feeds got 17.1-18.9 frames/s each
-  with the pool against 16.3-16.4 on one thread, and a 1080p25 feed's p99 added latency
-  was 49-52 ms against 59-65.
-
-``auto`` (the default) takes both: one thread while no feed of the process renders its
-frames, then OpenCV's default size from the first frame a feed renders, for the rest of
-the process's life. It switches once, and only up: OpenCV grows its pool safely while
-other threads call it (the next parallel call reads the new size and starts the threads
-under the pool's lock), but it stops the pool's threads for a smaller size without that
-lock, while another thread's call may be handing them its work.
+``auto`` (the default) takes both: OpenCV on one thread, and the engine's band pool
+(``service.engine.bands.BAND_POOL``) drawing each render in one band per core. A number
+gives OpenCV's pool that many threads (0: OpenCV's default) and draws each render in one
+OpenCV call, on that pool.
 """
 
 from __future__ import annotations
@@ -89,46 +83,31 @@ def limit_blas(threads: int) -> int:
 
 
 class OpenCvPool:
-    """The process's OpenCV pool size: :meth:`configure` once, before any OpenCV work;
-    :meth:`rendering` from every frame a feed renders. Thread-safe."""
+    """The process's OpenCV pool size and render bands: :meth:`configure` once, before any
+    OpenCV work. Thread-safe."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._auto = False
         self._full = 0  # OpenCV's own size, read before the first limit
 
     def configure(self, threads: OpenCvThreads) -> int:
-        """``auto``: one thread until a feed renders; 0: OpenCV's default; N: N threads.
-        Returns the threads OpenCV uses now."""
+        """``auto``: OpenCV on one thread, renders in one band per core; 0: OpenCV's default;
+        N: N threads (renders in one call). Returns the threads OpenCV uses now."""
         import cv2
+
+        from service.engine.bands import BAND_POOL
 
         with self._lock:
             if not self._full:
                 self._full = int(cv2.getNumThreads())
-            self._auto = threads == AUTO
             if threads == AUTO:
                 cv2.setNumThreads(1)
-            elif threads > 0:
-                cv2.setNumThreads(threads)
+                BAND_POOL.configure(self._full)
+            else:
+                if threads > 0:
+                    cv2.setNumThreads(threads)
+                BAND_POOL.configure(0)
             return int(cv2.getNumThreads())
-
-    @property
-    def waiting(self) -> bool:
-        """Does the pool still wait for a rendering feed (``auto``, one thread)?"""
-        return self._auto
-
-    def rendering(self) -> None:
-        """A feed renders its frames: an ``auto`` pool grows to OpenCV's default, once."""
-        if not self._auto:  # the frame's fast path: no lock
-            return
-        import cv2
-
-        with self._lock:
-            if not self._auto:
-                return
-            self._auto = False
-            cv2.setNumThreads(self._full)
-        log.info("a feed renders its frames: OpenCV's pool grows to %d thread(s)", self._full)
 
 
 OPENCV_POOL = OpenCvPool()

@@ -19,7 +19,6 @@ from service.feeds.meta import build_meta, correction_px
 from service.feeds.models import FeedSpec
 from service.feeds.snapshot import Snapshots
 from service.feeds.worker import Engine, FeedWorker
-from service.runtime.threads import AUTO, OpenCvPool
 from service.sim.synthetic import SyntheticClip
 from service.transport import Message, Transport
 from service.transport.wire import FrameEncoding, decode_frame, encode_frame
@@ -299,36 +298,3 @@ def _handled(worker: FeedWorker, n: int) -> bool:
 
 def _errors(worker: FeedWorker) -> int:
     return worker.stats().counters["engine_errors"]
-
-
-def test_opencv_pool_grows_from_the_first_rendered_frame(
-    service_transport: Transport, client_transport: Transport, frames: list[NDArray[np.uint8]]
-) -> None:
-    """``opencv_threads`` auto: OpenCV runs on one thread while nobody watches the feed
-    (estimates on small images only), and on its own pool from the first frame rendered
-    for a viewer on."""
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(2)
-    pool = OpenCvPool()
-    assert pool.configure(AUTO) == 1
-    worker = FeedWorker(FeedSpec(id="pool"), service_transport, opencv_pool=pool)
-    worker.start()
-    try:
-        client = _meta_client(client_transport, worker, frames[0])
-        for i in range(1, 4):
-            client.step(frames[i], i)
-        assert pool.waiting and cv2.getNumThreads() == 1, "unwatched: nothing is rendered"
-        assert worker.snapshot_jpeg() is not None  # a snapshot renders on request only
-        assert pool.waiting and cv2.getNumThreads() == 1
-
-        seen: list[Message] = []
-        client_transport.subscribe(worker.spec.stabilized_key, seen.append)
-        assert wait_until(worker._watched, 20.0)
-        for i in range(4, 8):
-            client.step(frames[i], i)
-        assert wait_until(lambda: len(seen) >= 1, 20.0)
-        assert not pool.waiting and cv2.getNumThreads() == 2, "rendered: OpenCV's own size"
-        assert worker.stats().counters["engine_errors"] == 0
-    finally:
-        worker.stop()
-        cv2.setNumThreads(before)

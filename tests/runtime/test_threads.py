@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
+from service.engine.bands import BAND_POOL
 from service.runtime.threads import AUTO, OpenCvPool, limit_blas, limit_threads
 from service.settings import Settings
 
@@ -49,38 +50,37 @@ def test_the_service_runs_one_blas_thread_by_default(monkeypatch: pytest.MonkeyP
 @pytest.fixture
 def two_opencv_threads() -> Iterator[None]:
     """OpenCV's pool at 2 threads for the test, as by default on a 2-core machine; the
-    process's setting is restored after."""
+    process's setting and its band pool are restored after."""
     import cv2
 
-    before = cv2.getNumThreads()
+    before, bands = cv2.getNumThreads(), BAND_POOL.threads
     cv2.setNumThreads(2)
     try:
         yield
     finally:
         cv2.setNumThreads(before)
+        BAND_POOL.configure(bands)
 
 
-def test_auto_runs_one_thread_until_a_feed_renders(two_opencv_threads: None) -> None:
+def test_auto_runs_opencv_on_one_thread_and_renders_in_a_band_per_core(
+    two_opencv_threads: None,
+) -> None:
     import cv2
 
-    pool = OpenCvPool()
-    assert pool.configure(AUTO) == cv2.getNumThreads() == 1 and pool.waiting
-    pool.rendering()
-    assert cv2.getNumThreads() == 2 and not pool.waiting, "back to OpenCV's own size"
-    cv2.setNumThreads(3)
-    pool.rendering()  # once only: it never changes the size again
-    assert cv2.getNumThreads() == 3
+    assert OpenCvPool().configure(AUTO) == cv2.getNumThreads() == 1
+    assert BAND_POOL.threads == 2, "one band per thread of OpenCV's own pool"
+    assert len(BAND_POOL.split(1080)) == 2
 
 
 def test_a_number_fixes_the_pool_and_zero_leaves_it(two_opencv_threads: None) -> None:
     import cv2
 
-    pool = OpenCvPool()
-    assert pool.configure(1) == 1 and not pool.waiting
-    pool.rendering()
-    assert cv2.getNumThreads() == 1
+    BAND_POOL.configure(2)
+    assert OpenCvPool().configure(1) == cv2.getNumThreads() == 1
+    assert BAND_POOL.threads == 0 and len(BAND_POOL.split(1080)) == 1, "one call a render"
     cv2.setNumThreads(2)
     assert OpenCvPool().configure(0) == cv2.getNumThreads() == 2
+    assert BAND_POOL.threads == 0
 
 
 def test_a_feed_process_limits_both_pools(two_blas_threads: None, two_opencv_threads: None) -> None:
