@@ -55,7 +55,12 @@ from service.evaluation.meter import Timing
 from service.evaluation.runner import lockstep
 from service.media.shared import find_shared_dir
 from service.quality import MetricWarper, QualityMeter, registration_error
-from service.runtime.threads import DEFAULT_BLAS_THREADS, limit_blas
+from service.runtime.threads import (
+    DEFAULT_BLAS_THREADS,
+    DEFAULT_OPENCV_THREADS,
+    OpenCvPool,
+    limit_blas,
+)
 
 REAL_CLIP = "media/topdown_parkinglot_intel_768x432.mp4"
 # (file in <shared>/aerial, approximate ground sampling distance in m/px, from SOURCES.md)
@@ -234,13 +239,17 @@ def add_ground_truth(seq: SequenceRun, source: Source) -> None:
 # ------------------------------------------------------------------------- throughput
 @dataclass
 class Throughput:
-    """Dedicated timing pass of one setting on pre-rendered frames (frames/s)."""
+    """Dedicated timing pass of one setting on pre-rendered frames (frames/s): the threads
+    as the service runs its feeds (``auto``: OpenCV on one thread, each render in one band
+    per core), and OpenCV's own pool with each render in one call (``0``)."""
 
     method: str
     size: tuple[int, int]
     frames: int
     sequential_fps: float
     pipelined_fps: float
+    pool_sequential_fps: float
+    pool_pipelined_fps: float
     warp_fps: float
 
 
@@ -252,31 +261,56 @@ def ping_pong(n: int, total: int) -> list[int]:
     return [cycle[k % len(cycle)] for k in range(total)]
 
 
-def measure_throughput(
-    frames: Sequence[U8], method: Method, total: int, size: tuple[int, int]
-) -> Throughput:
-    """``process(frame, render=True)`` back to back (sequential), the engine's
-    :class:`PipelinedStabilizer` (prepare, estimate and render overlapped on threads), and a
-    bare ``cv2.warpPerspective`` of the same frames with the same warps."""
-    order = ping_pong(len(frames), total)
+def _engine_rates(frames: Sequence[U8], method: Method, order: Sequence[int]) -> tuple[float, ...]:
+    """(sequential, pipelined) frames/s of ``method`` over ``frames[k] for k in order``."""
     stab = Stabilizer(EngineConfig(method=method))
-    warps: list[F64] = []
     t0 = time.perf_counter()
     for k in order:
-        warps.append(np.asarray(stab.process(frames[k], render=True).warp))
-    sequential = total / (time.perf_counter() - t0)
-
+        stab.process(frames[k], render=True)
+    sequential = len(order) / (time.perf_counter() - t0)
     with PipelinedStabilizer(Stabilizer(EngineConfig(method=method)), render=True) as pipe:
         t0 = time.perf_counter()
         for _frame, _res in pipe.run(frames[k] for k in order):
             pass
-        pipelined = total / (time.perf_counter() - t0)
+        pipelined = len(order) / (time.perf_counter() - t0)
+    return sequential, pipelined
 
+
+def measure_throughput(
+    frames: Sequence[U8], method: Method, total: int, size: tuple[int, int]
+) -> Throughput:
+    """``process(frame, render=True)`` back to back (sequential), the engine's
+    :class:`PipelinedStabilizer` (prepare, estimate and render overlapped on threads), each
+    with the service's threads and with OpenCV's own pool, and a bare
+    ``cv2.warpPerspective`` of the same frames (OpenCV's pool) with the engine's warps."""
+    order = ping_pong(len(frames), total)
+    pool = OpenCvPool()
+    before = cv2.getNumThreads()
+    try:
+        pool.configure(DEFAULT_OPENCV_THREADS)
+        sequential, pipelined = _engine_rates(frames, method, order)
+        cv2.setNumThreads(before)
+        pool.configure(0)
+        pool_sequential, pool_pipelined = _engine_rates(frames, method, order)
+    finally:
+        cv2.setNumThreads(before)
+        pool.configure(0)
+    stab = Stabilizer(EngineConfig(method=method))
+    warps = [np.asarray(stab.process(frames[k], render=False).warp) for k in order]
     t0 = time.perf_counter()
     for k, w in zip(order, warps, strict=True):
         cv2.warpPerspective(frames[k], w, size, flags=cv2.INTER_LINEAR)
     warp_only = total / (time.perf_counter() - t0)
-    return Throughput(method.value, size, total, sequential, pipelined, warp_only)
+    return Throughput(
+        method.value,
+        size,
+        total,
+        sequential,
+        pipelined,
+        pool_sequential,
+        pool_pipelined,
+        warp_only,
+    )
 
 
 def format_throughput(t: Throughput) -> str:
@@ -285,11 +319,16 @@ def format_throughput(t: Throughput) -> str:
         [
             f"== throughput: {t.method} at {w}x{h} input, {t.frames} frames (pre-rendered "
             "synthetic frames; estimation + full-resolution warp)",
-            f"   sequential process(render=True):           {t.sequential_fps:7.1f} frames/s",
-            f"   PipelinedStabilizer (stages on threads):  {t.pipelined_fps:7.1f} frames/s",
-            f"   baseline bare cv2.warpPerspective:          {t.warp_fps:7.1f} frames/s",
+            "   threads as the service runs feeds (OpenCV on one thread, renders in bands):",
+            f"     sequential process(render=True):         {t.sequential_fps:7.1f} frames/s",
+            f"     PipelinedStabilizer (stages on threads): {t.pipelined_fps:7.1f} frames/s",
+            "   OpenCV's own pool, each render in one call:",
+            f"     sequential process(render=True):         {t.pool_sequential_fps:7.1f} frames/s",
+            f"     PipelinedStabilizer (stages on threads): {t.pool_pipelined_fps:7.1f} frames/s",
+            f"   baseline bare cv2.warpPerspective:           {t.warp_fps:7.1f} frames/s",
             f"   ratio engine / bare warp: sequential {t.sequential_fps / t.warp_fps:.2f}, "
-            f"overlapped {t.pipelined_fps / t.warp_fps:.2f}",
+            f"overlapped {t.pipelined_fps / t.warp_fps:.2f} (OpenCV's pool: "
+            f"{t.pool_sequential_fps / t.warp_fps:.2f}, {t.pool_pipelined_fps / t.warp_fps:.2f})",
         ]
     )
 
