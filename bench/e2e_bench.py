@@ -17,7 +17,7 @@ the service (latest-frame-wins) and rejected, added latency p50/p99 = viewer rec
 of the stabilized frame - publish timestamp of its input frame, service CPU (100 % =
 one core) and RSS. ``--soak MIN`` then runs scenario 3 for MIN minutes and prints the
 service RSS every 30 s (target: flat). A cost breakdown first times, one frame at a
-time in this process (OpenCV's own threads as the service has them), 1080p JPEG decode,
+time in this process (on OpenCV's own pool), 1080p JPEG decode,
 engine ``process`` (estimate + render) and JPEG encode: their sum is the serial per-frame
 cost the pipelined service is compared to, and the loop's CPU time per frame bounds what
 the cores can do with that work at all.
@@ -401,10 +401,11 @@ def _soak(pid: int, minutes: float) -> None:
 
 # ---- serial cost breakdown ------------------------------------------------------------
 def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
-    """Median ms per 1080p frame of decode, engine process, encode, one frame at a time
-    (OpenCV's own threads included, as the service runs them), and the CPU time of the
-    whole loop per frame (``time.process_time``: every thread of this process), so the
-    best the 2 cores can do with that work is ``cpus * 1000 / cpu_ms`` frames/s."""
+    """Median ms per 1080p frame of decode, engine process, encode, one frame at a time on
+    OpenCV's own pool (the fastest way to do one frame at a time; the service's
+    ``STILLPOINT_OPENCV_THREADS`` is not applied here), and the CPU time of the whole loop
+    per frame (``time.process_time``: every thread of this process), so the best the 2
+    cores can do with that work is ``cpus * 1000 / cpu_ms`` frames/s."""
     import cv2
 
     from service.engine import Stabilizer
