@@ -76,28 +76,34 @@ class BandPool:
             for job in jobs:
                 job()
             return
-        futures: list[Future[None]] = []
+        queued: list[tuple[Future[None], Callable[[], None]]] = []
         here = [jobs[0]]
         for job in jobs[1:]:
             try:
-                futures.append(pool.submit(job))
+                queued.append((pool.submit(job), job))
             except RuntimeError:  # the pool was replaced (configure) meanwhile
                 here.append(job)
-        first: BaseException | None = None
-        for job in here:
-            try:
-                job()
-            except BaseException as exc:  # re-raised below, after the others have ended
-                first = first or exc
-        for fut in futures:
-            failed = fut.exception()
-            first = first or failed
+        errors = [_attempt(job) for job in here]
+        for fut, job in queued:
+            # a band no pool thread has started yet (they draw other feeds' bands) is drawn
+            # here rather than waited for
+            errors.append(_attempt(job) if fut.cancel() else fut.exception())
+        first = next((exc for exc in errors if exc is not None), None)
         if first is not None:
             raise first
 
     def rows(self, rows: int, band: Callable[[int, int], None]) -> None:
         """``band(y0, y1)`` over :meth:`split` bands of ``rows`` rows, on the pool."""
         self.run([_bound(band, y0, y1) for y0, y1 in self.split(rows)])
+
+
+def _attempt(job: Callable[[], None]) -> BaseException | None:
+    """Run ``job``; its exception, returned (the caller raises it once every job ended)."""
+    try:
+        job()
+    except BaseException as exc:
+        return exc
+    return None
 
 
 def _bound(band: Callable[[int, int], None], y0: int, y1: int) -> Callable[[], None]:

@@ -141,3 +141,27 @@ def test_resizing_the_pool_while_another_thread_renders(bands: BandPool) -> None
         stop.set()
         t.join(10.0)
     assert not errors
+
+
+def test_a_band_no_pool_thread_has_started_is_drawn_by_the_caller(bands: BandPool) -> None:
+    """Feeds share the pool: a band queued behind another feed's is not waited for."""
+    bands.configure(2)  # one pool thread and the caller
+    started, release = threading.Event(), threading.Event()
+
+    def blocker() -> None:  # another feed's band, holding the pool's one thread
+        started.set()
+        release.wait(10.0)
+
+    other = threading.Thread(target=bands.run, args=([lambda: started.wait(10.0), blocker],))
+    other.start()
+    try:
+        assert started.wait(10.0)
+        drawn_on: list[str] = []
+        bands.run(
+            [lambda: drawn_on.append("x"), lambda: drawn_on.append(threading.current_thread().name)]
+        )
+        assert drawn_on == ["x", threading.current_thread().name]
+        assert not release.is_set(), "returned while the other feed's band still draws"
+    finally:
+        release.set()
+        other.join(10.0)
