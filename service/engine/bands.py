@@ -12,7 +12,12 @@ caller (``cv2`` releases the GIL), with OpenCV itself on one thread. Each band's
 the whole warp shifted by its first row, and its pixels are the same as one call's (a
 remap's bands read the rows of the same map; OpenCV's transparent-border warp, the KEEP
 border, rounds a shifted matrix on another path: a grey level apart on about 0.03 % of
-the values).
+the values). Measured on 1080p frames of the synthetic orthophoto clip (2026-12-25,
+blocks of 60 frames alternated, medians): a warpPerspective took 5.4-5.6 ms in one call
+on OpenCV's pool of 2 and 6.0 ms in 2 bands (fastest blocks 4.6 and 4.7 ms; 9.0 ms in one
+call on one thread); a rolling-shutter remap (``sensor.remap_coarse``) 5.7 ms in 2 bands
+against 9.5-10.2 ms in one call on one thread. A strip no pool thread has started is
+drawn by the caller, from the back of the queue (see :meth:`BandPool.run`).
 
 The pool is per process, like OpenCV's: :data:`BAND_POOL`, sized by the process's runtime
 (``service.runtime.threads``); size 0 or 1 draws every frame in one call on the caller.
@@ -21,11 +26,14 @@ The pool is per process, like OpenCV's: :data:`BAND_POOL`, sized by the process'
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from service.arrays import F64
 
@@ -84,10 +92,16 @@ class BandPool:
             except RuntimeError:  # the pool was replaced (configure) meanwhile
                 here.append(job)
         errors = [_attempt(job) for job in here]
-        for fut, job in queued:
-            # a band no pool thread has started yet (they draw other feeds' bands) is drawn
-            # here rather than waited for
-            errors.append(_attempt(job) if fut.cancel() else fut.exception())
+        # a job no pool thread has started yet (they take the queue from its front, and
+        # may be drawing another feed's bands) is run here rather than waited for: from
+        # the back of the queue, so the caller and the pool meet in the middle
+        started = []
+        for fut, job in reversed(queued):
+            if fut.cancel():
+                errors.append(_attempt(job))
+            else:
+                started.append(fut)
+        errors += [fut.exception() for fut in started]
         first = next((exc for exc in errors if exc is not None), None)
         if first is not None:
             raise first
@@ -110,6 +124,26 @@ def _bound(band: Callable[[int, int], None], y0: int, y1: int) -> Callable[[], N
     return lambda: band(y0, y1)
 
 
+def scratch(slot: str, shape: tuple[int, ...], dtype: type[np.generic] = np.uint8) -> NDArray[Any]:
+    """A C-contiguous buffer of ``shape`` owned by the calling thread, reused frame after
+    frame (its contents are whatever the thread last left there): the transients of a
+    strip of a full-resolution remap (the frame's BGRA copy, the strip's map and its BGRA
+    output, several MB each at 1080p) are not allocated for every strip. A thread draws
+    one strip at a time, so one buffer per slot and thread is enough; a larger buffer
+    serves a smaller shape (feeds of several sizes on one thread)."""
+    bufs: dict[tuple[str, str], NDArray[Any]] = _LOCAL.__dict__.setdefault("bufs", {})
+    key = (slot, np.dtype(dtype).str)
+    n = math.prod(shape)
+    buf = bufs.get(key)
+    if buf is None or buf.size < n:
+        buf = np.empty(n, dtype)
+        bufs[key] = buf
+    return buf[:n].reshape(shape)
+
+
+_LOCAL = threading.local()
+
+
 def shifted(inv: F64, y0: int) -> F64:
     """An output -> input matrix for the band starting at output row ``y0``: ``inv`` applied
     to the band's own rows (``y = y' + y0``)."""
@@ -121,4 +155,4 @@ BAND_POOL = BandPool()
 """The process's band pool (off until the runtime sizes it)."""
 
 
-__all__ = ["BAND_POOL", "MIN_BAND_ROWS", "BandPool", "shifted"]
+__all__ = ["BAND_POOL", "MIN_BAND_ROWS", "BandPool", "scratch", "shifted"]

@@ -68,19 +68,10 @@ def _warp(
 
         BAND_POOL.rows(h, remap_band)
         return np.asarray(out, dtype=np.uint8).reshape(frame.shape)
-    # OpenCV vectorises the 4-channel bilinear warp, not the 3-channel one: a BGR frame is
-    # warped as BGRA (one thread at 1080p: 6.8 ms with both conversions against 7.9 ms); a
-    # transparent border keeps the 3-channel target it draws on
-    four = dst is None and src.ndim == 3 and src.shape[2] == 3
-    src4 = cv2.cvtColor(src, cv2.COLOR_BGR2BGRA) if four else src
 
     def warp_band(y0: int, y1: int) -> None:
         m, size = shifted(inv, y0), (w, y1 - y0)
-        if four:
-            part = cv2.warpPerspective(src4, m, size, flags=_FLAGS, borderMode=border)
-            cv2.cvtColor(part, cv2.COLOR_BGRA2BGR, dst=out[y0:y1])
-        else:
-            cv2.warpPerspective(src4, m, size, dst=out[y0:y1], flags=_FLAGS, borderMode=border)
+        cv2.warpPerspective(src, m, size, dst=out[y0:y1], flags=_FLAGS, borderMode=border)
 
     BAND_POOL.rows(h, warp_band)
     return np.asarray(out, dtype=np.uint8).reshape(frame.shape)

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.arrays import F32, F64, U8, Matrix
-from service.engine.bands import BAND_POOL
+from service.engine.bands import BAND_POOL, scratch
 from service.engine.lens import Lens
 from service.engine.warps import apply_matrix
 
@@ -243,7 +243,10 @@ def remap_coarse(
     squeeze = frame.ndim == 3 and frame.shape[2] == 1
     src = frame[:, :, 0] if squeeze else frame
     four = dst is None and src.ndim == 3 and src.shape[2] == 3
-    src4 = cv2.cvtColor(src, cv2.COLOR_BGR2BGRA) if four else src
+    src4 = src
+    if four:
+        src4 = scratch("bgra", (h, w, 4))
+        cv2.cvtColor(src, cv2.COLOR_BGR2BGRA, dst=src4)
     out = np.empty_like(src) if dst is None else dst.reshape(src.shape)
     ny, nx = coarse.shape[:2]
     cells = max(1, strip // step)
@@ -251,12 +254,13 @@ def remap_coarse(
     def draw(j: int) -> None:
         y0, j1 = j * step, min(j + cells, ny - 2)
         y1 = min(j1 * step, h)
-        big = cv2.resize(
-            coarse[j : j1 + 2], (nx * step, (j1 - j + 2) * step), interpolation=cv2.INTER_LINEAR
-        )
+        size = (nx * step, (j1 - j + 2) * step)
+        big = scratch("map", (size[1], size[0], 2), np.float32)
+        cv2.resize(coarse[j : j1 + 2], size, dst=big, interpolation=cv2.INTER_LINEAR)
         m = big[step : step + y1 - y0, step : step + w]
         if four:
-            part = cv2.remap(src4, m, None, cv2.INTER_LINEAR, borderMode=border)
+            part = scratch("band", (y1 - y0, w, 4))
+            cv2.remap(src4, m, None, cv2.INTER_LINEAR, dst=part, borderMode=border)
             cv2.cvtColor(part, cv2.COLOR_BGRA2BGR, dst=out[y0:y1])
         else:
             cv2.remap(src4, m, None, cv2.INTER_LINEAR, dst=out[y0:y1], borderMode=border)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.arrays import U8
-from service.engine.bands import BAND_POOL, MIN_BAND_ROWS, BandPool
+from service.engine.bands import BAND_POOL, MIN_BAND_ROWS, BandPool, scratch
 from service.engine.config import BorderMode
 from service.engine.render import make_warper
 from service.engine.sensor import Geometry
@@ -55,10 +55,10 @@ def test_bands_cover_the_rows_once(threads: int) -> None:
 def test_every_border_renders_the_same_pixels_in_bands(
     bands: BandPool, channels: int, border: BorderMode
 ) -> None:
-    """Plain homography: each band is the whole warp shifted by its first row, and a BGR
-    frame is warped as BGRA: bit for bit what one call on the caller draws (KEEP's
-    transparent border: within a grey level). Two frames, so KEEP draws over its previous
-    output and MOSAIC composites its background."""
+    """Plain homography: each band is the whole warp shifted by its first row: bit for bit
+    what one call on the caller draws (KEEP's transparent border: within a grey level).
+    Two frames, so KEEP draws over its previous output and MOSAIC composites its
+    background."""
     frames = [frame(channels, seed) for seed in (1, 2)]
     warps = [WARP, WARP @ np.array([[1.0, 0.0, 7.0], [0.0, 1.0, -5.0], [0.0, 0.0, 1.0]])]
     outs: dict[int, list[U8]] = {}
@@ -165,3 +165,19 @@ def test_a_band_no_pool_thread_has_started_is_drawn_by_the_caller(bands: BandPoo
     finally:
         release.set()
         other.join(10.0)
+
+
+def test_scratch_is_reused_per_thread_and_slot() -> None:
+    a = scratch("test-slot", (4, 5, 3))
+    assert a.shape == (4, 5, 3) and a.flags.c_contiguous and a.dtype == np.uint8
+    b = scratch("test-slot", (2, 5, 3))  # smaller: a view of the same memory
+    assert np.shares_memory(a, b) and b.flags.c_contiguous
+    assert not np.shares_memory(a, scratch("other-slot", (4, 5, 3)))
+    assert scratch("test-slot", (4, 5, 3), np.float32).dtype == np.float32
+    big = scratch("test-slot", (40, 50, 3))  # larger: a new buffer, kept from now on
+    assert not np.shares_memory(a, big) and np.shares_memory(big, scratch("test-slot", (3,)))
+    elsewhere: list[np.ndarray] = []
+    t = threading.Thread(target=lambda: elsewhere.append(scratch("test-slot", (40, 50, 3))))
+    t.start()
+    t.join(5.0)
+    assert not np.shares_memory(big, elsewhere[0]), "every thread has its own"
