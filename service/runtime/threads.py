@@ -22,12 +22,16 @@ the stripes and the spin cost more CPU than they save time (``service.engine.ban
 with the pool, and 6 unwatched 720p feeds on 2 worker processes got 20.2-21.0 frames/s
 each on one thread against 15.9-18.2 with the pool (docs/DEPLOY.md, "Measurements",
 SYNTHETIC, 2 cores). The one large operation of a frame, its full-resolution warp, does
-gain from the cores: a watched feed's latency is mostly its render.
+gain from the cores.
 
 ``auto`` (the default) takes both: OpenCV on one thread, and the engine's band pool
 (``service.engine.bands.BAND_POOL``) drawing each render in one band per core. A number
 gives OpenCV's pool that many threads (0: OpenCV's default) and draws each render in one
-OpenCV call, on that pool.
+OpenCV call, on that pool. Watched 720p25 feeds on 2 worker processes got more frames at a
+lower p99 with ``auto`` than with 0 in every pair of runs measured (docs/DEPLOY.md,
+"Renders in bands"). The size is set once, before any OpenCV work: OpenCV stops its pool's
+threads for a smaller size without the pool's lock, while another thread's call may be
+handing them its work.
 """
 
 from __future__ import annotations
