@@ -13,8 +13,9 @@ stamped with ``time.time()``), feed registry (as a control plane serves it) and 
   ``--shm`` the worker processes run twice more, with zenoh's same-host shared memory
   off (plain loopback TCP) and on in every process (camera, router, workers); with
   ``--opencv-threads N`` once more with OpenCV's own pool at N threads per worker
-  (``STILLPOINT_OPENCV_THREADS``: 0 for OpenCV's default, one per core; the workers'
-  default is ``auto``, one thread until a feed renders its frames). The
+  (``STILLPOINT_OPENCV_THREADS``: 0 for OpenCV's default, one per core, each render in
+  one call; the workers' default is ``auto``, one OpenCV thread and each render in one
+  band per core, ``service/engine/bands.py``). The
   viewer takes the meta only, so the workers skip render and encode (as they do for
   every feed nobody watches); ``--watch`` subscribes it to the stabilized frames too.
   With ``--gone N`` the last N feeds of each run look elsewhere after 2 s (another
