@@ -261,19 +261,23 @@ def ping_pong(n: int, total: int) -> list[int]:
     return [cycle[k % len(cycle)] for k in range(total)]
 
 
-def _engine_rates(frames: Sequence[U8], method: Method, order: Sequence[int]) -> tuple[float, ...]:
-    """(sequential, pipelined) frames/s of ``method`` over ``frames[k] for k in order``."""
+def _engine_rates(
+    frames: Sequence[U8], method: Method, order: Sequence[int]
+) -> tuple[float, float, list[F64]]:
+    """(sequential, pipelined) frames/s of ``method`` over ``frames[k] for k in order``, and
+    the sequential run's warps."""
     stab = Stabilizer(EngineConfig(method=method))
+    warps: list[F64] = []
     t0 = time.perf_counter()
     for k in order:
-        stab.process(frames[k], render=True)
+        warps.append(np.asarray(stab.process(frames[k], render=True).warp))
     sequential = len(order) / (time.perf_counter() - t0)
     with PipelinedStabilizer(Stabilizer(EngineConfig(method=method)), render=True) as pipe:
         t0 = time.perf_counter()
         for _frame, _res in pipe.run(frames[k] for k in order):
             pass
         pipelined = len(order) / (time.perf_counter() - t0)
-    return sequential, pipelined
+    return sequential, pipelined, warps
 
 
 def measure_throughput(
@@ -288,15 +292,13 @@ def measure_throughput(
     before = cv2.getNumThreads()
     try:
         pool.configure(DEFAULT_OPENCV_THREADS)
-        sequential, pipelined = _engine_rates(frames, method, order)
+        sequential, pipelined, _warps = _engine_rates(frames, method, order)
         cv2.setNumThreads(before)
         pool.configure(0)
-        pool_sequential, pool_pipelined = _engine_rates(frames, method, order)
+        pool_sequential, pool_pipelined, warps = _engine_rates(frames, method, order)
     finally:
         cv2.setNumThreads(before)
         pool.configure(0)
-    stab = Stabilizer(EngineConfig(method=method))
-    warps = [np.asarray(stab.process(frames[k], render=False).warp) for k in order]
     t0 = time.perf_counter()
     for k, w in zip(order, warps, strict=True):
         cv2.warpPerspective(frames[k], w, size, flags=cv2.INTER_LINEAR)

@@ -30,6 +30,7 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -108,7 +109,7 @@ class BandPool:
 
     def rows(self, rows: int, band: Callable[[int, int], None]) -> None:
         """``band(y0, y1)`` over :meth:`split` bands of ``rows`` rows, on the pool."""
-        self.run([_bound(band, y0, y1) for y0, y1 in self.split(rows)])
+        self.run([partial(band, y0, y1) for y0, y1 in self.split(rows)])
 
 
 def _attempt(job: Callable[[], None]) -> BaseException | None:
@@ -118,10 +119,6 @@ def _attempt(job: Callable[[], None]) -> BaseException | None:
     except BaseException as exc:
         return exc
     return None
-
-
-def _bound(band: Callable[[int, int], None], y0: int, y1: int) -> Callable[[], None]:
-    return lambda: band(y0, y1)
 
 
 def scratch(slot: str, shape: tuple[int, ...], dtype: type[np.generic] = np.uint8) -> NDArray[Any]:

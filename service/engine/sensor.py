@@ -21,8 +21,8 @@ own (``Lens.remap_map``), so a feed without rolling shutter renders as before.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import cv2
@@ -266,12 +266,8 @@ def remap_coarse(
             cv2.remap(src4, m, None, cv2.INTER_LINEAR, dst=out[y0:y1], borderMode=border)
 
     # the strips are independent: the band pool draws them side by side
-    BAND_POOL.run([_strip(draw, j) for j in range(0, ny - 2, cells) if j * step < h])
+    BAND_POOL.run([partial(draw, j) for j in range(0, ny - 2, cells) if j * step < h])
     return np.asarray(out, dtype=np.uint8).reshape(frame.shape)
-
-
-def _strip(draw: Callable[[int], None], j: int) -> Callable[[], None]:
-    return lambda: draw(j)
 
 
 def homography_rows(k: Matrix, rotations: F64) -> F64:
