@@ -28,6 +28,7 @@ All figures come from a synthetic clip, on whatever else this machine is running
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -400,12 +401,87 @@ def _soak(pid: int, minutes: float) -> None:
 
 
 # ---- serial cost breakdown ------------------------------------------------------------
-def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
+STAGES = ("decode", "decode grey", "prepare", "estimate", "render", "encode", "quality")
+WATCHED = ("decode", "prepare", "estimate", "render", "encode", "quality")
+UNWATCHED = ("decode grey", "prepare", "estimate", "quality")
+
+
+class _Floor:
+    """One frame's stages as a feed's worker calls them (``decode_frame`` in colour and in
+    grey, ``Stabilizer.prepare`` / ``estimate`` / ``render``, ``encode_frame``, the online
+    quality meter), each timed by the CPU time of the calling thread with OpenCV on one
+    thread and no band pool: their sum is the least CPU a watched or unwatched frame costs,
+    before any transport, threading or bookkeeping."""
+
+    def __init__(self, method: str, width: int, height: int) -> None:
+        from service.engine import Stabilizer
+        from service.engine.config import EngineConfig, Method
+        from service.quality import FeedQualityMeter
+
+        self.size = (width, height)
+        self.stab = Stabilizer(EngineConfig(method=Method(method)))
+        self.meter = FeedQualityMeter()
+        self.times: dict[str, list[float]] = {k: [] for k in STAGES}
+
+    def frame(self, data: bytes, record: bool) -> None:
+        import cv2
+
+        from service.engine.bands import BAND_POOL
+        from service.transport.wire import decode_frame, encode_frame
+
+        threads, bands = cv2.getNumThreads(), BAND_POOL.threads
+        cv2.setNumThreads(1)
+        BAND_POOL.configure(0)
+        clock = time.thread_time
+        try:
+            t = [clock()]
+            image = decode_frame(data, "image/jpeg").image
+            t.append(clock())
+            decode_frame(data, "image/jpeg", gray=True)
+            t.append(clock())
+            prepared = self.stab.prepare(image)
+            t.append(clock())
+            res = self.stab.estimate(image, prepared)
+            t.append(clock())
+            res = self.stab.render(image, res)
+            t.append(clock())
+            encode_frame(res.output if res.output is not None else image, jpeg_quality=85)
+            t.append(clock())
+            self.meter.update(self.meter.small_gray(prepared.gray), res.warp, self.size)
+            t.append(clock())
+        finally:
+            cv2.setNumThreads(threads)
+            BAND_POOL.configure(bands)
+        if record:
+            for k, (a, b) in zip(STAGES, itertools.pairwise(t), strict=True):
+                self.times[k].append((b - a) * 1e3)
+
+    def medians(self) -> dict[str, float]:
+        out = {k: float(np.median(v)) for k, v in self.times.items()}
+        out["watched_ms"] = sum(out[k] for k in WATCHED)
+        out["unwatched_ms"] = sum(out[k] for k in UNWATCHED)
+        return out
+
+
+def stage_floor(method: str, width: int, height: int, n: int = 40) -> dict[str, float]:
+    """:class:`_Floor`'s median CPU ms per stage of ``n`` frames, and their sums
+    (``watched_ms``, ``unwatched_ms``): ``cpus * 1000 / sum`` frames/s is what the cores
+    can do with that work at all."""
+    floor = _Floor(method, width, height)
+    for i, data in enumerate(_clip_jpegs(width, height, n // 2 + 1, seed=1)[:n]):
+        floor.frame(data, record=i >= 5)  # past the reference's first frames
+    return floor.medians()
+
+
+def cost_breakdown(method: str, n: int = 40) -> tuple[dict[str, float], dict[str, float]]:
     """Median ms per 1080p frame of decode, engine process, encode, one frame at a time on
     OpenCV's own pool (the fastest way to do one frame at a time; the service's
     ``STILLPOINT_OPENCV_THREADS`` is not applied here), and the CPU time of the whole loop
     per frame (``time.process_time``: every thread of this process), so the best the 2
-    cores can do with that work is ``cpus * 1000 / cpu_ms`` frames/s."""
+    cores can do with that work is ``cpus * 1000 / cpu_ms`` frames/s. Each frame is then
+    taken through :class:`_Floor` too, alternated with the serial loop so that the two
+    see the machine at the same speed; the second dict is the floor's
+    (:func:`stage_floor`)."""
     import cv2
 
     from service.engine import Stabilizer
@@ -413,9 +489,11 @@ def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
 
     jpegs = _clip_jpegs(1920, 1080, n // 2 + 1, seed=1)[:n]
     stab = Stabilizer(EngineConfig(method=Method(method)))
+    floor = _Floor(method, 1920, 1080)
     dec, eng, enc = [], [], []
-    c0 = time.process_time()
-    for data in jpegs:
+    cpu = 0.0
+    for i, data in enumerate(jpegs):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         img = np.asarray(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), np.uint8)
         t1 = time.perf_counter()
@@ -424,12 +502,13 @@ def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
         rendered = res.output if res.output is not None else img
         cv2.imencode(".jpg", rendered, [cv2.IMWRITE_JPEG_QUALITY, 85])
         t3 = time.perf_counter()
+        cpu += time.process_time() - c0
         dec.append(t1 - t0)
         eng.append(t2 - t1)
         enc.append(t3 - t2)
-    cpu_ms = (time.process_time() - c0) / len(jpegs) * 1e3
+        floor.frame(data, record=i >= 5)
     out = {
-        "cpu_ms": cpu_ms,
+        "cpu_ms": cpu / len(jpegs) * 1e3,
         "jpeg_kb": float(np.mean([len(j) for j in jpegs]) / 1024),
         "decode_ms": float(np.median(dec) * 1e3),
         "engine_ms": float(np.median(eng) * 1e3),
@@ -437,11 +516,27 @@ def cost_breakdown(method: str, n: int = 40) -> dict[str, float]:
     }
     out["serial_ms"] = out["decode_ms"] + out["engine_ms"] + out["encode_ms"]
     out["serial_fps"] = 1e3 / out["serial_ms"]
-    return out
+    return out, floor.medians()
 
 
 def _fmt(v: float | None, spec: str = ".1f") -> str:
     return "-" if v is None else format(v, spec)
+
+
+def _print_floor(label: str, floor: dict[str, float], serial_fps: float | None = None) -> None:
+    cpus = os.cpu_count() or 1
+    watched, unwatched = 1e3 * cpus / floor["watched_ms"], 1e3 * cpus / floor["unwatched_ms"]
+    print(
+        f"{label} CPU floor per frame, one thread each: decode {floor['decode']:.1f} (grey "
+        f"{floor['decode grey']:.1f}), "
+        + ", ".join(f"{k} {floor[k]:.1f}" for k in STAGES[2:])
+        + f" ms; watched {floor['watched_ms']:.1f} ms (on {cpus} cores at most {watched:.1f}"
+        f" frames/s = {watched / 25:.2f} feeds of 25 fps"
+        + (f", {watched / serial_fps:.2f}x the serial rate" if serial_fps else "")
+        + f"), unwatched {floor['unwatched_ms']:.1f} ms (at most {unwatched / 25:.2f} feeds of"
+        " 25 fps)",
+        flush=True,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -465,7 +560,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     print(f"e2e bench: method {args.method}, {os.cpu_count()} CPUs, synthetic clip", flush=True)
-    costs = cost_breakdown(args.method)
+    costs, floor_1080 = cost_breakdown(args.method)
     print(
         f"1080p serial cost per frame (this process, one frame at a time): JPEG "
         f"{costs['jpeg_kb']:.0f} KB, decode {costs['decode_ms']:.1f} ms + engine "
@@ -475,6 +570,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{os.cpu_count()} cores at most {(os.cpu_count() or 1) * 1e3 / costs['cpu_ms']:.1f} fps",
         flush=True,
     )
+    floors = {
+        "1080p": floor_1080,
+        "720p": stage_floor(args.method, 1280, 720),
+    }
+    _print_floor("1080p", floors["1080p"], costs["serial_fps"])
+    _print_floor("720p ", floors["720p"])
     scenarios = {
         "max": ("1080p max", [FeedLoad("f1080max", 1920, 1080, args.max_rate)]),
         "25": ("1080p25", [FeedLoad("f1080", 1920, 1080, 25.0)]),
@@ -542,6 +643,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with open(args.json, "w") as fh:
             doc = {
                 "costs": costs,
+                "floors": floors,
                 "transport": [asdict(d) for d in deliveries],
                 "scenarios": [asdict(r) for r in results],
             }
