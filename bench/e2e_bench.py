@@ -20,7 +20,11 @@ service RSS every 30 s (target: flat). A cost breakdown first times, one frame a
 time in this process (on OpenCV's own pool), 1080p JPEG decode,
 engine ``process`` (estimate + render) and JPEG encode: their sum is the serial per-frame
 cost the pipelined service is compared to, and the loop's CPU time per frame bounds what
-the cores can do with that work at all.
+the cores can do with that work at all. The CPU floor follows: every stage of a frame as
+the worker calls it, each on one thread with OpenCV on one thread (1080p alternated frame
+by frame with the serial loop, then 720p), summed for a watched and an unwatched frame:
+``cpus * 1000 / floor`` frames/s is the most the cores can do, in frames/s, in feeds of
+25 fps, and as a multiple of the serial rate (docs/DEPLOY.md, "What the cores can hold").
 
 All figures come from a synthetic clip, on whatever else this machine is running.
 """
