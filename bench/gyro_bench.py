@@ -27,8 +27,10 @@ asserted. Sections:
    the gyro low-passed at 30 Hz (``gyro.lowpass_hz``, above the 8-20 Hz vibration) with
    each gyro: when the filter pays; with the preset's gyro's noise fitted in the
    calibration (``gyro.calibration_gyro_noise`` null); and the 2D and low-passed gyro
-   settings at a processing width of 1280 px instead of 576 (``tracker.proc_width``):
-   what the image side resolves, and its price in frames/s.
+   settings at a processing width of 1280 px instead of 576 (``tracker.proc_width``),
+   the gyro low-passed at 30 and at 24 Hz: what the image side resolves, its price in
+   frames/s, and each against the best 2D setting measured at either width (the target's
+   yardstick).
 6. EuRoC V1_01 (``<shared>/media``): KLT tracks on the clip, the IMU log, the calibration
    from the dataset's intrinsics and T_BS rounded to the nearest axis permutation (a
    nominal mounting), compared with T_BS.
@@ -491,6 +493,8 @@ PER_ROW_LOWPASS = ("combi-per-gyro", "regkal-per-gyro")
 LOWPASS_HZ = 30.0
 WIDE_PROC_WIDTH = 1280
 """A processing width for 1080p at which the tracks resolve more (the default is 576)."""
+WIDE_LOWPASS_HZ = (30.0, 24.0)
+"""The wide gyro settings' low-pass cutoffs (above the clip's 8-20 Hz vibration)."""
 CONSUMER_GYRO = 2.4e-4
 """rad/s/sqrt(Hz): a consumer MEMS gyro's datasheet noise (0.014 deg/s/sqrt(Hz)); the
 preset's 4e-3 (``sim.synthetic._REAL_IMU``) is 17 times that, a gyro on a vibrating mount."""
@@ -541,7 +545,7 @@ def per_row(quick: bool) -> None:
         f"({texture} texture), 16 x 54 grid, full-res px, {time.perf_counter() - t0:.0f} s"
     )
     cols = f"{'row mean':>9}{'worst row':>10}{'frame p95':>10}{'lock %':>8}{'fps':>7}"
-    print(f"   {'setting':<37}{cols}")
+    print(f"   {'setting':<46}{cols}")
     rows = [(name, s) for name, s in scores.items()]
     rows += [(f"{name}, consumer gyro", s) for name, s in consumer.items()]
     rows += [(f"{name}, low-pass", s) for name, s in lowpassed.items()]
@@ -550,7 +554,7 @@ def per_row(quick: bool) -> None:
 
     def show(name: str, s: ClipScore) -> None:
         print(
-            f"   {name:<37}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
+            f"   {name:<46}{s.per_row.mean():9.3f}{s.per_row.max():10.3f}{s.p95_px:10.3f}"
             f"{100 * s.lock_share:8.1f}{s.fps:7.1f}"
         )
 
@@ -585,25 +589,35 @@ def per_row(quick: bool) -> None:
     # the processing width, and at the default one they set the gyro settings' floor.
     tracker = TrackerConfig(proc_width=WIDE_PROC_WIDTH)
     wide_2d, _ = scored(PER_ROW_2D, (), EngineConfig(tracker=tracker))
-    wide_low = EngineConfig(tracker=tracker, gyro=GyroConfig(lowpass_hz=LOWPASS_HZ))
-    wide_gyro, _ = scored(PER_ROW_LOWPASS, (), wide_low)
+    wide_gyro = {
+        hz: scored(
+            PER_ROW_LOWPASS, (), EngineConfig(tracker=tracker, gyro=GyroConfig(lowpass_hz=hz))
+        )[0]
+        for hz in WIDE_LOWPASS_HZ
+    }
     default_width = TrackerConfig().proc_width
     print(
         f"   tracker.proc_width {WIDE_PROC_WIDTH} (default {default_width}; the fps column "
         "is the price):"
     )
     wide_rows = list(wide_2d.items())
-    wide_rows += [(f"{name}, low-pass", s) for name, s in wide_gyro.items()]
+    for hz, table in wide_gyro.items():
+        wide_rows += [(f"{name}, low-pass {hz:.0f} Hz", s) for name, s in table.items()]
     for name, s in wide_rows:
         show(f"{name}, width {WIDE_PROC_WIDTH}", s)
     wide_best_2d = min(s.per_row.mean() for s in wide_2d.values())
-    wide_best = min(wide_gyro, key=lambda m: wide_gyro[m].per_row.mean())
-    g = wide_gyro[wide_best].per_row.mean()
-    print(
-        f"   width {WIDE_PROC_WIDTH}: best {wide_best}, low-pass {g:.3f} px = "
-        f"{g / wide_best_2d:.2f} x the best 2D at the same width ({wide_best_2d:.3f}), "
-        f"{g / best_2d:.2f} x the best 2D at the default width"
-    )
+    # the target's yardstick: the best 2D setting measured on the clip, at either width
+    best_any_2d = min(best_2d, wide_best_2d)
+    for hz, table in wide_gyro.items():
+        wide_best = min(table, key=lambda m: table[m].per_row.mean())
+        g = table[wide_best].per_row.mean()
+        print(
+            f"   width {WIDE_PROC_WIDTH}: best {wide_best}, low-pass {hz:.0f} Hz {g:.3f} px = "
+            f"{g / wide_best_2d:.2f} x the best 2D at the same width ({wide_best_2d:.3f}), "
+            f"{g / best_2d:.2f} x the best 2D at the default width, "
+            f"{g / best_any_2d:.2f} x the best 2D setting measured (target <= 0.33 and "
+            f"<= 0.3 px: {'met' if g <= best_any_2d / 3 and g <= 0.3 else 'not met'})"
+        )
 
 
 def main() -> None:

@@ -393,9 +393,10 @@ class GyroConfig(_Frozen):
         ge=0.0,
         le=1000.0,
         description="low-pass cutoff of the gyro rate before its rotations are integrated, Hz "
-        "(0: off; live): for a gyro on a vibrating mount, set above the camera's vibration "
-        "(30 for 8-20 Hz) to remove most of the white noise; each frame then waits 1.5 / "
-        "cutoff s longer for its samples (50 ms at 30 Hz)",
+        "(0: off; live): for a gyro on a vibrating mount, set just above the camera's "
+        "vibration (24 to 30 for 8-20 Hz: the closer, the more of the gyro's white noise it "
+        "removes); each frame then waits 1.5 / cutoff s longer for its samples (50 ms at "
+        "30 Hz, 62.5 at 24)",
     )
     calibrate_every: int = Field(
         3,
