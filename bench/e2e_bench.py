@@ -480,9 +480,9 @@ def stage_floor(method: str, width: int, height: int, n: int = 40) -> dict[str, 
 def cost_breakdown(method: str, n: int = 40) -> tuple[dict[str, float], dict[str, float]]:
     """Median ms per 1080p frame of decode, engine process, encode, one frame at a time on
     OpenCV's own pool (the fastest way to do one frame at a time; the service's
-    ``STILLPOINT_OPENCV_THREADS`` is not applied here), and the CPU time of the whole loop
-    per frame (``time.process_time``: every thread of this process), so the best the 2
-    cores can do with that work is ``cpus * 1000 / cpu_ms`` frames/s. Each frame is then
+    ``STILLPOINT_OPENCV_THREADS`` is not applied here), and the CPU time of that loop per
+    frame (``time.process_time``: every thread of this process), so the best the 2 cores
+    can do with that work is ``cpus * 1000 / cpu_ms`` frames/s. Each frame is then
     taken through :class:`_Floor` too, alternated with the serial loop so that the two
     see the machine at the same speed; the second dict is the floor's
     (:func:`stage_floor`)."""
