@@ -178,7 +178,6 @@ class MosaicWarper:
         plain homography the covered quad's edges as (4, 3) lines ``a x + b y + c`` >= 0
         inside, ``(a, b)`` unit normals: the signed distance to the edge, px)."""
         h, w = src.shape[:2]
-        inv = np.linalg.inv(warp)
         ones = np.full((h, w), 255, np.uint8)
         if isinstance(sensor, Geometry) and sensor.plain:
             sensor = sensor.lens
@@ -198,7 +197,7 @@ class MosaicWarper:
             cv2.fillConvexPoly(mask, pts, 255, cv2.LINE_8, 4)
             return np.asarray(plain, dtype=np.uint8), mask, _edge_lines(quad)
         # the frame's plane crosses the horizon: rasterise the mask by warping it
-        raw = cv2.warpPerspective(ones, inv, (w, h), flags=_FLAGS)
+        raw = _warp(ones, warp, cv2.BORDER_CONSTANT, None, None)
         mask = np.where(raw >= 255, 255, 0).astype(np.uint8)
         return np.asarray(plain, dtype=np.uint8), mask, None
 
